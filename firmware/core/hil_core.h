@@ -1,0 +1,148 @@
+/*
+ * hil_core.h - the TWPTR controller core: estimator, one-step nonlinear MPC (upper layer),
+ * time-delay control and motor inversion (lower layer).
+ *
+ * Portable C99: no AVR headers, no malloc, float only. The same sources are built for the
+ * host (a shared library that Python loads for software-in-the-loop runs) and for the
+ * ATmega328P firmware. Python mirrors hil_params_t, hil_sensor_t and hil_output_t with
+ * ctypes (hil_bench/core.py); hil_core_abi() lets it check that the layouts agree.
+ */
+#ifndef HIL_CORE_H
+#define HIL_CORE_H
+
+#include <stddef.h>
+#include <stdint.h>
+
+#ifdef __cplusplus
+extern "C" {
+#endif
+
+/* Longest motor delay (samples) the torque history can align to. */
+#define HIL_MAX_DELAY 6
+#define HIL_HIST_LEN (HIL_MAX_DELAY + 2)
+
+/* Controller modes (hil_params_t.mode). */
+#define HIL_MODE_NONE 0u    /* duty always 0: the open-loop plant (paper Fig. 9) */
+#define HIL_MODE_MPC 1u     /* upper layer only */
+#define HIL_MODE_MPC_TDC 2u /* upper layer + time-delay control */
+
+/* Motor types (hil_params_t.motor_type). */
+#define HIL_MOTOR_SERIES 0u /* series-wound: tau = K i|i|, EMF = K |i| w (paper eq. 25-31) */
+#define HIL_MOTOR_PM 1u     /* permanent magnet: tau = K i, EMF = Ke w */
+
+/* Output flags (hil_output_t.flags). */
+#define HIL_FLAG_BALANCING 0x01u /* closed-loop control active */
+#define HIL_FLAG_SATURATED 0x02u /* current limit or duty limit clipped the command */
+#define HIL_FLAG_TILT_CUTOFF 0x04u /* |pitch estimate| beyond tilt_cutoff: motors off */
+#define HIL_FLAG_FAILSAFE 0x08u /* set by the firmware when frames stop (not by the core) */
+
+/* Parameters, all SI units. Filled from config/ (the one source of truth). */
+typedef struct {
+    /* The controller's model of the vehicle (paper Table 1; the plant may differ). */
+    float M;   /* body mass without wheels [kg] */
+    float m;   /* mass of one wheel [kg] */
+    float l;   /* axle to body centre of gravity [m] */
+    float Ip;  /* body pitch inertia about its own COG [kg m^2] */
+    float Iw;  /* inertia of one wheel [kg m^2] */
+    float r;   /* wheel radius [m] */
+    float g;   /* gravity [m/s^2] */
+    float b_m; /* viscous friction body-wheel, both wheels [N m s/rad] */
+    float b_w; /* rolling friction, both wheels [N m s/rad] */
+    /* Motor (per wheel) and H-bridge. */
+    float K;     /* series: tau = K i|i| [N m/A^2]; pm: tau = K i [N m/A] */
+    float Ke;    /* pm back-EMF constant [V s/rad] (series uses K) */
+    float R;     /* winding resistance [ohm] */
+    float L;     /* winding inductance [H] */
+    float v_bat; /* battery voltage [V] */
+    float i_max; /* current limit [A] */
+    /* Sampling and sensor scales. */
+    float T;                /* sample period [s] */
+    float gyro_lsb_per_dps; /* gyro scale [LSB/(deg/s)] */
+    float enc_cpr;          /* encoder counts per wheel revolution (relative to body) */
+    /* Estimator. */
+    float comp_tau;    /* complementary filter time constant [s] */
+    float speed_alpha; /* wheel-speed low-pass: weight of the newest sample (0, 1] */
+    /* Upper layer: desired pitch acceleration at the predicted state,
+     * theta''_des = -(k_pitch theta + k_rate theta' + k_speed x'). */
+    float k_pitch; /* [1/s^2] */
+    float k_rate;  /* [1/s] */
+    float k_speed; /* [rad/(m s)] */
+    /* Lower layer: time-delay control. */
+    float tdc_gain;  /* fraction of the estimate h_hat fed back, [0, 1] */
+    float tdc_alpha; /* low-pass on h_hat: weight of the newest sample (0, 1] */
+    float h_max;     /* clamp on |h_hat| [rad/s^2] */
+    float tilt_cutoff; /* motors off beyond this |pitch estimate| [rad] */
+    uint8_t mode;          /* HIL_MODE_* */
+    uint8_t motor_type;    /* HIL_MOTOR_* */
+    uint8_t predict_delay; /* motor delay the MPC predictor assumes [samples] (paper: 0) */
+    uint8_t tdc_delay;     /* motor delay TDC aligns its torque history to [samples] */
+} hil_params_t;
+
+/* Raw sensor values of one sample, as the real parts give them. */
+typedef struct {
+    int16_t gyro;  /* pitch rate, +forward */
+    int16_t acc_x; /* specific force along the body's forward axis */
+    int16_t acc_z; /* specific force along the body's up axis */
+    int16_t pad;
+    int32_t enc_l; /* wheel angle relative to the body, counts */
+    int32_t enc_r;
+} hil_sensor_t;
+
+/* Result of one control step: the duty to apply and diagnostics. */
+typedef struct {
+    int16_t duty[2]; /* left, right; Q15: +-32767 = +-100 % */
+    uint8_t flags;   /* HIL_FLAG_* */
+    uint8_t pad[3];
+    float pitch;       /* estimated pitch [rad] */
+    float pitch_rate;  /* estimated pitch rate [rad/s] */
+    float speed;       /* estimated axle speed x' [m/s] */
+    float pred_pitch;  /* predicted state where the new command will act */
+    float pred_rate;
+    float pred_speed;
+    float accel_des;   /* desired pitch acceleration at that state [rad/s^2] */
+    float tau_mpc;     /* upper layer torque, both wheels [N m] */
+    float h_hat;       /* TDC estimate of the unknown pitch dynamics [rad/s^2] */
+    float tau_cmd;     /* total torque demand after TDC and limits [N m] */
+    float i_cmd;       /* current demand per wheel [A] */
+    float v_cmd;       /* voltage demand per wheel [V] */
+} hil_output_t;
+
+/* Controller state: allocate statically (firmware) or with hil_core_abi() sizes (Python). */
+typedef struct {
+    const hil_params_t *p;
+    uint8_t started;
+    uint8_t hist_head;
+    float pitch;          /* complementary-filter pitch [rad] */
+    float speed;          /* filtered axle speed [m/s] */
+    float prev_rate;      /* last gyro rate [rad/s] */
+    int32_t prev_enc;     /* last mean encoder count */
+    float prev_f;         /* model pitch dynamics at the previous sample (TDC) */
+    float prev_b;
+    float h_hat;
+    float i_prev;         /* last current demand per wheel [A] */
+    float tau_hist[HIL_HIST_LEN]; /* commanded torques, newest at hist_head */
+} hil_ctrl_t;
+
+void hil_ctrl_init(hil_ctrl_t *c, const hil_params_t *p);
+/* Forget all history (after a failsafe): the next step starts like the first. */
+void hil_ctrl_reset(hil_ctrl_t *c);
+void hil_ctrl_step(hil_ctrl_t *c, const hil_sensor_t *s, hil_output_t *out);
+
+/* The controller's model: theta'' = f + b tau and x'' = fx + bx tau at state
+ * s = {x, theta, x', theta'} (x does not enter). */
+void hil_model_affine(const hil_params_t *p, const float s[4], float *fx, float *bx, float *f,
+                      float *b);
+
+/* Sizes of the public structs, for the Python side's layout check. */
+typedef struct {
+    uint16_t params;
+    uint16_t sensor;
+    uint16_t output;
+    uint16_t ctrl;
+} hil_core_abi_t;
+void hil_core_abi(hil_core_abi_t *abi);
+
+#ifdef __cplusplus
+}
+#endif
+#endif /* HIL_CORE_H */

@@ -1,0 +1,42 @@
+"""The ``hil-bench`` command line: one subcommand per module, errors as one line."""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+from hil_bench.errors import UserError
+
+# Modules that add a subcommand: each has register(subparsers) which adds its parser and
+# sets ``func`` (args -> exit code) as the parser default.
+COMMAND_MODULES = [
+    "hil_bench.commands.sim",
+    "hil_bench.commands.reproduce",
+]
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> None:  # one line, exit 2, like every user error
+        self.exit(2, f"{self.prog}: error: {message}\n")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="hil-bench", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    for name in COMMAND_MODULES:
+        importlib.import_module(name).register(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except UserError as e:
+        print(f"hil-bench: error: {e}", file=sys.stderr)
+        return e.code
+    except KeyboardInterrupt:
+        print("hil-bench: interrupted", file=sys.stderr)
+        return 130
