@@ -58,6 +58,8 @@ typedef struct {
     /* Sampling and sensor scales. */
     float T;                /* sample period [s] */
     float gyro_lsb_per_dps; /* gyro scale [LSB/(deg/s)] */
+    float acc_lsb_per_g;    /* accelerometer scale [LSB/g], g = 9.80665 m/s^2 */
+    float acc_height;       /* accelerometer height above the axle [m] */
     float enc_cpr;          /* encoder counts per wheel revolution (relative to body) */
     /* Estimator. */
     float comp_tau;    /* complementary filter time constant [s] */
@@ -75,7 +77,8 @@ typedef struct {
     uint8_t mode;          /* HIL_MODE_* */
     uint8_t motor_type;    /* HIL_MOTOR_* */
     uint8_t predict_delay; /* motor delay the MPC predictor assumes [samples] (paper: 0) */
-    uint8_t tdc_delay;     /* motor delay TDC aligns its torque history to [samples] */
+    uint8_t tdc_delay;     /* motor delay [samples] that TDC and the accelerometer
+                            * compensation align the torque history to */
 } hil_params_t;
 
 /* Raw sensor values of one sample, as the real parts give them. */
@@ -110,13 +113,15 @@ typedef struct {
 /* Controller state: allocate statically (firmware) or with hil_core_abi() sizes (Python). */
 typedef struct {
     const hil_params_t *p;
-    uint8_t started;
+    uint8_t started;      /* samples seen, saturating at 2 */
     uint8_t hist_head;
     float pitch;          /* complementary-filter pitch [rad] */
     float speed;          /* filtered axle speed [m/s] */
     float prev_rate;      /* last gyro rate [rad/s] */
-    int32_t prev_enc;     /* last mean encoder count */
-    float prev_f;         /* model pitch dynamics at the previous sample (TDC) */
+    uint32_t prev_enc_sum; /* last sum of both encoder counts (wrapping) */
+    float prev_fx;        /* model coefficients at the previous sample (TDC, estimator) */
+    float prev_bx;
+    float prev_f;
     float prev_b;
     float h_hat;
     float i_prev;         /* last current demand per wheel [A] */

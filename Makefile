@@ -1,0 +1,31 @@
+# hil-bench: the two commands a user starts with (README.md), and a few more.
+#   make run    set up (system packages, .venv) and run the main job
+#   make test   set up and run the whole test suite (what CI runs)
+PY := .venv/bin/python
+RUN_DIR ?= runs/latest
+
+.PHONY: setup run test lint reproduce bench clean
+setup:
+	@bash scripts/bootstrap.sh
+	@$(MAKE) -s -C firmware host
+
+run: setup
+	$(PY) -m hil_bench sim --scenario paper-delay2 --out $(RUN_DIR) --json $(RUN_DIR)/summary.json
+
+test: setup
+	.venv/bin/ruff check .
+	$(PY) -m pytest -q
+
+lint: setup
+	.venv/bin/ruff check .
+	.venv/bin/ruff format --check hil_bench tests scripts
+
+reproduce: setup
+	QT_QPA_PLATFORM=offscreen $(PY) -m hil_bench reproduce --out docs/results
+
+bench: setup
+	$(PY) scripts/bench_sil.py
+
+clean:
+	$(MAKE) -C firmware clean
+	rm -rf runs .pytest_cache

@@ -1,0 +1,189 @@
+"""``hil-bench reproduce``: the paper's experiment set as SIL runs, figures and a table.
+
+Cases (paper figure numbers): no controller (Fig. 9), MPC with d = 0 (Fig. 10), MPC with
+d = 2 (Fig. 11-12), MPC+TDC with d = 2 (Fig. 13-14), the +20 % mismatch scenario with and
+without TDC, and this project's delay-aware predictor (it assumes the true d = 2).
+"""
+
+from __future__ import annotations
+
+import argparse
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from hil_bench.config import load_run
+from hil_bench.records import write_json
+
+PAPER_PITCH_CHANGE = -44.0  # % change of max displacement with TDC, paper section 3
+PAPER_TORQUE_CHANGE = -7.0  # % change of max torque with TDC
+
+
+@dataclass(frozen=True)
+class Case:
+    key: str
+    label: str
+    scenario: str
+    controller: str
+    delay: int
+    predict_delay: int = 0
+
+
+CASES = [
+    Case("fig9", "Fig. 9: no controller", "paper-nodelay", "none", 0),
+    Case("fig10", "Fig. 10: MPC, d = 0", "paper-nodelay", "mpc", 0),
+    Case("fig11", "Fig. 11-12: MPC, d = 2", "paper-delay2", "mpc", 2),
+    Case("fig13", "Fig. 13-14: MPC+TDC, d = 2", "paper-delay2", "mpc+tdc", 2),
+    Case("mismatch-mpc", "mismatch +20 %: MPC, d = 2", "mismatch", "mpc", 2),
+    Case("mismatch-tdc", "mismatch +20 %: MPC+TDC, d = 2", "mismatch", "mpc+tdc", 2),
+    Case("aware-mpc", "delay-aware MPC, d = 2 (ours)", "paper-delay2", "mpc", 2, 2),
+    Case("aware-tdc", "delay-aware MPC+TDC, d = 2 (ours)", "paper-delay2", "mpc+tdc", 2, 2),
+]
+
+
+def register(sub: Any) -> None:
+    p = sub.add_parser(
+        "reproduce", help="the paper's experiments: figures and table", description=__doc__
+    )
+    p.add_argument(
+        "--out",
+        type=Path,
+        default=Path("runs/reproduce"),
+        help="directory for figures, results.md and results.json",
+    )
+    p.add_argument("--duration", type=float, help="override each scenario's duration [s]")
+    p.add_argument("--no-figures", action="store_true", help="table only (no Qt needed)")
+    p.set_defaults(func=cmd_reproduce)
+
+
+def run_cases(duration: float | None = None) -> dict[str, tuple[np.ndarray, dict[str, Any]]]:
+    from hil_bench.sil import run_sil
+
+    results = {}
+    for c in CASES:
+        run = load_run(
+            c.scenario,
+            controller=c.controller,
+            delay=c.delay,
+            predict_delay=c.predict_delay,
+            duration_s=duration,
+        )
+        arr, summary = run_sil(run)
+        pitch = arr["pitch"]
+        # Oscillation about the mean lean: the part a controller can act on (the mean is
+        # the lean-back that balances the rider's mean lean torque, see docs/results.md).
+        summary["max_abs_pitch_dev_deg"] = float(np.degrees(np.max(np.abs(pitch - pitch.mean()))))
+        summary["case"] = c.key
+        summary["label"] = c.label
+        results[c.key] = (arr, summary)
+    return results
+
+
+def _change(new: float, old: float) -> float:
+    return 100.0 * (new - old) / old if old else float("nan")
+
+
+def comparisons(res: dict[str, tuple[np.ndarray, dict[str, Any]]]) -> list[dict[str, Any]]:
+    """What TDC changes, case against case, beside the paper's figures."""
+    rows = []
+    for base, with_tdc, what in [
+        ("fig11", "fig13", "TDC at d = 2 (paper: Fig. 11 vs 13)"),
+        ("mismatch-mpc", "mismatch-tdc", "TDC with +20 % mismatch, d = 2"),
+        ("aware-mpc", "aware-tdc", "TDC with the delay-aware predictor, d = 2"),
+    ]:
+        a, b = res[base][1], res[with_tdc][1]
+        rows.append({
+            "what": what,
+            "max_pitch_change_pct": _change(b["max_abs_pitch_deg"], a["max_abs_pitch_deg"]),
+            "pitch_dev_change_pct": _change(b["max_abs_pitch_dev_deg"], a["max_abs_pitch_dev_deg"]),
+            "max_torque_change_pct": _change(b["max_abs_torque_nm"], a["max_abs_torque_nm"]),
+        })  # fmt: skip
+    return rows
+
+
+def table_markdown(res: dict[str, tuple[np.ndarray, dict[str, Any]]]) -> str:
+    lines = [
+        "| case | fell | max \\|pitch\\| [deg] | max \\|pitch - mean\\| [deg] | rms pitch [deg] "
+        "| max \\|torque\\| [N m] | max \\|duty\\| |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for _, s in res.values():
+        fell = f"yes, {s['fall_time_s']:.2f} s" if s["fell"] else "no"
+        lines.append(
+            f"| {s['label']} | {fell} | {s['max_abs_pitch_deg']:.3f} | "
+            f"{s['max_abs_pitch_dev_deg']:.3f} | {s['rms_pitch_deg']:.3f} | "
+            f"{s['max_abs_torque_nm']:.1f} | {s['max_abs_duty']:.3f} |"
+        )
+    lines += [
+        "",
+        "| what TDC changes | max \\|pitch\\| | max \\|pitch - mean\\| | max \\|torque\\| |",
+        "|---|---|---|---|",
+        f"| paper (Fig. 11-14) | {PAPER_PITCH_CHANGE:+.0f} % | - | {PAPER_TORQUE_CHANGE:+.0f} % |",
+    ]
+    for r in comparisons(res):
+        lines.append(
+            f"| {r['what']} | {r['max_pitch_change_pct']:+.1f} % | "
+            f"{r['pitch_dev_change_pct']:+.1f} % | {r['max_torque_change_pct']:+.1f} % |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def export_figures(res: dict[str, tuple[np.ndarray, dict[str, Any]]], out: Path) -> list[Path]:
+    from hil_bench.plots import Series, export_panels
+
+    def s(key: str, col: str, label: str, scale: float = 1.0) -> Series:
+        arr = res[key][0]
+        return Series(label, arr["t"], arr[col] * scale)
+
+    deg = float(np.degrees(1.0))
+    figs = [
+        ("fig09-no-controller.png", "Fig. 9: no controller, eq. 32 lean",
+         [("pitch [deg]", [s("fig9", "pitch", "pitch", deg)]),
+          ("pitch rate [rad/s]", [s("fig9", "pitch_rate", "pitch rate")])]),
+        ("fig10-mpc-nodelay.png", "Fig. 10: MPC, motors without delay (d = 0)",
+         [("pitch [deg]", [s("fig10", "pitch", "pitch", deg)]),
+          ("torque [N m]", [s("fig10", "motor_torque", "motor torque, both wheels")])]),
+        ("fig11-mpc-delay2.png", "Fig. 11: MPC, motor delay d = 2",
+         [("pitch [deg]", [s("fig11", "pitch", "pitch", deg)]),
+          ("torque [N m]", [s("fig11", "motor_torque", "motor torque, both wheels")])]),
+        ("fig12-torque-delay.png", "Fig. 12: MPC torque with and without motor delay",
+         [("torque [N m]", [s("fig10", "motor_torque", "d = 0"),
+                            s("fig11", "motor_torque", "d = 2")])]),
+        ("fig13-mpc-tdc-delay2.png", "Fig. 13: MPC+TDC, motor delay d = 2",
+         [("pitch [deg]", [s("fig11", "pitch", "MPC", deg), s("fig13", "pitch", "MPC+TDC", deg)]),
+          ("h_hat [rad/s^2]", [s("fig13", "h_hat", "TDC estimate")])]),
+        ("fig14-torque-tdc.png", "Fig. 14: torque with and without TDC (d = 2)",
+         [("torque [N m]", [s("fig11", "motor_torque", "MPC"),
+                            s("fig13", "motor_torque", "MPC+TDC")])]),
+        ("mismatch.png", "Mismatch +20 % (mass, inertia, COG height), d = 2",
+         [("pitch [deg]", [s("mismatch-mpc", "pitch", "MPC", deg),
+                           s("mismatch-tdc", "pitch", "MPC+TDC", deg)]),
+          ("torque [N m]", [s("mismatch-mpc", "motor_torque", "MPC"),
+                            s("mismatch-tdc", "motor_torque", "MPC+TDC")])]),
+        ("delay-aware.png", "Delay-aware predictor (assumes d = 2) vs the paper's MPC",
+         [("pitch [deg]", [s("fig11", "pitch", "paper MPC", deg),
+                           s("aware-mpc", "pitch", "delay-aware MPC", deg),
+                           s("aware-tdc", "pitch", "delay-aware MPC+TDC", deg)])]),
+    ]  # fmt: skip
+    return [export_panels(out / name, title, panels) for name, title, panels in figs]
+
+
+def cmd_reproduce(args: argparse.Namespace) -> int:
+    res = run_cases(args.duration)
+    table = table_markdown(res)
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "results.md").write_text(table)
+    write_json(args.out / "results.json", {
+        "cases": [s for _, s in res.values()],
+        "tdc_changes": comparisons(res),
+        "paper": {"max_pitch_change_pct": PAPER_PITCH_CHANGE,
+                  "max_torque_change_pct": PAPER_TORQUE_CHANGE},
+    })  # fmt: skip
+    print(table)
+    if not args.no_figures:
+        for p in export_figures(res, args.out):
+            print(f"figure: {p}")
+    print(f"results: {args.out}/results.md, {args.out}/results.json")
+    return 0

@@ -1,0 +1,396 @@
+"""Loading and validating config/: vehicle parameters, controller settings, scenarios.
+
+Every section is a frozen dataclass; its fields carry their range in metadata, so one
+definition gives the type, the default, the bounds and the check. A bad file stops with one
+line naming the file, the key and the problem (ConfigError, exit code 2).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from hil_bench.errors import UserError
+
+CONFIG_DIR = Path(__file__).resolve().parent.parent / "config"
+SCENARIO_DIR = CONFIG_DIR / "scenarios"
+
+CONTROLLER_MODES = ("none", "mpc", "mpc+tdc")
+MAX_DELAY = 6  # HIL_MAX_DELAY in firmware/core/hil_core.h
+
+
+class ConfigError(UserError):
+    """A config file is wrong: exit code 2, one line."""
+
+
+def p(
+    default: Any = dataclasses.MISSING,
+    *,
+    lo: float | None = None,
+    hi: float | None = None,
+    lo_open: bool = False,
+    choices: tuple[str, ...] | None = None,
+) -> Any:
+    """A config field: ``lo``/``hi`` are inclusive bounds (``lo_open`` makes lo exclusive)."""
+    meta = {"lo": lo, "hi": hi, "lo_open": lo_open, "choices": choices}
+    return field(default=default, metadata=meta)
+
+
+def pos(default: Any = dataclasses.MISSING, hi: float | None = None) -> Any:
+    """A strictly positive number."""
+    return p(default, lo=0.0, hi=hi, lo_open=True)
+
+
+# --- vehicle.toml -------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Body:
+    M: float = pos(hi=10000.0)
+    m: float = pos(hi=1000.0)
+    l: float = pos(hi=10.0)  # noqa: E741 - the paper's symbol
+    Ip: float = pos(hi=10000.0)
+    Iw: float = pos(hi=100.0)
+    r: float = pos(hi=5.0)
+    g: float = pos(hi=100.0)
+
+
+@dataclass(frozen=True)
+class Friction:
+    b_m: float = p(0.0, lo=0.0, hi=1000.0)
+    b_w: float = p(0.0, lo=0.0, hi=1000.0)
+
+
+@dataclass(frozen=True)
+class Motor:
+    type: str = p(choices=("series", "pm"))
+    series_K: float = pos(hi=100.0)
+    pm_Kt: float = pos(hi=100.0)
+    pm_Ke: float = pos(hi=100.0)
+    R: float = pos(hi=100.0)
+    L: float = pos(hi=1.0)
+
+
+@dataclass(frozen=True)
+class Driver:
+    v_bat: float = pos(hi=1000.0)
+    i_max: float = pos(hi=10000.0)
+
+
+@dataclass(frozen=True)
+class Rider:
+    lean_torque_nm: float = p(lo=0.0, hi=10000.0)
+
+
+@dataclass(frozen=True)
+class Sampling:
+    rate_hz: float = p(lo=1.0, hi=2000.0)
+    substeps: int = p(lo=1, hi=1000)
+
+
+@dataclass(frozen=True)
+class Gyro:
+    lsb_per_dps: float = pos(hi=10000.0)
+    noise_dps: float = p(lo=0.0, hi=100.0)
+    bias_std_dps: float = p(lo=0.0, hi=100.0)
+
+
+@dataclass(frozen=True)
+class Accel:
+    lsb_per_g: float = pos(hi=100000.0)
+    noise_g: float = p(lo=0.0, hi=10.0)
+    height_m: float = p(lo=-5.0, hi=5.0)
+
+
+@dataclass(frozen=True)
+class Encoder:
+    cpr: int = p(lo=4, hi=1 << 24)
+
+
+@dataclass(frozen=True)
+class Sensors:
+    gyro: Gyro
+    accel: Accel
+    encoder: Encoder
+
+
+@dataclass(frozen=True)
+class Limits:
+    fall_pitch_deg: float = p(lo=1.0, hi=89.0)
+
+
+@dataclass(frozen=True)
+class Vehicle:
+    body: Body
+    friction: Friction
+    motor: Motor
+    driver: Driver
+    rider: Rider
+    sampling: Sampling
+    sensors: Sensors
+    limits: Limits
+
+
+# --- controller.toml ----------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Estimator:
+    comp_tau_s: float = pos(hi=1000.0)
+    speed_alpha: float = p(lo=0.0, hi=1.0, lo_open=True)
+
+
+@dataclass(frozen=True)
+class MpcGains:
+    k_pitch: float = p(lo=-1e6, hi=1e6)
+    k_rate: float = p(lo=-1e6, hi=1e6)
+    k_speed: float = p(lo=-1e6, hi=1e6)
+
+
+@dataclass(frozen=True)
+class Tdc:
+    gain: float = p(lo=0.0, hi=1.0)
+    alpha: float = p(lo=0.0, hi=1.0, lo_open=True)
+    h_max: float = pos(hi=1e6)
+
+
+@dataclass(frozen=True)
+class Safety:
+    tilt_cutoff_deg: float = p(lo=1.0, hi=90.0)
+
+
+@dataclass(frozen=True)
+class ControllerSettings:
+    estimator: Estimator
+    mpc: MpcGains
+    tdc: Tdc
+    safety: Safety
+
+
+# --- scenarios/*.toml ---------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class ScenarioController:
+    mode: str = p("mpc+tdc", choices=CONTROLLER_MODES)
+    predict_delay: int = p(0, lo=0, hi=MAX_DELAY)  # delay the MPC predictor assumes
+    tdc_delay: int = p(-1, lo=-1, hi=MAX_DELAY)  # delay TDC aligns to; -1: the plant's
+
+
+@dataclass(frozen=True)
+class Initial:
+    pitch_deg: float = p(0.0, lo=-89.0, hi=89.0)
+    rate_dps: float = p(0.0, lo=-1000.0, hi=1000.0)
+
+
+@dataclass(frozen=True)
+class Lean:
+    kind: str = p("none", choices=("none", "eq32", "step"))
+    step_rad: float = p(0.0, lo=-1.6, hi=1.6)
+    step_time_s: float = p(1.0, lo=0.0, hi=1e6)
+
+
+@dataclass(frozen=True)
+class Push:
+    force_n: float = p(0.0, lo=-1e5, hi=1e5)  # horizontal, at the body's COG
+    time_s: float = p(1.0, lo=0.0, hi=1e6)
+    duration_s: float = p(0.1, lo=0.0, hi=1e3)
+
+
+@dataclass(frozen=True)
+class Mismatch:
+    """Plant parameters as factors of the controller's nominal model."""
+
+    mass: float = p(1.0, lo=0.1, hi=10.0)
+    pitch_inertia: float = p(1.0, lo=0.1, hi=10.0)
+    cog_height: float = p(1.0, lo=0.1, hi=10.0)
+
+
+@dataclass(frozen=True)
+class Scenario:
+    description: str = p("")
+    duration_s: float = p(10.0, lo=0.0, hi=1e6, lo_open=True)
+    seed: int = p(0, lo=0, hi=2**32 - 1)
+    delay: int = p(0, lo=0, hi=MAX_DELAY)  # plant motor response delay [samples]
+    vehicle: str = p("vehicle.toml")  # relative to config/
+    controller_settings: str = p("controller.toml")  # relative to config/
+    controller: ScenarioController = field(default_factory=ScenarioController)
+    initial: Initial = field(default_factory=Initial)
+    lean: Lean = field(default_factory=Lean)
+    push: Push = field(default_factory=Push)
+    mismatch: Mismatch = field(default_factory=Mismatch)
+
+
+# --- generic loader -----------------------------------------------------------------------
+
+_TYPE_NAMES = {float: "a number", int: "an integer", str: "a string", bool: "true or false"}
+
+
+def _check_value(v: Any, typ: type, meta: dict[str, Any], where: str) -> Any:
+    ok = (
+        (typ is float and isinstance(v, int | float) and not isinstance(v, bool))
+        or (typ is int and isinstance(v, int) and not isinstance(v, bool))
+        or (typ is not float and typ is not int and isinstance(v, typ))
+    )
+    if not ok:
+        raise ConfigError(f"{where} must be {_TYPE_NAMES[typ]}, got {v!r}")
+    if typ is float:
+        v = float(v)
+        if not math.isfinite(v):
+            raise ConfigError(f"{where} must be finite, got {v!r}")
+    choices = meta.get("choices")
+    if choices and v not in choices:
+        raise ConfigError(f"{where} = {v!r} is not one of {', '.join(choices)}")
+    lo, hi = meta.get("lo"), meta.get("hi")
+    if lo is not None and (v <= lo if meta.get("lo_open") else v < lo):
+        rel = ">" if meta.get("lo_open") else ">="
+        raise ConfigError(f"{where} = {v!r} is out of range: must be {rel} {lo:g}")
+    if hi is not None and v > hi:
+        raise ConfigError(f"{where} = {v!r} is out of range: must be <= {hi:g}")
+    return v
+
+
+def build(cls: type, data: Any, file: str, prefix: str = "") -> Any:
+    """Turn the TOML table ``data`` into ``cls``, checking every key against its field."""
+    section = prefix.rstrip(".") or "top level"
+    if not isinstance(data, dict):
+        raise ConfigError(f"{file}: '{section}' must be a table, got {data!r}")
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    for key in data:
+        if key not in fields:
+            raise ConfigError(
+                f"{file}: unknown key '{prefix}{key}' (allowed here: {', '.join(fields)})"
+            )
+    hints = typing.get_type_hints(cls)
+    values: dict[str, Any] = {}
+    for name, f in fields.items():
+        typ = hints[name]
+        where = f"{file}: key '{prefix}{name}'"
+        if name not in data:
+            no_default = (
+                f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING
+            )
+            if no_default and not dataclasses.is_dataclass(typ):
+                raise ConfigError(f"{file}: missing key '{prefix}{name}'")
+            if no_default:
+                raise ConfigError(f"{file}: missing table '[{prefix}{name}]'")
+            continue
+        if dataclasses.is_dataclass(typ):
+            values[name] = build(typ, data[name], file, f"{prefix}{name}.")
+        else:
+            values[name] = _check_value(data[name], typ, dict(f.metadata), where)
+    return cls(**values)
+
+
+def _read_toml(path: Path) -> dict[str, Any]:
+    try:
+        with path.open("rb") as fh:
+            return tomllib.load(fh)
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: file not found") from None
+    except IsADirectoryError:
+        raise ConfigError(f"{path}: is a directory, not a TOML file") from None
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(f"{path}: not valid TOML: {e}") from None
+    except UnicodeDecodeError:
+        raise ConfigError(f"{path}: not valid TOML: not UTF-8 text") from None
+
+
+def load_file(cls: type, path: Path) -> Any:
+    return build(cls, _read_toml(path), str(path))
+
+
+# --- what a run needs ---------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """A scenario resolved with its vehicle and controller settings (and CLI overrides)."""
+
+    name: str
+    scenario: Scenario
+    vehicle: Vehicle
+    controller: ControllerSettings
+    source: Path
+
+    @property
+    def tdc_delay(self) -> int:
+        d = self.scenario.controller.tdc_delay
+        return self.scenario.delay if d < 0 else d
+
+    @property
+    def steps(self) -> int:
+        return int(round(self.scenario.duration_s * self.vehicle.sampling.rate_hz))
+
+
+def scenario_path(name_or_path: str) -> Path:
+    """A scenario name from config/scenarios/, or a path to a TOML file."""
+    cand = Path(name_or_path)
+    if cand.suffix == ".toml" or cand.exists() or "/" in name_or_path:
+        return cand
+    path = SCENARIO_DIR / f"{name_or_path}.toml"
+    if not path.exists():
+        known = ", ".join(list_scenarios())
+        raise ConfigError(f"unknown scenario '{name_or_path}' (known: {known})")
+    return path
+
+
+def list_scenarios() -> list[str]:
+    return sorted(p.stem for p in SCENARIO_DIR.glob("*.toml"))
+
+
+def load_run(
+    name_or_path: str,
+    *,
+    controller: str | None = None,
+    delay: int | None = None,
+    duration_s: float | None = None,
+    seed: int | None = None,
+    predict_delay: int | None = None,
+) -> RunConfig:
+    """Load a scenario and what it refers to, then apply command-line overrides."""
+    path = scenario_path(name_or_path)
+    sc: Scenario = load_file(Scenario, path)
+    overrides: dict[str, Any] = {}
+    ctl: dict[str, Any] = {}
+    where = "command line"
+    if controller is not None:
+        ctl["mode"] = _check_value(
+            controller, str, {"choices": CONTROLLER_MODES}, f"{where}: --controller"
+        )
+    if predict_delay is not None:
+        meta = {"lo": 0, "hi": MAX_DELAY}
+        ctl["predict_delay"] = _check_value(predict_delay, int, meta, f"{where}: --predict-delay")
+    if delay is not None:
+        overrides["delay"] = _check_value(
+            delay, int, {"lo": 0, "hi": MAX_DELAY}, f"{where}: --delay"
+        )
+    if duration_s is not None:
+        meta = {"lo": 0.0, "hi": 1e6, "lo_open": True}
+        overrides["duration_s"] = _check_value(duration_s, float, meta, f"{where}: --duration")
+    if seed is not None:
+        overrides["seed"] = _check_value(seed, int, {"lo": 0, "hi": 2**32 - 1}, f"{where}: --seed")
+    if ctl:
+        overrides["controller"] = dataclasses.replace(sc.controller, **ctl)
+    sc = dataclasses.replace(sc, **overrides)
+    vehicle = load_file(Vehicle, _relative(path, sc.vehicle))
+    settings = load_file(ControllerSettings, _relative(path, sc.controller_settings))
+    return RunConfig(path.stem, sc, vehicle, settings, path)
+
+
+def _relative(scenario_file: Path, ref: str) -> Path:
+    """Files a scenario names are looked up in config/, or beside the scenario file."""
+    ref_path = Path(ref)
+    if ref_path.is_absolute():
+        return ref_path
+    beside = scenario_file.parent / ref_path
+    return beside if beside.exists() else CONFIG_DIR / ref_path
+
+
+def to_dict(obj: Any) -> dict[str, Any]:
+    return dataclasses.asdict(obj)

@@ -1,0 +1,149 @@
+"""The plant a run steps: dynamics, motor delay line, H-bridge, sensors, ground contact.
+
+Timing (DESIGN.md section 3, the same for SIL and HIL): sample k is taken at t_k = k T from
+the state at t_k; the duty computed from it acts from t_(k+1+d) for one period (zero-order
+hold), one period of computation latency plus d periods of motor response delay.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass
+
+from hil_bench.config import RunConfig
+from hil_bench.plant.disturbance import lean_torque, push_force
+from hil_bench.plant.dynamics import MechParams, MotorParams, State, make_deriv, rk4_step
+from hil_bench.plant.sensors import SensorFrame, Sensors
+
+DUTY_FULL_SCALE = 32767  # Q15 duty: +-32767 = +-100 %
+
+
+@dataclass(frozen=True)
+class PlantParams:
+    mech: MechParams
+    motor: MotorParams
+    period: float
+    substeps: int
+    delay: int
+    fall_pitch: float  # rad
+
+    @staticmethod
+    def from_run(run: RunConfig) -> PlantParams:
+        v, mm = run.vehicle, run.scenario.mismatch
+        b = v.body
+        mech = MechParams(
+            M=b.M * mm.mass,
+            m=b.m,
+            l=b.l * mm.cog_height,
+            Ip=b.Ip * mm.pitch_inertia,
+            Iw=b.Iw,
+            r=b.r,
+            g=b.g,
+            b_m=v.friction.b_m,
+            b_w=v.friction.b_w,
+        )
+        return PlantParams(
+            mech=mech,
+            motor=motor_params(run),
+            period=1.0 / v.sampling.rate_hz,
+            substeps=v.sampling.substeps,
+            delay=run.scenario.delay,
+            fall_pitch=math.radians(v.limits.fall_pitch_deg),
+        )
+
+
+def motor_params(run: RunConfig) -> MotorParams:
+    m, d = run.vehicle.motor, run.vehicle.driver
+    series = m.type == "series"
+    return MotorParams(
+        series=series,
+        K=m.series_K if series else m.pm_Kt,
+        Ke=m.pm_Ke,
+        R=m.R,
+        L=m.L,
+        v_bat=d.v_bat,
+        i_max=d.i_max,
+    )
+
+
+class Plant:
+    """Step with ``sense()`` at t_k, then ``advance(duty_l, duty_r)`` to t_(k+1)."""
+
+    def __init__(self, run: RunConfig) -> None:
+        self.params = pp = PlantParams.from_run(run)
+        self._tau_dist = lean_torque(run.scenario.lean, run.vehicle.rider.lean_torque_nm)
+        self._push = push_force(run.scenario.push)
+        self._deriv = make_deriv(pp.mech, pp.motor, self._tau_dist, self._push)
+        self.sensors = Sensors(run, pp.mech)
+        ini = run.scenario.initial
+        self.y: State = (
+            0.0,
+            math.radians(ini.pitch_deg),
+            0.0,
+            math.radians(ini.rate_dps),
+            0.0,
+            0.0,
+        )
+        self.k = 0
+        self.t = 0.0
+        self.fell = False
+        self.fall_time: float | None = None
+        # Duties issued but not yet acting: 1 period of latency + d of motor delay.
+        self._pending: deque[tuple[int, int]] = deque([(0, 0)] * (1 + pp.delay))
+        self.duty_acting: tuple[int, int] = (0, 0)
+
+    def accelerations(self) -> tuple[float, float]:
+        """x'' and theta'' at the current state (they do not depend on the voltage)."""
+        d = self._deriv(self.t, self.y, 0.0, 0.0)
+        return d[2], d[3]
+
+    def sense(self) -> SensorFrame:
+        """Raw sensor values at t_k."""
+        xdd, thdd = (0.0, 0.0) if self.fell else self.accelerations()
+        return self.sensors.sample(self.y, xdd, thdd)
+
+    def advance(self, duty_l: int, duty_r: int) -> None:
+        """Queue the duty computed from sample k and integrate over [t_k, t_(k+1))."""
+        self._pending.append((duty_l, duty_r))
+        self.duty_acting = self._pending.popleft()
+        pp = self.params
+        scale = pp.motor.v_bat / DUTY_FULL_SCALE
+        vl, vr = self.duty_acting[0] * scale, self.duty_acting[1] * scale
+        h = pp.period / pp.substeps
+        t0 = self.k * pp.period
+        y = self.y
+        i_max = pp.motor.i_max
+        if not self.fell:
+            for j in range(pp.substeps):
+                y = rk4_step(self._deriv, t0 + j * h, y, h, vl, vr)
+                il, ir = y[4], y[5]
+                if abs(il) > i_max or abs(ir) > i_max:  # the driver's limit, exactly
+                    il, ir = max(-i_max, min(i_max, il)), max(-i_max, min(i_max, ir))
+                    y = (y[0], y[1], y[2], y[3], il, ir)
+                if abs(y[1]) >= pp.fall_pitch:
+                    # Ground contact: the body lies on the ground, everything stops.
+                    th = math.copysign(pp.fall_pitch, y[1])
+                    y = (y[0], th, 0.0, 0.0, 0.0, 0.0)
+                    self.fell = True
+                    self.fall_time = t0 + (j + 1) * h
+                    break
+        self.y = y
+        self.k += 1
+        self.t = self.k * pp.period
+
+    # --- values for recording ---------------------------------------------------------
+
+    def motor_torque(self) -> float:
+        """Summed torque of both motors at the current state [N m]."""
+        _, _, _, _, il, ir = self.y
+        m = self.params.motor
+        if m.series:
+            return m.K * (il * abs(il) + ir * abs(ir))
+        return m.K * (il + ir)
+
+    def lean_torque(self) -> float:
+        return self._tau_dist(self.t)
+
+    def push_force(self) -> float:
+        return self._push(self.t)

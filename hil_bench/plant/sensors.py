@@ -1,0 +1,96 @@
+"""Sensor models: the firmware only ever sees raw integers, as from real parts.
+
+- Rate gyro about the wheel axis (MPU-6050-like): pitch rate + turn-on bias + white noise,
+  scaled to LSB, rounded, clipped to int16.
+- Accelerometer on the body, ``height_m`` above the axle: specific force (acceleration minus
+  gravity) along the body's forward (x) and up (z) axes, in g, to LSB, rounded, int16.
+- Quadrature encoders on the motors: wheel angle relative to the body, floor to counts.
+
+Noise and bias come from one numpy Generator seeded by the scenario, so a seed gives the
+same run every time.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from hil_bench.config import RunConfig
+from hil_bench.plant.dynamics import MechParams, State
+
+STANDARD_G = 9.80665  # what an accelerometer calls 1 g
+INT16_MIN, INT16_MAX = -32768, 32767
+_NOISE_BLOCK = 4096
+
+
+@dataclass(frozen=True)
+class SensorFrame:
+    gyro: int
+    acc_x: int
+    acc_z: int
+    enc_l: int
+    enc_r: int
+
+
+def to_int16(v: float) -> int:
+    n = round(v)
+    return INT16_MIN if n < INT16_MIN else (INT16_MAX if n > INT16_MAX else n)
+
+
+def to_int32(n: int) -> int:
+    """Wrap like a 32-bit hardware counter."""
+    return ((n + 2**31) % 2**32) - 2**31
+
+
+class Sensors:
+    def __init__(self, run: RunConfig, mech: MechParams) -> None:
+        s = run.vehicle.sensors
+        self.rng = np.random.default_rng(run.scenario.seed)
+        self.gyro_lsb = s.gyro.lsb_per_dps
+        self.gyro_noise = s.gyro.noise_dps
+        self.gyro_bias = (
+            float(self.rng.normal(0.0, s.gyro.bias_std_dps)) if s.gyro.bias_std_dps else 0.0
+        )
+        self.acc_lsb = s.accel.lsb_per_g
+        self.acc_noise = s.accel.noise_g
+        self.height = s.accel.height_m
+        self.counts_per_rad = s.encoder.cpr / (2.0 * math.pi)
+        self.r = mech.r
+        self.g = mech.g
+        self._noise = np.empty(0)
+        self._i = 0
+
+    def _normals(self) -> tuple[float, float, float]:
+        if self._i + 3 > len(self._noise):
+            self._noise = self.rng.standard_normal(3 * _NOISE_BLOCK)
+            self._i = 0
+        i = self._i
+        self._i = i + 3
+        n = self._noise
+        return float(n[i]), float(n[i + 1]), float(n[i + 2])
+
+    def sample(self, y: State, xdd: float, thdd: float) -> SensorFrame:
+        x, th, _, thd, _, _ = y
+        n_g, n_ax, n_az = self._normals()
+        rate_dps = math.degrees(thd) + self.gyro_bias + self.gyro_noise * n_g
+        # Acceleration of the sensor point p = (x + h sin th, h cos th) in the world (z up).
+        sn, cs = math.sin(th), math.cos(th)
+        h = self.height
+        ax = xdd + h * (thdd * cs - thd * thd * sn)
+        az = -h * (thdd * sn + thd * thd * cs)
+        fx, fz = ax, az + self.g  # specific force: what the accelerometer measures
+        # Body axes: forward x_b = (cos th, -sin th), up z_b = (sin th, cos th).
+        f_xb = fx * cs - fz * sn
+        f_zb = fx * sn + fz * cs
+        acc_x = (f_xb / STANDARD_G + self.acc_noise * n_ax) * self.acc_lsb
+        acc_z = (f_zb / STANDARD_G + self.acc_noise * n_az) * self.acc_lsb
+        enc = to_int32(math.floor((x / self.r - th) * self.counts_per_rad))
+        return SensorFrame(
+            gyro=to_int16(rate_dps * self.gyro_lsb),
+            acc_x=to_int16(acc_x),
+            acc_z=to_int16(acc_z),
+            enc_l=enc,
+            enc_r=enc,
+        )

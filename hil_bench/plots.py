@@ -1,0 +1,59 @@
+"""Static figures as PNG with pyqtgraph's exporter (headless: Qt's offscreen platform)."""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+COLORS = ["#1f77b4", "#d62728", "#2ca02c", "#ff7f0e", "#9467bd", "#8c564b"]
+
+
+@dataclass
+class Series:
+    label: str
+    t: np.ndarray
+    y: np.ndarray
+
+
+def _app():  # type: ignore[no-untyped-def]
+    if not os.environ.get("DISPLAY") and not os.environ.get("WAYLAND_DISPLAY"):
+        os.environ.setdefault("QT_QPA_PLATFORM", "offscreen")
+    import pyqtgraph as pg
+
+    pg.setConfigOptions(antialias=True, background="w", foreground="k")
+    return pg, pg.mkQApp()
+
+
+def export_panels(
+    path: Path, title: str, panels: list[tuple[str, list[Series]]], width: int = 1000
+) -> Path:
+    """One PNG: ``panels`` stacked vertically, each (y-axis label, series), time on x."""
+    pg, app = _app()
+    from pyqtgraph.exporters import ImageExporter
+
+    win = pg.GraphicsLayoutWidget()
+    win.resize(width, 260 * len(panels) + 40)
+    win.addLabel(title, row=0, col=0)
+    first = None
+    for i, (ylabel, series) in enumerate(panels):
+        plot = win.addPlot(row=i + 1, col=0)
+        plot.showGrid(x=True, y=True, alpha=0.3)
+        plot.setLabel("left", ylabel)
+        plot.setLabel("bottom", "time [s]")
+        plot.addLegend(offset=(10, 10))
+        for j, s in enumerate(series):
+            plot.plot(s.t, s.y, pen=pg.mkPen(COLORS[j % len(COLORS)], width=2), name=s.label)
+        if first is None:
+            first = plot
+        else:
+            plot.setXLink(first)
+    app.processEvents()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    exporter = ImageExporter(win.scene())
+    exporter.parameters()["width"] = width
+    exporter.export(str(path))
+    win.close()
+    return path

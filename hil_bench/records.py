@@ -1,0 +1,129 @@
+"""Run recordings: one structured numpy array per run, written as the run goes.
+
+``arrays.npy`` is a numpy .npy file of a structured array with one row per sample. It is
+created full-size at the start (a memory map), and each row is written when its step ends,
+with ``valid`` set last: a run that crashes or is interrupted leaves a loadable file whose
+valid rows are everything recorded. ``load_arrays`` returns just those rows.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+ARRAYS_FILE = "arrays.npy"
+SUMMARY_FILE = "summary.json"
+
+# (name, dtype, unit/meaning) - the recording's columns, also documented in docs/recordings.md
+COLUMNS: list[tuple[str, str, str]] = [
+    ("k", "i4", "sample index"),
+    ("t", "f8", "plant time t_k [s]"),
+    ("x", "f8", "plant axle position [m]"),
+    ("pitch", "f8", "plant pitch [rad]"),
+    ("speed", "f8", "plant axle speed [m/s]"),
+    ("pitch_rate", "f8", "plant pitch rate [rad/s]"),
+    ("i_l", "f8", "motor current left [A]"),
+    ("i_r", "f8", "motor current right [A]"),
+    ("motor_torque", "f8", "summed motor torque acting at t_k [N m]"),
+    ("lean_torque", "f8", "rider lean torque on the body [N m]"),
+    ("push_force", "f8", "push on the body [N]"),
+    ("gyro", "i2", "raw gyro [LSB]"),
+    ("acc_x", "i2", "raw accelerometer x [LSB]"),
+    ("acc_z", "i2", "raw accelerometer z [LSB]"),
+    ("enc_l", "i4", "raw encoder left [counts]"),
+    ("enc_r", "i4", "raw encoder right [counts]"),
+    ("duty_l", "i2", "duty commanded from sample k, left [Q15]"),
+    ("duty_r", "i2", "duty commanded from sample k, right [Q15]"),
+    ("duty_act_l", "i2", "duty acting over [t_k, t_k+1), left [Q15]"),
+    ("duty_act_r", "i2", "duty acting over [t_k, t_k+1), right [Q15]"),
+    ("flags", "u1", "controller flags (balancing 1, saturated 2, tilt cutoff 4, failsafe 8)"),
+    ("est_pitch", "f4", "controller pitch estimate [rad]"),
+    ("est_rate", "f4", "controller pitch rate [rad/s]"),
+    ("est_speed", "f4", "controller axle speed [m/s]"),
+    ("accel_des", "f4", "desired pitch acceleration [rad/s^2]"),
+    ("tau_mpc", "f4", "upper layer torque [N m]"),
+    ("h_hat", "f4", "TDC estimate [rad/s^2]"),
+    ("tau_cmd", "f4", "torque demand after TDC and limits [N m]"),
+    ("i_cmd", "f4", "current demand per wheel [A]"),
+    ("v_cmd", "f4", "voltage demand per wheel [V]"),
+    ("fw_cycles", "u4", "control-step cycles on the MCU (0 in SIL)"),
+    ("rtt_ms", "f4", "SENSOR -> ACTUATE round trip [ms] (NaN in SIL)"),
+    ("lateness_us", "f4", "step start after its deadline [us] (NaN in SIL)"),
+    ("missed", "u1", "1: reply missed its deadline, last command held"),
+    ("valid", "u1", "1: row written"),
+]
+DTYPE = np.dtype([(n, t) for n, t, _ in COLUMNS])
+
+
+class ArrayRecorder:
+    """Rows written into a pre-sized memory-mapped .npy file."""
+
+    def __init__(self, path: Path, rows: int) -> None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        self.path = path
+        self.arr = np.lib.format.open_memmap(path, mode="w+", dtype=DTYPE, shape=(rows,))
+        self.rows = 0
+
+    def write(self, row: tuple[Any, ...]) -> None:
+        """One row in COLUMNS order, without the trailing ``valid``."""
+        self.arr[self.rows] = (*row, 1)
+        self.rows += 1
+
+    def flush(self) -> None:
+        self.arr.flush()
+
+    def close(self) -> None:
+        self.arr.flush()
+        del self.arr
+
+
+class MemoryRecorder:
+    """The same rows kept in memory, for runs that write no files."""
+
+    def __init__(self, rows: int) -> None:
+        self.arr = np.zeros(rows, dtype=DTYPE)
+        self.rows = 0
+
+    def write(self, row: tuple[Any, ...]) -> None:
+        self.arr[self.rows] = (*row, 1)
+        self.rows += 1
+
+    def flush(self) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
+
+
+def load_arrays(path: Path | str) -> np.ndarray:
+    """The valid rows of a recording (a run directory or its arrays.npy)."""
+    p = Path(path)
+    if p.is_dir():
+        p = p / ARRAYS_FILE
+    arr = np.load(p)
+    return arr[arr["valid"] == 1]
+
+
+def write_json(path: Path, data: dict[str, Any]) -> None:
+    """Write atomically (temp file + rename), so a reader never sees half a file."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(json.dumps(_clean(data), indent=2) + "\n")
+    tmp.replace(path)
+
+
+def _clean(v: Any) -> Any:
+    """JSON has no NaN: write null instead; numpy scalars become Python numbers."""
+    if isinstance(v, dict):
+        return {k: _clean(x) for k, x in v.items()}
+    if isinstance(v, list | tuple):
+        return [_clean(x) for x in v]
+    if isinstance(v, np.generic):
+        v = v.item()
+    if isinstance(v, float) and not math.isfinite(v):
+        return None
+    return v

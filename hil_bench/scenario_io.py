@@ -1,0 +1,39 @@
+"""Writing a resolved run configuration back as TOML, so a run directory can be re-run:
+``hil-bench sim --scenario RUN_DIR/scenario.toml`` finds the vehicle.toml and
+controller.toml written beside it."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+from typing import Any
+
+from hil_bench.config import RunConfig
+
+
+def _scalar(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int | float):
+        return repr(v)
+    s = str(v).replace("\\", "\\\\").replace('"', '\\"')
+    return f'"{s}"'
+
+
+def dumps(data: dict[str, Any], prefix: str = "") -> str:
+    """TOML for nested dicts of scalars (tables after the plain keys, as TOML requires)."""
+    lines = [f"{k} = {_scalar(v)}" for k, v in data.items() if not isinstance(v, dict)]
+    for k, v in data.items():
+        if isinstance(v, dict):
+            lines.append(f"\n[{prefix}{k}]")
+            lines.append(dumps(v, f"{prefix}{k}.").lstrip("\n"))
+    return "\n".join(line for line in lines if line != "")
+
+
+def write_resolved(run: RunConfig, path: Path) -> None:
+    sc = dataclasses.asdict(run.scenario)
+    sc.update(vehicle="vehicle.toml", controller_settings="controller.toml")
+    header = f"# resolved from {run.source} with command-line overrides applied\n"
+    path.write_text(header + f'# scenario name: "{run.name}"\n' + dumps(sc) + "\n")
+    (path.parent / "vehicle.toml").write_text(dumps(dataclasses.asdict(run.vehicle)) + "\n")
+    (path.parent / "controller.toml").write_text(dumps(dataclasses.asdict(run.controller)) + "\n")

@@ -1,0 +1,136 @@
+"""The C controller core through its host build: layout, model, inverse dynamics, sanitizers."""
+
+import ctypes
+import math
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from conftest import ROOT
+
+from hil_bench.config import load_run
+from hil_bench.core import FLAG_BALANCING, FLAG_TILT_CUTOFF, Abi, Core, load_lib, params_for_run
+from hil_bench.plant import Plant
+from hil_bench.plant.dynamics import make_deriv
+from hil_bench.plant.sensors import SensorFrame
+
+
+def zero(t: float) -> float:
+    return 0.0
+
+
+def test_struct_layouts_match_the_library():
+    lib = load_lib()
+    abi = Abi()
+    lib.hil_core_abi(ctypes.byref(abi))
+    from hil_bench.core import Output, Params, Sensor
+
+    assert (abi.params, abi.sensor, abi.output) == (
+        ctypes.sizeof(Params),
+        ctypes.sizeof(Sensor),
+        ctypes.sizeof(Output),
+    )
+
+
+def _plant_accel(pp, state, tau):
+    """The Python plant's x'', th'' at `state` with the summed motor torque `tau`."""
+    i = math.copysign(math.sqrt(abs(tau) / (2 * pp.motor.K)), tau)  # series: tau = 2 K i|i|
+    x, th, xd, thd = state
+    d = make_deriv(pp.mech, pp.motor, zero, zero)(0.0, (x, th, xd, thd, i, i), 0.0, 0.0)
+    return d[2], d[3]
+
+
+def test_c_model_agrees_with_the_python_plant():
+    """Two independent codings of the same physics (C float, Python double)."""
+    run = load_run("paper-nodelay")
+    core, pp = Core(params_for_run(run)), Plant(run).params
+    rng = np.random.default_rng(0)
+    for _ in range(50):
+        s = (0.0, *rng.uniform([-0.4, -2, -3], [0.4, 2, 3]))
+        tau = float(rng.uniform(-200, 200))
+        fx, bx, f, b = core.model_affine(s)
+        xdd, thdd = _plant_accel(pp, s, tau)
+        assert fx + bx * tau == pytest.approx(xdd, rel=1e-4, abs=1e-4)
+        assert f + b * tau == pytest.approx(thdd, rel=1e-4, abs=1e-4)
+
+
+def test_upper_layer_torque_gives_the_pitch_acceleration_it_asked_for():
+    """Inverse dynamics: at the predicted state, the torque the MPC demands produces, in the
+    plant model, the desired pitch acceleration."""
+    run = load_run("paper-nodelay", controller="mpc")
+    core, plant = Core(params_for_run(run)), Plant(run)
+    plant.y = (0.0, math.radians(3.0), 0.2, 0.1, 0.0, 0.0)
+    checked = 0
+    for _ in range(30):
+        out = core.step(plant.sense())
+        pred = (0.0, out.pred_pitch, out.pred_speed, out.pred_rate)
+        _, thdd = _plant_accel(plant.params, pred, out.tau_mpc)
+        assert thdd == pytest.approx(out.accel_des, rel=1e-3, abs=1e-3)
+        checked += abs(out.accel_des) > 0.1
+        plant.advance(out.duty[0], out.duty[1])
+    assert checked > 10
+
+
+def test_mode_none_gives_zero_duty_and_tilt_cutoff_stops_motors():
+    run = load_run("paper-nodelay", controller="none")
+    core = Core(params_for_run(run))
+    f = SensorFrame(gyro=500, acc_x=-800, acc_z=8000, enc_l=0, enc_r=0)
+    for _ in range(5):
+        out = core.step(f)
+        assert tuple(out.duty) == (0, 0) and out.flags == 0
+    core = Core(params_for_run(load_run("paper-nodelay", controller="mpc+tdc")))
+    out = core.step(SensorFrame(gyro=0, acc_x=0, acc_z=8192, enc_l=0, enc_r=0))
+    assert out.flags & FLAG_BALANCING
+    tilted = SensorFrame(gyro=0, acc_x=-4000, acc_z=4000, enc_l=0, enc_r=0)  # 45 deg
+    core.reset()
+    out = core.step(tilted)
+    assert out.flags & FLAG_TILT_CUTOFF and tuple(out.duty) == (0, 0)
+
+
+def test_reset_forgets_history():
+    run = load_run("paper-delay2")
+    core = Core(params_for_run(run))
+    frames = [
+        SensorFrame(gyro=100 * k, acc_x=-50 * k, acc_z=8190, enc_l=3 * k, enc_r=3 * k)
+        for k in range(20)
+    ]
+    first = [tuple(core.step(f).duty) for f in frames]
+    core.reset()
+    again = [tuple(core.step(f).duty) for f in frames]
+    assert first == again
+
+
+def test_sanitizer_build_runs_every_scenario_clean():
+    """ASan + UBSan host build of the core, loaded into a SIL run of each scenario."""
+    res = subprocess.run(
+        ["make", "-s", "-C", str(ROOT / "firmware"), "sanitize"], capture_output=True, text=True
+    )
+    assert res.returncode == 0, res.stderr
+    asan = subprocess.run(
+        ["gcc", "-print-file-name=libasan.so"], capture_output=True, text=True
+    ).stdout.strip()
+    ubsan = subprocess.run(
+        ["gcc", "-print-file-name=libubsan.so"], capture_output=True, text=True
+    ).stdout.strip()
+    code = (
+        "from hil_bench.config import list_scenarios, load_run\n"
+        "from hil_bench.sil import run_sil\n"
+        "for n in list_scenarios():\n"
+        "    for c in ('none', 'mpc', 'mpc+tdc'):\n"
+        "        run_sil(load_run(n, controller=c, duration_s=2.0))\n"
+        "print('clean')\n"
+    )
+    env = {
+        **os.environ,
+        "LD_PRELOAD": f"{asan}:{ubsan}",
+        "ASAN_OPTIONS": "detect_leaks=0:abort_on_error=1",
+        "UBSAN_OPTIONS": "halt_on_error=1:print_stacktrace=1",
+        "HIL_BENCH_CORE_LIB": str(ROOT / "firmware/build/sanitize/libhilcore.so"),
+    }
+    res = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, env=env, cwd=ROOT, timeout=300
+    )
+    assert res.returncode == 0 and "clean" in res.stdout, res.stderr[-2000:]
+    assert "runtime error" not in res.stderr

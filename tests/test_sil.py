@@ -1,0 +1,99 @@
+"""Closed-loop software-in-the-loop runs and the sim / reproduce commands."""
+
+import json
+
+import numpy as np
+import pytest
+from conftest import run_cli
+
+from hil_bench.config import list_scenarios, load_run
+from hil_bench.records import load_arrays
+from hil_bench.sil import run_sil
+
+SUMMARY_KEYS = {
+    "scenario",
+    "controller",
+    "target",
+    "delay_samples",
+    "steps",
+    "duration_s",
+    "fell",
+    "max_abs_pitch_deg",
+    "rms_pitch_deg",
+    "max_abs_torque_nm",
+    "max_abs_duty",
+}
+
+
+@pytest.mark.parametrize("name", list_scenarios())
+def test_every_scenario_stays_up_with_mpc_tdc_and_falls_without_control(name):
+    _, up = run_sil(load_run(name, controller="mpc+tdc"))
+    assert not up["fell"], up
+    assert up["max_abs_pitch_deg"] < 10.0
+    _, down = run_sil(load_run(name, controller="none"))
+    assert down["fell"], down
+    assert down["max_abs_torque_nm"] == 0.0
+
+
+def test_same_seed_gives_identical_arrays_and_another_seed_does_not():
+    a, _ = run_sil(load_run("paper-delay2", duration_s=2.0, seed=5))
+    b, _ = run_sil(load_run("paper-delay2", duration_s=2.0, seed=5))
+    c, _ = run_sil(load_run("paper-delay2", duration_s=2.0, seed=6))
+    assert a.tobytes() == b.tobytes()  # bit for bit, NaN columns included
+    assert not np.array_equal(a["gyro"], c["gyro"])
+
+
+def test_sim_command_writes_summary_and_arrays(tmp_path):
+    out, js = tmp_path / "run", tmp_path / "s.json"
+    res = run_cli(
+        "sim", "--scenario", "push", "--duration", "3", "--out", str(out), "--json", str(js)
+    )
+    assert res.returncode == 0, res.stderr
+    assert "push" in res.stdout and "stayed up" in res.stdout
+    summary = json.loads(js.read_text())
+    assert summary.keys() >= SUMMARY_KEYS
+    assert summary["target"] == "sil" and summary["steps"] == 300 and summary["fell"] is False
+    arr = load_arrays(out)
+    assert len(arr) == 300
+    assert np.allclose(np.diff(arr["t"]), 0.01)
+    assert np.degrees(np.abs(arr["pitch"]).max()) == pytest.approx(summary["max_abs_pitch_deg"])
+    # the run directory re-runs: the resolved scenario finds its vehicle and controller files
+    again = run_cli("sim", "--scenario", str(out / "scenario.toml"), "--json", str(js))
+    assert again.returncode == 0, again.stderr
+    assert json.loads(js.read_text())["max_abs_pitch_deg"] == summary["max_abs_pitch_deg"]
+
+
+def test_cli_overrides_reach_the_run(tmp_path):
+    js = tmp_path / "s.json"
+    res = run_cli(
+        "sim",
+        "--scenario",
+        "paper-delay2",
+        "--controller",
+        "none",
+        "--delay",
+        "1",
+        "--duration",
+        "0.5",
+        "--json",
+        str(js),
+    )
+    assert res.returncode == 0, res.stderr
+    s = json.loads(js.read_text())
+    assert (s["controller"], s["delay_samples"], s["steps"]) == ("none", 1, 50)
+
+
+def test_reproduce_writes_table_and_figures(tmp_path):
+    res = run_cli(
+        "reproduce", "--duration", "2", "--out", str(tmp_path), env={"QT_QPA_PLATFORM": "offscreen"}
+    )
+    assert res.returncode == 0, res.stderr
+    table = (tmp_path / "results.md").read_text()
+    assert "Fig. 13-14: MPC+TDC, d = 2" in table and "-44 %" in table
+    pngs = sorted(tmp_path.glob("*.png"))
+    assert len(pngs) == 8
+    for p in pngs:
+        assert p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and p.stat().st_size > 5000
+    results = json.loads((tmp_path / "results.json").read_text())
+    cases = {c["case"]: c for c in results["cases"]}
+    assert cases["fig9"]["fell"] and not cases["fig13"]["fell"]
