@@ -21,7 +21,7 @@ lint: setup
 	.venv/bin/ruff format --check hil_bench tests scripts
 
 reproduce: setup
-	QT_QPA_PLATFORM=offscreen $(PY) -m hil_bench reproduce --out docs/results
+	QT_QPA_PLATFORM=offscreen $(PY) -m hil_bench reproduce --out docs/figures
 
 bench: setup
 	$(PY) scripts/bench_sil.py

@@ -42,6 +42,7 @@ def export_panels(
         plot = win.addPlot(row=i + 1, col=0)
         plot.showGrid(x=True, y=True, alpha=0.3)
         plot.setLabel("left", ylabel)
+        plot.getAxis("left").enableAutoSIPrefix(False)  # units as labelled, no "x0.001"
         plot.setLabel("bottom", "time [s]")
         plot.addLegend(offset=(10, 10))
         for j, s in enumerate(series):
@@ -50,6 +51,7 @@ def export_panels(
             first = plot
         else:
             plot.setXLink(first)
+    win.show()  # lays the plots out over the whole window (offscreen too)
     app.processEvents()
     path.parent.mkdir(parents=True, exist_ok=True)
     exporter = ImageExporter(win.scene())

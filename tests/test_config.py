@@ -83,3 +83,20 @@ def test_cli_config_errors_are_one_line_exit_2(tmp_path, args, expect):
     lines = res.stderr.strip().splitlines()
     assert len(lines) == 1 and expect in lines[0], res.stderr
     assert "Traceback" not in res.stderr
+
+
+def test_every_vehicle_value_says_where_it_comes_from():
+    """Each value is the paper's (Table 1) or an assumption with a reason on its line."""
+    from hil_bench.config import CONFIG_DIR
+
+    choices = {"type", "substeps"}  # modelling choices, explained in their comments
+    for line in (CONFIG_DIR / "vehicle.toml").read_text().splitlines():
+        if "=" not in line or line.lstrip().startswith("#"):
+            continue
+        key, _, rest = line.partition("=")
+        comment = rest.partition("#")[2].strip()
+        if key.strip() in choices:
+            assert comment, line
+            continue
+        assert comment.startswith("Table 1") or comment.startswith("assumption:"), line
+        assert len(comment.split(":", 1)[1].split()) >= 3, f"reason too short: {line}"
