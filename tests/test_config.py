@@ -99,4 +99,5 @@ def test_every_vehicle_value_says_where_it_comes_from():
             assert comment, line
             continue
         assert comment.startswith("Table 1") or comment.startswith("assumption:"), line
-        assert len(comment.split(":", 1)[1].split()) >= 3, f"reason too short: {line}"
+        if comment.startswith("assumption:"):
+            assert len(comment.split(":", 1)[1].split()) >= 4, f"no reason given: {line}"
