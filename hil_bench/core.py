@@ -129,6 +129,14 @@ def params_for_run(run: RunConfig) -> Params:
     )  # fmt: skip
 
 
+def params_hash(params: Params) -> int:
+    """FNV-1a 32 over the struct's bytes, as hil_params_hash() in the core computes it."""
+    h = 2166136261
+    for byte in bytes(params):
+        h = ((h ^ byte) * 16777619) & 0xFFFFFFFF
+    return h
+
+
 def build_host_lib() -> Path:
     """Build the host library if its sources changed (make decides); return its path."""
     override = os.environ.get("HIL_BENCH_CORE_LIB")
@@ -167,6 +175,8 @@ def load_lib(path: Path | None = None) -> C.CDLL:
             C.POINTER(C.c_float)
         ] * 4
         lib.hil_core_abi.argtypes = [C.POINTER(Abi)]
+        lib.hil_params_hash.argtypes = [C.POINTER(Params)]
+        lib.hil_params_hash.restype = C.c_uint32
         abi = Abi()
         lib.hil_core_abi(C.byref(abi))
         mine = (C.sizeof(Params), C.sizeof(Sensor), C.sizeof(Output))

@@ -110,14 +110,38 @@ typedef struct {
     float v_cmd;       /* voltage demand per wheel [V] */
 } hil_output_t;
 
+/* Constants derived from the parameters once, so a step divides as little as possible
+ * (a float division costs ~450 cycles on the AVR, a multiplication ~130). */
+typedef struct {
+    float m11;        /* M + 2m + 2 Iw / r^2 */
+    float m22;        /* Ip + M l^2 */
+    float m11m22;     /* m11 m22 */
+    float m22_r;      /* m22 / r */
+    float ml;         /* M l */
+    float mgl;        /* M g l */
+    float inv_r;      /* 1 / r */
+    float b_m;        /* body-wheel friction */
+    float b_m_r;      /* b_m / r */
+    float b_w_r2;     /* b_w / r^2 */
+    float inv_T;      /* 1 / T */
+    float comp_a;     /* complementary filter weight of the gyro path */
+    float gyro_scale; /* LSB -> rad/s */
+    float acc_scale;  /* LSB -> m/s^2 */
+    float enc_scale;  /* encoder-sum counts per period -> rad/s of one wheel */
+    float inv_K;      /* 1 / K */
+    float inv_v_bat;  /* 1 / v_bat */
+} hil_model_t;
+
 /* Controller state: allocate statically (firmware) or with hil_core_abi() sizes (Python). */
 typedef struct {
     const hil_params_t *p;
+    hil_model_t k;
     uint8_t started;      /* samples seen, saturating at 2 */
     uint8_t hist_head;
     float pitch;          /* complementary-filter pitch [rad] */
     float speed;          /* filtered axle speed [m/s] */
     float prev_rate;      /* last gyro rate [rad/s] */
+    float sn, cs;         /* sine and cosine of the last pitch estimate */
     uint32_t prev_enc_sum; /* last sum of both encoder counts (wrapping) */
     float prev_fx;        /* model coefficients at the previous sample (TDC, estimator) */
     float prev_bx;
@@ -137,6 +161,10 @@ void hil_ctrl_step(hil_ctrl_t *c, const hil_sensor_t *s, hil_output_t *out);
  * s = {x, theta, x', theta'} (x does not enter). */
 void hil_model_affine(const hil_params_t *p, const float s[4], float *fx, float *bx, float *f,
                       float *b);
+
+/* FNV-1a (32 bit) over the bytes of *p. hil_params_t has no padding on the AVR or x86-64
+ * and both are little-endian IEEE-754, so host, firmware and Python agree on it. */
+uint32_t hil_params_hash(const hil_params_t *p);
 
 /* Sizes of the public structs, for the Python side's layout check. */
 typedef struct {
