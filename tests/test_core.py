@@ -134,3 +134,16 @@ def test_sanitizer_build_runs_every_scenario_clean():
     )
     assert res.returncode == 0 and "clean" in res.stdout, res.stderr[-2000:]
     assert "runtime error" not in res.stderr
+
+
+def test_params_hash_agrees_between_python_and_c():
+    from hil_bench.core import params_hash
+
+    lib = load_lib()
+    hashes = set()
+    for name in ("paper-delay2", "paper-nodelay", "mismatch"):
+        for mode in ("none", "mpc+tdc"):
+            p = params_for_run(load_run(name, controller=mode))
+            assert lib.hil_params_hash(ctypes.byref(p)) == params_hash(p)
+            hashes.add(params_hash(p))
+    assert len(hashes) == 4  # mode and delay change it; the plant-only mismatch does not
