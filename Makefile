@@ -3,6 +3,7 @@
 #   make test   set up and run the whole test suite (what CI runs)
 PY := .venv/bin/python
 RUN_DIR ?= runs/latest
+FUZZ_SECONDS ?= 10
 
 .PHONY: setup run test lint reproduce bench clean
 setup:
@@ -15,6 +16,7 @@ run: setup
 test: setup
 	.venv/bin/ruff check .
 	$(PY) -m pytest -q
+	$(MAKE) -s -C firmware fuzz FUZZ_SECONDS=$(FUZZ_SECONDS)
 
 lint: setup
 	.venv/bin/ruff check .

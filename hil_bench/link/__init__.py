@@ -1,0 +1,73 @@
+"""The bench <-> MCU link: wire protocol, streaming decoder, transports, fault injection.
+
+docs/protocol.md is the spec; firmware/core/hil_proto.c is the firmware's implementation.
+"""
+
+from hil_bench.link.faults import FaultConfig, FaultCounts, FaultyTransport
+from hil_bench.link.link import Link, check_hello
+from hil_bench.link.protocol import (
+    DEFAULT_BAUD,
+    MAX_WIRE,
+    PROTOCOL_VERSION,
+    Actuate,
+    DecodeCounts,
+    ErrorCode,
+    ErrorEvent,
+    Flag,
+    Frame,
+    FrameError,
+    Hello,
+    HelloRequest,
+    Message,
+    MsgType,
+    Sensor,
+    Status,
+    StatusRequest,
+    StreamDecoder,
+    crc16,
+    decode_frame,
+    encode_frame,
+    wire_len,
+    wire_time_s,
+)
+from hil_bench.link.stats import LinkStats, RttTracker, SeqTracker, format_report
+from hil_bench.link.transport import FdTransport, PtyPair, open_transport, read_available
+
+__all__ = [
+    "DEFAULT_BAUD",
+    "MAX_WIRE",
+    "PROTOCOL_VERSION",
+    "Actuate",
+    "DecodeCounts",
+    "ErrorCode",
+    "ErrorEvent",
+    "FaultConfig",
+    "FaultCounts",
+    "FaultyTransport",
+    "FdTransport",
+    "Flag",
+    "Frame",
+    "FrameError",
+    "Hello",
+    "HelloRequest",
+    "Link",
+    "LinkStats",
+    "Message",
+    "MsgType",
+    "PtyPair",
+    "RttTracker",
+    "SeqTracker",
+    "Sensor",
+    "Status",
+    "StatusRequest",
+    "StreamDecoder",
+    "check_hello",
+    "crc16",
+    "decode_frame",
+    "encode_frame",
+    "format_report",
+    "open_transport",
+    "read_available",
+    "wire_len",
+    "wire_time_s",
+]

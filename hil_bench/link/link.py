@@ -1,0 +1,162 @@
+"""One end of the link: sends messages with sequence numbers, receives frames, keeps stats."""
+
+from __future__ import annotations
+
+import time
+from collections import deque
+from collections.abc import Callable
+
+from hil_bench.errors import RunError, UserError
+from hil_bench.link.protocol import (
+    PROTOCOL_VERSION,
+    Actuate,
+    ErrorEvent,
+    Frame,
+    Hello,
+    HelloRequest,
+    Message,
+    Sensor,
+    Status,
+    StatusRequest,
+    StreamDecoder,
+    encode_frame,
+)
+from hil_bench.link.stats import LinkStats, RttTracker, SeqTracker
+from hil_bench.link.transport import Transport, read_available
+
+
+class Link:
+    """Frames over a transport (pyserial port, FdTransport, FaultyTransport...).
+
+    send() numbers frames with this end's counter (+1 per frame, wraps). recv() returns
+    frames in arrival order; duplicates (same seq again) are counted and not returned,
+    late (reordered) frames are returned and counted. Round-trip times are measured from
+    send(Sensor) to the Actuate that echoes its seq.
+    """
+
+    def __init__(
+        self, transport: Transport, *, clock: Callable[[], float] = time.perf_counter
+    ) -> None:
+        self.transport = transport
+        self.clock = clock
+        self.decoder = StreamDecoder()
+        self.rx_seq = SeqTracker()
+        self.rtt = RttTracker()
+        self.recent_errors: deque[ErrorEvent] = deque(maxlen=32)  # for diagnostics
+        self._pending: deque[Frame] = deque()
+        self._tx_seq = 0
+        self._frames_sent = 0
+        self._bytes_sent = 0
+        self._bytes_received = 0
+
+    # -- sending --
+
+    def send(self, msg: Message) -> int:
+        """Send msg; return the seq it was sent with."""
+        seq = self._tx_seq
+        self._tx_seq = (seq + 1) & 0xFFFF
+        data = encode_frame(msg, seq)
+        if isinstance(msg, Sensor):
+            self.rtt.sent(seq, self.clock())
+        self.transport.write(data)
+        self._frames_sent += 1
+        self._bytes_sent += len(data)
+        return seq
+
+    # -- receiving --
+
+    def recv(self, timeout: float) -> Frame | None:
+        """The next frame, waiting at most timeout [s]; None if none came."""
+        if self._pending:
+            return self._pending.popleft()
+        deadline = self.clock() + timeout
+        while True:
+            data = read_available(self.transport, max(0.0, deadline - self.clock()))
+            if data:
+                self._ingest(data)
+                if self._pending:
+                    return self._pending.popleft()
+            elif self.clock() >= deadline:
+                return None  # past the deadline, bytes already there are still read
+
+    def recv_type(self, cls: type, timeout: float) -> Frame | None:
+        """Wait for a frame carrying a cls message; frames of other types are discarded."""
+        deadline = self.clock() + timeout
+        while True:
+            frame = self.recv(max(0.0, deadline - self.clock()))
+            if frame is None:
+                return None
+            if isinstance(frame.msg, cls):
+                return frame
+
+    def _ingest(self, data: bytes) -> None:
+        now = self.clock()
+        self._bytes_received += len(data)
+        for ev in self.decoder.feed(data):
+            if isinstance(ev, ErrorEvent):
+                self.recent_errors.append(ev)
+                continue
+            if isinstance(ev.msg, Hello) and ev.seq == 0 and self.rx_seq.newest:
+                self.rx_seq.restart(0)  # the MCU's first frame after a reset
+            elif self.rx_seq.update(ev.seq) == "duplicate":
+                continue
+            if isinstance(ev.msg, Actuate):
+                self.rtt.answered(ev.msg.echo_seq, now)
+            self._pending.append(ev)
+
+    # -- requests --
+
+    def hello(self, timeout: float = 0.5, tries: int = 4) -> Hello:
+        """Ask for HELLO (again after each timeout); RunError if the MCU never answers."""
+        for _ in range(tries):
+            self.send(HelloRequest())
+            frame = self.recv_type(Hello, timeout)
+            if frame is not None:
+                assert isinstance(frame.msg, Hello)
+                return frame.msg
+        raise RunError(f"no HELLO from the MCU after {tries} tries of {timeout:g} s")
+
+    def status(self, timeout: float = 0.5) -> Status | None:
+        self.send(StatusRequest())
+        frame = self.recv_type(Status, timeout)
+        return None if frame is None else frame.msg  # type: ignore[return-value]
+
+    # -- statistics --
+
+    def stats(self) -> LinkStats:
+        return LinkStats.collect(
+            self.decoder.counts,
+            self.rx_seq,
+            self._frames_sent,
+            self._bytes_sent,
+            self._bytes_received,
+        )
+
+    def report(self) -> dict[str, dict[str, float | int]]:
+        """Link statistics, RTT summary and, if the transport injects faults, its counts."""
+        out: dict[str, dict[str, float | int]] = {
+            "link": {**self.stats().as_dict(), **self.rtt.summary_ms()}
+        }
+        fault_report = getattr(self.transport, "fault_report", None)
+        if fault_report is not None:
+            out.update(fault_report())
+        return out
+
+    def close(self) -> None:
+        self.transport.close()
+
+
+def check_hello(hello: Hello, *, param_hash: int | None = None, mode: int | None = None) -> None:
+    """Refuse to run against firmware that does not match (docs/protocol.md, Handshake)."""
+    if hello.version != PROTOCOL_VERSION:
+        raise UserError(
+            f"firmware speaks protocol version {hello.version}, the bench {PROTOCOL_VERSION}:"
+            " build and flash matching firmware"
+        )
+    if param_hash is not None and hello.param_hash != param_hash:
+        raise UserError(
+            f"firmware parameter hash 0x{hello.param_hash:08x} differs from the config's"
+            f" 0x{param_hash:08x}: rebuild the firmware from this config"
+        )
+    if mode is not None and hello.mode != mode:
+        raise UserError(f"firmware controller mode {hello.mode}, the scenario wants {mode}")
