@@ -10,8 +10,9 @@ setup:
 	@bash scripts/bootstrap.sh
 	@$(MAKE) -s -C firmware host
 
+# The main job: paper-delay2 with mpc+tdc, real time, against the virtual MCU, 10 s.
 run: setup
-	$(PY) -m hil_bench sim --scenario paper-delay2 --out $(RUN_DIR) --json $(RUN_DIR)/summary.json
+	$(PY) -m hil_bench run --scenario paper-delay2 --duration 10 --out $(RUN_DIR)
 
 test: setup
 	.venv/bin/ruff check .
@@ -27,6 +28,8 @@ reproduce: setup
 
 bench: setup
 	$(PY) scripts/bench_sil.py
+	$(PY) scripts/bench_firmware.py
+	$(PY) scripts/bench_link.py
 
 clean:
 	$(MAKE) -C firmware clean

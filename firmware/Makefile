@@ -1,6 +1,11 @@
-# hil-bench firmware: the portable controller core (core/) built for the host.
-# Later targets (AVR firmware) build the same core/ sources unchanged for the ATmega328P.
+# hil-bench firmware: the portable controller core (core/) built for the host, and the same
+# sources built unchanged with the AVR main loop (avr/) for the ATmega328P.
 #
+#   make -C firmware            avr + host
+#   make -C firmware avr        build/avr/hil_fw.elf and .hex for SCENARIO (default
+#                               paper-delay2: its controller mode and delays), BAUD
+#                               (default 500000); prints avr-size, fails above 16 KiB flash
+#                               or 1 KiB static RAM
 #   make -C firmware host       build/host/libhilcore.so (what Python loads for SIL runs)
 #   make -C firmware sanitize   build/sanitize/libhilcore.so with ASan+UBSan (tests)
 #   make -C firmware clean
@@ -11,8 +16,8 @@ WARN     := -Wall -Wextra -Werror -Wshadow -Wdouble-promotion -Wconversion -Wno-
 HOST_CC  ?= cc
 HOST_CFLAGS := -std=c99 -O2 -fPIC $(WARN)
 
-.PHONY: all host sanitize clean
-all: host
+.PHONY: all host sanitize avr clean FORCE
+all: avr host
 
 host: build/host/libhilcore.so
 sanitize: build/sanitize/libhilcore.so
@@ -25,6 +30,44 @@ build/sanitize/libhilcore.so: $(CORE_SRC) $(CORE_HDR) Makefile
 	@mkdir -p $(@D)
 	$(HOST_CC) $(HOST_CFLAGS) -O1 -g -fno-omit-frame-pointer \
 	    -fsanitize=address,undefined -fno-sanitize-recover=all -shared -o $@ $(CORE_SRC) -lm
+
+# --- AVR firmware ---------------------------------------------------------------------
+SCENARIO  ?= paper-delay2
+BAUD      ?= 500000
+AVR_BUILD ?= build/avr
+PY        ?= $(abspath ../.venv/bin/python)
+MCU       := atmega328p
+F_CPU     := 16000000UL
+FLASH_MAX := 16384
+RAM_MAX   := 1024
+AVR_SRC   := $(CORE_SRC) $(wildcard avr/*.c)
+AVR_HDR   := $(CORE_HDR) $(wildcard avr/*.h)
+# avr-gcc's double is float, and avr-libc's fabsf is fabs: -Wdouble-promotion is noise here.
+AVR_CFLAGS := -mmcu=$(MCU) -DF_CPU=$(F_CPU) -DBAUD=$(BAUD)UL -Os -std=gnu99 \
+	-Wall -Wextra -Werror -Wshadow -ffunction-sections -fdata-sections -Icore -I$(AVR_BUILD)
+
+avr: $(AVR_BUILD)/hil_fw.hex
+
+# Regenerated from config/ on every build; the file changes only when the parameters do.
+$(AVR_BUILD)/params_gen.h: FORCE
+	@mkdir -p $(@D)
+	@cd .. && $(PY) -m hil_bench.codegen --scenario $(SCENARIO) -o $(abspath $@) >/dev/null
+
+# The build id is a checksum of everything that goes into the image.
+$(AVR_BUILD)/hil_fw.elf: $(AVR_SRC) $(AVR_HDR) $(AVR_BUILD)/params_gen.h Makefile
+	@mkdir -p $(@D)
+	avr-gcc $(AVR_CFLAGS) -DHIL_BUILD_ID=0x$$(cat $(AVR_SRC) $(AVR_HDR) $(AVR_BUILD)/params_gen.h \
+	    | cksum | awk '{printf "%08x", $$1}')ul -Wl,--gc-sections -o $@ $(AVR_SRC) -lm
+
+$(AVR_BUILD)/hil_fw.hex: $(AVR_BUILD)/hil_fw.elf
+	avr-objcopy -O ihex -R .eeprom $< $@
+	@avr-size -C --mcu=$(MCU) $<
+	@set -- $$(avr-size -A $< | awk '$$1==".text"{t=$$2} $$1==".data"{d=$$2} \
+	    $$1==".bss"{b=$$2} $$1==".noinit"{n=$$2} END{print t+d, d+b+n}'); \
+	echo "flash $$1 / $(FLASH_MAX) bytes, static RAM $$2 / $(RAM_MAX) bytes"; \
+	if [ $$1 -gt $(FLASH_MAX) ] || [ $$2 -gt $(RAM_MAX) ]; then \
+	    echo "firmware too big: flash $$1 > $(FLASH_MAX) or RAM $$2 > $(RAM_MAX)"; \
+	    rm -f $@; exit 1; fi
 
 clean:
 	rm -rf build

@@ -13,6 +13,9 @@ from hil_bench.errors import UserError
 COMMAND_MODULES = [
     "hil_bench.commands.sim",
     "hil_bench.commands.reproduce",
+    "hil_bench.commands.run",
+    "hil_bench.vmcu",
+    "hil_bench.flash",
 ]
 
 

@@ -38,6 +38,7 @@ MESSAGES: list[tuple[str, int, p.Message]] = [
     ("actuate_typical", 42, p.Actuate(42, 16384, -16384, 0x01, 61_234, 0.015625, -12.5, 3.25)),
     ("actuate_saturated", 7, p.Actuate(6, 32767, -32767, 0x03, 0, -0.5, 150.0, -1000.0)),
     ("actuate_failsafe", 0x0100, p.Actuate(0xFFFF, 0, 0, 0x0C, 160_000, 0.0, 0.0, 0.0)),
+    ("stop", 11, p.Stop()),
     ("status", 9, p.Status(0x01, 3_600_000, 360_000, 3, 2, 1, 0, 1234)),
     ("status_error", 10, p.Status(0x08, 1, 0, 0, 0xFFFFFFFF, 0, 3)),
 ]

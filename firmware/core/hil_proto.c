@@ -139,6 +139,7 @@ int hil_proto_payload_len(uint8_t type)
     case HIL_PROTO_HELLO_REQ: return (int)HIL_PROTO_HELLO_REQ_LEN;
     case HIL_PROTO_SENSOR: return (int)HIL_PROTO_SENSOR_LEN;
     case HIL_PROTO_STATUS_REQ: return (int)HIL_PROTO_STATUS_REQ_LEN;
+    case HIL_PROTO_STOP: return (int)HIL_PROTO_STOP_LEN;
     case HIL_PROTO_HELLO: return (int)HIL_PROTO_HELLO_LEN;
     case HIL_PROTO_ACTUATE: return (int)HIL_PROTO_ACTUATE_LEN;
     case HIL_PROTO_STATUS: return (int)HIL_PROTO_STATUS_LEN;
@@ -185,7 +186,7 @@ static void pack_payload(const hil_proto_msg_t *m, uint8_t *p)
         p[21] = m->u.status.error;
         put_u16(p + 22, m->u.status.stack_free);
         break;
-    default: /* HELLO_REQ, STATUS_REQ: no payload */
+    default: /* HELLO_REQ, STATUS_REQ, STOP: no payload */
         break;
     }
 }

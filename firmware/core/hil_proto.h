@@ -39,6 +39,7 @@ extern "C" {
 #define HIL_PROTO_HELLO_REQ 0x01u  /* bench asks for HELLO; no payload */
 #define HIL_PROTO_SENSOR 0x02u     /* one sample of raw sensor values */
 #define HIL_PROTO_STATUS_REQ 0x03u /* bench asks for STATUS; no payload */
+#define HIL_PROTO_STOP 0x04u       /* bench ends the run: duty 0 now; no payload */
 #define HIL_PROTO_HELLO 0x81u      /* firmware identity, answers HELLO_REQ */
 #define HIL_PROTO_ACTUATE 0x82u    /* the command computed from one SENSOR */
 #define HIL_PROTO_STATUS 0x83u     /* counters and error code */
@@ -47,6 +48,7 @@ extern "C" {
 #define HIL_PROTO_HELLO_REQ_LEN 0u
 #define HIL_PROTO_SENSOR_LEN 18u
 #define HIL_PROTO_STATUS_REQ_LEN 0u
+#define HIL_PROTO_STOP_LEN 0u
 #define HIL_PROTO_HELLO_LEN 14u
 #define HIL_PROTO_ACTUATE_LEN 23u
 #define HIL_PROTO_STATUS_LEN 24u

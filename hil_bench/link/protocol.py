@@ -43,6 +43,7 @@ class MsgType(IntEnum):
     HELLO_REQ = 0x01
     SENSOR = 0x02
     STATUS_REQ = 0x03
+    STOP = 0x04
     HELLO = 0x81
     ACTUATE = 0x82
     STATUS = 0x83
@@ -147,11 +148,20 @@ class Status:
     stack_free: int = 0  # RAM never reached by the stack since reset [bytes]
 
 
-Message = HelloRequest | StatusRequest | Sensor | Hello | Actuate | Status
+@dataclass(frozen=True, slots=True)
+class Stop:
+    """Bench -> MCU: the run ends: duty 0 at once, failsafe state, answer with STATUS."""
+
+    TYPE: ClassVar[MsgType] = MsgType.STOP
+    FORMAT: ClassVar[str] = "<"
+
+
+Message = HelloRequest | StatusRequest | Stop | Sensor | Hello | Actuate | Status
 MESSAGE_CLASSES: tuple[type[Message], ...] = (
     HelloRequest,
     Sensor,
     StatusRequest,
+    Stop,
     Hello,
     Actuate,
     Status,

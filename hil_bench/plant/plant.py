@@ -89,7 +89,8 @@ class Plant:
         self.t = 0.0
         self.fell = False
         self.fall_time: float | None = None
-        # Duties issued but not yet acting: 1 period of latency + d of motor delay.
+        # Duties issued but not yet acting: 1 period of latency + d of motor delay (the
+        # one queued at the end of period k acts in period k + 1 + d).
         self._pending: deque[tuple[int, int]] = deque([(0, 0)] * (1 + pp.delay))
         self.duty_acting: tuple[int, int] = (0, 0)
 
@@ -105,7 +106,18 @@ class Plant:
 
     def advance(self, duty_l: int, duty_r: int) -> None:
         """Queue the duty computed from sample k and integrate over [t_k, t_(k+1))."""
+        self.integrate()
+        self.queue(duty_l, duty_r)
+
+    def queue(self, duty_l: int, duty_r: int) -> None:
+        """The duty computed from the latest sample: it acts after the pending ones."""
         self._pending.append((duty_l, duty_r))
+
+    def integrate(self) -> None:
+        """Integrate over [t_k, t_(k+1)) with the duty due now (issued 1 + d samples ago).
+
+        A HIL run calls this while the MCU computes, then queue() when the reply comes; a
+        SIL run calls advance(). Both give the timing rule of the module docstring."""
         self.duty_acting = self._pending.popleft()
         pp = self.params
         scale = pp.motor.v_bat / DUTY_FULL_SCALE

@@ -1,0 +1,1 @@
+"""HIL runs: the plant against the firmware over a serial link."""

@@ -1,0 +1,307 @@
+"""Hardware-in-the-loop runs: the Python plant at the sample rate, the firmware over a serial
+link (the virtual MCU or a board), in real time or in lockstep.
+
+Per sample k (DESIGN.md section 7): wait for the deadline t_k (real time: sleep to 1 ms
+before, then spin), take the sensors, send SENSOR k, integrate the plant over
+[t_k, t_(k+1)) while the MCU computes, then wait for ACTUATE k: until t_(k+1) in real time
+(a late reply is a deadline miss: the last command is held; if the bench itself started
+the step late, the MCU still gets one full period from the SENSOR), without limit but a
+dead-MCU timeout in lockstep. The command then joins the plant's delay line, so it acts from
+t_(k+1+d) as in SIL.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import gc
+import math
+import signal
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from types import FrameType
+from typing import Any
+
+import numpy as np
+
+from hil_bench.config import RunConfig
+from hil_bench.core import params_for_run, params_hash
+from hil_bench.errors import RunError, UserError
+from hil_bench.link import (
+    Actuate,
+    FaultConfig,
+    FaultyTransport,
+    Link,
+    Sensor,
+    Status,
+    Stop,
+    check_hello,
+)
+from hil_bench.link.protocol import MsgType, wire_len
+from hil_bench.plant import Plant
+from hil_bench.records import ARRAYS_FILE, SUMMARY_FILE, ArrayRecorder, write_json
+from hil_bench.scenario_io import write_resolved
+from hil_bench.sil import summarize
+
+LOCKSTEP_TIMEOUT_S = 2.0  # no ACTUATE for this long in lockstep: the MCU is dead
+SPIN_S = 0.001  # sleep to this long before a deadline, then spin
+FLUSH_EVERY = 25  # samples between writes of the recording (rerun batch, memmap flush)
+STATUS_EVERY_S = 0.5
+
+
+@dataclass
+class HilOptions:
+    port: str  # the serial port (the virtual MCU's pty or a board)
+    target: str  # "vmcu" or "serial"
+    mode: str = "realtime"  # or "lockstep"
+    baud: int = 500_000
+    rate_hz: float = 100.0
+    faults: FaultConfig | None = None
+    status_line: bool = True
+    rerun: bool = True
+    live_url: str | None = None  # also stream the recording to this rerun viewer
+
+
+class _StopFlag:
+    """SIGINT/SIGTERM end the run at the next sample instead of killing it mid-write."""
+
+    def __init__(self) -> None:
+        self.stop = False
+        self.signal: int | None = None
+        self._old: dict[int, Any] = {}
+
+    def __enter__(self) -> _StopFlag:
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            self._old[sig] = signal.signal(sig, self._handle)
+        return self
+
+    def _handle(self, signum: int, frame: FrameType | None) -> None:
+        self.stop = True
+        self.signal = signum
+
+    def __exit__(self, *exc: object) -> None:
+        for sig, old in self._old.items():
+            signal.signal(sig, old)
+
+
+def rtt_limit_ms(baud: int, fw_cycles: float, f_cpu: int) -> float:
+    """The physical floor of a round trip: SENSOR and ACTUATE on the wire plus the step."""
+    bits = 10 * (wire_len(MsgType.SENSOR) + wire_len(MsgType.ACTUATE))
+    return 1e3 * (bits / baud + fw_cycles / f_cpu)
+
+
+def _pcts(v: np.ndarray, scale: float = 1.0) -> dict[str, float | None]:
+    v = v[np.isfinite(v)]
+    if not len(v):
+        return {"p50": None, "p99": None, "max": None}
+    return {"p50": float(np.percentile(v, 50)) * scale, "p99": float(np.percentile(v, 99)) * scale,
+            "max": float(v.max()) * scale}
+
+
+def run_hil(
+    run: RunConfig,
+    opts: HilOptions,
+    out_dir: Path,
+    *,
+    open_port: Callable[[str, int], Any],
+    firmware_info: dict[str, Any] | None = None,
+    check_alive: Callable[[], None] | None = None,
+) -> dict[str, Any]:
+    """Run the scenario against the MCU on ``opts.port``; write the run directory as it goes.
+
+    ``open_port(port, baud)`` gives the transport; ``check_alive`` raises when the MCU is
+    known to be gone (the virtual MCU's process). Returns the summary (also written)."""
+    period = 1.0 / opts.rate_hz
+    if abs(period - 1.0 / run.vehicle.sampling.rate_hz) > 1e-12:
+        raise UserError(f"--rate {opts.rate_hz:g} Hz differs from the firmware's and plant's "
+                        f"sample rate {run.vehicle.sampling.rate_hz:g} Hz (config/vehicle.toml "
+                        f"[sampling] rate_hz): change it there")
+    transport = open_port(opts.port, opts.baud)
+    if opts.faults is not None and opts.faults.active:
+        transport = FaultyTransport(transport, opts.faults)
+    link = Link(transport)
+    try:
+        hello = link.hello()
+    except RunError as e:
+        raise RunError(f"{opts.port}: {e}") from None
+    params = params_for_run(run)
+    check_hello(hello, param_hash=params_hash(params), mode=params.mode)
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    write_resolved(run, out_dir / "scenario.toml")
+    firmware = {"build_id": f"0x{hello.build_id:08x}", "param_hash": f"0x{hello.param_hash:08x}",
+                "protocol_version": hello.version, "f_cpu": hello.f_cpu, "mode": hello.mode,
+                **(firmware_info or {})}
+    write_json(out_dir / "firmware.json", firmware)
+    steps = run.steps
+    rec = ArrayRecorder(out_dir / ARRAYS_FILE, steps)
+    rr_rec = None
+    if opts.rerun:
+        from hil_bench.viz.rerun_log import RerunRecorder
+
+        rr_rec = RerunRecorder(out_dir / "recording.rrd", f"{run.name}-{out_dir.name}",
+                               opts.live_url)
+
+    plant = Plant(run)
+    realtime = opts.mode == "realtime"
+    misses = 0
+    last_cmd = (0, 0)
+    stopped_by: str | None = None
+    error: RunError | None = None
+    next_status = 0.0
+    gc.collect()
+    gc.disable()  # no collector pauses inside the loop
+    try:
+        with _StopFlag() as flag:
+            t0 = time.perf_counter() + 0.05
+            for k in range(steps):
+                if flag.stop:
+                    stopped_by = signal.Signals(flag.signal or signal.SIGINT).name
+                    break
+                deadline = t0 + k * period
+                if realtime:
+                    _wait_until(deadline)
+                now = time.perf_counter()
+                lateness_us = (now - deadline) * 1e6 if realtime else math.nan
+                f = plant.sense()
+                y, extra = plant.y, (plant.motor_torque(), plant.lean_torque(), plant.push_force())
+                seq = link.send(Sensor(t_us=int(round(plant.t * 1e6)) & 0xFFFFFFFF, gyro=f.gyro,
+                                       acc_x=f.acc_x, acc_z=f.acc_z, enc_l=f.enc_l, enc_r=f.enc_r))
+                sent = time.perf_counter()
+                plant.integrate()  # [t_k, t_(k+1)) while the MCU computes
+                acting = plant.duty_acting
+                # The MCU has one period from the SENSOR: normally until t_(k+1); after a
+                # stall of the bench itself (lateness), a full period from when it was sent.
+                reply_by = (max(t0 + (k + 1) * period, sent + period) if realtime
+                            else sent + LOCKSTEP_TIMEOUT_S)
+                act = _await_actuate(link, seq, sent, reply_by)
+                if act is None:
+                    if not realtime:
+                        if check_alive is not None:
+                            check_alive()
+                        raise RunError(f"{opts.port}: no ACTUATE for sample {k} within "
+                                       f"{LOCKSTEP_TIMEOUT_S:g} s: the MCU stopped answering")
+                    misses += 1
+                    cmd, missed, rtt_ms = last_cmd, 1, math.nan
+                    a = None
+                else:
+                    a, rtt_ms = act
+                    cmd, missed = (a.duty_l, a.duty_r), 0
+                plant.queue(*cmd)
+                last_cmd = cmd
+                rec.write((
+                    k, k * period, *y, *extra,
+                    f.gyro, f.acc_x, f.acc_z, f.enc_l, f.enc_r,
+                    cmd[0], cmd[1], acting[0], acting[1],
+                    a.flags if a else 0,
+                    a.pitch if a else math.nan, math.nan, math.nan, math.nan, math.nan,
+                    a.h_hat if a else math.nan, a.torque if a else math.nan, math.nan, math.nan,
+                    a.cycles if a else 0, rtt_ms, lateness_us, missed,
+                ))  # fmt: skip
+                if (k + 1) % FLUSH_EVERY == 0:
+                    _flush(rec, rr_rec)
+                if opts.status_line and time.perf_counter() >= next_status:
+                    next_status = time.perf_counter() + STATUS_EVERY_S
+                    _status(k * period, y[1], cmd, misses, rtt_ms)
+    except RunError as e:
+        error = e
+    finally:
+        gc.enable()
+        if opts.status_line:
+            print(file=sys.stderr)
+        _flush(rec, rr_rec)
+        rec.flush()
+        stats = link.stats()
+        mcu_status = _stop_mcu(link) if error is None else None
+        arr = np.array(rec.arr[: rec.rows])
+        rec.close()
+        if rr_rec is not None:
+            rr_rec.close()
+        summary = summarize(arr, run, target=opts.target, fall_time=plant.fall_time)
+        cycles = arr["fw_cycles"][arr["missed"] == 0].astype(float)
+        med_cycles = float(np.median(cycles)) if len(cycles) else 0.0
+        summary.update({
+            "mode": opts.mode,
+            "rate_hz": opts.rate_hz,
+            "baud": opts.baud,
+            "port": opts.port,
+            "deadline_misses": misses,
+            "crc_errors": stats.crc_errors,
+            "framing_errors": stats.framing_errors,
+            "dropped_frames": stats.seq_gaps,
+            "duplicate_frames": stats.duplicates,
+            "rtt_ms": _pcts(arr["rtt_ms"].astype(float)),
+            "rtt_limit_ms": rtt_limit_ms(opts.baud, med_cycles, hello.f_cpu),
+            "lateness_us": _pcts(arr["lateness_us"].astype(float)),
+            "fw_cycles": {"p50": med_cycles, "max": float(cycles.max()) if len(cycles) else 0.0},
+            "mcu_status": None if mcu_status is None else dataclasses.asdict(mcu_status),
+            "faults": {k: v for k, v in link.report().items() if k != "link"} or None,
+            "firmware": firmware,
+            "completed": error is None and stopped_by is None,
+            "stopped_by": stopped_by,
+            "error": None if error is None else str(error),
+            "recording": str(out_dir),
+        })  # fmt: skip
+        write_json(out_dir / SUMMARY_FILE, summary)
+        close = getattr(transport, "close", None)
+        if close is not None:
+            close()
+    if error is not None:
+        raise error
+    return summary
+
+
+def _stop_mcu(link: Link) -> Status | None:
+    """STOP: the MCU zeroes its duty now; its STATUS answer closes the run's report."""
+    for _ in range(3):  # a lost frame or a stalled machine: ask again
+        try:
+            link.send(Stop())
+            frame = link.recv_type(Status, 0.5)
+        except OSError:
+            return None
+        if frame is not None:
+            return frame.msg  # type: ignore[return-value]
+    return None
+
+
+def _flush(rec: ArrayRecorder, rr_rec: Any) -> None:
+    """Hand the newest rows to rerun. The arrays need no flush here: rows written into the
+    shared memory map are in the page cache at once and survive a crash of this process;
+    msync (at close) would only block the loop."""
+    if rr_rec is not None:
+        rr_rec.flush(rec.arr, rec.rows)
+
+
+def _wait_until(deadline: float) -> None:
+    """Sleep to SPIN_S before the deadline, then spin: sleep alone overshoots ~1 ms."""
+    remaining = deadline - time.perf_counter()
+    if remaining > SPIN_S:
+        time.sleep(remaining - SPIN_S)
+    while time.perf_counter() < deadline:
+        pass
+
+
+def _await_actuate(
+    link: Link, seq: int, sent: float, reply_by: float
+) -> tuple[Actuate, float] | None:
+    """The ACTUATE answering SENSOR ``seq`` and its round trip [ms] from ``sent``, or None
+    after ``reply_by``. Stale answers (to earlier samples) are skipped."""
+    while True:
+        left = reply_by - time.perf_counter()
+        if left <= 0:
+            return None
+        frame = link.recv_type(Actuate, left)
+        if frame is None:
+            return None
+        a = frame.msg
+        assert isinstance(a, Actuate)
+        if a.echo_seq == seq:
+            return a, (time.perf_counter() - sent) * 1e3
+
+
+def _status(t: float, pitch: float, cmd: tuple[int, int], misses: int, rtt_ms: float) -> None:
+    rtt = f"{rtt_ms:5.2f} ms" if math.isfinite(rtt_ms) else "   -  "
+    print(f"\rt {t:6.2f} s  pitch {math.degrees(pitch):+6.2f} deg  duty {cmd[0] / 32767:+.3f}"
+          f"  misses {misses}  rtt {rtt}", end="", file=sys.stderr, flush=True)

@@ -1,0 +1,33 @@
+"""Building the AVR firmware for a run's parameters (make -C firmware avr).
+
+Each parameter set gets its own build directory, firmware/build/avr-<param hash>/, so runs
+of different scenarios do not rebuild each other's firmware.
+"""
+
+from __future__ import annotations
+
+import subprocess
+from pathlib import Path
+
+from hil_bench.config import RunConfig
+from hil_bench.core import FIRMWARE_DIR, params_for_run, params_hash
+from hil_bench.errors import UserError
+
+
+def build_firmware(run: RunConfig, scenario_file: Path) -> Path:
+    """Build (if needed) the firmware for ``run``, whose resolved scenario is in
+    ``scenario_file``; return the ELF's path."""
+    h = params_hash(params_for_run(run))
+    build = f"build/avr-{h:08x}"
+    try:
+        res = subprocess.run(
+            ["make", "-s", "-C", str(FIRMWARE_DIR), "avr", f"SCENARIO={scenario_file.resolve()}",
+             f"AVR_BUILD={build}"],
+            capture_output=True, text=True,
+        )
+    except FileNotFoundError:
+        raise UserError("cannot build the firmware: 'make' not found (run make setup)") from None
+    if res.returncode != 0:
+        lines = (res.stderr.strip() or res.stdout.strip() or "(no output)").splitlines()
+        raise UserError(f"building the firmware failed: {lines[-1]}")
+    return FIRMWARE_DIR / build / "hil_fw.elf"

@@ -1,0 +1,1 @@
+"""Live and recorded plots: rerun recordings and the pyqtgraph dashboard."""

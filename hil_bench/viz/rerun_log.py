@@ -1,0 +1,133 @@
+"""A run as a rerun recording (.rrd): time series logged in batches, with a blueprint.
+
+Rows come from the run's arrays (hil_bench.records); every ``flush`` sends the rows written
+since the last one as columns (rr.send_columns), one call per series: about 0.1 ms per
+series and batch, against ~40 us per row and series with one log call each.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+
+DEG = math.degrees(1.0)
+Q15 = 1.0 / 32767.0
+
+# (entity path, arrays column, scale, legend) grouped by panel (the first path segment).
+SERIES: list[tuple[str, str, float, str]] = [
+    ("pitch/plant", "pitch", DEG, "pitch, plant [deg]"),
+    ("pitch/firmware", "est_pitch", DEG, "pitch, firmware estimate [deg]"),
+    ("pitch_rate/plant", "pitch_rate", DEG, "pitch rate, plant [deg/s]"),
+    ("pitch_rate/firmware", "est_rate", DEG, "pitch rate, gyro [deg/s]"),
+    ("torque/demand", "tau_cmd", 1.0, "torque demand [N m]"),
+    ("torque/motors", "motor_torque", 1.0, "motor torque, plant [N m]"),
+    ("tdc/h_hat", "h_hat", 1.0, "TDC estimate h_hat [rad/s^2]"),
+    ("duty/left", "duty_act_l", Q15, "duty left"),
+    ("duty/right", "duty_act_r", Q15, "duty right"),
+    ("current/left", "i_l", 1.0, "motor current left [A]"),
+    ("current/right", "i_r", 1.0, "motor current right [A]"),
+    ("wheel_speed/plant", "speed", 1.0, "axle speed, plant [m/s]"),
+    ("wheel_speed/firmware", "est_speed", 1.0, "axle speed, firmware [m/s]"),
+    ("timing/rtt_ms", "rtt_ms", 1.0, "SENSOR -> ACTUATE round trip [ms]"),
+    ("timing/lateness_ms", "lateness_us", 1e-3, "step start lateness [ms]"),
+    ("cycles/control_step", "fw_cycles", 1.0, "control step [cycles]"),
+    ("disturbance/lean_torque", "lean_torque", 1.0, "rider lean torque [N m]"),
+    ("disturbance/push_force", "push_force", 1.0, "push [N]"),
+]
+PANELS = list(dict.fromkeys(path.split("/")[0] for path, *_ in SERIES))
+TIMELINE = "plant_time"
+
+
+def blueprint():  # type: ignore[no-untyped-def]
+    import rerun.blueprint as rrb
+
+    views = [rrb.TimeSeriesView(origin=f"/{p}", name=p.replace("_", " ")) for p in PANELS]
+    return rrb.Blueprint(rrb.Grid(*views), collapse_panels=True)
+
+
+class RerunRecorder:
+    """Writes ``path`` (.rrd) as the run goes; ``close`` writes the footer. With ``live_url``
+    (a gRPC URL of a viewer, see LiveViewer) the same data also streams there."""
+
+    def __init__(self, path: Path, name: str, live_url: str | None = None) -> None:
+        import rerun as rr
+
+        self._rr = rr
+        self.path = path
+        self.rec = rr.RecordingStream("hil-bench", recording_id=name)
+        if live_url is None:
+            self.rec.save(str(path), default_blueprint=blueprint())
+        else:
+            self.rec.set_sinks(rr.FileSink(str(path)), rr.GrpcSink(live_url),
+                               default_blueprint=blueprint())
+        for entity, _, _, label in SERIES:
+            self.rec.log(entity, rr.SeriesLines(names=label), static=True)
+        self.sent = 0
+
+    def flush(self, arr: np.ndarray, rows: int) -> None:
+        """Send rows [sent, rows) of the run's arrays."""
+        if rows <= self.sent:
+            return
+        rr = self._rr
+        part = arr[self.sent : rows]
+        times = rr.TimeColumn(TIMELINE, duration=np.asarray(part["t"], dtype=np.float64))
+        for entity, col, scale, _ in SERIES:
+            values = np.asarray(part[col], dtype=np.float64) * scale
+            self.rec.send_columns(entity, indexes=[times], columns=rr.Scalars.columns(
+                scalars=values))
+        self.sent = rows
+
+    def close(self) -> None:
+        self.rec.flush()
+        self.rec.disconnect()
+
+
+def count_rows(path: Path) -> dict[str, int]:
+    """Rows per entity in an .rrd, read back with rerun's own reader."""
+    from rerun.chunk import RrdReader
+
+    counts: dict[str, int] = {}
+    for chunk in RrdReader(str(path)).stream():
+        counts[chunk.entity_path] = counts.get(chunk.entity_path, 0) + chunk.num_rows
+    return counts
+
+
+class LiveViewer:
+    """A rerun viewer the run streams to: the native one (``spawn``) or the web viewer
+    served on 127.0.0.1 only (``serve``). Started with an argument list, never a shell."""
+
+    GRPC_PORT = 9876
+    WEB_PORT = 9090
+
+    @staticmethod
+    def executable() -> str:
+        """The rerun viewer that rerun-sdk installs beside this Python."""
+        import shutil
+        import sys
+
+        exe = Path(sys.executable).parent / "rerun"
+        found = str(exe) if exe.exists() else shutil.which("rerun")
+        if found is None:
+            from hil_bench.errors import UserError
+
+            raise UserError("the rerun viewer is not installed (pip install rerun-sdk)")
+        return found
+
+    def __init__(self, kind: str) -> None:
+        import subprocess
+
+        args = [self.executable(), "--port", str(self.GRPC_PORT), "--bind", "127.0.0.1",
+                "--expect-data-soon"]
+        if kind == "serve":
+            args += ["--serve-web", "--web-viewer-port", str(self.WEB_PORT)]
+        self.proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        self.url = f"rerun+http://127.0.0.1:{self.GRPC_PORT}/proxy"
+        self.web_url = (f"http://127.0.0.1:{self.WEB_PORT}/?url={self.url}"
+                        if kind == "serve" else None)
+
+    def close(self) -> None:
+        """The viewer stays open for the user (native); the web server stops with the run."""
+        if self.web_url is not None:
+            self.proc.terminate()

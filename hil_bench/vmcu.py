@@ -1,0 +1,548 @@
+"""The virtual MCU: the firmware ELF in simavr, its UART0 on a pseudo-terminal.
+
+``VirtualMCU`` runs ``sim/build/hil-vmcu`` (built with ``make -C sim`` when needed) and
+gives the port its UART0 is on; the bench, avrdude or any serial tool opens that port as
+if it were a board. ``hil-bench vmcu`` runs it standalone. See docs/vmcu.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import contextlib
+import os
+import re
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from types import FrameType, TracebackType
+from typing import IO, Any
+
+from hil_bench.errors import RunError, UserError
+
+ROOT = Path(__file__).resolve().parent.parent
+SIM_DIR = ROOT / "sim"
+VMCU_BIN = SIM_DIR / "build" / "hil-vmcu"
+DEFAULT_ELF = ROOT / "firmware" / "build" / "avr" / "hil_fw.elf"
+DEFAULT_LINK = Path("/tmp/hil-bench-vmcu")
+ARDUINO_BOOTLOADERS = Path("/usr/share/arduino/hardware/arduino/avr/bootloaders")
+MODES = ("lockstep", "realtime")
+
+# Exit status of hil-vmcu (sim/hil_vmcu.c).
+EXIT_STOPPED, EXIT_RUNTIME, EXIT_USAGE, EXIT_CRASHED, EXIT_HALTED = 0, 1, 2, 3, 4
+
+
+def _rel(path: Path) -> str:
+    """A path as the user knows it: relative to the project root when inside it."""
+    try:
+        return str(path.relative_to(ROOT))
+    except ValueError:
+        return str(path)
+
+
+@dataclass(frozen=True)
+class Bootloader:
+    hex: Path
+    baud: int
+    note: str
+
+
+# The Uno's (and the new Nano's) optiboot is built by sim/Makefile from the source in
+# Debian's arduino-core-avr: the package's prebuilt optiboot_atmega328.hex is 532 bytes and
+# runs past the end of the flash (see sim/Makefile). ATmegaBOOT is used as shipped.
+BOOTLOADERS: dict[str, Bootloader] = {
+    "uno": Bootloader(
+        SIM_DIR / "build" / "boot" / "optiboot_atmega328.hex", 115200, "optiboot 4.4"
+    ),
+    "nano": Bootloader(
+        SIM_DIR / "build" / "boot" / "optiboot_atmega328.hex", 115200, "optiboot 4.4"
+    ),
+    "nano-old": Bootloader(
+        ARDUINO_BOOTLOADERS / "atmega" / "ATmegaBOOT_168_atmega328.hex", 57600, "ATmegaBOOT"
+    ),
+}
+
+_REPORT_RE = re.compile(
+    r"ran (?P<cycles>\d+) cycles \((?P<emu>[\d.]+) s emulated\) in (?P<wall>[\d.]+) s: "
+    r"(?P<speed>[\d.]+)x real time"
+)
+_READY_RE = re.compile(r"UART0 on (?P<pty>/\S+)")
+_ERROR_PREFIX = "hil-vmcu: error: "
+
+_build_lock = threading.Lock()
+_built = False
+
+
+@dataclass(frozen=True)
+class VmcuReport:
+    """The exit report of hil-vmcu: emulated cycles and speed relative to real time."""
+
+    cycles: int
+    emulated_s: float
+    wall_s: float
+    speed: float  # emulated seconds per wall second
+    line: str
+
+    @classmethod
+    def parse(cls, line: str) -> VmcuReport | None:
+        m = _REPORT_RE.search(line)
+        if not m:
+            return None
+        return cls(
+            cycles=int(m["cycles"]),
+            emulated_s=float(m["emu"]),
+            wall_s=float(m["wall"]),
+            speed=float(m["speed"]),
+            line=line.removeprefix("hil-vmcu: "),
+        )
+
+
+def _last_line(text: str) -> str:
+    lines = [ln.strip() for ln in text.splitlines() if ln.strip()]
+    return lines[-1] if lines else ""
+
+
+def build_sim(targets: tuple[str, ...] = ()) -> Path:
+    """Build sim/ (``make -C sim [targets]``) once per process; returns hil-vmcu's path."""
+    global _built
+    with _build_lock:
+        if _built and not targets:
+            return VMCU_BIN
+        make = shutil.which("make")
+        if make is None:
+            if VMCU_BIN.exists() and not targets:
+                return VMCU_BIN
+            raise UserError("cannot build the virtual MCU: make not found (apt-get install make)")
+        try:
+            r = subprocess.run(
+                [make, "-C", str(SIM_DIR), "--no-print-directory", "-s", *targets],
+                capture_output=True,
+                text=True,
+                timeout=300,
+            )
+        except subprocess.TimeoutExpired as e:
+            raise UserError("building the virtual MCU (make -C sim) timed out") from e
+        if r.returncode != 0:
+            raise UserError(
+                f"cannot build the virtual MCU (make -C sim): {_last_line(r.stderr + r.stdout)}"
+            )
+        if not targets:
+            _built = True
+        return VMCU_BIN
+
+
+def resolve_bootloader(name: str | os.PathLike[str]) -> Path:
+    """A board name (uno, nano, nano-old) or a path to an Intel HEX bootloader."""
+    key = str(name)
+    if key in BOOTLOADERS:
+        path = BOOTLOADERS[key].hex
+        if not path.exists():
+            raise UserError(
+                f"bootloader for {key} not found: {path} (needs Debian's arduino-core-avr"
+                + (", then make -C sim" if path.is_relative_to(SIM_DIR) else "")
+                + ")"
+            )
+        return path
+    path = Path(name)
+    if not path.exists():
+        raise UserError(
+            f"bootloader not found: {name} (give a HEX file or one of {', '.join(BOOTLOADERS)})"
+        )
+    return path
+
+
+def _check_elf(elf: Path) -> None:
+    if elf.exists():
+        return
+    if elf.resolve() == DEFAULT_ELF.resolve():
+        raise UserError(
+            f"the firmware is not built: {_rel(DEFAULT_ELF)} is missing "
+            "(build it: make -C firmware avr)"
+        )
+    raise UserError(f"ELF not found: {elf}")
+
+
+class VirtualMCU:
+    """hil-vmcu as a context manager: ``with VirtualMCU(elf) as mcu: open(mcu.port) ...``.
+
+    ``mode`` is "lockstep" or "realtime"; None means lockstep for an ELF and realtime for a
+    bootloader (bootloaders time out on the MCU's clock). ``bootloader`` is a board name
+    (uno, nano, nano-old) or a HEX path; without ``elf`` the application flash is empty.
+    ``link`` is the symlink to the pty (a temporary path if None); ``port`` gives it.
+
+    Failures become errors: UserError (exit code 2) for what the user can fix (no ELF, an
+    ELF for another MCU), RunError (exit code 1) when the virtual MCU dies or the firmware
+    crashes, with hil-vmcu's one-line message. On leaving the ``with`` block it is stopped
+    (SIGTERM, then kill); ``report`` then holds its exit report.
+    """
+
+    def __init__(
+        self,
+        elf: str | os.PathLike[str] | None = None,
+        bootloader: str | os.PathLike[str] | None = None,
+        link: str | os.PathLike[str] | None = None,
+        mode: str | None = None,
+        vcd: str | os.PathLike[str] | None = None,
+        gdb_port: int | None = None,
+        *,
+        mcu: str = "atmega328p",
+        freq: int = 16_000_000,
+        step_ms: float | None = None,
+        reset_on_open: bool | None = None,
+        flash_out: str | os.PathLike[str] | None = None,
+        cycles: int | None = None,
+        verbose: bool = False,
+        echo_stderr: bool = False,
+        start_timeout: float = 10.0,
+    ) -> None:
+        if mode is not None and mode not in MODES:
+            raise UserError(f"unknown mode {mode!r} (realtime or lockstep)")
+        self.elf = Path(elf) if elf is not None else None
+        if self.elf is None and bootloader is None:
+            self.elf = DEFAULT_ELF
+        self.bootloader = bootloader
+        self.mode = mode
+        self.vcd = Path(vcd) if vcd is not None else None
+        self.gdb_port = gdb_port
+        self.mcu = mcu
+        self.freq = freq
+        self.step_ms = step_ms
+        self.reset_on_open = reset_on_open
+        self.flash_out = Path(flash_out) if flash_out is not None else None
+        self.cycles = cycles
+        self.verbose = verbose
+        self.echo_stderr = echo_stderr
+        self.start_timeout = start_timeout
+        self._link_arg = Path(link) if link is not None else None
+        self._tmpdir: str | None = None
+        self.link: Path | None = None
+        self.pty: str | None = None
+        self.report: VmcuReport | None = None
+        self.returncode: int | None = None
+        self._proc: subprocess.Popen[str] | None = None
+        self._lines: collections.deque[str] = collections.deque(maxlen=400)
+        self._reader: threading.Thread | None = None
+        self._ready = threading.Event()
+
+    # -- public -------------------------------------------------------------------------
+
+    @property
+    def port(self) -> str:
+        """The path to open (the symlink to the pty)."""
+        if self.link is None:
+            raise RunError("the virtual MCU is not running")
+        return str(self.link)
+
+    @property
+    def pid(self) -> int | None:
+        return self._proc.pid if self._proc else None
+
+    @property
+    def running(self) -> bool:
+        return self._proc is not None and self._proc.poll() is None
+
+    @property
+    def output(self) -> str:
+        """What hil-vmcu wrote on stderr (the last few hundred lines)."""
+        return "\n".join(self._lines)
+
+    def command(self) -> list[str]:
+        """The argument list hil-vmcu is started with (paths checked, no shell)."""
+        args = [str(VMCU_BIN)]
+        if self.elf is not None:
+            _check_elf(self.elf)
+            args += ["--elf", str(self.elf), "--mcu", self.mcu, "--freq", str(self.freq)]
+        if self.bootloader is not None:
+            args += ["--bootloader", str(resolve_bootloader(self.bootloader))]
+            if self.elf is None:
+                args += ["--mcu", self.mcu, "--freq", str(self.freq)]
+        if self.mode is not None:
+            args += ["--mode", self.mode]
+        if self.step_ms is not None:
+            args += ["--step-ms", f"{self.step_ms:g}"]
+        if self.reset_on_open is not None:
+            args.append("--reset-on-open" if self.reset_on_open else "--no-reset-on-open")
+        if self.vcd is not None:
+            args += ["--vcd", str(self.vcd)]
+        if self.gdb_port is not None:
+            args += ["--gdb", str(int(self.gdb_port))]
+        if self.flash_out is not None:
+            args += ["--flash-out", str(self.flash_out)]
+        if self.cycles is not None:
+            args += ["--cycles", str(int(self.cycles))]
+        if self.verbose:
+            args.append("--verbose")
+        if self.link is not None:
+            args += ["--link", str(self.link)]
+        return args
+
+    def start(self) -> VirtualMCU:
+        if self._proc is not None:
+            raise RunError("the virtual MCU is already started")
+        if self._link_arg is not None:
+            self.link = self._link_arg
+        else:
+            self._tmpdir = tempfile.mkdtemp(prefix="hil-vmcu-")
+            self.link = Path(self._tmpdir) / "tty"
+        try:
+            if self.elf is not None:
+                _check_elf(self.elf)  # before building anything
+            build_sim()
+            args = [*self.command(), "--exit-with-parent"]
+            if self.link.is_symlink():
+                self.link.unlink()  # stale, from a run that was killed
+            self._proc = subprocess.Popen(
+                args,
+                stdin=subprocess.DEVNULL,
+                stdout=subprocess.DEVNULL,
+                stderr=subprocess.PIPE,
+                text=True,
+                errors="replace",
+                start_new_session=True,  # Ctrl-C in a terminal is ours to pass on
+            )
+            self._reader = threading.Thread(
+                target=self._read_stderr, args=(self._proc.stderr,), daemon=True
+            )
+            self._reader.start()
+            self._wait_ready()
+        except BaseException:
+            self._kill()
+            self._cleanup()
+            raise
+        return self
+
+    def stop(self, timeout: float = 5.0) -> VmcuReport | None:
+        """Stop it (SIGTERM, then kill after ``timeout``); returns the exit report."""
+        if self._proc is None:
+            return self.report
+        if self._proc.poll() is None:
+            with contextlib.suppress(ProcessLookupError):
+                self._proc.send_signal(signal.SIGTERM)
+            try:
+                self._proc.wait(timeout)
+            except subprocess.TimeoutExpired:
+                self._kill()
+        self._finish()
+        self._cleanup()
+        return self.report
+
+    def wait(self, timeout: float | None = None) -> VmcuReport | None:
+        """Wait until it exits by itself (--cycles, a signal, a crash); raises on failure."""
+        if self._proc is None:
+            raise RunError("the virtual MCU is not started")
+        try:
+            self._proc.wait(timeout)
+        except subprocess.TimeoutExpired as e:
+            raise RunError(f"the virtual MCU still runs after {timeout:g} s") from e
+        self._finish()
+        self._cleanup()
+        err = self.failure()
+        if err is not None:
+            raise err
+        return self.report
+
+    def check(self) -> None:
+        """Raise the error if it has died (crashed firmware, ...); no-op while it runs."""
+        if self._proc is not None and self._proc.poll() is not None:
+            self._finish()
+            err = self.failure()
+            if err is not None:
+                raise err
+
+    def reset(self) -> None:
+        """External reset (MCUSR.EXTRF), as a DTR pulse or the reset button gives."""
+        if not self.running or self._proc is None:
+            raise RunError("the virtual MCU is not running")
+        self._proc.send_signal(signal.SIGUSR1)
+
+    def failure(self) -> UserError | None:
+        """The error for how it ended (None if it ended cleanly or still runs)."""
+        code = self.returncode
+        if code is None or code == EXIT_STOPPED:
+            return None
+        msg = self._error_line()
+        if code == EXIT_USAGE:
+            return UserError(f"virtual MCU: {msg or 'bad arguments'}")
+        if code < 0:
+            sig = signal.Signals(-code).name if -code in signal.valid_signals() else -code
+            return RunError(f"virtual MCU died ({sig}){': ' + msg if msg else ''}")
+        return RunError(f"virtual MCU: {msg or f'exited with status {code}'}")
+
+    def __enter__(self) -> VirtualMCU:
+        return self.start()
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        died = self._proc is not None and self._proc.poll() is not None
+        self.stop()
+        err = self.failure() if died else None
+        if err is not None:
+            # The MCU dying is the cause of whatever the block ran into: say so.
+            raise err from exc
+
+    # -- internals ------------------------------------------------------------------------
+
+    def _read_stderr(self, stream: IO[str] | None) -> None:
+        if stream is None:
+            return
+        with stream:
+            self._consume(stream)
+
+    def _consume(self, stream: IO[str]) -> None:
+        for raw in stream:
+            line = raw.rstrip("\n")
+            self._lines.append(line)
+            if self.echo_stderr:
+                print(line, file=sys.stderr, flush=True)
+            m = _READY_RE.search(line)
+            if m and self.pty is None:
+                self.pty = m["pty"]
+                self._ready.set()
+            rep = VmcuReport.parse(line)
+            if rep is not None:
+                self.report = rep
+
+    def _wait_ready(self) -> None:
+        assert self._proc is not None and self.link is not None
+        deadline = time.monotonic() + self.start_timeout
+        while True:
+            if self._ready.is_set() and self.link.is_symlink():
+                with contextlib.suppress(OSError):
+                    if os.readlink(self.link) == self.pty and os.path.exists(self.link):
+                        return
+            if self._proc.poll() is not None:
+                self._finish()
+                err = self.failure() or RunError(
+                    f"virtual MCU exited before its port was ready: {self._error_line()}"
+                )
+                raise err
+            if time.monotonic() > deadline:
+                raise RunError(
+                    f"virtual MCU did not create its port {self.link} within "
+                    f"{self.start_timeout:g} s"
+                )
+            time.sleep(0.005)
+
+    def _finish(self) -> None:
+        if self._proc is None:
+            return
+        self.returncode = self._proc.wait()
+        if self._reader is not None:
+            self._reader.join(timeout=2.0)
+        if self._proc.stderr is not None and not self._reader_alive():
+            self._proc.stderr.close()
+
+    def _reader_alive(self) -> bool:
+        return self._reader is not None and self._reader.is_alive()
+
+    def _kill(self) -> None:
+        if self._proc is not None and self._proc.poll() is None:
+            with contextlib.suppress(ProcessLookupError):
+                self._proc.kill()
+            self._proc.wait()
+
+    def _cleanup(self) -> None:
+        if self._tmpdir is not None:
+            shutil.rmtree(self._tmpdir, ignore_errors=True)
+            self._tmpdir = None
+
+    def _error_line(self) -> str:
+        for line in reversed(self._lines):
+            if line.startswith(_ERROR_PREFIX):
+                return line[len(_ERROR_PREFIX) :]
+        return _last_line(self.output).removeprefix("hil-vmcu: ")
+
+
+# -- hil-bench vmcu ---------------------------------------------------------------------
+
+
+def register(sub: Any) -> None:
+    p = sub.add_parser(
+        "vmcu",
+        help="run the firmware in the virtual MCU (simavr), UART0 on a pty",
+        description=__doc__,
+    )
+    what = p.add_mutually_exclusive_group()
+    what.add_argument(
+        "--elf",
+        type=Path,
+        help=f"firmware ELF (default: {_rel(DEFAULT_ELF)})",
+    )
+    what.add_argument(
+        "--bootloader",
+        choices=sorted(BOOTLOADERS),
+        help="start with this board's bootloader and empty application flash, "
+        "ready for hil-bench flash",
+    )
+    p.add_argument(
+        "--link",
+        type=Path,
+        default=DEFAULT_LINK,
+        help=f"symlink to the pty (default {DEFAULT_LINK})",
+    )
+    p.add_argument(
+        "--mode",
+        choices=MODES,
+        help="lockstep (fast, for CI) or realtime; default lockstep, realtime with --bootloader",
+    )
+    p.add_argument("--vcd", type=Path, help="write a VCD trace (UART0 bytes, ports B, C, D)")
+    p.add_argument("--gdb", type=int, metavar="PORT", help="GDB server on PORT (starts halted)")
+    p.add_argument(
+        "--step-ms",
+        type=float,
+        help="lockstep: emulated time from one burst of input to the next (default 10)",
+    )
+    p.add_argument("--flash-out", type=Path, help="save the flash as Intel HEX on exit")
+    p.add_argument("-v", "--verbose", action="store_true", help="show simavr's messages")
+    p.set_defaults(func=cmd_vmcu)
+
+
+def cmd_vmcu(args: argparse.Namespace) -> int:
+    def on_term(signum: int, frame: FrameType | None) -> None:
+        raise KeyboardInterrupt
+
+    old = signal.signal(signal.SIGTERM, on_term)
+    mcu = VirtualMCU(
+        elf=args.elf,
+        bootloader=args.bootloader,
+        link=args.link,
+        mode=args.mode,
+        vcd=args.vcd,
+        gdb_port=args.gdb,
+        step_ms=args.step_ms,
+        flash_out=args.flash_out,
+        verbose=args.verbose,
+        echo_stderr=args.verbose,
+    )
+    try:
+        with mcu:
+            what = (
+                f"bootloader {args.bootloader} ({BOOTLOADERS[args.bootloader].baud} baud)"
+                if args.bootloader
+                else str(mcu.elf)
+            )
+            print(mcu.port, flush=True)
+            print(
+                f"hil-bench vmcu: {what} on {mcu.port} -> {mcu.pty}, "
+                f"{args.mode or ('realtime' if args.bootloader else 'lockstep')}; "
+                "Ctrl-C stops it",
+                file=sys.stderr,
+                flush=True,
+            )
+            with contextlib.suppress(KeyboardInterrupt):
+                mcu.wait()
+    finally:
+        signal.signal(signal.SIGTERM, old)
+    if mcu.report is not None:
+        print(f"hil-bench vmcu: {mcu.report.line}", file=sys.stderr)
+    return 0

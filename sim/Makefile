@@ -1,0 +1,88 @@
+# hil-bench virtual MCU: hil-vmcu on libsimavr, and the tiny firmware its tests run.
+#
+#   make -C sim            build/hil-vmcu, and build/boot/optiboot_atmega328.hex if
+#                          Debian's arduino-core-avr (optiboot's source) is installed
+#   make -C sim testfw     build/testfw/*.elf, *.hex (test firmware, avr-gcc)
+#   make -C sim clean
+
+CC      ?= cc
+CFLAGS  ?= -O2 -g
+WARN    := -Wall -Wextra -Werror -Wshadow
+SIMAVR_CFLAGS := $(shell pkg-config --cflags simavr 2>/dev/null || echo -I/usr/include/simavr)
+# simavr's headers are not warning-clean: include them as system headers
+SIMAVR_ISYSTEM := $(patsubst -I%,-isystem %,$(SIMAVR_CFLAGS))
+LDLIBS  := -lsimavr -lelf -lutil -lpthread
+
+AVR_CC     ?= avr-gcc
+AVR_OBJCOPY ?= avr-objcopy
+AVR_CFLAGS := -mmcu=atmega328p -DF_CPU=16000000UL -Os -std=gnu99 -Wall -Wextra -Werror
+MMCU       := -DWITH_MMCU $(SIMAVR_ISYSTEM) -DMMCU_NAME='"atmega328p"'
+
+B  := build
+OPTIBOOT_SRC ?= /usr/share/arduino/hardware/arduino/avr/bootloaders/optiboot
+TB := build/testfw
+TESTFW := $(TB)/echo.elf $(TB)/echo.hex $(TB)/echo115k.elf $(TB)/ticks.elf \
+          $(TB)/crash.elf $(TB)/halt.elf $(TB)/nommcu.elf $(TB)/tiny85.elf $(TB)/m2560.elf
+
+.PHONY: all testfw boot clean
+all: $(B)/hil-vmcu $(if $(wildcard $(OPTIBOOT_SRC)/optiboot.c),boot)
+
+# The Uno's bootloader (optiboot 4.4, 115,200 baud, the Uno's settings), built from the
+# source in Debian's arduino-core-avr. Its prebuilt optiboot_atmega328.hex does not work:
+# built with a newer avr-gcc it is 532 bytes, runs past the end of the 32 KiB flash
+# (watchdogConfig and appStart sit at 0x7ff8-0x8013) and its version record overwrites an
+# instruction at 0x7ffe. The size flags below bring the same source down to 502 bytes.
+OPTIBOOT_CFLAGS := -g -Wall -Os -fno-inline-small-functions -fno-split-wide-types -mshort-calls \
+    -mstrict-X -fno-tree-scev-cprop -fno-jump-tables -mrelax -fno-move-loop-invariants \
+    -mmcu=atmega328p -DF_CPU=16000000L -DLED_START_FLASHES=3 -DBAUD_RATE=115200
+OPTIBOOT_LDFLAGS := -Wl,--section-start=.text=0x7e00 -Wl,--section-start=.version=0x7ffe \
+    -Wl,--relax -Wl,--gc-sections -nostartfiles -nostdlib
+boot: $(B)/boot/optiboot_atmega328.hex
+
+$(B)/boot/optiboot_atmega328.elf: $(OPTIBOOT_SRC)/optiboot.c Makefile
+	@mkdir -p $(@D)
+	$(AVR_CC) $(OPTIBOOT_CFLAGS) $(OPTIBOOT_LDFLAGS) -I$(OPTIBOOT_SRC) -o $@ $<
+	@size=$$(avr-size -A $@ | awk '$$1==".text"{print $$2}'); \
+	  if [ "$$size" -gt 510 ]; then echo "optiboot is $$size bytes: too big" >&2; exit 1; fi
+$(B)/boot/optiboot_atmega328.hex: $(B)/boot/optiboot_atmega328.elf
+	$(AVR_OBJCOPY) -O ihex -j .text -j .version --set-section-flags .version=alloc,load $< $@
+
+$(B)/hil-vmcu: hil_vmcu.c Makefile
+	@mkdir -p $(@D)
+	$(CC) $(CFLAGS) $(WARN) -std=gnu11 $(SIMAVR_ISYSTEM) -o $@ hil_vmcu.c $(LDLIBS)
+
+testfw: $(TESTFW)
+
+$(TB)/echo.elf: testfw/testfw.c Makefile
+	@mkdir -p $(@D)
+	$(AVR_CC) $(AVR_CFLAGS) $(MMCU) -o $@ $<
+$(TB)/echo115k.elf: testfw/testfw.c Makefile
+	@mkdir -p $(@D)
+	$(AVR_CC) $(AVR_CFLAGS) $(MMCU) -DBAUD=115200UL -o $@ $<
+$(TB)/ticks.elf: testfw/testfw.c Makefile
+	@mkdir -p $(@D)
+	$(AVR_CC) $(AVR_CFLAGS) $(MMCU) -DTICKS -o $@ $<
+$(TB)/crash.elf: testfw/testfw.c Makefile
+	@mkdir -p $(@D)
+	$(AVR_CC) $(AVR_CFLAGS) $(MMCU) -DCRASH -o $@ $<
+$(TB)/halt.elf: testfw/testfw.c Makefile
+	@mkdir -p $(@D)
+	$(AVR_CC) $(AVR_CFLAGS) $(MMCU) -DHALT -o $@ $<
+# the echo without a .mmcu section: MCU and clock come from --mcu/--freq
+$(TB)/nommcu.elf: testfw/testfw.c Makefile
+	@mkdir -p $(@D)
+	$(AVR_CC) $(AVR_CFLAGS) -o $@ $<
+# ELFs for the wrong MCU: one says so in .mmcu, one only by its architecture
+$(TB)/tiny85.elf: testfw/testfw.c Makefile
+	@mkdir -p $(@D)
+	$(AVR_CC) -mmcu=attiny85 -DF_CPU=16000000UL -Os -Wall -Wextra -Werror -DNOTHING \
+	    -DWITH_MMCU $(SIMAVR_ISYSTEM) -DMMCU_NAME='"attiny85"' -o $@ $<
+$(TB)/m2560.elf: testfw/testfw.c Makefile
+	@mkdir -p $(@D)
+	$(AVR_CC) -mmcu=atmega2560 -DF_CPU=16000000UL -Os -Wall -Wextra -Werror -DNOTHING -o $@ $<
+
+$(TB)/%.hex: $(TB)/%.elf
+	$(AVR_OBJCOPY) -O ihex -j .text -j .data $< $@
+
+clean:
+	rm -rf $(B)

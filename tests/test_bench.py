@@ -1,0 +1,134 @@
+"""hil-bench run: the plant against the real firmware in the virtual MCU, end to end."""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+from conftest import ROOT, run_cli
+
+from hil_bench.records import load_arrays
+from hil_bench.viz.rerun_log import count_rows
+from hil_bench.vmcu import VirtualMCU
+
+PLANT_COLUMNS = ["t", "x", "pitch", "speed", "pitch_rate", "i_l", "i_r", "gyro", "acc_x",
+                 "acc_z", "enc_l", "enc_r", "duty_l", "duty_r", "duty_act_l", "est_pitch",
+                 "h_hat", "tau_cmd", "fw_cycles"]
+
+
+@pytest.fixture(scope="module")
+def lockstep_runs(tmp_path_factory):
+    """Two lockstep runs of the same scenario and seed."""
+    out = []
+    for i in range(2):
+        d = tmp_path_factory.mktemp(f"lockstep{i}")
+        res = run_cli("run", "--mode", "lockstep", "--duration", "5", "--seed", "7", "--quiet",
+                      "--out", str(d / "run"), "--json", str(d / "s.json"), timeout=300)
+        assert res.returncode == 0, res.stderr
+        out.append((d / "run", json.loads((d / "s.json").read_text()), res.stdout))
+    return out
+
+
+def test_lockstep_run_stays_up_and_writes_a_complete_run_directory(lockstep_runs):
+    run_dir, s, stdout = lockstep_runs[0]
+    assert s["target"] == "vmcu" and s["mode"] == "lockstep" and not s["fell"]
+    assert s["steps"] == 500 and s["completed"] and s["deadline_misses"] == 0
+    for key in ("rtt_ms", "lateness_us", "fw_cycles", "rtt_limit_ms", "crc_errors",
+                "dropped_frames", "baud", "rate_hz", "recording"):
+        assert key in s
+    assert s["crc_errors"] == 0 and s["dropped_frames"] == 0
+    assert 1000 < s["fw_cycles"]["p50"] < 160_000
+    for name in ("arrays.npy", "summary.json", "scenario.toml", "firmware.json",
+                 "recording.rrd", "vehicle.toml", "controller.toml"):
+        assert (run_dir / name).exists(), name
+    assert json.loads((run_dir / "firmware.json").read_text())["build_id"].startswith("0x")
+    assert len(load_arrays(run_dir)) == 500
+    assert "hil-bench replay" in stdout
+
+
+def test_rerun_recording_holds_every_pitch_sample(lockstep_runs):
+    run_dir, s, _ = lockstep_runs[0]
+    rows = count_rows(run_dir / "recording.rrd")
+    # one row a sample, plus the static series style logged once
+    assert rows["/pitch/plant"] == s["steps"] + 1
+    assert rows["/pitch/firmware"] == s["steps"] + 1
+    assert rows["/cycles/control_step"] == s["steps"] + 1
+
+
+def test_two_lockstep_runs_with_the_same_seed_are_identical(lockstep_runs):
+    a, b = (load_arrays(r[0]) for r in lockstep_runs)
+    for col in PLANT_COLUMNS:
+        assert np.array_equal(a[col], b[col], equal_nan=True), col
+
+
+def test_lockstep_hil_agrees_with_sil(lockstep_runs, tmp_path):
+    """The paper's Fig. 15 check in miniature: HIL lockstep against SIL, same scenario and
+    seed, closed loop. The bound is loose on purpose; docs/results.md gives the figures."""
+    res = run_cli("sim", "--duration", "5", "--seed", "7", "--out", str(tmp_path / "sil"))
+    assert res.returncode == 0, res.stderr
+    sil, hil = load_arrays(tmp_path / "sil"), load_arrays(lockstep_runs[0][0])
+    d = np.abs(sil["pitch"] - hil["pitch"]).max()
+    print(f"\nmax |pitch SIL - pitch HIL lockstep| over 5 s: {d:.3g} rad")
+    assert d < np.radians(0.05)
+
+
+def test_realtime_run_completes_and_reports_its_timing(tmp_path):
+    res = run_cli("run", "--duration", "3", "--quiet", "--out", str(tmp_path / "run"),
+                  "--json", str(tmp_path / "s.json"), timeout=120)
+    assert res.returncode == 0, res.stderr
+    s = json.loads((tmp_path / "s.json").read_text())
+    assert s["mode"] == "realtime" and s["steps"] == 300 and s["completed"]
+    assert s["rtt_ms"]["p50"] is not None and s["rtt_ms"]["p50"] > 0.5 * s["rtt_limit_ms"]
+    assert s["lateness_us"]["p50"] is not None
+    print(f"\nreal time, 3 s: {s['deadline_misses']} misses, RTT p50 {s['rtt_ms']['p50']:.2f} "
+          f"ms p99 {s['rtt_ms']['p99']:.2f} ms (floor {s['rtt_limit_ms']:.2f} ms), lateness p99 "
+          f"{s['lateness_us']['p99']:.0f} us")
+
+
+def test_sigint_leaves_a_valid_run_directory(tmp_path):
+    out = tmp_path / "run"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "hil_bench", "run", "--duration", "60", "--quiet",
+         "--out", str(out)], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 60
+    while time.time() < deadline and not (out / "recording.rrd").exists():
+        time.sleep(0.1)
+    time.sleep(1.5)
+    proc.send_signal(signal.SIGINT)
+    stdout, stderr = proc.communicate(timeout=60)
+    assert proc.returncode == 130, stderr
+    assert "Traceback" not in stderr
+    s = json.loads((out / "summary.json").read_text())
+    assert s["stopped_by"] == "SIGINT" and not s["completed"]
+    arr = load_arrays(out)
+    assert 50 < len(arr) == s["steps"] < 6000
+    rows = count_rows(out / "recording.rrd")  # footer written: rerun reads it back
+    assert rows["/pitch/plant"] == len(arr) + 1
+    status = s["mcu_status"]
+    assert status is not None and status["flags"] & 0x08, s  # STOP answered: duty 0
+
+
+def test_missing_port_is_a_one_line_error():
+    res = run_cli("run", "--port", "/dev/does-not-exist", "--duration", "1")
+    assert res.returncode == 2
+    assert res.stderr.strip() == "hil-bench: error: serial port /dev/does-not-exist does not exist"
+
+
+def test_handshake_mismatch_is_a_one_line_error(tmp_path):
+    """A board flashed for another scenario: the parameter hash differs."""
+    build = subprocess.run(["make", "-s", "-C", str(ROOT / "firmware"), "avr",
+                            "SCENARIO=paper-nodelay", f"AVR_BUILD={tmp_path}"],
+                           capture_output=True, text=True)
+    assert build.returncode == 0, build.stderr
+    with VirtualMCU(tmp_path / "hil_fw.elf", mode="lockstep") as mcu:
+        res = run_cli("run", "--port", mcu.port, "--scenario", "paper-delay2", "--mode",
+                      "lockstep", "--duration", "1", "--out", str(tmp_path / "run"))
+    assert res.returncode == 2, res.stderr
+    lines = res.stderr.strip().splitlines()
+    assert len(lines) == 1 and "parameter hash" in lines[0] and "differs" in lines[0]
+    assert not (tmp_path / "run" / "arrays.npy").exists()  # nothing that looks like a run

@@ -1,0 +1,169 @@
+"""The real firmware ELF (avr-gcc) in the virtual MCU (simavr), over a real pty."""
+
+from __future__ import annotations
+
+import re
+import subprocess
+import time
+
+import numpy as np
+import pytest
+from conftest import ROOT
+
+from hil_bench.config import load_run
+from hil_bench.core import params_for_run, params_hash
+from hil_bench.link import Actuate, Flag, Link, Sensor, Status, open_transport
+from hil_bench.link.protocol import PROTOCOL_VERSION, ErrorCode, encode_frame
+from hil_bench.plant import Plant
+from hil_bench.sil import run_sil
+from hil_bench.vmcu import VirtualMCU
+
+ELF = ROOT / "firmware" / "build" / "avr" / "hil_fw.elf"
+BAUD = 500_000
+
+
+@pytest.fixture(scope="module")
+def firmware() -> str:
+    res = subprocess.run(["make", "-s", "-C", str(ROOT / "firmware"), "avr"],
+                         capture_output=True, text=True)
+    assert res.returncode == 0, res.stdout + res.stderr
+    return str(ELF)
+
+
+def test_build_reports_size_against_the_limits(tmp_path):
+    res = subprocess.run(["make", "-s", "-C", str(ROOT / "firmware"), "avr",
+                          f"AVR_BUILD={tmp_path}", "SCENARIO=paper-nodelay"],
+                         capture_output=True, text=True)
+    assert res.returncode == 0, res.stdout + res.stderr
+    m = re.search(r"flash (\d+) / 16384 bytes, static RAM (\d+) / 1024 bytes", res.stdout)
+    assert m, res.stdout
+    flash, ram = int(m[1]), int(m[2])
+    print(f"\nflash {flash} bytes, static RAM {ram} bytes")
+    assert 4000 < flash <= 16384 and 100 < ram <= 1024
+    assert (tmp_path / "hil_fw.hex").read_text().startswith(":")
+
+
+def sensor_msg(k: int, f) -> Sensor:
+    return Sensor(t_us=k * 10_000, gyro=f.gyro, acc_x=f.acc_x, acc_z=f.acc_z,
+                  enc_l=f.enc_l, enc_r=f.enc_r)
+
+
+def test_hello_after_boot_names_version_params_and_mode(firmware):
+    run = load_run("paper-delay2")
+    with VirtualMCU(firmware, mode="lockstep") as mcu:
+        link = Link(open_transport(mcu.port, BAUD))
+        hello = link.hello()
+    assert hello.version == PROTOCOL_VERSION
+    assert hello.param_hash == params_hash(params_for_run(run))
+    assert hello.mode == 2 and hello.f_cpu == 16_000_000
+    assert hello.build_id != 0
+
+
+def test_closed_loop_lockstep_round_trips_keep_the_vehicle_up(firmware):
+    """SENSOR -> ACTUATE for 3 s of paper-delay2, the plant driven by the firmware."""
+    run = load_run("paper-delay2", duration_s=3.0)
+    plant = Plant(run)
+    cycles = []
+    with VirtualMCU(firmware, mode="lockstep") as mcu:
+        link = Link(open_transport(mcu.port, BAUD))
+        link.hello()
+        for k in range(run.steps):
+            seq = link.send(sensor_msg(k, plant.sense()))
+            frame = link.recv_type(Actuate, 2.0)
+            assert frame is not None, f"no ACTUATE for sample {k}"
+            a = frame.msg
+            assert a.echo_seq == seq and a.flags & Flag.BALANCING
+            cycles.append(a.cycles)
+            plant.advance(a.duty_l, a.duty_r)
+        status = link.status()
+    assert not plant.fell
+    assert status is not None and status.frames_ok >= run.steps
+    assert status.crc_errors == status.framing_errors == 0
+    assert 1000 < np.median(cycles) < 160_000  # a real measurement, inside the period
+    assert 0 < status.stack_free < 2048
+    print(f"\ncontrol step cycles: median {np.median(cycles):.0f}, max {max(cycles)}; "
+          f"stack never used: {status.stack_free} bytes")
+
+
+def test_firmware_duties_equal_the_host_build_on_a_recorded_sequence(firmware):
+    """Open-loop replay of a SIL run's SENSOR frames: the firmware answers what the host build
+    of the same core answered. Only the first 100 samples: with the plant out of the loop
+    the controller's own loops (TDC integrates what the plant does not do) amplify the last
+    bits of avr-libc vs glibc float differences (docs/firmware.md)."""
+    run = load_run("paper-delay2", duration_s=1.0)
+    rec, _ = run_sil(run)
+    duty_diff, pitch_diff = [], []
+    with VirtualMCU(firmware, mode="lockstep") as mcu:
+        link = Link(open_transport(mcu.port, BAUD))
+        link.hello()
+        for r in rec:
+            link.send(Sensor(t_us=int(r["k"]) * 10_000, gyro=int(r["gyro"]),
+                             acc_x=int(r["acc_x"]), acc_z=int(r["acc_z"]),
+                             enc_l=int(r["enc_l"]), enc_r=int(r["enc_r"])))
+            a = link.recv_type(Actuate, 2.0).msg
+            duty_diff.append(abs(a.duty_l - int(r["duty_l"])))
+            pitch_diff.append(abs(a.pitch - float(r["est_pitch"])))
+    print(f"\nfirmware vs host over {len(rec)} samples: max |duty diff| {max(duty_diff)} LSB "
+          f"(Q15), max |pitch estimate diff| {max(pitch_diff):.3g} rad")
+    assert max(duty_diff) <= 2  # Q15 LSBs
+    assert max(pitch_diff) < 1e-5
+
+
+def test_garbage_and_corrupt_frames_are_counted_and_valid_frames_still_answered(firmware):
+    plant = Plant(load_run("paper-delay2", duration_s=1.0))
+    rng = np.random.default_rng(3)
+    with VirtualMCU(firmware, mode="lockstep") as mcu:
+        port = open_transport(mcu.port, BAUD)
+        link = Link(port)
+        link.hello()
+        crc_bad = garbage = 0
+        for k in range(40):
+            msg = sensor_msg(k, plant.sense())
+            if k % 4 == 1:  # a frame with one flipped byte: CRC error
+                bad = bytearray(encode_frame(msg, 1000 + k))
+                bad[5] ^= 0x5A if bad[5] != 0x5A else 0x33  # never a new delimiter
+                port.write(bytes(bad))
+                crc_bad += 1
+            if k % 4 == 3:  # random non-zero bytes then a delimiter: one framing error
+                port.write(bytes(rng.integers(1, 256, 20, dtype=np.uint8)) + b"\x00")
+                garbage += 1
+            seq = link.send(msg)
+            frame = link.recv_type(Actuate, 2.0)
+            assert frame is not None and frame.msg.echo_seq == seq
+            plant.advance(frame.msg.duty_l, frame.msg.duty_r)
+        status = link.status()
+    assert status.crc_errors + status.framing_errors + status.unknown_types == crc_bad + garbage
+    assert status.frames_ok == 40 + 2  # the SENSORs, HELLO_REQ and STATUS_REQ
+
+
+def test_failsafe_engages_within_50_ms_and_control_resumes(firmware):
+    """Real time: frames at 100 Hz, then none for 200 ms, then again."""
+    plant = Plant(load_run("paper-delay2", duration_s=5.0))
+    with VirtualMCU(firmware, mode="realtime") as mcu:
+        link = Link(open_transport(mcu.port, BAUD))
+        link.hello()
+
+        def step(k: int) -> Actuate:
+            link.send(sensor_msg(k, plant.sense()))
+            a = link.recv_type(Actuate, 1.0).msg
+            plant.advance(a.duty_l, a.duty_r)
+            return a
+
+        t = time.perf_counter()
+        for k in range(30):
+            a = step(k)
+            t += 0.01
+            time.sleep(max(0.0, t - time.perf_counter()))
+        assert not a.flags & Flag.FAILSAFE
+        before = link.status()  # uptime right after the last SENSOR
+        frame = link.recv_type(Status, 1.0)  # the failsafe's own STATUS, unsolicited
+        assert frame is not None, "no failsafe STATUS"
+        fs = frame.msg
+        time.sleep(0.1)
+        after = step(30)
+    assert fs.flags & Flag.FAILSAFE and fs.error == ErrorCode.TIMEOUT
+    elapsed = fs.uptime_ms - before.uptime_ms
+    print(f"\nfailsafe engaged {elapsed} ms (emulated) after the last SENSOR")
+    assert 40 <= elapsed <= 52  # 50 ms on the MCU's 1 ms tick, less the STATUS_REQ round trip
+    assert not after.flags & Flag.FAILSAFE and after.flags & Flag.BALANCING
+    assert after.h_hat == 0.0  # a reset controller: no TDC history from before the gap

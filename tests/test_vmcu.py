@@ -1,0 +1,284 @@
+"""The virtual MCU (sim/hil-vmcu on simavr) over a real pty, with the test firmware.
+
+Timing figures are printed (pytest -s), never asserted tightly: the machines are noisy.
+"""
+
+from __future__ import annotations
+
+import os
+import random
+import signal
+import socket
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from conftest_vmcu import ROOT, build_testfw, open_port, roundtrip, run_command, ticks
+
+from hil_bench import vmcu
+from hil_bench.errors import RunError, UserError
+from hil_bench.vmcu import VirtualMCU
+
+
+@pytest.fixture(scope="module")
+def fw() -> Path:
+    return build_testfw()
+
+
+@pytest.mark.parametrize("mode", ["lockstep", "realtime"])
+def test_echo_roundtrip(fw: Path, mode: str) -> None:
+    rng = random.Random(4)
+    with VirtualMCU(fw / "echo.elf", mode=mode) as mcu, open_port(mcu.port) as ser:
+        assert os.path.realpath(mcu.port) == mcu.pty
+        times = []
+        for _ in range(40):
+            data = bytes(rng.randrange(256) for _ in range(rng.randrange(1, 33)))
+            t0 = time.perf_counter()
+            assert roundtrip(ser, data) == data
+            times.append(time.perf_counter() - t0)
+    assert mcu.returncode == 0 and mcu.report is not None
+    print(
+        f"\n{mode}: 40 echo round trips of 1-32 bytes at 250 kbaud, median "
+        f"{statistics.median(times) * 1e3:.2f} ms; {mcu.report.line}"
+    )
+
+
+def _tick_rate(mcu: VirtualMCU, busy: bool, seconds: float = 0.6) -> tuple[float, list[int]]:
+    """Emulated seconds per wall second, measured with the firmware's own 1 kHz ticks."""
+    with open_port(mcu.port) as ser:
+        ser.write(b"B" if busy else b"I")
+        assert ser.read(1) == (b"B" if busy else b"I")
+        seen = [ticks(ser)]
+        t0 = time.perf_counter()
+        while time.perf_counter() - t0 < seconds:
+            seen.append(ticks(ser))
+        wall = time.perf_counter() - t0
+    return (seen[-1] - seen[0]) / 1000.0 / wall, seen
+
+
+def test_lockstep_is_faster_than_realtime(fw: Path) -> None:
+    rates: dict[tuple[str, bool], float] = {}
+    reports = {}
+    for mode in ("realtime", "lockstep"):
+        for busy in (True, False):
+            with VirtualMCU(fw / "ticks.elf", mode=mode) as mcu:
+                rate, seen = _tick_rate(mcu, busy)
+            rates[mode, busy] = rate
+            reports[mode, busy] = mcu.report
+            if mode == "lockstep" and not busy:
+                # every query is a burst: one step (10 ms) of emulated time each, exactly
+                steps = {b - a for a, b in zip(seen[1:], seen[2:], strict=False)}
+                assert steps <= {9, 10, 11}, steps
+    print()
+    for (mode, busy), rate in rates.items():
+        rep = reports[mode, busy]
+        assert rep is not None
+        print(
+            f"{mode:8s} {'busy' if busy else 'idle+timer'}: {rate:6.2f}x real time by the "
+            f"firmware's ticks; hil-vmcu: {rep.cycles / rep.wall_s / 1e6:.1f} M cycles/s"
+        )
+    for busy in (True, False):
+        ratio = rates["lockstep", busy] / rates["realtime", busy]
+        print(f"lockstep/realtime ({'busy' if busy else 'idle+timer'}): {ratio:.1f}x")
+    assert rates["realtime", True] < 1.3 and rates["realtime", False] < 1.3  # paced
+    assert rates["lockstep", True] > 1.2 * rates["realtime", True]
+    assert rates["lockstep", False] > 3 * rates["realtime", False]
+
+
+def test_lockstep_time_stands_still_between_frames(fw: Path) -> None:
+    """A 50 ms failsafe would not fire while the host takes its time between frames."""
+    with VirtualMCU(fw / "ticks.elf", mode="lockstep") as mcu, open_port(mcu.port) as ser:
+        a = ticks(ser)
+        time.sleep(0.3)
+        b = ticks(ser)
+    assert b - a == 10  # one step, not the 300 ms the host waited
+    with VirtualMCU(fw / "ticks.elf", mode="realtime") as mcu, open_port(mcu.port) as ser:
+        a = ticks(ser)
+        time.sleep(0.3)
+        b = ticks(ser)
+    print(f"\nticks over a 300 ms pause: lockstep 10, realtime {b - a}")
+    assert b - a > 150
+
+
+def test_step_zero_delivers_at_once(fw: Path) -> None:
+    with (
+        VirtualMCU(fw / "ticks.elf", mode="lockstep", step_ms=0) as mcu,
+        open_port(mcu.port) as ser,
+    ):
+        seen = [ticks(ser) for _ in range(20)]
+    assert seen[-1] - seen[0] <= 5  # well under a tick per query: time only runs on the wire
+
+
+def test_crash_is_a_run_error(fw: Path) -> None:
+    with (
+        pytest.raises(RunError, match="crashed: jumped into erased flash") as e,
+        VirtualMCU(fw / "crash.elf") as mcu,
+    ):
+        mcu.wait(timeout=10)
+    assert e.value.code == 1
+    assert "\n" not in str(e.value)
+    print(f"\n{e.value}")
+
+
+def test_crash_surfaces_when_the_block_ends(fw: Path) -> None:
+    with pytest.raises(RunError, match="crashed"), VirtualMCU(fw / "crash.elf"):
+        time.sleep(0.5)
+
+
+def test_halt_is_a_run_error(fw: Path) -> None:
+    # it may halt before start() returns, or after: the error is the same
+    with pytest.raises(RunError, match="halted: sleep with interrupts disabled"):  # noqa: PT012
+        mcu = VirtualMCU(fw / "halt.elf").start()
+        mcu.wait(timeout=10)
+
+
+def test_missing_elf_is_a_user_error(tmp_path: Path) -> None:
+    with pytest.raises(UserError, match="ELF not found") as e:
+        VirtualMCU(tmp_path / "nope.elf").start()
+    assert e.value.code == 2
+
+
+def test_default_elf_not_built(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(vmcu, "DEFAULT_ELF", tmp_path / "firmware/build/avr/hil_fw.elf")
+    code, line = run_command(vmcu.register, ["vmcu"])
+    assert code == 2
+    assert "firmware is not built" in line and "make -C firmware" in line
+    print(f"\n{line}")
+
+
+@pytest.mark.parametrize(
+    ("elf", "match"),
+    [("tiny85.elf", "built for attiny85, not for atmega328p"), ("m2560.elf", "avr6")],
+)
+def test_wrong_mcu_is_a_user_error(fw: Path, elf: str, match: str) -> None:
+    with pytest.raises(UserError, match=match) as e:
+        VirtualMCU(fw / elf).start()
+    assert e.value.code == 2 and not isinstance(e.value, RunError)
+    print(f"\n{e.value}")
+
+
+def test_not_an_elf_is_a_user_error(tmp_path: Path) -> None:
+    bad = tmp_path / "fw.elf"
+    bad.write_text("hello\n")
+    with pytest.raises(UserError, match="not an ELF file"):
+        VirtualMCU(bad).start()
+
+
+def test_elf_without_mmcu_uses_the_board(fw: Path) -> None:
+    with VirtualMCU(fw / "nommcu.elf") as mcu, open_port(mcu.port) as ser:
+        assert roundtrip(ser, b"abc") == b"abc"
+
+
+def test_sigterm_exits_cleanly_with_the_report(fw: Path) -> None:
+    mcu = VirtualMCU(fw / "ticks.elf", mode="realtime").start()
+    with open_port(mcu.port) as ser:
+        ticks(ser)
+    time.sleep(0.2)
+    rep = mcu.stop()
+    assert mcu.returncode == 0
+    assert rep is not None and rep.cycles > 0.1 * 16e6 and rep.wall_s > 0.1
+    assert "stopped by signal 15" in mcu.output
+    print(f"\n{rep.line}")
+
+
+def test_reset_request(fw: Path) -> None:
+    with VirtualMCU(fw / "ticks.elf") as mcu, open_port(mcu.port) as ser:
+        before = [ticks(ser) for _ in range(6)][-1]
+        mcu.reset()
+        time.sleep(0.1)
+        after = ticks(ser)
+    assert before >= 50 and after <= 11, (before, after)
+
+
+def test_vcd_trace(fw: Path, tmp_path: Path) -> None:
+    vcd = tmp_path / "trace.vcd"
+    with VirtualMCU(fw / "echo.elf", vcd=vcd) as mcu, open_port(mcu.port) as ser:
+        assert roundtrip(ser, b"\x5a\xa5") == b"\x5a\xa5"
+    text = vcd.read_text()
+    assert "uart0_tx" in text and "uart0_rx" in text
+    assert "b1011010 " in text or "b01011010 " in text  # 0x5a went through
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def test_gdb_server(fw: Path) -> None:
+    port = _free_port()
+    with VirtualMCU(fw / "echo.elf", gdb_port=port) as mcu:
+        with socket.create_connection(("127.0.0.1", port), timeout=5) as gdb:
+
+            def packet(p: str) -> bytes:
+                gdb.sendall(f"${p}#{sum(p.encode()) & 0xFF:02x}".encode())
+                time.sleep(0.1)
+                return gdb.recv(4096)
+
+            assert b"$T05" in packet("?") or b"$S05" in packet("?")
+            packet("c")  # halted until gdb says continue
+            with open_port(mcu.port) as ser:
+                assert roundtrip(ser, b"gdb") == b"gdb"
+        mcu.check()
+
+
+def test_cli_vmcu_runs_until_ctrl_c(fw: Path, tmp_path: Path) -> None:
+    link = tmp_path / "vmcu-tty"
+    code = (
+        "import argparse, sys; from hil_bench import vmcu; "
+        "p = argparse.ArgumentParser(); s = p.add_subparsers(); vmcu.register(s); "
+        "a = p.parse_args(sys.argv[1:]); sys.exit(a.func(a))"
+    )
+    proc = subprocess.Popen(
+        [sys.executable, "-c", code, "vmcu", "--elf", str(fw / "echo.elf"), "--link", str(link)],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        assert proc.stdout is not None
+        assert proc.stdout.readline().strip() == str(link)
+        with open_port(str(link)) as ser:
+            assert roundtrip(ser, b"cli") == b"cli"
+        proc.send_signal(signal.SIGINT)
+        out, err = proc.communicate(timeout=10)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, err
+    assert "ran " in err and "cycles" in err
+    assert not link.exists()
+    print(f"\n{err.strip().splitlines()[-1]}")
+
+
+def test_pty_is_raw_before_any_client_sets_it(fw: Path) -> None:
+    import termios
+
+    with VirtualMCU(fw / "echo.elf") as mcu:
+        fd = os.open(mcu.port, os.O_RDWR | os.O_NOCTTY)
+        try:
+            iflag, oflag, _, lflag, *_ = termios.tcgetattr(fd)
+            assert not lflag & (termios.ECHO | termios.ICANON | termios.ISIG)
+            assert not oflag & termios.OPOST and not iflag & (termios.ICRNL | termios.IXON)
+            os.write(fd, b"\r\n\x03\x00")
+            got = b""
+            deadline = time.monotonic() + 3
+            while len(got) < 4 and time.monotonic() < deadline:
+                got += os.read(fd, 16)
+            assert got == b"\r\n\x03\x00"  # no translation, no signals
+        finally:
+            os.close(fd)
+
+
+def test_reset_on_open_like_a_board(fw: Path) -> None:
+    with VirtualMCU(fw / "ticks.elf", reset_on_open=True) as mcu:
+        with open_port(mcu.port) as ser:
+            first = [ticks(ser) for _ in range(6)][-1]
+        time.sleep(0.05)
+        with open_port(mcu.port) as ser:
+            again = ticks(ser)
+    assert first >= 40 and again <= 11, (first, again)
