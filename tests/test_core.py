@@ -84,22 +84,31 @@ def test_mode_none_gives_zero_duty_and_tilt_cutoff_stops_motors():
     out = core.step(SensorFrame(gyro=0, acc_x=0, acc_z=8192, enc_l=0, enc_r=0))
     assert out.flags & FLAG_BALANCING
     tilted = SensorFrame(gyro=0, acc_x=-4000, acc_z=4000, enc_l=0, enc_r=0)  # 45 deg
-    core.reset()
+    core = Core(params_for_run(load_run("paper-nodelay", controller="mpc+tdc")))
     out = core.step(tilted)
     assert out.flags & FLAG_TILT_CUTOFF and tuple(out.duty) == (0, 0)
 
 
-def test_reset_forgets_history():
+def test_reset_forgets_history_but_keeps_the_vehicle_estimates():
     run = load_run("paper-delay2")
-    core = Core(params_for_run(run))
     frames = [
         SensorFrame(gyro=100 * k, acc_x=-50 * k, acc_z=8190, enc_l=3 * k, enc_r=3 * k)
         for k in range(20)
     ]
-    first = [tuple(core.step(f).duty) for f in frames]
+    core = Core(params_for_run(run))
+    for f in frames:
+        out = core.step(f)
+    pitch_before, speed_before = out.pitch, out.speed
+    assert out.h_hat != 0.0
     core.reset()
-    again = [tuple(core.step(f).duty) for f in frames]
-    assert first == again
+    # the next frame after a gap: the wheels turned meanwhile, the vehicle accelerates hard
+    jumped = SensorFrame(gyro=0, acc_x=-3000, acc_z=8000, enc_l=5000, enc_r=5000)
+    out = core.step(jumped)
+    assert out.h_hat == 0.0  # TDC starts over
+    assert out.speed == speed_before  # no speed spike from the encoder counts of the gap
+    assert out.pitch == pitch_before  # not re-initialised from one raw sample
+    fresh = Core(params_for_run(run)).step(jumped)
+    assert fresh.pitch == pytest.approx(math.atan2(3000, 8000), abs=1e-6)  # power-up
 
 
 def test_sanitizer_build_runs_every_scenario_clean():

@@ -169,6 +169,11 @@ static void hist_push(hil_ctrl_t *c, float tau) {
 void hil_ctrl_init(hil_ctrl_t *c, const hil_params_t *p) {
     c->p = p;
     model_init(&c->k, p);
+    c->have_pitch = 0;
+    c->pitch = 0.0f;
+    c->speed = 0.0f;
+    c->sn = 0.0f;
+    c->cs = 1.0f;
     hil_ctrl_reset(c);
 }
 
@@ -176,11 +181,7 @@ void hil_ctrl_reset(hil_ctrl_t *c) {
     unsigned i;
     c->started = 0;
     c->hist_head = 0;
-    c->pitch = 0.0f;
-    c->speed = 0.0f;
     c->prev_rate = 0.0f;
-    c->sn = 0.0f;
-    c->cs = 1.0f;
     c->prev_enc_sum = 0;
     c->prev_fx = 0.0f;
     c->prev_bx = 0.0f;
@@ -222,8 +223,11 @@ static void estimate(hil_ctrl_t *c, const hil_sensor_t *s, float rate, float xdd
     /* Sum of both encoders in wrapping arithmetic, so the counters may overflow freely. */
     const uint32_t enc_sum = (uint32_t)s->enc_l + (uint32_t)s->enc_r;
     if (!c->started) {
-        c->pitch = atan2f(-fx, fz);
-        c->speed = 0.0f;
+        /* At power-up the vehicle stands still: the accelerometer alone gives the pitch.
+         * After a reset (a gap in the frames) it may be moving, when one uncompensated
+         * sample can be off by x''/g rad: the estimates carried over are better. */
+        if (!c->have_pitch) c->pitch = atan2f(-fx, fz);
+        c->have_pitch = 1;
     } else {
         const float h = p->acc_height;
         const float pitch_acc =

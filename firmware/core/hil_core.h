@@ -136,7 +136,8 @@ typedef struct {
 typedef struct {
     const hil_params_t *p;
     hil_model_t k;
-    uint8_t started;      /* samples seen, saturating at 2 */
+    uint8_t started;      /* samples seen since init or reset, saturating at 2 */
+    uint8_t have_pitch;   /* the pitch estimate is initialised (kept by reset) */
     uint8_t hist_head;
     float pitch;          /* complementary-filter pitch [rad] */
     float speed;          /* filtered axle speed [m/s] */
@@ -153,7 +154,8 @@ typedef struct {
 } hil_ctrl_t;
 
 void hil_ctrl_init(hil_ctrl_t *c, const hil_params_t *p);
-/* Forget all history (after a failsafe): the next step starts like the first. */
+/* After a gap in the frames (failsafe): forget the controller's history (torques, TDC,
+ * last samples), keep the pitch and speed estimates, which describe the vehicle. */
 void hil_ctrl_reset(hil_ctrl_t *c);
 void hil_ctrl_step(hil_ctrl_t *c, const hil_sensor_t *s, hil_output_t *out);
 
