@@ -14,6 +14,7 @@ COMMAND_MODULES = [
     "hil_bench.commands.sim",
     "hil_bench.commands.reproduce",
     "hil_bench.commands.run",
+    "hil_bench.commands.compare",
     "hil_bench.vmcu",
     "hil_bench.flash",
 ]

@@ -67,14 +67,16 @@ def test_two_lockstep_runs_with_the_same_seed_are_identical(lockstep_runs):
 
 
 def test_lockstep_hil_agrees_with_sil(lockstep_runs, tmp_path):
-    """The paper's Fig. 15 check in miniature: HIL lockstep against SIL, same scenario and
-    seed, closed loop. The bound is loose on purpose; docs/results.md gives the figures."""
+    """The paper's Fig. 15 check: HIL lockstep against SIL, same scenario and seed, closed
+    loop. The firmware computes the same bits as the host build (docs/firmware.md), so the
+    trajectories are the same, not merely close."""
     res = run_cli("sim", "--duration", "5", "--seed", "7", "--out", str(tmp_path / "sil"))
     assert res.returncode == 0, res.stderr
     sil, hil = load_arrays(tmp_path / "sil"), load_arrays(lockstep_runs[0][0])
     d = np.abs(sil["pitch"] - hil["pitch"]).max()
     print(f"\nmax |pitch SIL - pitch HIL lockstep| over 5 s: {d:.3g} rad")
-    assert d < np.radians(0.05)
+    assert d < 1e-9
+    assert np.array_equal(sil["duty_l"], hil["duty_l"])
 
 
 def test_realtime_run_completes_and_reports_its_timing(tmp_path):
@@ -132,3 +134,19 @@ def test_handshake_mismatch_is_a_one_line_error(tmp_path):
     lines = res.stderr.strip().splitlines()
     assert len(lines) == 1 and "parameter hash" in lines[0] and "differs" in lines[0]
     assert not (tmp_path / "run" / "arrays.npy").exists()  # nothing that looks like a run
+
+
+def test_compare_reports_every_pair(tmp_path):
+    js = tmp_path / "c.json"
+    res = run_cli("compare", "--duration", "2", "--out", str(tmp_path / "cmp"), "--json",
+                  str(js), timeout=300)
+    assert res.returncode == 0, res.stderr
+    c = json.loads(js.read_text())
+    pairs = {(p["a"], p["b"]): p for p in c["pairs"]}
+    assert set(pairs) == {("sil", "hil-lockstep"), ("sil", "hil-realtime"),
+                          ("hil-lockstep", "hil-realtime")}
+    for p in pairs.values():
+        assert {"max_abs_pitch_diff_rad", "max_abs_duty_diff", "max_abs_torque_diff_nm"} <= set(p)
+    assert pairs[("sil", "hil-lockstep")]["max_abs_pitch_diff_rad"] == 0.0
+    assert c["runs"]["hil-lockstep"]["deadline_misses"] == 0
+    assert "deadline_misses" in c["runs"]["hil-realtime"]

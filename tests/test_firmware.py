@@ -87,10 +87,11 @@ def test_closed_loop_lockstep_round_trips_keep_the_vehicle_up(firmware):
 
 def test_firmware_duties_equal_the_host_build_on_a_recorded_sequence(firmware):
     """Open-loop replay of a SIL run's SENSOR frames: the firmware answers what the host build
-    of the same core answered. Only the first 100 samples: with the plant out of the loop
-    the controller's own loops (TDC integrates what the plant does not do) amplify the last
-    bits of avr-libc vs glibc float differences (docs/firmware.md)."""
-    run = load_run("paper-delay2", duration_s=1.0)
+    of the same core answered. The core keeps to IEEE basic operations (its own sine, cosine
+    and arctangent series), so avr-libc and glibc give the same bits; a library function in
+    the hot path would show here within a few hundred samples, because with the plant out
+    of the loop the controller's own loops amplify any difference (docs/firmware.md)."""
+    run = load_run("paper-delay2", duration_s=5.0)
     rec, _ = run_sil(run)
     duty_diff, pitch_diff = [], []
     with VirtualMCU(firmware, mode="lockstep") as mcu:

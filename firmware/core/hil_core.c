@@ -214,6 +214,22 @@ static float torque_for_current(const hil_params_t *p, float i) {
  * th'' from the gyro, x'' from the model and the torque that acted over the last period.
  * Without that, every wheel acceleration tilts the estimate (x''/g rad) and closes a loop
  * through the controller. */
+/* atan2(y, x) for an angle near th (sine sn, cosine cs): th + atan(tan of the difference),
+ * the atan by its series to t^9 while |t| < 0.125 (error < 2e-11); atan2f beyond, which
+ * only a start-up transient needs. Basic float operations only, so the host and the AVR
+ * give the same bits, and cheaper than atan2f on the AVR. */
+static float angle_near(float y, float x, float th, float sn, float cs) {
+    const float num = y * cs - x * sn;
+    const float den = x * cs + y * sn;
+    if (den > 0.0f && fabsf(num) < 0.125f * den) {
+        const float t = num / den;
+        const float t2 = t * t;
+        return th + t * (1.0f - t2 * (1.0f / 3.0f - t2 * (0.2f - t2 * (1.0f / 7.0f -
+                                                                           t2 * (1.0f / 9.0f)))));
+    }
+    return atan2f(y, x);
+}
+
 static void estimate(hil_ctrl_t *c, const hil_sensor_t *s, float rate, float xdd, float thdd,
                      float sn, float cs) {
     const hil_params_t *p = c->p;
@@ -230,8 +246,8 @@ static void estimate(hil_ctrl_t *c, const hil_sensor_t *s, float rate, float xdd
         c->have_pitch = 1;
     } else {
         const float h = p->acc_height;
-        const float pitch_acc =
-            atan2f(xdd * cs + h * thdd - fx, fz - xdd * sn + h * rate * rate);
+        const float pitch_acc = angle_near(xdd * cs + h * thdd - fx, fz - xdd * sn + h * rate * rate,
+                                           c->pitch, sn, cs);
         const float mean_rate = 0.5f * (rate + c->prev_rate);
         const int32_t d_sum = (int32_t)(enc_sum - c->prev_enc_sum);
         /* Encoders see the wheel relative to the body: wheel rate = relative + pitch rate. */

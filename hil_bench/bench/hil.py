@@ -253,6 +253,25 @@ def run_hil(
     return summary
 
 
+def run_on_vmcu(run: RunConfig, opts: HilOptions, out_dir: Path) -> dict[str, Any]:
+    """run_hil against the firmware built for ``run``, in a virtual MCU started for it."""
+    from hil_bench.fwbuild import build_firmware
+    from hil_bench.link import open_transport
+    from hil_bench.vmcu import VirtualMCU
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    write_resolved(run, out_dir / "scenario.toml")
+    elf = build_firmware(run, out_dir / "scenario.toml")
+    with VirtualMCU(elf, mode=opts.mode) as mcu:
+        opts.port = mcu.port
+        summary = run_hil(run, opts, out_dir, open_port=open_transport,
+                          firmware_info={"elf": str(elf)}, check_alive=mcu.check)
+    if mcu.report is not None:
+        summary["vmcu"] = mcu.report.line
+        write_json(out_dir / SUMMARY_FILE, summary)
+    return summary
+
+
 def _stop_mcu(link: Link) -> Status | None:
     """STOP: the MCU zeroes its duty now; its STATUS answer closes the run's report."""
     for _ in range(3):  # a lost frame or a stalled machine: ask again

@@ -50,9 +50,8 @@ def default_run_dir(name: str, target: str) -> Path:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    from hil_bench.bench.hil import HilOptions, run_hil
+    from hil_bench.bench.hil import HilOptions, run_hil, run_on_vmcu
     from hil_bench.link import FaultConfig, open_transport
-    from hil_bench.scenario_io import write_resolved
 
     run = load_run(args.scenario, controller=args.controller, delay=args.delay,
                    duration_s=args.duration, seed=args.seed, predict_delay=args.predict_delay)
@@ -82,19 +81,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         if target == "serial":
             summary = run_hil(run, opts, out, open_port=open_transport)
         else:
-            from hil_bench.fwbuild import build_firmware
-            from hil_bench.vmcu import VirtualMCU
-
-            out.mkdir(parents=True, exist_ok=True)
-            write_resolved(run, out / "scenario.toml")
-            elf = build_firmware(run, out / "scenario.toml")
-            with VirtualMCU(elf, mode=args.mode) as mcu:
-                opts.port = mcu.port
-                summary = run_hil(run, opts, out, open_port=open_transport,
-                                  firmware_info={"elf": str(elf)}, check_alive=mcu.check)
-            if mcu.report is not None:
-                summary["vmcu"] = mcu.report.line
-                write_json(out / "summary.json", summary)
+            summary = run_on_vmcu(run, opts, out)
     finally:
         if viewer is not None:
             viewer.close()
