@@ -150,3 +150,12 @@ def test_compare_reports_every_pair(tmp_path):
     assert pairs[("sil", "hil-lockstep")]["max_abs_pitch_diff_rad"] == 0.0
     assert c["runs"]["hil-lockstep"]["deadline_misses"] == 0
     assert "deadline_misses" in c["runs"]["hil-realtime"]
+
+
+def test_dashboard_renders_a_run_offscreen(lockstep_runs, tmp_path):
+    png = tmp_path / "dash.png"
+    res = run_cli("dashboard", str(lockstep_runs[0][0]), "--png", str(png),
+                  env={"QT_QPA_PLATFORM": "offscreen"})
+    assert res.returncode == 0, res.stderr
+    assert "500 samples" in res.stdout
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 20_000

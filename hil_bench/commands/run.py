@@ -7,6 +7,7 @@ import argparse
 import datetime as dt
 import os
 import subprocess
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -35,6 +36,8 @@ def register(sub: Any) -> None:
     live.add_argument("--viewer", action="store_true", help="stream to the rerun viewer")
     live.add_argument("--serve", action="store_true",
                       help="serve rerun's web viewer on 127.0.0.1 and stream to it")
+    p.add_argument("--dashboard", action="store_true",
+                   help="live pyqtgraph dashboard (a process of its own, reading the arrays)")
     p.add_argument("--quiet", action="store_true", help="no status line while running")
     add_run_options(p)
     p.set_defaults(func=cmd_run)
@@ -42,6 +45,11 @@ def register(sub: Any) -> None:
     r = sub.add_parser("replay", help="open a run's recording in the rerun viewer")
     r.add_argument("run_dir", type=Path)
     r.set_defaults(func=cmd_replay)
+
+    d = sub.add_parser("dashboard", help="pyqtgraph dashboard of a run (live or finished)")
+    d.add_argument("run_dir", type=Path)
+    d.add_argument("--png", type=Path, help="render once to this PNG and exit (headless)")
+    d.set_defaults(func=cmd_dashboard)
 
 
 def default_run_dir(name: str, target: str) -> Path:
@@ -74,6 +82,9 @@ def cmd_run(args: argparse.Namespace) -> int:
         viewer = LiveViewer("serve" if args.serve else "spawn")
         if viewer.web_url:
             print(f"rerun web viewer: {viewer.web_url}")
+    dashboard = None
+    if args.dashboard:
+        dashboard = subprocess.Popen([sys.executable, "-m", "hil_bench.viz.dashboard", str(out)])
     opts = HilOptions(port=args.port or "", target=target, mode=args.mode, baud=args.baud,
                       rate_hz=args.rate or run.vehicle.sampling.rate_hz, faults=faults,
                       status_line=not args.quiet, live_url=viewer.url if viewer else None)
@@ -85,6 +96,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     finally:
         if viewer is not None:
             viewer.close()
+        if dashboard is not None:
+            print("dashboard: still open; close its window when done")
     print_summary(summary)
     print(f"timing: {summary['deadline_misses']} deadline misses, RTT p50 "
           f"{_ms(summary['rtt_ms']['p50'])} p99 {_ms(summary['rtt_ms']['p99'])} "
@@ -115,3 +128,12 @@ def cmd_replay(args: argparse.Namespace) -> int:
         raise UserError(f"{rrd}: no rerun recording there")
     exe = LiveViewer.executable()
     return subprocess.call([exe, str(rrd)])
+
+
+def cmd_dashboard(args: argparse.Namespace) -> int:
+    from hil_bench.viz.dashboard import main as dashboard_main
+
+    if not (args.run_dir / "arrays.npy").exists():
+        raise UserError(f"{args.run_dir}: no arrays.npy there (not a run directory)")
+    argv = [str(args.run_dir)] + (["--png", str(args.png)] if args.png else [])
+    return dashboard_main(argv)

@@ -1,0 +1,108 @@
+"""A live pyqtgraph dashboard of a run: the panels of the rerun blueprint at ~30 fps.
+
+It runs in a process of its own and reads the run's arrays.npy, which the bench writes into
+a shared memory map as it goes: nothing of the plotting reaches the bench loop (a busy
+Python thread in the loop's process would cost it milliseconds of lateness).
+
+    python -m hil_bench.viz.dashboard RUN_DIR            # watch a run (or view a finished one)
+    python -m hil_bench.viz.dashboard RUN_DIR --png F    # render once to a PNG (headless)
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from hil_bench.records import ARRAYS_FILE
+from hil_bench.viz.rerun_log import PANELS, SERIES
+
+WINDOW_S = 10.0  # seconds of history shown
+COLORS = ["#1f77b4", "#d62728", "#2ca02c", "#ff7f0e"]
+
+
+def _open(run_dir: Path, wait_s: float) -> np.ndarray:
+    path = run_dir / ARRAYS_FILE
+    deadline = time.monotonic() + wait_s
+    while not path.exists():
+        if time.monotonic() > deadline:
+            raise SystemExit(f"hil-bench dashboard: error: {path} does not exist")
+        time.sleep(0.1)
+    return np.load(path, mmap_mode="r")
+
+
+class Dashboard:
+    def __init__(self, arr: np.ndarray, title: str) -> None:
+        import pyqtgraph as pg
+
+        pg.setConfigOptions(antialias=False, background="w", foreground="k")
+        self.arr = arr
+        self.win = pg.GraphicsLayoutWidget(title=title)
+        self.win.resize(1400, 900)
+        self.curves: list[tuple[object, str, float]] = []
+        first = None
+        for i, panel in enumerate(PANELS):
+            plot = self.win.addPlot(row=i // 2, col=i % 2, title=panel.replace("_", " "))
+            plot.showGrid(x=True, y=True, alpha=0.3)
+            plot.addLegend(offset=(5, 5))
+            plot.getAxis("left").enableAutoSIPrefix(False)
+            if first is None:
+                first = plot
+            else:
+                plot.setXLink(first)
+            series = [s for s in SERIES if s[0].split("/")[0] == panel]
+            for j, (_, col, scale, label) in enumerate(series):
+                curve = plot.plot(pen=pg.mkPen(COLORS[j % len(COLORS)], width=1.5), name=label)
+                self.curves.append((curve, col, scale))
+
+    def update(self) -> int:
+        """Redraw the last WINDOW_S seconds; returns the number of rows shown."""
+        valid = np.asarray(self.arr["valid"])
+        n = int(np.count_nonzero(valid))
+        if n == 0:
+            return 0
+        rows = np.asarray(self.arr[:n])
+        t = rows["t"]
+        sel = t >= t[-1] - WINDOW_S
+        for curve, col, scale in self.curves:
+            curve.setData(t[sel], rows[col][sel].astype(float) * scale)  # type: ignore[attr-defined]
+        return n
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="hil-bench dashboard", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("run_dir", type=Path)
+    ap.add_argument("--png", type=Path, help="render once to this PNG and exit")
+    ap.add_argument("--fps", type=float, default=30.0)
+    args = ap.parse_args(argv)
+    if args.png and not os.environ.get("DISPLAY"):
+        os.environ.setdefault("QT_QPA_PLATFORM", "offscreen")
+    import pyqtgraph as pg
+
+    app = pg.mkQApp("hil-bench dashboard")
+    arr = _open(args.run_dir, wait_s=30.0)
+    dash = Dashboard(arr, f"hil-bench: {args.run_dir}")
+    dash.win.show()
+    if args.png:
+        from pyqtgraph.exporters import ImageExporter
+
+        shown = dash.update()
+        app.processEvents()
+        exporter = ImageExporter(dash.win.scene())
+        exporter.parameters()["width"] = 1400
+        exporter.export(str(args.png))
+        print(f"{args.png}: {shown} samples")
+        return 0
+    timer = pg.QtCore.QTimer()
+    timer.timeout.connect(dash.update)
+    timer.start(int(1000 / args.fps))
+    return int(app.exec())
+
+
+if __name__ == "__main__":
+    sys.exit(main())
