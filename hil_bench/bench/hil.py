@@ -123,7 +123,8 @@ def run_hil(
         transport = FaultyTransport(transport, opts.faults)
     link = Link(transport)
     try:
-        hello = link.hello()
+        # A board resets when its port opens (DTR) and runs its bootloader first: ~1-2 s.
+        hello = link.hello(timeout=0.5, tries=8 if opts.target == "serial" else 4)
     except RunError as e:
         raise RunError(f"{opts.port}: {e}") from None
     params = params_for_run(run)
