@@ -19,18 +19,11 @@ from pathlib import Path
 from typing import Any
 
 from hil_bench.errors import RunError, UserError
+from hil_bench.vmcu import _rel
 
 ROOT = Path(__file__).resolve().parent.parent
 DEFAULT_HEX = ROOT / "firmware" / "build" / "avr" / "hil_fw.hex"
 PART = "m328p"
-
-
-def _rel(path: Path) -> str:
-    """A path as the user knows it: relative to the project root when inside it."""
-    try:
-        return str(path.relative_to(ROOT))
-    except ValueError:
-        return str(path)
 
 
 @dataclass(frozen=True)

@@ -6,7 +6,6 @@
 import json
 
 import pytest
-
 from conftest import run_cli
 
 pytestmark = pytest.mark.hardware
