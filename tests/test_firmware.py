@@ -168,3 +168,22 @@ def test_failsafe_engages_within_50_ms_and_control_resumes(firmware):
     assert 40 <= elapsed <= 52  # 50 ms on the MCU's 1 ms tick, less the STATUS_REQ round trip
     assert not after.flags & Flag.FAILSAFE and after.flags & Flag.BALANCING
     assert after.h_hat == 0.0  # a reset controller: no TDC history from before the gap
+
+
+@pytest.mark.parametrize("board", ["uno", "nano-old"])
+def test_flash_the_built_firmware_through_the_bootloader_then_hello(firmware, board):
+    """`hil-bench flash` writes and verifies the built HEX through avrdude and the board's
+    real Arduino bootloader in the virtual MCU; after the reset the application says HELLO."""
+    from conftest import run_cli
+
+    run = load_run("paper-delay2")
+    with VirtualMCU(bootloader=board) as mcu:
+        t = time.monotonic()
+        res = run_cli("flash", "--board", board, "--port", mcu.port, timeout=120)
+        t_flash = time.monotonic() - t
+        assert res.returncode == 0, res.stderr
+        link = Link(open_transport(mcu.port, BAUD))  # opening resets: bootloader, then app
+        hello = link.hello(timeout=0.5, tries=10)
+    assert hello.param_hash == params_hash(params_for_run(run))
+    print(f"\n{board}: flashed {ELF.with_suffix('.hex').name} in {t_flash:.1f} s; "
+          f"HELLO build 0x{hello.build_id:08x}")
