@@ -27,9 +27,7 @@ reproduce: setup
 	QT_QPA_PLATFORM=offscreen $(PY) -m hil_bench reproduce --out docs/figures
 
 bench: setup
-	$(PY) scripts/bench_sil.py
-	$(PY) scripts/bench_firmware.py
-	$(PY) scripts/bench_link.py
+	$(PY) -m hil_bench bench --out runs/bench
 
 clean:
 	$(MAKE) -C firmware clean

@@ -15,6 +15,7 @@ COMMAND_MODULES = [
     "hil_bench.commands.reproduce",
     "hil_bench.commands.run",
     "hil_bench.commands.compare",
+    "hil_bench.commands.bench",
     "hil_bench.vmcu",
     "hil_bench.flash",
 ]

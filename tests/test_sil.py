@@ -97,3 +97,15 @@ def test_reproduce_writes_table_and_figures(tmp_path):
     results = json.loads((tmp_path / "results.json").read_text())
     cases = {c["case"]: c for c in results["cases"]}
     assert cases["fig9"]["fell"] and not cases["fig13"]["fell"]
+
+
+def test_bench_command_writes_json_and_table(tmp_path):
+    res = run_cli("bench", "--only", "sil,link", "--quick", "--out", str(tmp_path))
+    assert res.returncode == 0, res.stderr
+    data = json.loads((tmp_path / "bench.json").read_text())
+    assert data["sil"]["sil_steps_per_s"] > 0 and data["link"]["sensor_encode_per_s"] > 0
+    table = (tmp_path / "bench.md").read_text()
+    assert "| SIL steps/s (plant + C core + recording) |" in table and ">= 10,000" in table
+    assert data["machine"]["date"] in table
+    bad = run_cli("bench", "--only", "nope")
+    assert bad.returncode == 2 and "unknown part 'nope'" in bad.stderr

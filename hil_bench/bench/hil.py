@@ -150,6 +150,7 @@ def run_hil(
     misses = 0
     last_cmd = (0, 0)
     stopped_by: str | None = None
+    t_start = time.perf_counter()
     error: RunError | None = None
     next_status = 0.0
     gc.collect()
@@ -157,6 +158,7 @@ def run_hil(
     try:
         with _StopFlag() as flag:
             t0 = time.perf_counter() + 0.05
+            t_start = t0
             for k in range(steps):
                 if flag.stop:
                     stopped_by = signal.Signals(flag.signal or signal.SIGINT).name
@@ -209,6 +211,7 @@ def run_hil(
     except RunError as e:
         error = e
     finally:
+        wall_s = time.perf_counter() - t_start
         gc.enable()
         if opts.status_line:
             print(file=sys.stderr)
@@ -228,6 +231,7 @@ def run_hil(
             "rate_hz": opts.rate_hz,
             "baud": opts.baud,
             "port": opts.port,
+            "wall_s": wall_s,
             "deadline_misses": misses,
             "crc_errors": stats.crc_errors,
             "framing_errors": stats.framing_errors,

@@ -1,0 +1,108 @@
+"""``hil-bench bench``: run the project's benchmarks; write bench.json and bench.md (a
+Markdown table of each figure beside its target, with the machine and the date)."""
+
+from __future__ import annotations
+
+import argparse
+import datetime as dt
+import os
+import platform
+import sys
+from pathlib import Path
+from typing import Any
+
+from hil_bench.records import write_json
+
+PARTS = ("sil", "link", "firmware", "realtime")
+
+
+def register(sub: Any) -> None:
+    p = sub.add_parser("bench", help="run the benchmarks: JSON and a Markdown table",
+                       description=__doc__)
+    p.add_argument("--out", type=Path, default=Path("runs/bench"))
+    p.add_argument("--only", default=",".join(PARTS),
+                   help=f"comma-separated subset of {','.join(PARTS)}")
+    p.add_argument("--quick", action="store_true", help="shorter runs (a smoke test)")
+    p.set_defaults(func=cmd_bench)
+
+
+def machine() -> dict[str, Any]:
+    return {"date": dt.date.today().isoformat(), "python": platform.python_version(),
+            "platform": platform.platform(), "cpus": os.cpu_count()}
+
+
+def _f(v: float | None, fmt: str = ",.0f") -> str:
+    return "-" if v is None else format(v, fmt)
+
+
+def table(r: dict[str, Any]) -> str:
+    m = r["machine"]
+    rows: list[tuple[str, str, str]] = []
+    if "sil" in r:
+        s = r["sil"]
+        rows += [("SIL steps/s (plant + C core + recording)", _f(s["sil_steps_per_s"]),
+                  ">= 10,000"),
+                 ("plant steps/s alone", _f(s["plant_steps_per_s"]), ""),
+                 ("C core steps/s alone (ctypes)", _f(s["core_steps_per_s"]), "")]
+    if "link" in r:
+        k = r["link"]
+        rows += [(f"Python {n} {w} frames/s", _f(k[f"{n}_{w}_per_s"]), ">= 50,000")
+                 for n in ("sensor", "actuate") for w in ("encode", "decode")]
+        rows += [(f"SENSOR + ACTUATE wire time at {int(b):,} baud", f"{v['round']:.3f} ms", "")
+                 for b, v in k["wire_ms"].items()]
+    if "firmware" in r:
+        f = r["firmware"]
+        rows += [("control step, median / max [cycles]",
+                  f"{_f(f['cycles_p50'])} / {_f(f['cycles_max'])}", "<= 48,000"),
+                 ("flash [bytes]", _f(f["flash_bytes"]), "<= 16,384"),
+                 ("static RAM [bytes]", _f(f["static_ram_bytes"]), "<= 1,024"),
+                 ("stack high-water mark [bytes]", _f(f["stack_high_water_bytes"]), ""),
+                 ("virtual MCU lockstep, 100 Hz loop [x real time]",
+                  _f(f["lockstep_x_realtime"], ".1f"), ">= 5")]
+    if "realtime" in r:
+        t = r["realtime"]
+        a = t["at_100hz"]
+        rows += [("real time 100 Hz: deadline misses", f"{a['deadline_misses']} of {a['steps']}",
+                  "0"),
+                 ("real time 100 Hz: RTT p50 / p99 [ms]",
+                  f"{_f(a['rtt_ms']['p50'], '.2f')} / {_f(a['rtt_ms']['p99'], '.2f')}",
+                  f">= {a['rtt_limit_ms']:.2f} (floor)"),
+                 ("real time 100 Hz: lateness p50 / p99 [us]",
+                  f"{_f(a['lateness_us']['p50'])} / {_f(a['lateness_us']['p99'])}", ""),
+                 ("highest rate without a deadline miss [Hz]",
+                  _f(t["highest_zero_miss_rate_hz"]),
+                  "tried " + ", ".join(t["by_rate"]))]
+    lines = [f"Measured {m['date']} on {m['platform']}, {m['cpus']} CPUs, Python {m['python']}.",
+             "", "| figure | measured | target |", "|---|---|---|"]
+    lines += [f"| {a} | {b} | {c} |" for a, b, c in rows]
+    return "\n".join(lines) + "\n"
+
+
+def cmd_bench(args: argparse.Namespace) -> int:
+    from hil_bench import benchmarks as b
+    from hil_bench.errors import UserError
+
+    parts = [p.strip() for p in args.only.split(",") if p.strip()]
+    bad = [p for p in parts if p not in PARTS]
+    if bad:
+        raise UserError(f"--only: unknown part {bad[0]!r} (known: {', '.join(PARTS)})")
+    q = args.quick
+    result: dict[str, Any] = {"machine": machine()}
+    runners = {
+        "sil": lambda: b.bench_sil(steps=1000 if q else 5000, repeats=3 if q else 5),
+        "link": lambda: b.bench_link(frames=5000 if q else 50_000, repeats=3 if q else 5),
+        "firmware": lambda: b.bench_firmware(duration=2.0 if q else 10.0),
+        "realtime": lambda: b.bench_realtime(duration=2.0 if q else 10.0,
+                                             rates=(100.0, 200.0) if q else (100.0, 200.0,
+                                                                             250.0)),
+    }
+    for part in parts:
+        print(f"bench: {part} ...", file=sys.stderr, flush=True)
+        result[part] = runners[part]()
+    md = table(result)
+    args.out.mkdir(parents=True, exist_ok=True)
+    write_json(args.out / "bench.json", result)
+    (args.out / "bench.md").write_text(md)
+    print(md)
+    print(f"written: {args.out}/bench.json, {args.out}/bench.md")
+    return 0
