@@ -12,7 +12,7 @@ from conftest import ROOT
 
 from hil_bench.config import load_run
 from hil_bench.core import params_for_run, params_hash
-from hil_bench.link import Actuate, Flag, Link, Sensor, Status, open_transport
+from hil_bench.link import Actuate, Flag, Link, Sensor, Status, StatusRequest, open_transport
 from hil_bench.link.protocol import PROTOCOL_VERSION, ErrorCode, encode_frame
 from hil_bench.plant import Plant
 from hil_bench.sil import run_sil
@@ -138,34 +138,41 @@ def test_garbage_and_corrupt_frames_are_counted_and_valid_frames_still_answered(
 
 
 def test_failsafe_engages_within_50_ms_and_control_resumes(firmware):
-    """Real time: frames at 100 Hz, then none for 200 ms, then again."""
+    """Real time: frames at 100 Hz, then none for 200 ms, then again. The times are the MCU's
+    own (STATUS uptime), so a stall of the test machine does not change them."""
     plant = Plant(load_run("paper-delay2", duration_s=5.0))
     with VirtualMCU(firmware, mode="realtime") as mcu:
         link = Link(open_transport(mcu.port, BAUD))
         link.hello()
 
-        def step(k: int) -> Actuate:
+        def step(k: int, then_status: bool = False) -> Actuate:
             link.send(sensor_msg(k, plant.sense()))
+            if then_status:  # right behind the SENSOR: its uptime dates the last sample
+                link.send(StatusRequest())
             a = link.recv_type(Actuate, 1.0).msg
             plant.advance(a.duty_l, a.duty_r)
             return a
 
         t = time.perf_counter()
         for k in range(30):
-            a = step(k)
+            step(k)
             t += 0.01
             time.sleep(max(0.0, t - time.perf_counter()))
-        assert not a.flags & Flag.FAILSAFE
-        before = link.status()  # uptime right after the last SENSOR
-        frame = link.recv_type(Status, 1.0)  # the failsafe's own STATUS, unsolicited
-        assert frame is not None, "no failsafe STATUS"
-        fs = frame.msg
+        step(30, then_status=True)
+        before = link.recv_type(Status, 1.0).msg  # answers the STATUS_REQ
+        fs = None
+        while fs is None or not fs.flags & Flag.FAILSAFE or fs.uptime_ms <= before.uptime_ms:
+            frame = link.recv_type(Status, 1.0)  # the failsafe's own STATUS, unsolicited
+            assert frame is not None, "no failsafe STATUS"
+            fs = frame.msg
         time.sleep(0.1)
-        after = step(30)
-    assert fs.flags & Flag.FAILSAFE and fs.error == ErrorCode.TIMEOUT
+        after = step(31)
+    assert fs.error == ErrorCode.TIMEOUT
     elapsed = fs.uptime_ms - before.uptime_ms
     print(f"\nfailsafe engaged {elapsed} ms (emulated) after the last SENSOR")
-    assert 40 <= elapsed <= 52  # 50 ms on the MCU's 1 ms tick, less the STATUS_REQ round trip
+    # 50 ms from the last SENSOR on the MCU's 1 ms tick; STATUS_REQ was answered ~4 ms
+    # after that SENSOR (the control step ran first)
+    assert 42 <= elapsed <= 50
     assert not after.flags & Flag.FAILSAFE and after.flags & Flag.BALANCING
     assert after.h_hat == 0.0  # a reset controller: no TDC history from before the gap
 
@@ -187,3 +194,25 @@ def test_flash_the_built_firmware_through_the_bootloader_then_hello(firmware, bo
     assert hello.param_hash == params_hash(params_for_run(run))
     print(f"\n{board}: flashed {ELF.with_suffix('.hex').name} in {t_flash:.1f} s; "
           f"HELLO build 0x{hello.build_id:08x}")
+
+
+def test_a_duplicated_sensor_frame_is_answered_again_without_a_second_step(firmware):
+    """A link that duplicates frames must not make the controller step twice on one sample:
+    the firmware answers the repeated SENSOR with the very same ACTUATE bytes."""
+    run = load_run("paper-delay2", duration_s=1.0)
+    rec, _ = run_sil(run)
+    with VirtualMCU(firmware, mode="lockstep") as mcu:
+        port = open_transport(mcu.port, BAUD)
+        link = Link(port)
+        link.hello()
+        for i, r in enumerate(rec[:60]):
+            msg = Sensor(t_us=int(r["k"]) * 10_000, gyro=int(r["gyro"]), acc_x=int(r["acc_x"]),
+                         acc_z=int(r["acc_z"]), enc_l=int(r["enc_l"]), enc_r=int(r["enc_r"]))
+            seq = link.send(msg)
+            a = link.recv_type(Actuate, 2.0).msg
+            if i % 7 == 3:  # the same frame once more, as a duplicating link would
+                port.write(encode_frame(msg, seq))
+                time.sleep(0.05)  # its answer is the same frame again: the link drops it
+            assert a.echo_seq == seq and a.duty_l == int(r["duty_l"]), i
+        stats = link.stats()
+    assert stats.duplicates >= 8  # the repeated answers, recognised by their seq

@@ -40,6 +40,11 @@ static uint8_t error_code;
 static uint8_t last_flags;
 static uint8_t failsafe = 1; /* no valid SENSOR yet */
 static uint32_t last_sensor_ms;
+/* The last ACTUATE as sent, for a SENSOR that comes again (a duplicated frame on the link):
+ * it is answered with the same bytes, and the controller does not step twice. */
+static uint8_t last_act[HIL_PROTO_MAX_WIRE];
+static uint8_t last_act_len;
+static uint16_t last_sensor_seq;
 uint8_t mcusr_at_boot __attribute__((section(".noinit")));
 
 /* ---- stack high-water mark: paint the free RAM before main, count what stays painted ---- */
@@ -106,12 +111,17 @@ static void set_motors(int16_t left, int16_t right) {
     if (right < 0) PORTD |= (uint8_t)(1u << PD7); else PORTD &= (uint8_t)~(1u << PD7);
 }
 
-static void send(uint8_t type) {
-    uint8_t buf[HIL_PROTO_MAX_WIRE];
+static uint8_t send_into(uint8_t type, uint8_t *buf) {
     tx_msg.type = type;
     tx_msg.seq = tx_seq++;
-    const size_t n = hil_proto_encode(&tx_msg, buf, sizeof buf);
-    uart_write(buf, (uint8_t)n);
+    const uint8_t n = (uint8_t)hil_proto_encode(&tx_msg, buf, HIL_PROTO_MAX_WIRE);
+    uart_write(buf, n);
+    return n;
+}
+
+static void send(uint8_t type) {
+    uint8_t buf[HIL_PROTO_MAX_WIRE];
+    send_into(type, buf);
 }
 
 static void send_hello(void) {
@@ -135,6 +145,12 @@ static void send_status(void) {
 static void on_sensor(const hil_proto_msg_t *m) {
     hil_sensor_t s;
     hil_output_t out;
+    if (!failsafe && last_act_len && m->seq == last_sensor_seq) {
+        uart_write(last_act, last_act_len); /* the same sample again: the same answer */
+        return;
+    }
+    last_sensor_seq = m->seq;
+    last_sensor_ms = now_ms(); /* the failsafe counts from the frame's arrival */
     if (failsafe) {
         hil_ctrl_reset(&ctrl); /* resume from a clean state, not from stale history */
         failsafe = 0;
@@ -151,7 +167,6 @@ static void on_sensor(const hil_proto_msg_t *m) {
     set_motors(out.duty[0], out.duty[1]);
     if (cycles > PERIOD_CYCLES) error_code = HIL_PROTO_ERR_STEP_OVERRUN;
     last_flags = out.flags;
-    last_sensor_ms = now_ms();
 
     hil_proto_actuate_t *a = &tx_msg.u.actuate;
     a->echo_seq = m->seq;
@@ -162,7 +177,7 @@ static void on_sensor(const hil_proto_msg_t *m) {
     a->pitch = out.pitch;
     a->torque = out.tau_cmd;
     a->h_hat = out.h_hat;
-    send(HIL_PROTO_ACTUATE);
+    last_act_len = send_into(HIL_PROTO_ACTUATE, last_act);
 }
 
 static void check_failsafe(void) {
