@@ -18,7 +18,7 @@ from hil_bench.vmcu import VirtualMCU
 
 PLANT_COLUMNS = ["t", "x", "pitch", "speed", "pitch_rate", "i_l", "i_r", "gyro", "acc_x",
                  "acc_z", "enc_l", "enc_r", "duty_l", "duty_r", "duty_act_l", "est_pitch",
-                 "h_hat", "tau_cmd", "fw_cycles"]
+                 "h_hat", "tau_cmd"]  # not fw_cycles: interrupts landing inside the step vary
 
 
 @pytest.fixture(scope="module")

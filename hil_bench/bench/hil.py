@@ -33,19 +33,22 @@ from hil_bench.link import (
     Actuate,
     FaultConfig,
     FaultyTransport,
+    Flag,
     Link,
     Sensor,
     Status,
     Stop,
     check_hello,
 )
-from hil_bench.link.protocol import MsgType, wire_len
+from hil_bench.link.protocol import MsgType, encode_frame, wire_len
 from hil_bench.plant import Plant
 from hil_bench.records import ARRAYS_FILE, SUMMARY_FILE, ArrayRecorder, write_json
 from hil_bench.scenario_io import write_resolved
 from hil_bench.sil import summarize
 
 LOCKSTEP_TIMEOUT_S = 2.0  # no ACTUATE for this long in lockstep: the MCU is dead
+LOCKSTEP_RESEND_S = 0.1  # lockstep: send the same SENSOR again (same seq) after this long
+DEAD_AFTER_S = 2.0  # real time: no ACTUATE for this long: the link is dead
 SPIN_S = 0.001  # sleep to this long before a deadline, then spin
 FLUSH_EVERY = 25  # samples between writes of the recording (rerun batch, memmap flush)
 STATUS_EVERY_S = 0.5
@@ -148,6 +151,7 @@ def run_hil(
     plant = Plant(run)
     realtime = opts.mode == "realtime"
     misses = 0
+    events = _Events()
     last_cmd = (0, 0)
     stopped_by: str | None = None
     t_start = time.perf_counter()
@@ -170,28 +174,48 @@ def run_hil(
                 lateness_us = (now - deadline) * 1e6 if realtime else math.nan
                 f = plant.sense()
                 y, extra = plant.y, (plant.motor_torque(), plant.lean_torque(), plant.push_force())
-                seq = link.send(Sensor(t_us=int(round(plant.t * 1e6)) & 0xFFFFFFFF, gyro=f.gyro,
-                                       acc_x=f.acc_x, acc_z=f.acc_z, enc_l=f.enc_l, enc_r=f.enc_r))
+                msg = Sensor(t_us=int(round(plant.t * 1e6)) & 0xFFFFFFFF, gyro=f.gyro,
+                             acc_x=f.acc_x, acc_z=f.acc_z, enc_l=f.enc_l, enc_r=f.enc_r)
+                seq = link.send(msg)
                 sent = time.perf_counter()
                 plant.integrate()  # [t_k, t_(k+1)) while the MCU computes
                 acting = plant.duty_acting
                 # The MCU has one period from the SENSOR: normally until t_(k+1); after a
                 # stall of the bench itself (lateness), a full period from when it was sent.
-                reply_by = (max(t0 + (k + 1) * period, sent + period) if realtime
-                            else sent + LOCKSTEP_TIMEOUT_S)
-                act = _await_actuate(link, seq, sent, reply_by)
-                if act is None:
-                    if not realtime:
+                if realtime:
+                    reply_by = max(t0 + (k + 1) * period, sent + period)
+                    act = _await_actuate(link, seq, sent, reply_by, events.on_status)
+                else:  # lost frames are sent again; the firmware answers a repeat in kind
+                    act = None
+                    for _ in range(int(LOCKSTEP_TIMEOUT_S / LOCKSTEP_RESEND_S)):
+                        act = _await_actuate(link, seq, sent, time.perf_counter()
+                                             + LOCKSTEP_RESEND_S, events.on_status)
+                        if act is not None:
+                            break
+                        link.transport.write(encode_frame(msg, seq))
+                        events.resent += 1
+                    if act is None:
                         if check_alive is not None:
                             check_alive()
                         raise RunError(f"{opts.port}: no ACTUATE for sample {k} within "
                                        f"{LOCKSTEP_TIMEOUT_S:g} s: the MCU stopped answering")
+                if act is None:
                     misses += 1
+                    events.missed_in_a_row += 1
+                    if events.mcu_failsafe:
+                        last_cmd = (0, 0)  # the MCU said it switched its outputs off
                     cmd, missed, rtt_ms = last_cmd, 1, math.nan
                     a = None
+                    if events.missed_in_a_row * period >= DEAD_AFTER_S:
+                        if check_alive is not None:
+                            check_alive()
+                        raise RunError(f"{opts.port}: no ACTUATE for {DEAD_AFTER_S:g} s: "
+                                       "the link is dead or the MCU stopped")
                 else:
                     a, rtt_ms = act
                     cmd, missed = (a.duty_l, a.duty_r), 0
+                    events.missed_in_a_row = 0
+                    events.mcu_failsafe = bool(a.flags & Flag.FAILSAFE)
                 plant.queue(*cmd)
                 last_cmd = cmd
                 rec.write((
@@ -233,6 +257,8 @@ def run_hil(
             "port": opts.port,
             "wall_s": wall_s,
             "deadline_misses": misses,
+            "failsafe_events": events.failsafe_events,
+            "resent_frames": events.resent,
             "crc_errors": stats.crc_errors,
             "framing_errors": stats.framing_errors,
             "dropped_frames": stats.seq_gaps,
@@ -307,22 +333,39 @@ def _wait_until(deadline: float) -> None:
         pass
 
 
+@dataclasses.dataclass
+class _Events:
+    """What the MCU said besides ACTUATE, and the loop's own bookkeeping of gaps."""
+
+    failsafe_events: int = 0  # unsolicited STATUS: the MCU's failsafe engaged
+    mcu_failsafe: bool = False
+    missed_in_a_row: int = 0
+    resent: int = 0  # lockstep: SENSOR frames sent again after a lost frame
+
+    def on_status(self, s: Status) -> None:
+        if s.flags & Flag.FAILSAFE and not self.mcu_failsafe:
+            self.failsafe_events += 1
+            self.mcu_failsafe = True
+
+
 def _await_actuate(
-    link: Link, seq: int, sent: float, reply_by: float
+    link: Link, seq: int, sent: float, reply_by: float, on_status: Callable[[Status], None]
 ) -> tuple[Actuate, float] | None:
     """The ACTUATE answering SENSOR ``seq`` and its round trip [ms] from ``sent``, or None
-    after ``reply_by``. Stale answers (to earlier samples) are skipped."""
+    after ``reply_by``. Stale answers (to earlier samples) are skipped; STATUS frames the
+    MCU sends on its own (failsafe) go to ``on_status``."""
     while True:
         left = reply_by - time.perf_counter()
         if left <= 0:
             return None
-        frame = link.recv_type(Actuate, left)
+        frame = link.recv(left)
         if frame is None:
             return None
-        a = frame.msg
-        assert isinstance(a, Actuate)
-        if a.echo_seq == seq:
-            return a, (time.perf_counter() - sent) * 1e3
+        m = frame.msg
+        if isinstance(m, Status):
+            on_status(m)
+        elif isinstance(m, Actuate) and m.echo_seq == seq:
+            return m, (time.perf_counter() - sent) * 1e3
 
 
 def _status(t: float, pitch: float, cmd: tuple[int, int], misses: int, rtt_ms: float) -> None:
