@@ -190,3 +190,58 @@ def bench_realtime(duration: float = 10.0, rates: tuple[float, ...] = (100.0, 20
     out["highest_zero_miss_rate_hz"] = max(zero) if zero else None
     out["at_100hz"] = out["by_rate"][str(int(rates[0]))]
     return out
+
+
+# --- soak -----------------------------------------------------------------------------
+
+
+def _rss_mb() -> float:
+    with open("/proc/self/status") as fh:
+        for line in fh:
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024.0
+    return float("nan")
+
+
+def bench_soak(minutes: float = 30.0) -> dict[str, Any]:
+    """A long real-time run against the virtual MCU (rerun recording on): deadline misses,
+    lateness p99.9 and the bench process's memory (RSS sampled every 10 s by a thread that
+    sleeps in between)."""
+    import threading
+
+    from hil_bench.bench.hil import HilOptions, run_on_vmcu
+    from hil_bench.records import load_arrays
+
+    samples: list[tuple[float, float]] = []
+    done = threading.Event()
+
+    def sample() -> None:
+        t0 = time.monotonic()
+        while not done.wait(10.0):
+            samples.append((time.monotonic() - t0, _rss_mb()))
+
+    th = threading.Thread(target=sample, daemon=True)
+    run = load_run("paper-delay2", duration_s=minutes * 60.0)
+    with tempfile.TemporaryDirectory() as tmp:
+        th.start()
+        try:
+            s = run_on_vmcu(run, HilOptions(port="", target="vmcu", mode="realtime",
+                                            status_line=False), Path(tmp))
+        finally:
+            done.set()
+        late = load_arrays(tmp)["lateness_us"].astype(float)
+    after_warmup = [m for t, m in samples if t >= 60.0] or [m for _, m in samples]
+    return {
+        "minutes": minutes,
+        "steps": s["steps"],
+        "fell": s["fell"],
+        "deadline_misses": s["deadline_misses"],
+        "failsafe_events": s["failsafe_events"],
+        "lateness_us_p99": float(np.percentile(late, 99)),
+        "lateness_us_p999": float(np.percentile(late, 99.9)),
+        "lateness_us_max": float(late.max()),
+        "rtt_ms": s["rtt_ms"],
+        "rss_mb_after_1_min": after_warmup[0] if after_warmup else None,
+        "rss_mb_end": after_warmup[-1] if after_warmup else None,
+        "rss_growth_mb": (after_warmup[-1] - after_warmup[0]) if after_warmup else None,
+    }

@@ -25,6 +25,7 @@ from types import FrameType
 from typing import Any
 
 import numpy as np
+import serial
 
 from hil_bench.config import RunConfig
 from hil_bench.core import params_for_run, params_hash
@@ -155,6 +156,7 @@ def run_hil(
     last_cmd = (0, 0)
     stopped_by: str | None = None
     t_start = time.perf_counter()
+    loop_done = False  # False in the summary means: ended by an exception
     error: RunError | None = None
     next_status = 0.0
     gc.collect()
@@ -232,8 +234,16 @@ def run_hil(
                 if opts.status_line and time.perf_counter() >= next_status:
                     next_status = time.perf_counter() + STATUS_EVERY_S
                     _status(k * period, y[1], cmd, misses, rtt_ms)
+            loop_done = True
     except RunError as e:
         error = e
+    except (OSError, serial.SerialException) as e:  # the port went away under the loop
+        error = RunError(f"{opts.port}: the link failed: {e}")
+        if check_alive is not None:
+            try:
+                check_alive()
+            except RunError as dead:  # the MCU's own exit says more
+                error = dead
     finally:
         wall_s = time.perf_counter() - t_start
         gc.enable()
@@ -241,8 +251,8 @@ def run_hil(
             print(file=sys.stderr)
         _flush(rec, rr_rec)
         rec.flush()
-        stats = link.stats()
         mcu_status = _stop_mcu(link) if error is None else None
+        stats = link.stats()  # after STOP, so it covers the same frames as the fault counts
         arr = np.array(rec.arr[: rec.rows])
         rec.close()
         if rr_rec is not None:
@@ -270,7 +280,7 @@ def run_hil(
             "mcu_status": None if mcu_status is None else dataclasses.asdict(mcu_status),
             "faults": {k: v for k, v in link.report().items() if k != "link"} or None,
             "firmware": firmware,
-            "completed": error is None and stopped_by is None,
+            "completed": loop_done and error is None and stopped_by is None,
             "stopped_by": stopped_by,
             "error": None if error is None else str(error),
             "recording": str(out_dir),

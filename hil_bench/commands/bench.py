@@ -13,14 +13,16 @@ from typing import Any
 
 from hil_bench.records import write_json
 
-PARTS = ("sil", "link", "firmware", "realtime")
+PARTS = ("sil", "link", "firmware", "realtime", "soak")
+DEFAULT_PARTS = ("sil", "link", "firmware", "realtime")  # the soak takes half an hour
 
 
 def register(sub: Any) -> None:
     p = sub.add_parser("bench", help="run the benchmarks: JSON and a Markdown table",
                        description=__doc__)
     p.add_argument("--out", type=Path, default=Path("runs/bench"))
-    p.add_argument("--only", default=",".join(PARTS),
+    p.add_argument("--soak-minutes", type=float, default=30.0)
+    p.add_argument("--only", default=",".join(DEFAULT_PARTS),
                    help=f"comma-separated subset of {','.join(PARTS)}")
     p.add_argument("--quick", action="store_true", help="shorter runs (a smoke test)")
     p.set_defaults(func=cmd_bench)
@@ -72,6 +74,13 @@ def table(r: dict[str, Any]) -> str:
                  ("highest rate without a deadline miss [Hz]",
                   _f(t["highest_zero_miss_rate_hz"]),
                   "tried " + ", ".join(t["by_rate"]))]
+    if "soak" in r:
+        k = r["soak"]
+        rows += [(f"soak {k['minutes']:g} min real time: deadline misses",
+                  f"{k['deadline_misses']} of {k['steps']:,}", "0"),
+                 ("soak: lateness p99.9 [us]", _f(k["lateness_us_p999"]), ""),
+                 ("soak: bench memory growth after the first minute [MB]",
+                  _f(k["rss_growth_mb"], ".1f"), "a few MB at most")]
     lines = [f"Measured {m['date']} on {m['platform']}, {m['cpus']} CPUs, Python {m['python']}.",
              "", "| figure | measured | target |", "|---|---|---|"]
     lines += [f"| {a} | {b} | {c} |" for a, b, c in rows]
@@ -92,6 +101,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
         "sil": lambda: b.bench_sil(steps=1000 if q else 5000, repeats=3 if q else 5),
         "link": lambda: b.bench_link(frames=5000 if q else 50_000, repeats=3 if q else 5),
         "firmware": lambda: b.bench_firmware(duration=2.0 if q else 10.0),
+        "soak": lambda: b.bench_soak(args.soak_minutes),
         "realtime": lambda: b.bench_realtime(duration=2.0 if q else 10.0,
                                              rates=(100.0, 200.0) if q else (100.0, 200.0,
                                                                              250.0)),

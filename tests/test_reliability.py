@@ -1,0 +1,249 @@
+"""The reliability campaign (docs/reliability.md): link faults, link loss, a dying MCU, bad
+input on both sides. Every case runs the real firmware in the virtual MCU and checks its
+expected outcome."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from conftest import ROOT, run_cli
+
+from hil_bench.bench.hil import HilOptions, run_on_vmcu
+from hil_bench.config import load_run
+from hil_bench.link import FaultConfig, Flag, Hello, Link, PtyPair, Sensor, Status, open_transport
+from hil_bench.link.protocol import StreamDecoder, encode_frame
+from hil_bench.plant import Plant
+from hil_bench.records import load_arrays
+from hil_bench.viz.rerun_log import count_rows
+from hil_bench.vmcu import VirtualMCU
+
+ELF = ROOT / "firmware" / "build" / "avr" / "hil_fw.elf"
+
+
+def faulty_run(tmp_path: Path, spec: str, duration: float = 3.0) -> dict[str, Any]:
+    run = load_run("paper-delay2", duration_s=duration)
+    opts = HilOptions(port="", target="vmcu", mode="realtime", status_line=False,
+                      faults=FaultConfig.parse(spec))
+    s = run_on_vmcu(run, opts, tmp_path / "run")
+    print(f"\n{spec}: fell {s['fell']}, misses {s['deadline_misses']}, injected "
+          f"{s['faults']}, bench saw crc {s['crc_errors']} framing {s['framing_errors']} "
+          f"gaps {s['dropped_frames']} dup {s['duplicate_frames']}; MCU {s['mcu_status']}")
+    return s
+
+
+def test_dropped_frames_are_counted_on_both_ends(tmp_path):
+    s = faulty_run(tmp_path, "drop=0.01,seed=1")
+    tx, rx, mcu = s["faults"]["faults_tx"], s["faults"]["faults_rx"], s["mcu_status"]
+    assert s["completed"] and not s["fell"]
+    assert s["dropped_frames"] == rx["dropped"]  # every lost reply is a sequence gap
+    assert mcu["frames_ok"] == tx["frames"] - tx["dropped"]  # the MCU got all the others
+    assert mcu["crc_errors"] == mcu["framing_errors"] == 0
+
+
+def test_corrupt_frames_are_never_accepted(tmp_path):
+    s = faulty_run(tmp_path, "corrupt=0.002,seed=3")
+    tx, rx, mcu = s["faults"]["faults_tx"], s["faults"]["faults_rx"], s["mcu_status"]
+    assert tx["corrupted"] > 0 and rx["corrupted"] > 0
+    # The firmware accepted exactly the intact frames: no corrupted SENSOR was acted on.
+    assert mcu["frames_ok"] == tx["frames"] - tx["corrupted"]
+    mcu_errors = mcu["crc_errors"] + mcu["framing_errors"] + mcu["unknown_types"]
+    assert tx["corrupted"] <= mcu_errors <= 2 * tx["corrupted"]
+    # A flipped byte that becomes 0x00 splits a frame in two: between one and two errors each
+    assert rx["corrupted"] <= s["crc_errors"] + s["framing_errors"] <= 2 * rx["corrupted"]
+    assert s["completed"]
+
+
+def test_duplicated_frames_do_not_step_the_controller_twice(tmp_path):
+    s = faulty_run(tmp_path, "dup=0.05,seed=4")
+    tx, rx, mcu = s["faults"]["faults_tx"], s["faults"]["faults_rx"], s["mcu_status"]
+    assert tx["duplicated"] > 0 and rx["duplicated"] > 0
+    assert mcu["frames_ok"] == tx["frames"] + tx["duplicated"]
+    assert s["duplicate_frames"] >= rx["duplicated"]  # and the answers to repeated SENSORs
+    assert s["completed"] and not s["fell"]
+
+
+def test_delay_spikes_cost_deadlines_not_frames(tmp_path):
+    s = faulty_run(tmp_path, "delay=0.03:30,dir=tx,seed=5")  # 3 % of SENSORs 3 periods late
+    tx, mcu = s["faults"]["faults_tx"], s["mcu_status"]
+    assert tx["delayed"] > 0
+    assert mcu["frames_ok"] == tx["frames"]  # nothing lost, only late
+    assert s["deadline_misses"] >= tx["delayed"]
+    assert s["completed"] and not s["fell"]
+
+
+def test_garbage_bursts_are_each_one_counted_error(tmp_path):
+    s = faulty_run(tmp_path, "garbage=0.05:16,seed=6")
+    tx, rx, mcu = s["faults"]["faults_tx"], s["faults"]["faults_rx"], s["mcu_status"]
+    assert tx["garbage_bursts"] > 0 and rx["garbage_bursts"] > 0
+    assert mcu["crc_errors"] + mcu["framing_errors"] + mcu["unknown_types"] == tx["garbage_bursts"]
+    assert s["crc_errors"] + s["framing_errors"] == rx["garbage_bursts"]
+    assert mcu["frames_ok"] == tx["frames"]
+    assert s["completed"] and not s["fell"]
+
+
+class _Blackout:
+    """A transport that loses everything the bench sends during [t0, t1) (a cable pulled)."""
+
+    def __init__(self, inner: Any, t0: float, t1: float) -> None:
+        self.inner, self.t0, self.t1 = inner, t0, t1
+        self.start = time.perf_counter()
+        self.lost = 0
+
+    def write(self, data: bytes) -> int:
+        now = time.perf_counter() - self.start
+        if self.t0 <= now < self.t1:
+            self.lost += 1
+            return len(data)
+        return self.inner.write(data)
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self.inner, name)
+
+
+def test_link_loss_of_200_ms_engages_the_failsafe_and_control_resumes(tmp_path):
+    from hil_bench.bench import hil
+    from hil_bench.fwbuild import build_firmware
+    from hil_bench.scenario_io import write_resolved
+
+    run = load_run("paper-delay2", duration_s=4.0)
+    out = tmp_path / "run"
+    out.mkdir()
+    write_resolved(run, out / "scenario.toml")
+    elf = build_firmware(run, out / "scenario.toml")
+    holder: dict[str, _Blackout] = {}
+
+    def open_port(port: str, baud: int) -> _Blackout:
+        holder["t"] = _Blackout(open_transport(port, baud), 1.5, 1.7)
+        return holder["t"]
+
+    with VirtualMCU(elf, mode="realtime") as mcu:
+        s = hil.run_hil(run, HilOptions(port=mcu.port, target="vmcu", status_line=False), out,
+                        open_port=open_port)
+    arr = load_arrays(out)
+    print(f"\nblackout: {holder['t'].lost} frames lost, {s['deadline_misses']} misses, "
+          f"{s['failsafe_events']} failsafe events, fell {s['fell']}")
+    assert s["failsafe_events"] >= 1  # the MCU's own STATUS reached the bench
+    assert 15 <= s["deadline_misses"] <= 25
+    after = arr[arr["t"] > 2.0]
+    answered = after[after["missed"] == 0]  # a stall of the test machine may cost a few
+    assert len(answered) >= 0.95 * len(after)
+    assert np.all(answered["flags"] & Flag.BALANCING)
+    assert not s["fell"]
+
+
+def test_a_killed_virtual_mcu_stops_the_run_with_exit_1_and_a_complete_directory(tmp_path):
+    out = tmp_path / "run"
+    proc = subprocess.Popen([sys.executable, "-m", "hil_bench", "run", "--duration", "30",
+                             "--quiet", "--out", str(out)], cwd=ROOT, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 60
+    vmcu_pid = None
+    while time.time() < deadline and vmcu_pid is None:
+        time.sleep(0.2)
+        res = subprocess.run(["pgrep", "-P", str(proc.pid), "hil-vmcu"], capture_output=True,
+                             text=True)
+        if res.stdout.strip() and (out / "recording.rrd").exists():
+            vmcu_pid = int(res.stdout.split()[0])
+    assert vmcu_pid is not None, "no virtual MCU found"
+    time.sleep(1.5)
+    os.kill(vmcu_pid, signal.SIGKILL)
+    _, stderr = proc.communicate(timeout=60)
+    assert proc.returncode == 1, stderr
+    lines = stderr.strip().splitlines()
+    assert "Traceback" not in stderr and lines[-1].startswith("hil-bench: error: ")
+    s = json.loads((out / "summary.json").read_text())
+    assert not s["completed"] and s["error"]
+    arr = load_arrays(out)
+    assert len(arr) == s["steps"] > 50
+    assert count_rows(out / "recording.rrd")["/pitch/plant"] == len(arr) + 1
+
+
+@pytest.mark.parametrize("port, expect", [
+    ("/dev/null", "cannot open serial port /dev/null"),
+    ("REGULAR", "cannot open serial port"),
+])
+def test_a_port_that_is_not_a_serial_device_is_a_one_line_error(tmp_path, port, expect):
+    if port == "REGULAR":
+        port = str(tmp_path / "plain.txt")
+        Path(port).write_text("not a tty\n")
+    res = run_cli("run", "--port", port, "--duration", "1", "--out", str(tmp_path / "run"))
+    assert res.returncode == 2, res.stderr
+    lines = res.stderr.strip().splitlines()
+    assert len(lines) == 1 and expect in lines[0]
+    assert not (tmp_path / "run").exists()
+
+
+def test_a_hello_with_the_wrong_protocol_version_is_refused(tmp_path):
+    """A stand-in MCU on a pty that speaks protocol version 99."""
+    import threading
+
+    with PtyPair() as pair:
+        stop = threading.Event()
+
+        def mcu() -> None:
+            dec = StreamDecoder()
+            while not stop.is_set():
+                data = pair.peer.read_available(0.05)
+                for ev in dec.feed(data):
+                    if getattr(ev, "msg", None) is not None:
+                        pair.peer.write(encode_frame(Hello(99, 1, 2, 16_000_000, 2), 0))
+
+        th = threading.Thread(target=mcu, daemon=True)
+        th.start()
+        res = run_cli("run", "--port", pair.device, "--duration", "1", "--out",
+                      str(tmp_path / "run"))
+        stop.set()
+    assert res.returncode == 2, res.stderr
+    lines = res.stderr.strip().splitlines()
+    assert len(lines) == 1 and "protocol version 99" in lines[0]
+    assert not (tmp_path / "run").exists()  # nothing that looks like a run
+
+
+def test_random_bytes_at_line_rate_then_valid_frames(tmp_path):
+    """3 s of random bytes at the full 500,000 baud, then SENSOR frames: the firmware answers
+    the first valid frame within a period, and counts exactly one error per garbage
+    segment (0x00-delimited)."""
+    subprocess.run(["make", "-s", "-C", str(ROOT / "firmware"), "avr"], check=True)
+    rng = np.random.default_rng(11)
+    garbage = bytearray()
+    with VirtualMCU(ELF, mode="realtime") as mcu:
+        port = open_transport(mcu.port, 500_000)
+        link = Link(port)
+        link.hello()
+        before = link.status()
+        t = time.perf_counter()
+        for _ in range(150):  # 900 bytes every 20 ms: 90 % of the 50,000 bytes/s line rate,
+            # so the pty does not queue a backlog that the first valid frame waits behind
+            chunk = rng.integers(0, 256, 900, dtype=np.uint8).tobytes()
+            port.write(chunk)
+            garbage += chunk
+            t += 0.02
+            time.sleep(max(0.0, t - time.perf_counter()))
+        port.write(b"\x00")  # end the last segment, as a valid frame's start would not
+        garbage += b"\x00"
+        time.sleep(0.05)
+        f = Plant(load_run("paper-delay2")).sense()
+        t0 = time.perf_counter()
+        seq = link.send(Sensor(0, f.gyro, f.acc_x, f.acc_z, f.enc_l, f.enc_r))
+        frame = link.recv(0.5)
+        while frame is not None and getattr(frame.msg, "echo_seq", None) != seq:
+            frame = link.recv(0.5)
+        rtt = time.perf_counter() - t0
+        after = link.status()
+    segments = [s for s in bytes(garbage).split(b"\x00")[:-1] if s]
+    errors = sum(getattr(after, k) - getattr(before, k)
+                 for k in ("crc_errors", "framing_errors", "unknown_types"))
+    print(f"\n{len(garbage):,} random bytes, {len(segments)} segments; MCU counted {errors} "
+          f"errors; first valid SENSOR answered in {rtt * 1e3:.1f} ms")
+    assert frame is not None and rtt < 0.010
+    assert errors == len(segments)
+    assert isinstance(after, Status) and after.error in (0, 3)  # no RX overrun
