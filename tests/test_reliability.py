@@ -247,3 +247,36 @@ def test_random_bytes_at_line_rate_then_valid_frames(tmp_path):
     assert frame is not None and rtt < 0.010
     assert errors == len(segments)
     assert isinstance(after, Status) and after.error in (0, 3)  # no RX overrun
+
+
+def _listening(port: int) -> set[str]:
+    """Local addresses (hex, as /proc/net/tcp{,6} give them) listening on TCP ``port``."""
+    found = set()
+    for table in ("/proc/net/tcp", "/proc/net/tcp6"):
+        with open(table) as fh:
+            for line in fh.readlines()[1:]:
+                local, state = line.split()[1], line.split()[3]
+                addr, p = local.rsplit(":", 1)
+                if state == "0A" and int(p, 16) == port:
+                    found.add(addr)
+    return found
+
+
+def test_serve_listens_on_loopback_only(tmp_path):
+    from hil_bench.viz.rerun_log import LiveViewer
+
+    proc = subprocess.Popen([sys.executable, "-m", "hil_bench", "run", "--serve", "--mode",
+                             "lockstep", "--duration", "20", "--quiet", "--out",
+                             str(tmp_path / "run")], cwd=ROOT, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        seen: set[str] = set()
+        deadline = time.time() + 30
+        while time.time() < deadline and not seen:
+            time.sleep(0.3)
+            seen = _listening(LiveViewer.GRPC_PORT) | _listening(LiveViewer.WEB_PORT)
+    finally:
+        proc.send_signal(signal.SIGINT)
+        proc.communicate(timeout=60)
+    assert seen, "the rerun servers never listened"
+    assert seen == {"0100007F"}, seen  # 127.0.0.1, nothing on 0.0.0.0 or other interfaces
