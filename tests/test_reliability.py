@@ -57,8 +57,9 @@ def test_corrupt_frames_are_never_accepted(tmp_path):
     assert mcu["frames_ok"] == tx["frames"] - tx["corrupted"]
     mcu_errors = mcu["crc_errors"] + mcu["framing_errors"] + mcu["unknown_types"]
     assert tx["corrupted"] <= mcu_errors <= 2 * tx["corrupted"]
-    # A flipped byte that becomes 0x00 splits a frame in two: between one and two errors each
-    assert rx["corrupted"] <= s["crc_errors"] + s["framing_errors"] <= 2 * rx["corrupted"]
+    # A flipped byte that becomes 0x00 splits a frame in two: between one and two errors each;
+    # the bench stops reading after STOP's answer, so a frame or two may still be in flight
+    assert rx["corrupted"] - 2 <= s["crc_errors"] + s["framing_errors"] <= 2 * rx["corrupted"]
     assert s["completed"]
 
 
