@@ -126,13 +126,17 @@ def run_hil(
     if opts.faults is not None and opts.faults.active:
         transport = FaultyTransport(transport, opts.faults)
     link = Link(transport)
+    params = params_for_run(run)
     try:
         # A board resets when its port opens (DTR) and runs its bootloader first: ~1-2 s.
         hello = link.hello(timeout=0.5, tries=8 if opts.target == "serial" else 4)
+        check_hello(hello, param_hash=params_hash(params), mode=params.mode)
     except RunError as e:
+        transport.close()
         raise RunError(f"{opts.port}: {e}") from None
-    params = params_for_run(run)
-    check_hello(hello, param_hash=params_hash(params), mode=params.mode)
+    except UserError:
+        transport.close()
+        raise
 
     out_dir.mkdir(parents=True, exist_ok=True)
     write_resolved(run, out_dir / "scenario.toml")
