@@ -159,3 +159,17 @@ def test_dashboard_renders_a_run_offscreen(lockstep_runs, tmp_path):
     assert res.returncode == 0, res.stderr
     assert "500 samples" in res.stdout
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 20_000
+
+
+@pytest.mark.parametrize("args, expect", [
+    (["--faults", "drop=2"], "faults: drop='2': expected a probability in [0, 1]"),
+    (["--faults", "nope=1"], "faults: unknown"),
+    (["--baud", "0"], "--baud 0: must be a positive number"),
+    (["--rate", "50"], "--rate 50 Hz differs from"),
+    (["--rate", "0"], "--rate 0: must be a positive rate"),
+])
+def test_bad_run_options_are_one_line_errors(args, expect, tmp_path):
+    res = run_cli("run", *args, "--duration", "1", "--out", str(tmp_path / "run"))
+    assert res.returncode == 2, res.stderr
+    lines = res.stderr.strip().splitlines()
+    assert len(lines) == 1 and expect in lines[0], lines

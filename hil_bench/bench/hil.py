@@ -117,11 +117,8 @@ def run_hil(
 
     ``open_port(port, baud)`` gives the transport; ``check_alive`` raises when the MCU is
     known to be gone (the virtual MCU's process). Returns the summary (also written)."""
+    check_rate(run, opts.rate_hz)
     period = 1.0 / opts.rate_hz
-    if abs(period - 1.0 / run.vehicle.sampling.rate_hz) > 1e-12:
-        raise UserError(f"--rate {opts.rate_hz:g} Hz differs from the firmware's and plant's "
-                        f"sample rate {run.vehicle.sampling.rate_hz:g} Hz (config/vehicle.toml "
-                        f"[sampling] rate_hz): change it there")
     transport = open_port(opts.port, opts.baud)
     if opts.faults is not None and opts.faults.active:
         transport = FaultyTransport(transport, opts.faults)
@@ -298,9 +295,19 @@ def run_hil(
     return summary
 
 
+def check_rate(run: RunConfig, rate_hz: float) -> None:
+    """The bench's rate is the plant's and the firmware's sample rate: one number, config/."""
+    if abs(1.0 / rate_hz - 1.0 / run.vehicle.sampling.rate_hz) > 1e-12:
+        raise UserError(f"--rate {rate_hz:g} Hz differs from the firmware's and plant's "
+                        f"sample rate {run.vehicle.sampling.rate_hz:g} Hz (config/vehicle.toml "
+                        f"[sampling] rate_hz): change it there")
+
+
 def run_on_vmcu(run: RunConfig, opts: HilOptions, out_dir: Path) -> dict[str, Any]:
     """run_hil against the firmware built for ``run``, in a virtual MCU started for it."""
     from hil_bench.fwbuild import build_firmware
+
+    check_rate(run, opts.rate_hz)
     from hil_bench.link import open_transport
     from hil_bench.vmcu import VirtualMCU
 

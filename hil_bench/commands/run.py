@@ -58,7 +58,7 @@ def default_run_dir(name: str, target: str) -> Path:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    from hil_bench.bench.hil import HilOptions, run_hil, run_on_vmcu
+    from hil_bench.bench.hil import HilOptions, check_rate, run_hil, run_on_vmcu
     from hil_bench.link import FaultConfig, open_transport
 
     run = load_run(args.scenario, controller=args.controller, delay=args.delay,
@@ -68,9 +68,13 @@ def cmd_run(args: argparse.Namespace) -> int:
         try:
             faults = FaultConfig.parse(args.faults)
         except ValueError as e:
-            raise UserError(f"--faults: {e}") from None
+            raise UserError(str(e)) from None  # "faults: drop=...: ..." names the option
     if args.baud <= 0:
         raise UserError(f"--baud {args.baud}: must be a positive number of bits per second")
+    if args.rate is not None and not args.rate > 0:
+        raise UserError(f"--rate {args.rate:g}: must be a positive rate in Hz")
+    rate_hz = args.rate if args.rate is not None else run.vehicle.sampling.rate_hz
+    check_rate(run, rate_hz)
     target = "serial" if args.port else "vmcu"
     out = args.out or default_run_dir(run.name, target)
     if args.port and not os.path.exists(args.port) and "://" not in args.port:
@@ -86,7 +90,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     if args.dashboard:
         dashboard = subprocess.Popen([sys.executable, "-m", "hil_bench.viz.dashboard", str(out)])
     opts = HilOptions(port=args.port or "", target=target, mode=args.mode, baud=args.baud,
-                      rate_hz=args.rate or run.vehicle.sampling.rate_hz, faults=faults,
+                      rate_hz=rate_hz, faults=faults,
                       status_line=not args.quiet, live_url=viewer.url if viewer else None)
     try:
         if target == "serial":
