@@ -159,8 +159,9 @@ def bench_firmware(duration: float = 10.0) -> dict[str, Any]:
 # --- real time ------------------------------------------------------------------------
 
 
-def _run_at_rate(rate_hz: float, duration: float) -> dict[str, Any]:
-    """A real-time run of paper-delay2 at ``rate_hz`` (firmware built for that rate)."""
+def _run_at_rate(rate_hz: float, duration: float, baud: int = 500_000,
+                 rerun: bool = False) -> dict[str, Any]:
+    """A real-time run of paper-delay2 at ``rate_hz`` and ``baud`` (firmware built for both)."""
     from hil_bench.bench.hil import HilOptions, run_on_vmcu
 
     run = load_run("paper-delay2", duration_s=duration)
@@ -169,38 +170,55 @@ def _run_at_rate(rate_hz: float, duration: float) -> dict[str, Any]:
         run = dataclasses.replace(run, vehicle=dataclasses.replace(run.vehicle,
                                                                    sampling=sampling))
     with tempfile.TemporaryDirectory() as tmp:
-        return run_on_vmcu(run, HilOptions(port="", target="vmcu", mode="realtime",
-                                           rate_hz=rate_hz, status_line=False, rerun=False),
+        return run_on_vmcu(run, HilOptions(port="", target="vmcu", mode="realtime", baud=baud,
+                                           rate_hz=rate_hz, status_line=False, rerun=rerun),
                            Path(tmp))
 
 
-def bench_realtime(duration: float = 10.0, rates: tuple[float, ...] = (100.0, 200.0, 250.0)
-                   ) -> dict[str, Any]:
-    """Lateness and round trip at 100 Hz against the computed floor; the highest rate of
-    ``rates`` that ran without a deadline miss."""
-    out: dict[str, Any] = {"by_rate": {}}
+def _timing(s: dict[str, Any]) -> dict[str, Any]:
+    keys = ("deadline_misses", "steps", "fell", "rtt_ms", "rtt_limit_ms", "lateness_us",
+            "logging_share", "cpu_s", "wall_s")
+    return {k: s[k] for k in keys}
+
+
+def bench_realtime(duration: float = 60.0, rates: tuple[float, ...] = (200.0, 500.0, 1000.0),
+                   fast_baud: int = 1_000_000, rate_duration: float = 5.0) -> dict[str, Any]:
+    """Lateness, round trip against the computed floor and the loop's share of time spent
+    recording, over ``duration`` s at 100 Hz and 500,000 baud (the main job, rerun on); then
+    the highest of ``rates`` at ``fast_baud`` that ran without a deadline miss. A rate whose
+    period is shorter than the control step cannot keep up: the bench then stops on a dead
+    link, which is recorded as that rate's outcome."""
+    from hil_bench.errors import RunError
+
+    out: dict[str, Any] = {"at_100hz": _timing(_run_at_rate(100.0, duration, rerun=True)),
+                           "fast_baud": fast_baud, "by_rate": {}}
     for rate in rates:
-        s = _run_at_rate(rate, duration if rate == rates[0] else min(duration, 5.0))
-        out["by_rate"][str(int(rate))] = {
-            "deadline_misses": s["deadline_misses"], "steps": s["steps"], "fell": s["fell"],
-            "rtt_ms": s["rtt_ms"], "rtt_limit_ms": s["rtt_limit_ms"],
-            "lateness_us": s["lateness_us"],
-        }
+        try:
+            r = _timing(_run_at_rate(rate, rate_duration, baud=fast_baud))
+        except RunError as e:
+            r = {"deadline_misses": None, "error": str(e)}
+        out["by_rate"][str(int(rate))] = r
     zero = [float(r) for r, v in out["by_rate"].items() if v["deadline_misses"] == 0]
+    if out["at_100hz"]["deadline_misses"] == 0:
+        zero.append(100.0)
     out["highest_zero_miss_rate_hz"] = max(zero) if zero else None
-    out["at_100hz"] = out["by_rate"][str(int(rates[0]))]
     return out
 
 
 # --- soak -----------------------------------------------------------------------------
 
 
-def _rss_mb() -> float:
+def _memory_mb() -> dict[str, float]:
+    """The process's resident memory [MB]: all of it, its heap and other anonymous memory,
+    and the file pages it maps (the recording's memory-mapped arrays)."""
+    keys = {"VmRSS": "rss", "RssAnon": "anon", "RssFile": "file"}
+    out = {}
     with open("/proc/self/status") as fh:
         for line in fh:
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1]) / 1024.0
-    return float("nan")
+            name = line.split(":")[0]
+            if name in keys:
+                out[keys[name]] = int(line.split()[1]) / 1024.0
+    return out
 
 
 def bench_soak(minutes: float = 30.0) -> dict[str, Any]:
@@ -212,13 +230,13 @@ def bench_soak(minutes: float = 30.0) -> dict[str, Any]:
     from hil_bench.bench.hil import HilOptions, run_on_vmcu
     from hil_bench.records import load_arrays
 
-    samples: list[tuple[float, float]] = []
+    samples: list[tuple[float, dict[str, float]]] = []
     done = threading.Event()
 
     def sample() -> None:
         t0 = time.monotonic()
         while not done.wait(10.0):
-            samples.append((time.monotonic() - t0, _rss_mb()))
+            samples.append((time.monotonic() - t0, _memory_mb()))
 
     th = threading.Thread(target=sample, daemon=True)
     run = load_run("paper-delay2", duration_s=minutes * 60.0)
@@ -230,7 +248,8 @@ def bench_soak(minutes: float = 30.0) -> dict[str, Any]:
         finally:
             done.set()
         late = load_arrays(tmp)["lateness_us"].astype(float)
-    after_warmup = [m for t, m in samples if t >= 60.0] or [m for _, m in samples]
+    warm = [m for t, m in samples if t >= 60.0] or [m for _, m in samples]
+    first, last = (warm[0], warm[-1]) if warm else ({}, {})
     return {
         "minutes": minutes,
         "steps": s["steps"],
@@ -241,7 +260,11 @@ def bench_soak(minutes: float = 30.0) -> dict[str, Any]:
         "lateness_us_p999": float(np.percentile(late, 99.9)),
         "lateness_us_max": float(late.max()),
         "rtt_ms": s["rtt_ms"],
-        "rss_mb_after_1_min": after_warmup[0] if after_warmup else None,
-        "rss_mb_end": after_warmup[-1] if after_warmup else None,
-        "rss_growth_mb": (after_warmup[-1] - after_warmup[0]) if after_warmup else None,
+        "logging_share": s["logging_share"],
+        # after the first minute (imports, first allocations): growth is what a leak shows
+        "memory_mb_after_1_min": first or None,
+        "memory_mb_end": last or None,
+        "rss_growth_mb": last["rss"] - first["rss"] if warm else None,
+        "anon_growth_mb": last["anon"] - first["anon"] if warm else None,
+        "file_growth_mb": last["file"] - first["file"] if warm else None,
     }

@@ -861,13 +861,33 @@ static void external_reset(void)
 		msg("external reset (MCUSR.EXTRF set)");
 }
 
+/* The baud the firmware set on USART0 (ATmega328P: UCSR0A.U2X0, UBRR0H:L), the speed at
+ * which simavr moves its bytes: the pty itself has none. */
+static unsigned long uart0_baud(void)
+{
+	static const char *const at_0xc0[] = {"atmega48", "atmega88", "atmega168", "atmega328",
+	                                      "atmega164", "atmega324", "atmega644", "atmega1284",
+	                                      "atmega1280", "atmega1281", "atmega2560",
+	                                      "atmega2561"};
+	int known = 0;
+	for (size_t i = 0; g.avr && i < sizeof(at_0xc0) / sizeof(at_0xc0[0]); i++)
+		known |= strncmp(g.avr->mmcu, at_0xc0[i], strlen(at_0xc0[i])) == 0;
+	if (!known)
+		return 0; /* USART0 lives elsewhere on this part: not reported */
+	unsigned ubrr = ((g.avr->data[0xC5] & 0x0f) << 8) | g.avr->data[0xC4];
+	unsigned div = (g.avr->data[0xC0] & 0x02) ? 8 : 16;
+	return (unsigned long)(g.avr->frequency / (div * (ubrr + 1ul)));
+}
+
 static void report(void)
 {
 	avr_cycle_count_t c = g.avr ? g.avr->cycle : 0;
 	double emu = g.avr ? (double)c / g.avr->frequency : 0.0;
 	double wall = (double)(now_ns() - g.wall0_ns) / 1e9;
 	double awake = c > g.sleep_cycles ? (double)(c - g.sleep_cycles) : 0.0;
-	char extra[160] = "";
+	char extra[160] = "", baud[32] = "";
+	if (uart0_baud())
+		snprintf(baud, sizeof(baud), " at %lu baud", uart0_baud());
 	if (g.mode == MODE_LOCKSTEP)
 		snprintf(extra, sizeof(extra), ", stopped %.3f s waiting for input",
 		         (double)g.frozen_ns / 1e9);
@@ -877,10 +897,10 @@ static void report(void)
 	fprintf(stderr,
 	        "hil-vmcu: ran %" PRIu64 " cycles (%.6f s emulated) in %.3f s: %.2fx real time, "
 	        "%.1f M cycles/s, %.0f%% awake, %.1f M awake cycles/s, rx %" PRIu64
-	        " tx %" PRIu64 " bytes [%s%s]\n",
+	        " tx %" PRIu64 " bytes%s [%s%s]\n",
 	        (uint64_t)c, emu, wall, wall > 0 ? emu / wall : 0.0,
 	        wall > 0 ? (double)c / wall / 1e6 : 0.0, c ? 100.0 * awake / (double)c : 0.0,
-	        wall > 0 ? awake / wall / 1e6 : 0.0, g.rx_bytes, g.tx_bytes,
+	        wall > 0 ? awake / wall / 1e6 : 0.0, g.rx_bytes, g.tx_bytes, baud,
 	        g.mode == MODE_LOCKSTEP ? "lockstep" : "realtime", extra);
 }
 

@@ -49,6 +49,22 @@ def test_lockstep_run_stays_up_and_writes_a_complete_run_directory(lockstep_runs
     assert json.loads((run_dir / "firmware.json").read_text())["build_id"].startswith("0x")
     assert len(load_arrays(run_dir)) == 500
     assert "hil-bench replay" in stdout
+    assert "at 500000 baud" in s["vmcu"]  # the firmware's USART, as simavr saw it
+
+
+def test_vmcu_firmware_is_built_for_the_runs_baud(tmp_path):
+    """--baud with the virtual MCU is the firmware's USART speed (simavr paces the UART by
+    UBRR, not the pty), and the wire-time floor is computed for it."""
+    from hil_bench.bench.hil import rtt_limit_ms
+
+    res = run_cli("run", "--mode", "lockstep", "--baud", "1000000", "--duration", "1",
+                  "--quiet", "--out", str(tmp_path / "run"), "--json", str(tmp_path / "s.json"))
+    assert res.returncode == 0, res.stderr
+    s = json.loads((tmp_path / "s.json").read_text())
+    assert s["baud"] == 1_000_000 and "at 1000000 baud" in s["vmcu"]
+    assert s["rtt_limit_ms"] == pytest.approx(rtt_limit_ms(1_000_000, s["fw_cycles"]["p50"],
+                                                           16_000_000))
+    assert "avr-" in s["firmware"]["elf"] and s["firmware"]["elf"].count("-1000000/") == 1
 
 
 def test_rerun_recording_holds_every_pitch_sample(lockstep_runs):
@@ -109,7 +125,7 @@ def test_sigint_leaves_a_valid_run_directory(tmp_path):
     assert s["stopped_by"] == "SIGINT" and not s["completed"]
     arr = load_arrays(out)
     assert 50 < len(arr) == s["steps"] < 6000
-    rows = count_rows(out / "recording.rrd")  # footer written: rerun reads it back
+    rows = count_rows(out / "recording.rrd")  # closed cleanly: rerun reads it all back
     assert rows["/pitch/plant"] == len(arr) + 1
     status = s["mcu_status"]
     assert status is not None and status["flags"] & 0x08, s  # STOP answered: duty 0

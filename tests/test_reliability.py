@@ -210,7 +210,7 @@ def test_a_hello_with_the_wrong_protocol_version_is_refused(tmp_path):
 
 
 def test_random_bytes_at_line_rate_then_valid_frames(tmp_path):
-    """3 s of random bytes at the full 500,000 baud, then SENSOR frames: the firmware answers
+    """10 s of random bytes at the 500,000-baud line rate, then SENSOR frames: the firmware answers
     the first valid frame within a period, and counts exactly one error per garbage
     segment (0x00-delimited)."""
     subprocess.run(["make", "-s", "-C", str(ROOT / "firmware"), "avr"], check=True)
@@ -222,7 +222,7 @@ def test_random_bytes_at_line_rate_then_valid_frames(tmp_path):
         link.hello()
         before = link.status()
         t = time.perf_counter()
-        for _ in range(150):  # 900 bytes every 20 ms: 90 % of the 50,000 bytes/s line rate,
+        for _ in range(500):  # 900 bytes every 20 ms: 90 % of the 50,000 bytes/s line rate,
             # so the pty does not queue a backlog that the first valid frame waits behind
             chunk = rng.integers(0, 256, 900, dtype=np.uint8).tobytes()
             port.write(chunk)

@@ -51,7 +51,7 @@ LOCKSTEP_TIMEOUT_S = 2.0  # no ACTUATE for this long in lockstep: the MCU is dea
 LOCKSTEP_RESEND_S = 0.1  # lockstep: send the same SENSOR again (same seq) after this long
 DEAD_AFTER_S = 2.0  # real time: no ACTUATE for this long: the link is dead
 SPIN_S = 0.001  # sleep to this long before a deadline, then spin
-FLUSH_EVERY = 25  # samples between writes of the recording (rerun batch, memmap flush)
+FLUSH_EVERY = 25  # samples between hand-overs to the rerun recorder (it batches further)
 STATUS_EVERY_S = 0.5
 
 
@@ -160,6 +160,8 @@ def run_hil(
     loop_done = False  # False in the summary means: ended by an exception
     error: RunError | None = None
     next_status = 0.0
+    log_s = 0.0  # wall time the loop spent recording (arrays + rerun), to report its share
+    cpu0 = time.process_time()
     gc.collect()
     gc.disable()  # no collector pauses inside the loop
     try:
@@ -221,6 +223,7 @@ def run_hil(
                     events.mcu_failsafe = bool(a.flags & Flag.FAILSAFE)
                 plant.queue(*cmd)
                 last_cmd = cmd
+                t_log = time.perf_counter()
                 rec.write((
                     k, k * period, *y, *extra,
                     f.gyro, f.acc_x, f.acc_z, f.enc_l, f.enc_r,
@@ -232,6 +235,7 @@ def run_hil(
                 ))  # fmt: skip
                 if (k + 1) % FLUSH_EVERY == 0:
                     _flush(rec, rr_rec)
+                log_s += time.perf_counter() - t_log
                 if opts.status_line and time.perf_counter() >= next_status:
                     next_status = time.perf_counter() + STATUS_EVERY_S
                     _status(k * period, y[1], cmd, misses, rtt_ms)
@@ -247,10 +251,11 @@ def run_hil(
                 error = dead
     finally:
         wall_s = time.perf_counter() - t_start
+        cpu_s = time.process_time() - cpu0
         gc.enable()
         if opts.status_line:
             print(file=sys.stderr)
-        _flush(rec, rr_rec)
+        _flush(rec, rr_rec, final=True)
         rec.flush()
         mcu_status = _stop_mcu(link) if error is None else None
         stats = link.stats()  # after STOP, so it covers the same frames as the fault counts
@@ -267,6 +272,8 @@ def run_hil(
             "baud": opts.baud,
             "port": opts.port,
             "wall_s": wall_s,
+            "cpu_s": cpu_s,  # the bench process, all threads (rerun encodes in its own)
+            "logging_share": log_s / wall_s if wall_s > 0 else None,
             "deadline_misses": misses,
             "failsafe_events": events.failsafe_events,
             "resent_frames": events.resent,
@@ -313,7 +320,9 @@ def run_on_vmcu(run: RunConfig, opts: HilOptions, out_dir: Path) -> dict[str, An
 
     out_dir.mkdir(parents=True, exist_ok=True)
     write_resolved(run, out_dir / "scenario.toml")
-    elf = build_firmware(run, out_dir / "scenario.toml")
+    # The virtual MCU's UART is paced by the firmware's UBRR, not by the pty: the firmware
+    # must be built for the baud the bench assumes (its wire-time floor, rtt_limit_ms).
+    elf = build_firmware(run, out_dir / "scenario.toml", opts.baud)
     with VirtualMCU(elf, mode=opts.mode) as mcu:
         opts.port = mcu.port
         summary = run_hil(run, opts, out_dir, open_port=open_transport,
@@ -337,12 +346,12 @@ def _stop_mcu(link: Link) -> Status | None:
     return None
 
 
-def _flush(rec: ArrayRecorder, rr_rec: Any) -> None:
+def _flush(rec: ArrayRecorder, rr_rec: Any, final: bool = False) -> None:
     """Hand the newest rows to rerun. The arrays need no flush here: rows written into the
     shared memory map are in the page cache at once and survive a crash of this process;
     msync (at close) would only block the loop."""
     if rr_rec is not None:
-        rr_rec.flush(rec.arr, rec.rows)
+        rr_rec.flush(rec.arr, rec.rows, final)
 
 
 def _wait_until(deadline: float) -> None:

@@ -64,23 +64,33 @@ def table(r: dict[str, Any]) -> str:
     if "realtime" in r:
         t = r["realtime"]
         a = t["at_100hz"]
-        rows += [("real time 100 Hz: deadline misses", f"{a['deadline_misses']} of {a['steps']}",
-                  "0"),
+        secs = f"{a['steps'] / 100:g} s"
+        rows += [(f"real time 100 Hz, {secs}: deadline misses",
+                  f"{a['deadline_misses']} of {a['steps']:,}", "0"),
                  ("real time 100 Hz: RTT p50 / p99 [ms]",
                   f"{_f(a['rtt_ms']['p50'], '.2f')} / {_f(a['rtt_ms']['p99'], '.2f')}",
-                  f">= {a['rtt_limit_ms']:.2f} (floor)"),
-                 ("real time 100 Hz: lateness p50 / p99 [us]",
-                  f"{_f(a['lateness_us']['p50'])} / {_f(a['lateness_us']['p99'])}", ""),
-                 ("highest rate without a deadline miss [Hz]",
-                  _f(t["highest_zero_miss_rate_hz"]),
-                  "tried " + ", ".join(t["by_rate"]))]
+                  f"p50 <= {1.25 * a['rtt_limit_ms']:.2f} (1.25 x floor {a['rtt_limit_ms']:.2f})"),
+                 ("real time 100 Hz: lateness p50 / p99 / max [us]",
+                  f"{_f(a['lateness_us']['p50'])} / {_f(a['lateness_us']['p99'])} / "
+                  f"{_f(a['lateness_us']['max'])}", "p99 <= 200"),
+                 ("real time 100 Hz: share of the loop's time spent recording (arrays + rerun)",
+                  _f(100 * a["logging_share"], ".2f") + " %", "")]
+        for rate, v in t["by_rate"].items():
+            got = ("stopped: " + v["error"].split(": ", 1)[-1] if v["deadline_misses"] is None
+                   else f"{v['deadline_misses']} misses of {v['steps']:,}, RTT p50 "
+                        f"{_f(v['rtt_ms']['p50'], '.2f')} ms (floor {v['rtt_limit_ms']:.2f})")
+            rows.append((f"real time {rate} Hz at {t['fast_baud']:,} baud", got, ""))
+        rows.append(("highest rate without a deadline miss [Hz]",
+                     _f(t["highest_zero_miss_rate_hz"]), ">= 200"))
     if "soak" in r:
         k = r["soak"]
         rows += [(f"soak {k['minutes']:g} min real time: deadline misses",
                   f"{k['deadline_misses']} of {k['steps']:,}", "0"),
                  ("soak: lateness p99.9 [us]", _f(k["lateness_us_p999"]), ""),
-                 ("soak: bench memory growth after the first minute [MB]",
-                  _f(k["rss_growth_mb"], ".1f"), "a few MB at most")]
+                 ("soak: bench heap (anonymous memory) growth after the first minute [MB]",
+                  _f(k["anon_growth_mb"], ".1f"), "a few MB at most"),
+                 ("soak: mapped pages of the recording's arrays, growth [MB]",
+                  _f(k["file_growth_mb"], ".1f"), "157 B a sample")]
     lines = [f"Measured {m['date']} on {m['platform']}, {m['cpus']} CPUs, Python {m['python']}.",
              "", "| figure | measured | target |", "|---|---|---|"]
     lines += [f"| {a} | {b} | {c} |" for a, b, c in rows]
@@ -102,9 +112,9 @@ def cmd_bench(args: argparse.Namespace) -> int:
         "link": lambda: b.bench_link(frames=5000 if q else 50_000, repeats=3 if q else 5),
         "firmware": lambda: b.bench_firmware(duration=2.0 if q else 10.0),
         "soak": lambda: b.bench_soak(args.soak_minutes),
-        "realtime": lambda: b.bench_realtime(duration=2.0 if q else 10.0,
-                                             rates=(100.0, 200.0) if q else (100.0, 200.0,
-                                                                             250.0)),
+        "realtime": lambda: (b.bench_realtime(duration=2.0, rates=(200.0,),
+                                              rate_duration=2.0) if q
+                             else b.bench_realtime()),
     }
     for part in parts:
         print(f"bench: {part} ...", file=sys.stderr, flush=True)

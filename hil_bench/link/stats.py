@@ -78,7 +78,7 @@ class SeqTracker:
 class RttTracker:
     """Round-trip times of SENSOR -> ACTUATE, matched by seq (the newest ``keep`` kept)."""
 
-    def __init__(self, keep: int = 100_000, pending: int = 1024) -> None:
+    def __init__(self, keep: int = 10_000, pending: int = 1024) -> None:
         self._sent: dict[int, float] = {}
         self._pending = pending
         self.samples: deque[float] = deque(maxlen=keep)

@@ -3,14 +3,24 @@
 Rows come from the run's arrays (hil_bench.records); every ``flush`` sends the rows written
 since the last one as columns (rr.send_columns), one call per series: about 0.1 ms per
 series and batch, against ~40 us per row and series with one log call each.
+
+The file is written without rerun's footer (its chunk manifest): the SDK keeps the manifest
+in memory until the file closes, which grew a 30-minute run's bench process by ~30 MB an
+hour, and a run that crashes has no footer anyway. rerun reads such files by scanning them.
 """
 
 from __future__ import annotations
 
 import math
+import os
+import warnings
 from pathlib import Path
 
 import numpy as np
+
+# rerun warns on every footerless file sink; that is this module's choice, not news. Set
+# before rerun is first imported; a RUST_LOG of the user's own wins.
+os.environ.setdefault("RUST_LOG", "warn,re_log_encoding::rrd::file_sink=error")
 
 DEG = math.degrees(1.0)
 Q15 = 1.0 / 32767.0
@@ -56,19 +66,22 @@ class RerunRecorder:
 
         self._rr = rr
         self.path = path
+        # Rows per batch: 4 a second while a viewer watches, else one a second (every batch
+        # is one chunk per series, ~1.5 kB of overhead each in the file).
+        self.batch_rows = 25 if live_url else 100
         self.rec = rr.RecordingStream("hil-bench", recording_id=name)
         if live_url is None:
-            self.rec.save(str(path), default_blueprint=blueprint())
+            self.rec.save(str(path), default_blueprint=blueprint(), write_footer=False)
         else:
-            self.rec.set_sinks(rr.FileSink(str(path)), rr.GrpcSink(live_url),
+            self.rec.set_sinks(rr.FileSink(str(path), write_footer=False), rr.GrpcSink(live_url),
                                default_blueprint=blueprint())
         for entity, _, _, label in SERIES:
             self.rec.log(entity, rr.SeriesLines(names=label), static=True)
         self.sent = 0
 
-    def flush(self, arr: np.ndarray, rows: int) -> None:
-        """Send rows [sent, rows) of the run's arrays."""
-        if rows <= self.sent:
+    def flush(self, arr: np.ndarray, rows: int, final: bool = False) -> None:
+        """Send rows [sent, rows) of the run's arrays once a batch is full (or ``final``)."""
+        if rows - self.sent < (1 if final else self.batch_rows):
             return
         rr = self._rr
         part = arr[self.sent : rows]
@@ -89,7 +102,10 @@ def count_rows(path: Path) -> dict[str, int]:
     from rerun.chunk import RrdReader
 
     counts: dict[str, int] = {}
-    for chunk in RrdReader(str(path)).stream():
+    with warnings.catch_warnings():  # "no footer": written so on purpose, see above
+        warnings.filterwarnings("ignore", message="RRD file has no footer")
+        reader = RrdReader(str(path))
+    for chunk in reader.stream():
         counts[chunk.entity_path] = counts.get(chunk.entity_path, 0) + chunk.num_rows
     return counts
 
