@@ -32,5 +32,7 @@ def build_firmware(run: RunConfig, scenario_file: Path, baud: int = DEFAULT_BAUD
         raise UserError("cannot build the firmware: 'make' not found (run make setup)") from None
     if res.returncode != 0:
         lines = (res.stderr.strip() or res.stdout.strip() or "(no output)").splitlines()
-        raise UserError(f"building the firmware failed: {lines[-1]}")
+        # the compiler's first error says more than make's closing "Error 1"
+        errors = [ln.strip() for ln in lines if "error" in ln and not ln.startswith("make")]
+        raise UserError(f"building the firmware failed: {errors[0] if errors else lines[-1]}")
     return FIRMWARE_DIR / build / "hil_fw.elf"

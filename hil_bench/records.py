@@ -18,7 +18,7 @@ import numpy as np
 ARRAYS_FILE = "arrays.npy"
 SUMMARY_FILE = "summary.json"
 
-# (name, dtype, unit/meaning) - the recording's columns, also documented in docs/recordings.md
+# (name, dtype, unit/meaning) - the recording's columns, also documented in docs/bench.md
 COLUMNS: list[tuple[str, str, str]] = [
     ("k", "i4", "sample index"),
     ("t", "f8", "plant time t_k [s]"),

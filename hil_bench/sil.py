@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 import math
+import zlib
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from hil_bench.config import RunConfig
-from hil_bench.core import Core, params_for_run
+from hil_bench.core import Core, Params, params_for_run, params_hash
 from hil_bench.plant import Plant
 from hil_bench.plant.plant import DUTY_FULL_SCALE
 from hil_bench.records import ARRAYS_FILE, SUMMARY_FILE, ArrayRecorder, MemoryRecorder, write_json
@@ -55,9 +56,29 @@ def run_sil(run: RunConfig, out_dir: Path | None = None) -> tuple[np.ndarray, di
     if out_dir is not None:
         arr = np.array(arr)  # a copy, so the memory map can close
         rec.close()
+        _write_rrd(arr, out_dir, run.name)
+        write_json(out_dir / "firmware.json", _core_info(core, params_for_run(run)))
         summary["recording"] = str(out_dir)
         write_json(out_dir / SUMMARY_FILE, summary)
     return arr, summary
+
+
+def _write_rrd(arr: np.ndarray, out_dir: Path, name: str) -> None:
+    """The rerun recording of a SIL run, in one batch at the end: nothing runs in real
+    time here, and the arrays were on disk as the run went."""
+    from hil_bench.viz.rerun_log import RerunRecorder
+
+    rr_rec = RerunRecorder(out_dir / "recording.rrd", f"{name}-{out_dir.name}")
+    rr_rec.flush(arr, len(arr), final=True)
+    rr_rec.close()
+
+
+def _core_info(core: Core, params: Params) -> dict[str, Any]:
+    """What ran as the "firmware" of a SIL run: the host build of the controller core."""
+    lib = Path(core.lib._name)
+    return {"target": "host", "library": str(lib),
+            "build_id": f"0x{zlib.crc32(lib.read_bytes()):08x}",  # of the library's bytes
+            "param_hash": f"0x{params_hash(params):08x}"}
 
 
 def summarize(

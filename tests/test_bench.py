@@ -183,9 +183,11 @@ def test_dashboard_renders_a_run_offscreen(lockstep_runs, tmp_path):
     (["--baud", "0"], "--baud 0: must be a positive number"),
     (["--rate", "50"], "--rate 50 Hz differs from"),
     (["--rate", "0"], "--rate 0: must be a positive rate"),
+    (["--baud", "3000000"], "building the firmware failed: "),  # USART cannot make it
 ])
 def test_bad_run_options_are_one_line_errors(args, expect, tmp_path):
     res = run_cli("run", *args, "--duration", "1", "--out", str(tmp_path / "run"))
     assert res.returncode == 2, res.stderr
     lines = res.stderr.strip().splitlines()
     assert len(lines) == 1 and expect in lines[0], lines
+    assert not (tmp_path / "run").exists()  # nothing that looks like a run

@@ -57,6 +57,12 @@ def test_sim_command_writes_summary_and_arrays(tmp_path):
     assert len(arr) == 300
     assert np.allclose(np.diff(arr["t"]), 0.01)
     assert np.degrees(np.abs(arr["pitch"]).max()) == pytest.approx(summary["max_abs_pitch_deg"])
+    # the same run directory as a HIL run's: a rerun recording read back, the core's build
+    from hil_bench.viz.rerun_log import count_rows
+
+    assert count_rows(out / "recording.rrd")["/pitch/plant"] == 300 + 1  # + the static style
+    fw = json.loads((out / "firmware.json").read_text())
+    assert fw["target"] == "host" and fw["build_id"].startswith("0x")
     # the run directory re-runs: the resolved scenario finds its vehicle and controller files
     again = run_cli("sim", "--scenario", str(out / "scenario.toml"), "--json", str(js))
     assert again.returncode == 0, again.stderr

@@ -17,6 +17,7 @@ import gc
 import math
 import signal
 import sys
+import tempfile
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -318,11 +319,12 @@ def run_on_vmcu(run: RunConfig, opts: HilOptions, out_dir: Path) -> dict[str, An
     from hil_bench.link import open_transport
     from hil_bench.vmcu import VirtualMCU
 
-    out_dir.mkdir(parents=True, exist_ok=True)
-    write_resolved(run, out_dir / "scenario.toml")
     # The virtual MCU's UART is paced by the firmware's UBRR, not by the pty: the firmware
     # must be built for the baud the bench assumes (its wire-time floor, rtt_limit_ms).
-    elf = build_firmware(run, out_dir / "scenario.toml", opts.baud)
+    # Built from a scratch copy of the scenario: a failed build leaves no half run directory.
+    with tempfile.TemporaryDirectory(prefix="hil-bench-build-") as tmp:
+        write_resolved(run, Path(tmp) / "scenario.toml")
+        elf = build_firmware(run, Path(tmp) / "scenario.toml", opts.baud)
     with VirtualMCU(elf, mode=opts.mode) as mcu:
         opts.port = mcu.port
         summary = run_hil(run, opts, out_dir, open_port=open_transport,

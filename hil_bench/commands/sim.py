@@ -18,7 +18,8 @@ def add_run_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--predict-delay", type=int, help="delay the MPC predictor assumes [samples]")
     p.add_argument("--duration", type=float, help="run length [s]")
     p.add_argument("--seed", type=int, help="sensor noise seed")
-    p.add_argument("--out", type=Path, help="run directory to write (arrays.npy, summary.json)")
+    p.add_argument("--out", type=Path,
+                   help="run directory to write (arrays.npy, recording.rrd, summary.json, ...)")
     p.add_argument("--json", type=Path, help="write the summary as JSON to this path")
 
 
@@ -52,7 +53,8 @@ def cmd_sim(args: argparse.Namespace) -> int:
     _, summary = run_sil(run, args.out)
     print_summary(summary)
     if args.out:
-        print(f"recording: {args.out}/arrays.npy (hil_bench.records.load_arrays reads it)")
+        print(f"recording: {args.out}/arrays.npy (hil_bench.records.load_arrays reads it); "
+              f"open it in rerun: hil-bench replay {args.out}")
     if args.json:
         write_json(args.json, summary)
     return 0
