@@ -4,6 +4,7 @@ without injected faults."""
 
 from __future__ import annotations
 
+import os
 import socket
 import threading
 import time
@@ -250,3 +251,22 @@ def test_no_hello_is_a_run_error(pty_pair: PtyPair) -> None:
             Link(port).hello(timeout=0.02, tries=2)
     finally:
         port.close()
+
+
+def test_a_usb_adapters_slow_latency_timer_is_warned_about(pty_pair, tmp_path, monkeypatch,
+                                                           caplog):
+    """FTDI's default 16 ms latency timer would hold replies longer than a period."""
+    from hil_bench.link import transport
+
+    timer = tmp_path / os.path.basename(os.path.realpath(pty_pair.device)) / "device"
+    timer.mkdir(parents=True)
+    (timer / "latency_timer").write_text("16\n")
+    monkeypatch.setattr(transport, "SYSFS_TTY", tmp_path)  # a stand-in for /sys/class/tty
+    with caplog.at_level("WARNING", logger=transport.log.name):
+        open_transport(pty_pair.device).close()
+    assert "latency timer is 16 ms" in caplog.text
+    (timer / "latency_timer").write_text("1\n")
+    caplog.clear()
+    with caplog.at_level("WARNING", logger=transport.log.name):
+        open_transport(pty_pair.device).close()
+    assert "latency timer" not in caplog.text

@@ -17,6 +17,7 @@ import os
 import select
 import termios
 import tty
+from pathlib import Path
 from typing import Protocol, runtime_checkable
 
 import serial
@@ -63,7 +64,24 @@ def open_transport(
         except (OSError, ValueError, NotImplementedError) as e:
             is_pty = os.path.realpath(url).startswith("/dev/pts/")
             (log.debug if is_pty else log.warning)("%s: no low-latency mode (%s)", url, e)
+        _warn_latency_timer(url)
     return port
+
+
+SYSFS_TTY = Path("/sys/class/tty")
+
+
+def _warn_latency_timer(url: str) -> None:
+    """FTDI-style adapters hold received bytes up to their latency timer (16 ms by default)
+    before passing them on: more than a whole 10 ms period. Warn when it is still above 1."""
+    path = SYSFS_TTY / Path(os.path.realpath(url)).name / "device/latency_timer"
+    try:
+        ms = int(path.read_text().strip())
+    except (OSError, ValueError):
+        return  # not a USB serial adapter with a latency timer (or not Linux)
+    if ms > 1:
+        log.warning("%s: the adapter's latency timer is %d ms, which delays every reply by up "
+                    "to that; set it to 1: echo 1 > %s", url, ms, path)
 
 
 def _fileno(t: object) -> int | None:
