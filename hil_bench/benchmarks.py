@@ -177,7 +177,7 @@ def _run_at_rate(rate_hz: float, duration: float, baud: int = 500_000,
 
 def _timing(s: dict[str, Any]) -> dict[str, Any]:
     keys = ("deadline_misses", "steps", "fell", "rtt_ms", "rtt_limit_ms", "lateness_us",
-            "logging_share", "cpu_s", "wall_s")
+            "logging_share", "cpu_s", "wall_s", "fw_cycles")
     return {k: s[k] for k in keys}
 
 
@@ -195,8 +195,8 @@ def bench_realtime(duration: float = 60.0, rates: tuple[float, ...] = (200.0, 50
     for rate in rates:
         try:
             r = _timing(_run_at_rate(rate, rate_duration, baud=fast_baud))
-        except RunError as e:
-            r = {"deadline_misses": None, "error": str(e)}
+        except RunError as e:  # e.g. a period shorter than the control step
+            r = {"deadline_misses": None, "error": str(e), "period_ms": 1e3 / rate}
         out["by_rate"][str(int(rate))] = r
     zero = [float(r) for r, v in out["by_rate"].items() if v["deadline_misses"] == 0]
     if out["at_100hz"]["deadline_misses"] == 0:

@@ -75,10 +75,14 @@ def table(r: dict[str, Any]) -> str:
                   f"{_f(a['lateness_us']['max'])}", "p99 <= 200"),
                  ("real time 100 Hz: share of the loop's time spent recording (arrays + rerun)",
                   _f(100 * a["logging_share"], ".2f") + " %", "")]
+        step_ms = a["fw_cycles"]["p50"] / 16e3  # the MCU's control step at 16 MHz
         for rate, v in t["by_rate"].items():
-            got = ("stopped: " + v["error"].split(": ", 1)[-1] if v["deadline_misses"] is None
-                   else f"{v['deadline_misses']} misses of {v['steps']:,}, RTT p50 "
-                        f"{_f(v['rtt_ms']['p50'], '.2f')} ms (floor {v['rtt_limit_ms']:.2f})")
+            if v["deadline_misses"] is None:
+                got = (f"no reply for 2 s, the run stopped: its {v['period_ms']:.2f} ms period "
+                       f"is shorter than the {step_ms:.2f} ms control step")
+            else:
+                got = (f"{v['deadline_misses']} misses of {v['steps']:,}, RTT p50 "
+                       f"{_f(v['rtt_ms']['p50'], '.2f')} ms (floor {v['rtt_limit_ms']:.2f})")
             rows.append((f"real time {rate} Hz at {t['fast_baud']:,} baud", got, ""))
         rows.append(("highest rate without a deadline miss [Hz]",
                      _f(t["highest_zero_miss_rate_hz"]), ">= 200"))
