@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 
 from hil_bench.config import load_run
+from hil_bench.link.protocol import DEFAULT_BAUD
 
 BAUDS = (115_200, 250_000, 500_000, 1_000_000)
 PERIOD_CYCLES = 160_000  # 10 ms at 16 MHz
@@ -159,7 +160,7 @@ def bench_firmware(duration: float = 10.0) -> dict[str, Any]:
 # --- real time ------------------------------------------------------------------------
 
 
-def _run_at_rate(rate_hz: float, duration: float, baud: int = 500_000,
+def _run_at_rate(rate_hz: float, duration: float, baud: int = DEFAULT_BAUD,
                  rerun: bool = False) -> dict[str, Any]:
     """A real-time run of paper-delay2 at ``rate_hz`` and ``baud`` (firmware built for both)."""
     from hil_bench.bench.hil import HilOptions, run_on_vmcu
@@ -178,7 +179,7 @@ def _run_at_rate(rate_hz: float, duration: float, baud: int = 500_000,
 def _timing(s: dict[str, Any]) -> dict[str, Any]:
     keys = ("deadline_misses", "steps", "fell", "rtt_ms", "rtt_limit_ms", "lateness_us",
             "logging_share", "cpu_s", "wall_s", "fw_cycles")
-    return {k: s[k] for k in keys}
+    return {**{k: s[k] for k in keys}, "f_cpu": s["firmware"]["f_cpu"]}
 
 
 def bench_realtime(duration: float = 60.0, rates: tuple[float, ...] = (200.0, 500.0, 1000.0),

@@ -137,6 +137,14 @@ def params_hash(params: Params) -> int:
     return h
 
 
+def make_failure(res: subprocess.CompletedProcess[str]) -> str:
+    """The line of a failed make that says why: the compiler's first error, which says more
+    than make's closing "Error 1"; else the last line of output."""
+    lines = (res.stderr.strip() or res.stdout.strip() or "(no output)").splitlines()
+    errors = [ln.strip() for ln in lines if "error" in ln and not ln.startswith("make")]
+    return errors[0] if errors else lines[-1]
+
+
 def build_host_lib() -> Path:
     """Build the host library if its sources changed (make decides); return its path."""
     override = os.environ.get("HIL_BENCH_CORE_LIB")
@@ -151,8 +159,7 @@ def build_host_lib() -> Path:
             "cannot build the controller core: 'make' not found (run make setup)"
         ) from None
     if res.returncode != 0:
-        last = (res.stderr.strip().splitlines() or ["(no output)"])[-1]
-        raise UserError(f"building the controller core failed: {last}")
+        raise UserError(f"building the controller core failed: {make_failure(res)}")
     return HOST_LIB
 
 

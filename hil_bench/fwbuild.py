@@ -11,10 +11,9 @@ import subprocess
 from pathlib import Path
 
 from hil_bench.config import RunConfig
-from hil_bench.core import FIRMWARE_DIR, params_for_run, params_hash
+from hil_bench.core import FIRMWARE_DIR, make_failure, params_for_run, params_hash
 from hil_bench.errors import UserError
-
-DEFAULT_BAUD = 500_000  # firmware/Makefile's BAUD
+from hil_bench.link.protocol import DEFAULT_BAUD  # also firmware/Makefile's BAUD
 
 
 def build_firmware(run: RunConfig, scenario_file: Path, baud: int = DEFAULT_BAUD) -> Path:
@@ -31,8 +30,5 @@ def build_firmware(run: RunConfig, scenario_file: Path, baud: int = DEFAULT_BAUD
     except FileNotFoundError:
         raise UserError("cannot build the firmware: 'make' not found (run make setup)") from None
     if res.returncode != 0:
-        lines = (res.stderr.strip() or res.stdout.strip() or "(no output)").splitlines()
-        # the compiler's first error says more than make's closing "Error 1"
-        errors = [ln.strip() for ln in lines if "error" in ln and not ln.startswith("make")]
-        raise UserError(f"building the firmware failed: {errors[0] if errors else lines[-1]}")
+        raise UserError(f"building the firmware failed: {make_failure(res)}")
     return FIRMWARE_DIR / build / "hil_fw.elf"

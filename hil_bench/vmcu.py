@@ -88,7 +88,6 @@ class VmcuReport:
     wall_s: float
     speed: float  # emulated seconds per wall second
     line: str
-    baud: int | None = None  # what the firmware set on USART0 (simavr paces the UART by it)
 
     @classmethod
     def parse(cls, line: str) -> VmcuReport | None:
@@ -101,7 +100,6 @@ class VmcuReport:
             wall_s=float(m["wall"]),
             speed=float(m["speed"]),
             line=line.removeprefix("hil-vmcu: "),
-            baud=int(b[1]) if (b := re.search(r" at (\d+) baud", line)) else None,
         )
 
 

@@ -886,8 +886,9 @@ static void report(void)
 	double wall = (double)(now_ns() - g.wall0_ns) / 1e9;
 	double awake = c > g.sleep_cycles ? (double)(c - g.sleep_cycles) : 0.0;
 	char extra[160] = "", baud[32] = "";
-	if (uart0_baud())
-		snprintf(baud, sizeof(baud), " at %lu baud", uart0_baud());
+	unsigned long bps = uart0_baud();
+	if (bps)
+		snprintf(baud, sizeof(baud), " at %lu baud", bps);
 	if (g.mode == MODE_LOCKSTEP)
 		snprintf(extra, sizeof(extra), ", stopped %.3f s waiting for input",
 		         (double)g.frozen_ns / 1e9);

@@ -42,7 +42,7 @@ from hil_bench.link import (
     Stop,
     check_hello,
 )
-from hil_bench.link.protocol import MsgType, encode_frame, wire_len
+from hil_bench.link.protocol import DEFAULT_BAUD, MsgType, encode_frame, wire_len
 from hil_bench.plant import Plant
 from hil_bench.records import ARRAYS_FILE, SUMMARY_FILE, ArrayRecorder, write_json
 from hil_bench.scenario_io import write_resolved
@@ -61,7 +61,7 @@ class HilOptions:
     port: str  # the serial port (the virtual MCU's pty or a board)
     target: str  # "vmcu" or "serial"
     mode: str = "realtime"  # or "lockstep"
-    baud: int = 500_000
+    baud: int = DEFAULT_BAUD
     rate_hz: float = 100.0
     faults: FaultConfig | None = None
     status_line: bool = True

@@ -11,7 +11,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from hil_bench.records import write_json
+from hil_bench.records import DTYPE, write_json
 
 PARTS = ("sil", "link", "firmware", "realtime", "soak")
 DEFAULT_PARTS = ("sil", "link", "firmware", "realtime")  # the soak takes half an hour
@@ -75,7 +75,7 @@ def table(r: dict[str, Any]) -> str:
                   f"{_f(a['lateness_us']['max'])}", "p99 <= 200"),
                  ("real time 100 Hz: share of the loop's time spent recording (arrays + rerun)",
                   _f(100 * a["logging_share"], ".2f") + " %", "")]
-        step_ms = a["fw_cycles"]["p50"] / 16e3  # the MCU's control step at 16 MHz
+        step_ms = 1e3 * a["fw_cycles"]["p50"] / a["f_cpu"]  # the MCU's control step
         for rate, v in t["by_rate"].items():
             if v["deadline_misses"] is None:
                 got = (f"no reply for 2 s, the run stopped: its {v['period_ms']:.2f} ms period "
@@ -94,7 +94,7 @@ def table(r: dict[str, Any]) -> str:
                  ("soak: bench heap (anonymous memory) growth after the first minute [MB]",
                   _f(k["anon_growth_mb"], ".1f"), "a few MB at most"),
                  ("soak: mapped pages of the recording's arrays, growth [MB]",
-                  _f(k["file_growth_mb"], ".1f"), "157 B a sample")]
+                  _f(k["file_growth_mb"], ".1f"), f"{DTYPE.itemsize} B a sample")]
     lines = [f"Measured {m['date']} on {m['platform']}, {m['cpus']} CPUs, Python {m['python']}.",
              "", "| figure | measured | target |", "|---|---|---|"]
     lines += [f"| {a} | {b} | {c} |" for a, b, c in rows]
