@@ -1,11 +1,15 @@
+"""Fixtures shared by the tests: the project root, the CLI runner, the test firmware."""
+
 import os
+import shutil
 import subprocess
 import sys
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parent.parent
+_ROOT = Path(__file__).resolve().parent.parent
 
 
 def pytest_addoption(parser: pytest.Parser) -> None:
@@ -21,13 +25,42 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
             item.add_marker(skip)
 
 
-def run_cli(*args: str, env: dict[str, str] | None = None, timeout: float = 120):
-    """Run ``python -m hil_bench ARGS`` as a user would; returns CompletedProcess."""
-    return subprocess.run(
-        [sys.executable, "-m", "hil_bench", *args],
+@pytest.fixture(scope="session")
+def root() -> Path:
+    """The project root (the directory holding hil_bench/, firmware/, sim/)."""
+    return _ROOT
+
+
+@pytest.fixture(scope="session")
+def run_cli() -> Callable[..., subprocess.CompletedProcess[str]]:
+    """A function that runs ``python -m hil_bench ARGS`` as a user would."""
+
+    def run(*args: str, env: dict[str, str] | None = None, timeout: float = 120):
+        """Run ``python -m hil_bench ARGS``; returns CompletedProcess."""
+        return subprocess.run(
+            [sys.executable, "-m", "hil_bench", *args],
+            capture_output=True,
+            text=True,
+            cwd=_ROOT,
+            env={**os.environ, **(env or {})},
+            timeout=timeout,
+        )
+
+    return run
+
+
+@pytest.fixture(scope="session")
+def testfw() -> Path:
+    """sim/build/testfw: hil-vmcu and the test firmware (sim/testfw/), built once a session;
+    skips when the toolchain is missing."""
+    for tool in ("make", "cc", "avr-gcc", "avr-objcopy"):
+        if shutil.which(tool) is None:
+            pytest.skip(f"{tool} not installed")
+    r = subprocess.run(
+        ["make", "-C", str(_ROOT / "sim"), "-s", "all", "testfw"],
         capture_output=True,
         text=True,
-        cwd=ROOT,
-        env={**os.environ, **(env or {})},
-        timeout=timeout,
+        timeout=300,
     )
+    assert r.returncode == 0, r.stderr + r.stdout
+    return _ROOT / "sim" / "build" / "testfw"

@@ -10,7 +10,6 @@ import time
 
 import numpy as np
 import pytest
-from conftest import ROOT, run_cli
 
 from hil_bench.records import load_arrays
 from hil_bench.viz.rerun_log import count_rows
@@ -22,7 +21,7 @@ PLANT_COLUMNS = ["t", "x", "pitch", "speed", "pitch_rate", "i_l", "i_r", "gyro",
 
 
 @pytest.fixture(scope="module")
-def lockstep_runs(tmp_path_factory):
+def lockstep_runs(tmp_path_factory, run_cli):
     """Two lockstep runs of the same scenario and seed."""
     out = []
     for i in range(2):
@@ -52,7 +51,7 @@ def test_lockstep_run_stays_up_and_writes_a_complete_run_directory(lockstep_runs
     assert "at 500000 baud" in s["vmcu"]  # the firmware's USART, as simavr saw it
 
 
-def test_vmcu_firmware_is_built_for_the_runs_baud(tmp_path):
+def test_vmcu_firmware_is_built_for_the_runs_baud(tmp_path, run_cli):
     """--baud with the virtual MCU is the firmware's USART speed (simavr paces the UART by
     UBRR, not the pty), and the wire-time floor is computed for it."""
     from hil_bench.bench.hil import rtt_limit_ms
@@ -82,7 +81,7 @@ def test_two_lockstep_runs_with_the_same_seed_are_identical(lockstep_runs):
         assert np.array_equal(a[col], b[col], equal_nan=True), col
 
 
-def test_lockstep_hil_agrees_with_sil(lockstep_runs, tmp_path):
+def test_lockstep_hil_agrees_with_sil(lockstep_runs, tmp_path, run_cli):
     """The paper's Fig. 15 check: HIL lockstep against SIL, same scenario and seed, closed
     loop. The firmware computes the same bits as the host build (docs/firmware.md), so the
     trajectories are the same, not merely close."""
@@ -95,7 +94,7 @@ def test_lockstep_hil_agrees_with_sil(lockstep_runs, tmp_path):
     assert np.array_equal(sil["duty_l"], hil["duty_l"])
 
 
-def test_realtime_run_completes_and_reports_its_timing(tmp_path):
+def test_realtime_run_completes_and_reports_its_timing(tmp_path, run_cli):
     res = run_cli("run", "--duration", "3", "--quiet", "--out", str(tmp_path / "run"),
                   "--json", str(tmp_path / "s.json"), timeout=120)
     assert res.returncode == 0, res.stderr
@@ -108,11 +107,11 @@ def test_realtime_run_completes_and_reports_its_timing(tmp_path):
           f"{s['lateness_us']['p99']:.0f} us")
 
 
-def test_sigint_leaves_a_valid_run_directory(tmp_path):
+def test_sigint_leaves_a_valid_run_directory(tmp_path, root):
     out = tmp_path / "run"
     proc = subprocess.Popen(
         [sys.executable, "-m", "hil_bench", "run", "--duration", "60", "--quiet",
-         "--out", str(out)], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+         "--out", str(out)], cwd=root, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.time() + 60
     while time.time() < deadline and not (out / "recording.rrd").exists():
         time.sleep(0.1)
@@ -131,15 +130,15 @@ def test_sigint_leaves_a_valid_run_directory(tmp_path):
     assert status is not None and status["flags"] & 0x08, s  # STOP answered: duty 0
 
 
-def test_missing_port_is_a_one_line_error():
+def test_missing_port_is_a_one_line_error(run_cli):
     res = run_cli("run", "--port", "/dev/does-not-exist", "--duration", "1")
     assert res.returncode == 2
     assert res.stderr.strip() == "hil-bench: error: serial port /dev/does-not-exist does not exist"
 
 
-def test_handshake_mismatch_is_a_one_line_error(tmp_path):
+def test_handshake_mismatch_is_a_one_line_error(tmp_path, root, run_cli):
     """A board flashed for another scenario: the parameter hash differs."""
-    build = subprocess.run(["make", "-s", "-C", str(ROOT / "firmware"), "avr",
+    build = subprocess.run(["make", "-s", "-C", str(root / "firmware"), "avr",
                             "SCENARIO=paper-nodelay", f"AVR_BUILD={tmp_path}"],
                            capture_output=True, text=True)
     assert build.returncode == 0, build.stderr
@@ -152,7 +151,7 @@ def test_handshake_mismatch_is_a_one_line_error(tmp_path):
     assert not (tmp_path / "run" / "arrays.npy").exists()  # nothing that looks like a run
 
 
-def test_compare_reports_every_pair(tmp_path):
+def test_compare_reports_every_pair(tmp_path, run_cli):
     js = tmp_path / "c.json"
     res = run_cli("compare", "--duration", "2", "--out", str(tmp_path / "cmp"), "--json",
                   str(js), timeout=300)
@@ -168,7 +167,7 @@ def test_compare_reports_every_pair(tmp_path):
     assert "deadline_misses" in c["runs"]["hil-realtime"]
 
 
-def test_dashboard_renders_a_run_offscreen(lockstep_runs, tmp_path):
+def test_dashboard_renders_a_run_offscreen(lockstep_runs, tmp_path, run_cli):
     png = tmp_path / "dash.png"
     res = run_cli("dashboard", str(lockstep_runs[0][0]), "--png", str(png),
                   env={"QT_QPA_PLATFORM": "offscreen"})
@@ -185,7 +184,7 @@ def test_dashboard_renders_a_run_offscreen(lockstep_runs, tmp_path):
     (["--rate", "0"], "--rate 0: must be a positive rate"),
     (["--baud", "3000000"], "building the firmware failed: "),  # USART cannot make it
 ])
-def test_bad_run_options_are_one_line_errors(args, expect, tmp_path):
+def test_bad_run_options_are_one_line_errors(args, expect, tmp_path, run_cli):
     res = run_cli("run", *args, "--duration", "1", "--out", str(tmp_path / "run"))
     assert res.returncode == 2, res.stderr
     lines = res.stderr.strip().splitlines()

@@ -1,7 +1,6 @@
 """Config loading: the shipped files load; each kind of error is one line, exit code 2."""
 
 import pytest
-from conftest import run_cli
 
 from hil_bench.config import ConfigError, list_scenarios, load_run
 
@@ -75,7 +74,7 @@ def test_missing_file_and_unknown_scenario(tmp_path):
         (["--controller", "pid"], "invalid choice: 'pid'"),
     ],
 )
-def test_cli_config_errors_are_one_line_exit_2(tmp_path, args, expect):
+def test_cli_config_errors_are_one_line_exit_2(tmp_path, args, expect, run_cli):
     bad = write(tmp_path, "bogus = 1\n")
     args = [str(bad) if a == "BAD" else a for a in args]
     res = run_cli("sim", *args, "--duration" if "--duration" not in args else "--seed", "1")

@@ -8,7 +8,6 @@ import sys
 
 import numpy as np
 import pytest
-from conftest import ROOT
 
 from hil_bench.config import load_run
 from hil_bench.core import FLAG_BALANCING, FLAG_TILT_CUTOFF, Abi, Core, load_lib, params_for_run
@@ -111,10 +110,10 @@ def test_reset_forgets_history_but_keeps_the_vehicle_estimates():
     assert fresh.pitch == pytest.approx(math.atan2(3000, 8000), abs=1e-6)  # power-up
 
 
-def test_sanitizer_build_runs_every_scenario_clean():
+def test_sanitizer_build_runs_every_scenario_clean(root):
     """ASan + UBSan host build of the core, loaded into a SIL run of each scenario."""
     res = subprocess.run(
-        ["make", "-s", "-C", str(ROOT / "firmware"), "sanitize"], capture_output=True, text=True
+        ["make", "-s", "-C", str(root / "firmware"), "sanitize"], capture_output=True, text=True
     )
     assert res.returncode == 0, res.stderr
     asan = subprocess.run(
@@ -136,10 +135,10 @@ def test_sanitizer_build_runs_every_scenario_clean():
         "LD_PRELOAD": f"{asan}:{ubsan}",
         "ASAN_OPTIONS": "detect_leaks=0:abort_on_error=1",
         "UBSAN_OPTIONS": "halt_on_error=1:print_stacktrace=1",
-        "HIL_BENCH_CORE_LIB": str(ROOT / "firmware/build/sanitize/libhilcore.so"),
+        "HIL_BENCH_CORE_LIB": str(root / "firmware/build/sanitize/libhilcore.so"),
     }
     res = subprocess.run(
-        [sys.executable, "-c", code], capture_output=True, text=True, env=env, cwd=ROOT, timeout=300
+        [sys.executable, "-c", code], capture_output=True, text=True, env=env, cwd=root, timeout=300
     )
     assert res.returncode == 0 and "clean" in res.stdout, res.stderr[-2000:]
     assert "runtime error" not in res.stderr

@@ -28,7 +28,7 @@ def zero(t: float) -> float:
 
 def test_linearisation_matches_design_check_values(pp):
     a, b = linearise(frictionless(pp))
-    # DESIGN.md section 3: x'' = -9.2475 th + 0.095559 tau, th'' = 10.3110 th - 0.056549 tau
+    # docs/model.md check values: x'' = -9.2475 th + 0.095559 tau, th'' = 10.3110 th - 0.056549 tau
     assert a[2][1] == pytest.approx(-9.2475, abs=1e-4)
     assert a[3][1] == pytest.approx(10.3110, abs=1e-4)
     assert b[2] == pytest.approx(0.095559, abs=1e-6)

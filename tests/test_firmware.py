@@ -5,10 +5,10 @@ from __future__ import annotations
 import re
 import subprocess
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import ROOT
 
 from hil_bench.config import load_run
 from hil_bench.core import params_for_run, params_hash
@@ -18,20 +18,20 @@ from hil_bench.plant import Plant
 from hil_bench.sil import run_sil
 from hil_bench.vmcu import VirtualMCU
 
-ELF = ROOT / "firmware" / "build" / "avr" / "hil_fw.elf"
+ELF = Path(__file__).resolve().parent.parent / "firmware" / "build" / "avr" / "hil_fw.elf"
 BAUD = 500_000
 
 
 @pytest.fixture(scope="module")
-def firmware() -> str:
-    res = subprocess.run(["make", "-s", "-C", str(ROOT / "firmware"), "avr"],
+def firmware(root) -> str:
+    res = subprocess.run(["make", "-s", "-C", str(root / "firmware"), "avr"],
                          capture_output=True, text=True)
     assert res.returncode == 0, res.stdout + res.stderr
     return str(ELF)
 
 
-def test_build_reports_size_against_the_limits(tmp_path):
-    res = subprocess.run(["make", "-s", "-C", str(ROOT / "firmware"), "avr",
+def test_build_reports_size_against_the_limits(tmp_path, root):
+    res = subprocess.run(["make", "-s", "-C", str(root / "firmware"), "avr",
                           f"AVR_BUILD={tmp_path}", "SCENARIO=paper-nodelay"],
                          capture_output=True, text=True)
     assert res.returncode == 0, res.stdout + res.stderr
@@ -178,11 +178,9 @@ def test_failsafe_engages_within_50_ms_and_control_resumes(firmware):
 
 
 @pytest.mark.parametrize("board", ["uno", "nano-old"])
-def test_flash_the_built_firmware_through_the_bootloader_then_hello(firmware, board):
+def test_flash_the_built_firmware_through_the_bootloader_then_hello(firmware, board, run_cli):
     """`hil-bench flash` writes and verifies the built HEX through avrdude and the board's
     real Arduino bootloader in the virtual MCU; after the reset the application says HELLO."""
-    from conftest import run_cli
-
     run = load_run("paper-delay2")
     with VirtualMCU(bootloader=board) as mcu:
         t = time.monotonic()

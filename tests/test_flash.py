@@ -7,7 +7,7 @@ import time
 from pathlib import Path
 
 import pytest
-from conftest_vmcu import build_testfw, read_hex, run_command, wait_for_echo
+from vmcu_helpers import read_hex, run_command, wait_for_echo
 
 from hil_bench import flash
 from hil_bench.errors import RunError, UserError
@@ -17,8 +17,8 @@ needs_avrdude = pytest.mark.skipif(shutil.which("avrdude") is None, reason="avrd
 
 
 @pytest.fixture(scope="module")
-def fw() -> Path:
-    return build_testfw()
+def fw(testfw: Path) -> Path:
+    return testfw
 
 
 @needs_avrdude

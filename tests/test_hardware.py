@@ -6,12 +6,11 @@
 import json
 
 import pytest
-from conftest import run_cli
 
 pytestmark = pytest.mark.hardware
 
 
-def test_realtime_run_against_the_board(request, tmp_path):
+def test_realtime_run_against_the_board(request, tmp_path, run_cli):
     port = request.config.getoption("--port")
     js = tmp_path / "s.json"
     res = run_cli("run", "--port", port, "--duration", "5", "--quiet", "--out",

@@ -15,7 +15,6 @@ from typing import Any
 
 import numpy as np
 import pytest
-from conftest import ROOT, run_cli
 
 from hil_bench.bench.hil import HilOptions, run_on_vmcu
 from hil_bench.config import load_run
@@ -26,7 +25,7 @@ from hil_bench.records import load_arrays
 from hil_bench.viz.rerun_log import count_rows
 from hil_bench.vmcu import VirtualMCU
 
-ELF = ROOT / "firmware" / "build" / "avr" / "hil_fw.elf"
+ELF = Path(__file__).resolve().parent.parent / "firmware" / "build" / "avr" / "hil_fw.elf"
 
 
 def faulty_run(tmp_path: Path, spec: str, duration: float = 3.0) -> dict[str, Any]:
@@ -141,10 +140,10 @@ def test_link_loss_of_200_ms_engages_the_failsafe_and_control_resumes(tmp_path):
     assert not s["fell"]
 
 
-def test_a_killed_virtual_mcu_stops_the_run_with_exit_1_and_a_complete_directory(tmp_path):
+def test_a_killed_virtual_mcu_stops_the_run_with_exit_1_and_a_complete_directory(tmp_path, root):
     out = tmp_path / "run"
     proc = subprocess.Popen([sys.executable, "-m", "hil_bench", "run", "--duration", "30",
-                             "--quiet", "--out", str(out)], cwd=ROOT, stdout=subprocess.PIPE,
+                             "--quiet", "--out", str(out)], cwd=root, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
     deadline = time.time() + 60
     vmcu_pid = None
@@ -172,7 +171,7 @@ def test_a_killed_virtual_mcu_stops_the_run_with_exit_1_and_a_complete_directory
     ("/dev/null", "cannot open serial port /dev/null"),
     ("REGULAR", "cannot open serial port"),
 ])
-def test_a_port_that_is_not_a_serial_device_is_a_one_line_error(tmp_path, port, expect):
+def test_a_port_that_is_not_a_serial_device_is_a_one_line_error(tmp_path, port, expect, run_cli):
     if port == "REGULAR":
         port = str(tmp_path / "plain.txt")
         Path(port).write_text("not a tty\n")
@@ -183,7 +182,7 @@ def test_a_port_that_is_not_a_serial_device_is_a_one_line_error(tmp_path, port, 
     assert not (tmp_path / "run").exists()
 
 
-def test_a_hello_with_the_wrong_protocol_version_is_refused(tmp_path):
+def test_a_hello_with_the_wrong_protocol_version_is_refused(tmp_path, run_cli):
     """A stand-in MCU on a pty that speaks protocol version 99."""
     import threading
 
@@ -209,11 +208,11 @@ def test_a_hello_with_the_wrong_protocol_version_is_refused(tmp_path):
     assert not (tmp_path / "run").exists()  # nothing that looks like a run
 
 
-def test_random_bytes_at_line_rate_then_valid_frames(tmp_path):
+def test_random_bytes_at_line_rate_then_valid_frames(tmp_path, root):
     """10 s of random bytes at the 500,000-baud line rate, then SENSOR frames: the firmware answers
     the first valid frame within a period, and counts exactly one error per garbage
     segment (0x00-delimited)."""
-    subprocess.run(["make", "-s", "-C", str(ROOT / "firmware"), "avr"], check=True)
+    subprocess.run(["make", "-s", "-C", str(root / "firmware"), "avr"], check=True)
     rng = np.random.default_rng(11)
     garbage = bytearray()
     with VirtualMCU(ELF, mode="realtime") as mcu:
@@ -263,12 +262,12 @@ def _listening(port: int) -> set[str]:
     return found
 
 
-def test_serve_listens_on_loopback_only(tmp_path):
+def test_serve_listens_on_loopback_only(tmp_path, root):
     from hil_bench.viz.rerun_log import LiveViewer
 
     proc = subprocess.Popen([sys.executable, "-m", "hil_bench", "run", "--serve", "--mode",
                              "lockstep", "--duration", "20", "--quiet", "--out",
-                             str(tmp_path / "run")], cwd=ROOT, stdout=subprocess.PIPE,
+                             str(tmp_path / "run")], cwd=root, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
     try:
         seen: set[str] = set()

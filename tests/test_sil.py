@@ -4,7 +4,6 @@ import json
 
 import numpy as np
 import pytest
-from conftest import run_cli
 
 from hil_bench.config import list_scenarios, load_run
 from hil_bench.records import load_arrays
@@ -43,7 +42,7 @@ def test_same_seed_gives_identical_arrays_and_another_seed_does_not():
     assert not np.array_equal(a["gyro"], c["gyro"])
 
 
-def test_sim_command_writes_summary_and_arrays(tmp_path):
+def test_sim_command_writes_summary_and_arrays(tmp_path, run_cli):
     out, js = tmp_path / "run", tmp_path / "s.json"
     res = run_cli(
         "sim", "--scenario", "push", "--duration", "3", "--out", str(out), "--json", str(js)
@@ -69,7 +68,7 @@ def test_sim_command_writes_summary_and_arrays(tmp_path):
     assert json.loads(js.read_text())["max_abs_pitch_deg"] == summary["max_abs_pitch_deg"]
 
 
-def test_cli_overrides_reach_the_run(tmp_path):
+def test_cli_overrides_reach_the_run(tmp_path, run_cli):
     js = tmp_path / "s.json"
     res = run_cli(
         "sim",
@@ -89,7 +88,7 @@ def test_cli_overrides_reach_the_run(tmp_path):
     assert (s["controller"], s["delay_samples"], s["steps"]) == ("none", 1, 50)
 
 
-def test_reproduce_writes_table_and_figures(tmp_path):
+def test_reproduce_writes_table_and_figures(tmp_path, run_cli):
     res = run_cli(
         "reproduce", "--duration", "2", "--out", str(tmp_path), env={"QT_QPA_PLATFORM": "offscreen"}
     )
@@ -105,7 +104,7 @@ def test_reproduce_writes_table_and_figures(tmp_path):
     assert cases["fig9"]["fell"] and not cases["fig13"]["fell"]
 
 
-def test_bench_command_writes_json_and_table(tmp_path):
+def test_bench_command_writes_json_and_table(tmp_path, run_cli):
     res = run_cli("bench", "--only", "sil,link", "--quick", "--out", str(tmp_path))
     assert res.returncode == 0, res.stderr
     data = json.loads((tmp_path / "bench.json").read_text())

@@ -16,7 +16,7 @@ import time
 from pathlib import Path
 
 import pytest
-from conftest_vmcu import ROOT, build_testfw, open_port, roundtrip, run_command, ticks
+from vmcu_helpers import open_port, roundtrip, run_command, ticks
 
 from hil_bench import vmcu
 from hil_bench.errors import RunError, UserError
@@ -24,8 +24,8 @@ from hil_bench.vmcu import VirtualMCU
 
 
 @pytest.fixture(scope="module")
-def fw() -> Path:
-    return build_testfw()
+def fw(testfw: Path) -> Path:
+    return testfw
 
 
 @pytest.mark.parametrize("mode", ["lockstep", "realtime"])
@@ -225,7 +225,7 @@ def test_gdb_server(fw: Path) -> None:
         mcu.check()
 
 
-def test_cli_vmcu_runs_until_ctrl_c(fw: Path, tmp_path: Path) -> None:
+def test_cli_vmcu_runs_until_ctrl_c(fw: Path, tmp_path: Path, root: Path) -> None:
     link = tmp_path / "vmcu-tty"
     code = (
         "import argparse, sys; from hil_bench import vmcu; "
@@ -234,7 +234,7 @@ def test_cli_vmcu_runs_until_ctrl_c(fw: Path, tmp_path: Path) -> None:
     )
     proc = subprocess.Popen(
         [sys.executable, "-c", code, "vmcu", "--elf", str(fw / "echo.elf"), "--link", str(link)],
-        cwd=ROOT,
+        cwd=root,
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,

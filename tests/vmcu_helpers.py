@@ -1,46 +1,24 @@
-"""Helpers shared by test_vmcu.py and test_flash.py (imported, not a pytest conftest).
+"""Helpers for the virtual-MCU tests (test_vmcu.py, test_flash.py): plain functions on a
+serial port, an Intel HEX file or a subcommand; the test firmware itself comes from the
+``testfw`` fixture (tests/conftest.py).
 
-The tests run the real hil-vmcu (simavr) over a real pty, against the tiny test firmware
-in sim/testfw/ (built here with ``make -C sim testfw``), because the bench firmware is
-not there yet.
+Those tests run the real hil-vmcu (simavr) over a real pty, against the tiny test firmware
+in sim/testfw/ (echo, 1 kHz ticks, crash, halt, other MCUs); the bench firmware's own tests
+are in test_firmware.py.
 """
 
 from __future__ import annotations
 
 import argparse
-import shutil
 import struct
-import subprocess
 import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
 
-import pytest
 import serial
 
 from hil_bench.errors import UserError
-
-ROOT = Path(__file__).resolve().parent.parent
-TESTFW = ROOT / "sim" / "build" / "testfw"
-_built: dict[str, bool] = {}
-
-
-def build_testfw() -> Path:
-    """Build hil-vmcu and the test firmware once; skip when the toolchain is missing."""
-    if "testfw" not in _built:
-        for tool in ("make", "cc", "avr-gcc", "avr-objcopy"):
-            if shutil.which(tool) is None:
-                pytest.skip(f"{tool} not installed")
-        r = subprocess.run(
-            ["make", "-C", str(ROOT / "sim"), "-s", "all", "testfw"],
-            capture_output=True,
-            text=True,
-            timeout=300,
-        )
-        assert r.returncode == 0, r.stderr + r.stdout
-        _built["testfw"] = True
-    return TESTFW
 
 
 def open_port(path: str, timeout: float = 3.0) -> serial.Serial:
