@@ -58,7 +58,7 @@ def blueprint():  # type: ignore[no-untyped-def]
 
 
 class RerunRecorder:
-    """Writes ``path`` (.rrd) as the run goes; ``close`` writes the footer. With ``live_url``
+    """Writes ``path`` (.rrd) as the run goes; ``close`` flushes it (no footer). With ``live_url``
     (a gRPC URL of a viewer, see LiveViewer) the same data also streams there."""
 
     def __init__(self, path: Path, name: str, live_url: str | None = None) -> None:
