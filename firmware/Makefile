@@ -4,8 +4,9 @@
 #   make -C firmware            avr + host
 #   make -C firmware avr        build/avr/hil_fw.elf and .hex for SCENARIO (default
 #                               paper-delay2: its controller mode and delays), BAUD
-#                               (default 500000); prints avr-size, fails above 16 KiB flash
-#                               or 1 KiB static RAM
+#                               (default: the protocol's, hil_bench.link.protocol); the
+#                               clock and period come from hil_bench.codegen; prints
+#                               avr-size, fails above 16 KiB flash or 1 KiB static RAM
 #   make -C firmware host       build/host/libhilcore.so (what Python loads for SIL runs)
 #   make -C firmware sanitize   build/sanitize/libhilcore.so with ASan+UBSan (tests)
 #   make -C firmware clean
@@ -33,30 +34,33 @@ build/sanitize/libhilcore.so: $(CORE_SRC) $(CORE_HDR) Makefile
 
 # --- AVR firmware ---------------------------------------------------------------------
 SCENARIO  ?= paper-delay2
-BAUD      ?= 500000
+BAUD      ?=
 AVR_BUILD ?= build/avr
 PY        ?= $(abspath ../.venv/bin/python)
 MCU       := atmega328p
-F_CPU     := 16000000UL
 FLASH_MAX := 16384
 RAM_MAX   := 1024
 AVR_SRC   := $(CORE_SRC) $(wildcard avr/*.c)
 AVR_HDR   := $(CORE_HDR) $(wildcard avr/*.h)
 # avr-gcc's double is float, and avr-libc's fabsf is fabs: -Wdouble-promotion is noise here.
-AVR_CFLAGS := -mmcu=$(MCU) -DF_CPU=$(F_CPU) -DBAUD=$(BAUD)UL -Os -std=gnu99 \
+AVR_CFLAGS := -mmcu=$(MCU) -Os -std=gnu99 \
 	-Wall -Wextra -Werror -Wshadow -ffunction-sections -fdata-sections -Icore -I$(AVR_BUILD)
 
 avr: $(AVR_BUILD)/hil_fw.hex
 
-# Regenerated from config/ on every build; the file changes only when the parameters do.
+# Regenerated from config/ on every build; the files change only when their values do.
+# target_gen.h: F_CPU, BAUD and the period in cycles.
+GEN := $(AVR_BUILD)/params_gen.h $(AVR_BUILD)/target_gen.h
 $(AVR_BUILD)/params_gen.h: FORCE
 	@mkdir -p $(@D)
-	@cd .. && $(PY) -m hil_bench.codegen --scenario $(SCENARIO) -o $(abspath $@) >/dev/null
+	@cd .. && $(PY) -m hil_bench.codegen --scenario $(SCENARIO) $(if $(BAUD),--baud $(BAUD)) \
+	    -o $(abspath $(@D)) >/dev/null
+$(AVR_BUILD)/target_gen.h: $(AVR_BUILD)/params_gen.h
 
 # The build id is a checksum of everything that goes into the image.
-$(AVR_BUILD)/hil_fw.elf: $(AVR_SRC) $(AVR_HDR) $(AVR_BUILD)/params_gen.h Makefile
+$(AVR_BUILD)/hil_fw.elf: $(AVR_SRC) $(AVR_HDR) $(GEN) Makefile
 	@mkdir -p $(@D)
-	avr-gcc $(AVR_CFLAGS) -DHIL_BUILD_ID=0x$$(cat $(AVR_SRC) $(AVR_HDR) $(AVR_BUILD)/params_gen.h \
+	avr-gcc $(AVR_CFLAGS) -DHIL_BUILD_ID=0x$$(cat $(AVR_SRC) $(AVR_HDR) $(GEN) \
 	    | cksum | awk '{printf "%08x", $$1}')ul -Wl,--gc-sections -o $@ $(AVR_SRC) -lm
 
 $(AVR_BUILD)/hil_fw.hex: $(AVR_BUILD)/hil_fw.elf

@@ -23,7 +23,6 @@ from hil_bench.config import load_run
 from hil_bench.link.protocol import DEFAULT_BAUD
 
 BAUDS = (115_200, 250_000, 500_000, 1_000_000)
-PERIOD_CYCLES = 160_000  # 10 ms at 16 MHz
 RAM_SIZE = 2048  # ATmega328P SRAM
 
 
@@ -41,16 +40,16 @@ def _median_rate(fn: Callable[[], int], repeats: int) -> float:
 
 def bench_sil(steps: int = 5000, repeats: int = 5) -> dict[str, Any]:
     """SIL steps/s (plant + C core + recording), the plant alone, the core alone."""
+    from hil_bench.api import run_config
     from hil_bench.core import Core, params_for_run
     from hil_bench.plant import Plant
-    from hil_bench.sil import run_sil
 
     run = load_run("paper-delay2", duration_s=steps / 100)
-    duties = run_sil(run)[0][["duty_l", "duty_r"]].tolist()
+    duties = run_config(run).arrays[["duty_l", "duty_r"]].tolist()
     frame = Plant(run).sense()
 
     def sil() -> int:
-        run_sil(run)
+        run_config(run)
         return steps
 
     def plant() -> int:  # replaying a closed-loop run's duties, so it stays up
@@ -135,20 +134,19 @@ def _sizes(elf: Path) -> tuple[int, int]:
 def bench_firmware(duration: float = 10.0) -> dict[str, Any]:
     """Control-step cycles over paper-delay2 closed loop in lockstep, flash, RAM, stack
     high-water mark, and the virtual MCU's lockstep speed for the 100 Hz loop."""
-    from hil_bench.bench.hil import HilOptions, run_on_vmcu
-    from hil_bench.records import load_arrays
+    from hil_bench.api import run_config
 
-    run = load_run("paper-delay2", duration_s=duration)
-    with tempfile.TemporaryDirectory() as tmp:
-        s = run_on_vmcu(run, HilOptions(port="", target="vmcu", mode="lockstep",
-                                        status_line=False, rerun=False), Path(tmp))
-        cycles = load_arrays(tmp)["fw_cycles"].astype(float)
+    res = run_config(load_run("paper-delay2", duration_s=duration), target="vmcu",
+                     mode="lockstep")
+    s = res.summary
+    cycles = res.arrays["fw_cycles"].astype(float)
+    period_cycles = s["firmware"]["f_cpu"] / s["rate_hz"]
     flash, ram = _sizes(Path(s["firmware"]["elf"]))
     stack_free = (s["mcu_status"] or {}).get("stack_free")
     return {
         "cycles_p50": float(np.median(cycles)),
         "cycles_max": float(cycles.max()),
-        "cycles_share_of_period_max": float(cycles.max()) / PERIOD_CYCLES,
+        "cycles_share_of_period_max": float(cycles.max()) / period_cycles,
         "flash_bytes": flash,
         "static_ram_bytes": ram,
         "stack_high_water_bytes": None if stack_free is None else RAM_SIZE - ram - stack_free,
@@ -162,8 +160,9 @@ def bench_firmware(duration: float = 10.0) -> dict[str, Any]:
 
 def _run_at_rate(rate_hz: float, duration: float, baud: int = DEFAULT_BAUD,
                  rerun: bool = False) -> dict[str, Any]:
-    """A real-time run of paper-delay2 at ``rate_hz`` and ``baud`` (firmware built for both)."""
-    from hil_bench.bench.hil import HilOptions, run_on_vmcu
+    """A real-time run of paper-delay2 at ``rate_hz`` and ``baud`` (firmware built for both:
+    the configured rate is replaced, as a scenario written for that rate would give it)."""
+    from hil_bench.api import run_config
 
     run = load_run("paper-delay2", duration_s=duration)
     if rate_hz != run.vehicle.sampling.rate_hz:
@@ -171,9 +170,8 @@ def _run_at_rate(rate_hz: float, duration: float, baud: int = DEFAULT_BAUD,
         run = dataclasses.replace(run, vehicle=dataclasses.replace(run.vehicle,
                                                                    sampling=sampling))
     with tempfile.TemporaryDirectory() as tmp:
-        return run_on_vmcu(run, HilOptions(port="", target="vmcu", mode="realtime", baud=baud,
-                                           rate_hz=rate_hz, status_line=False, rerun=rerun),
-                           Path(tmp))
+        return run_config(run, target="vmcu", mode="realtime", baud=baud, out=Path(tmp) / "run",
+                          rerun=rerun).summary
 
 
 def _timing(s: dict[str, Any]) -> dict[str, Any]:
@@ -228,8 +226,7 @@ def bench_soak(minutes: float = 30.0) -> dict[str, Any]:
     sleeps in between)."""
     import threading
 
-    from hil_bench.bench.hil import HilOptions, run_on_vmcu
-    from hil_bench.records import load_arrays
+    from hil_bench.api import run_config
 
     samples: list[tuple[float, dict[str, float]]] = []
     done = threading.Event()
@@ -244,11 +241,11 @@ def bench_soak(minutes: float = 30.0) -> dict[str, Any]:
     with tempfile.TemporaryDirectory() as tmp:
         th.start()
         try:
-            s = run_on_vmcu(run, HilOptions(port="", target="vmcu", mode="realtime",
-                                            status_line=False), Path(tmp))
+            res = run_config(run, target="vmcu", mode="realtime", out=Path(tmp) / "run")
         finally:
             done.set()
-        late = load_arrays(tmp)["lateness_us"].astype(float)
+        s = res.summary
+        late = res.arrays["lateness_us"].astype(float)
     warm = [m for t, m in samples if t >= 60.0] or [m for _, m in samples]
     first, last = (warm[0], warm[-1]) if warm else ({}, {})
     return {

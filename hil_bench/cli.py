@@ -16,8 +16,8 @@ COMMAND_MODULES = [
     "hil_bench.commands.run",
     "hil_bench.commands.compare",
     "hil_bench.commands.bench",
-    "hil_bench.vmcu",
-    "hil_bench.flash",
+    "hil_bench.commands.vmcu",
+    "hil_bench.commands.flash",
 ]
 
 

@@ -16,9 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from hil_bench.errors import UserError
-
-CONFIG_DIR = Path(__file__).resolve().parent.parent / "config"
-SCENARIO_DIR = CONFIG_DIR / "scenarios"
+from hil_bench.paths import CONFIG_DIR, SCENARIO_DIR
 
 CONTROLLER_MODES = ("none", "mpc", "mpc+tdc")
 MAX_DELAY = 6  # HIL_MAX_DELAY in firmware/core/hil_core.h

@@ -1,32 +1,27 @@
 """The controller core (firmware/core/, C) loaded from its host build with ctypes.
 
 There is no Python copy of the controller: SIL runs call the same C code the firmware runs.
-The ctypes structs mirror firmware/core/hil_core.h; ``Core`` checks the sizes against the
-library's own (hil_core_abi) so a layout drift fails loudly instead of corrupting memory.
+The ctypes structs mirror firmware/core/hil_core.h; loading the library compares every
+field's name, offset and size and every shared constant with the compiled core's own
+(hil_layout.c), so a layout drift fails loudly instead of feeding the controller wrong
+values.
 """
 
 from __future__ import annotations
 
 import ctypes as C
+import itertools
 import math
-import os
-import subprocess
 from pathlib import Path
 
-from hil_bench.config import RunConfig
-from hil_bench.errors import UserError
+from hil_bench.build import build_host_lib
+from hil_bench.config import MAX_DELAY, RunConfig
+from hil_bench.link.protocol import DUTY_FULL_SCALE, Flag
 from hil_bench.plant.plant import motor_params
 from hil_bench.plant.sensors import SensorFrame
 
-ROOT = Path(__file__).resolve().parent.parent
-FIRMWARE_DIR = ROOT / "firmware"
-HOST_LIB = FIRMWARE_DIR / "build" / "host" / "libhilcore.so"
-MODES = {"none": 0, "mpc": 1, "mpc+tdc": 2}
-
-FLAG_BALANCING = 0x01
-FLAG_SATURATED = 0x02
-FLAG_TILT_CUTOFF = 0x04
-FLAG_FAILSAFE = 0x08
+MODES = {"none": 0, "mpc": 1, "mpc+tdc": 2}  # HIL_MODE_*
+MOTOR_SERIES, MOTOR_PM = 0, 1  # HIL_MOTOR_*
 
 
 class Params(C.Structure):
@@ -103,6 +98,56 @@ class Abi(C.Structure):
     _fields_ = [(n, C.c_uint16) for n in ("params", "sensor", "output", "ctrl")]
 
 
+class Field(C.Structure):
+    _fields_ = [("name", C.c_char_p), ("offset", C.c_uint16), ("size", C.c_uint16)]
+
+
+class Const(C.Structure):
+    _fields_ = [("name", C.c_char_p), ("value", C.c_int32)]
+
+
+# The structs the core describes (HIL_STRUCT_*) and the constants Python shares with it.
+MIRRORS: dict[int, type[C.Structure]] = {0: Params, 1: Sensor, 2: Output}
+CONSTANTS = {
+    "HIL_MAX_DELAY": MAX_DELAY,
+    **{f"HIL_MODE_{k.upper().replace('+', '_')}": v for k, v in MODES.items()},
+    "HIL_MOTOR_SERIES": MOTOR_SERIES,
+    "HIL_MOTOR_PM": MOTOR_PM,
+    "HIL_DUTY_FULL_SCALE": DUTY_FULL_SCALE,
+    **{f"HIL_FLAG_{f.name}": int(f) for f in Flag},
+}
+
+
+def c_fields(lib: C.CDLL, which: int) -> list[tuple[str, int, int]]:
+    """(name, offset, size) of each field of struct ``which`` as the library was compiled."""
+    n = C.c_uint8()
+    table = lib.hil_core_fields(which, C.byref(n))
+    return [(table[i].name.decode(), table[i].offset, table[i].size) for i in range(n.value)]
+
+
+def py_fields(cls: type[C.Structure]) -> list[tuple[str, int, int]]:
+    """The same for a ctypes mirror."""
+    return [(name, getattr(cls, name).offset, getattr(cls, name).size) for name, _ in cls._fields_]
+
+
+def check_layout(lib: C.CDLL, path: Path | str,
+                 mirrors: dict[int, type[C.Structure]] = MIRRORS,
+                 constants: dict[str, int] = CONSTANTS) -> None:
+    """Every mirrored field and shared constant must equal the compiled core's."""
+    for which, cls in mirrors.items():
+        ours, theirs = py_fields(cls), c_fields(lib, which)
+        for a, b in itertools.zip_longest(ours, theirs):
+            if a != b:
+                raise RuntimeError(f"{path}: {cls.__name__} field {a} differs from the core's "
+                                   f"{b} (name, offset, size): update hil_bench/core.py")
+    n = C.c_uint8()
+    table = lib.hil_core_constants(C.byref(n))
+    theirs_c = {table[i].name.decode(): table[i].value for i in range(n.value)}
+    if theirs_c != constants:
+        bad = sorted(set(theirs_c.items()) ^ set(constants.items()))
+        raise RuntimeError(f"{path}: constants differ from the core's: {bad[0]}")
+
+
 def params_for_run(run: RunConfig) -> Params:
     """The controller's parameters: the vehicle's nominal values (no scenario mismatch),
     the controller settings and the scenario's controller choices."""
@@ -123,7 +168,7 @@ def params_for_run(run: RunConfig) -> Params:
         tdc_gain=cs.tdc.gain, tdc_alpha=cs.tdc.alpha, h_max=cs.tdc.h_max,
         tilt_cutoff=math.radians(cs.safety.tilt_cutoff_deg),
         mode=MODES[sc.controller.mode],
-        motor_type=0 if mot.series else 1,
+        motor_type=MOTOR_SERIES if mot.series else MOTOR_PM,
         predict_delay=sc.controller.predict_delay,
         tdc_delay=run.tdc_delay,
     )  # fmt: skip
@@ -137,41 +182,14 @@ def params_hash(params: Params) -> int:
     return h
 
 
-def make_failure(res: subprocess.CompletedProcess[str]) -> str:
-    """The line of a failed make that says why: the compiler's first error, which says more
-    than make's closing "Error 1"; else the last line of output."""
-    lines = (res.stderr.strip() or res.stdout.strip() or "(no output)").splitlines()
-    errors = [ln.strip() for ln in lines if "error" in ln and not ln.startswith("make")]
-    return errors[0] if errors else lines[-1]
-
-
-def build_host_lib() -> Path:
-    """Build the host library if its sources changed (make decides); return its path."""
-    override = os.environ.get("HIL_BENCH_CORE_LIB")
-    if override:
-        return Path(override)
-    try:
-        res = subprocess.run(
-            ["make", "-s", "-C", str(FIRMWARE_DIR), "host"], capture_output=True, text=True
-        )
-    except FileNotFoundError:
-        raise UserError(
-            "cannot build the controller core: 'make' not found (run make setup)"
-        ) from None
-    if res.returncode != 0:
-        raise UserError(f"building the controller core failed: {make_failure(res)}")
-    return HOST_LIB
-
-
 _lib_cache: dict[Path | None, C.CDLL] = {}
 
 
 def load_lib(path: Path | None = None) -> C.CDLL:
     """The library at ``path``, or the host build (built once per process if needed)."""
     if path is None:
-        if None in _lib_cache:
-            return _lib_cache[None]
-        _lib_cache[None] = load_lib(build_host_lib())
+        if None not in _lib_cache:
+            _lib_cache[None] = load_lib(build_host_lib())
         return _lib_cache[None]
     if path not in _lib_cache:
         lib = C.CDLL(str(path))
@@ -184,14 +202,11 @@ def load_lib(path: Path | None = None) -> C.CDLL:
         lib.hil_core_abi.argtypes = [C.POINTER(Abi)]
         lib.hil_params_hash.argtypes = [C.POINTER(Params)]
         lib.hil_params_hash.restype = C.c_uint32
-        abi = Abi()
-        lib.hil_core_abi(C.byref(abi))
-        mine = (C.sizeof(Params), C.sizeof(Sensor), C.sizeof(Output))
-        if (abi.params, abi.sensor, abi.output) != mine:
-            raise RuntimeError(
-                f"{path}: struct sizes {abi.params, abi.sensor, abi.output} "
-                f"differ from hil_bench.core's {mine}: rebuild or update core.py"
-            )
+        lib.hil_core_fields.argtypes = [C.c_uint8, C.POINTER(C.c_uint8)]
+        lib.hil_core_fields.restype = C.POINTER(Field)
+        lib.hil_core_constants.argtypes = [C.POINTER(C.c_uint8)]
+        lib.hil_core_constants.restype = C.POINTER(Const)
+        check_layout(lib, path)
         _lib_cache[path] = lib
     return _lib_cache[path]
 

@@ -1,43 +1,26 @@
 """``hil-bench flash``: write the firmware HEX to a board through its serial bootloader.
 
-Runs avrdude with the programmer, part and baud rate of the board (arguments as a list,
-never through a shell). The virtual MCU in bootloader mode (``hil-bench vmcu
---bootloader uno``) is flashed the same way, which is how CI tests this command.
+Runs avrdude with the programmer, part and baud rate of the board (hil_bench.boards;
+arguments as a list, never through a shell). The virtual MCU in bootloader mode
+(``hil-bench vmcu --bootloader uno``) is flashed the same way, which is how CI tests this
+command. The command line is hil_bench.commands.flash.
 """
 
 from __future__ import annotations
 
-import argparse
 import os
 import re
 import shutil
 import subprocess
-import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
+from hil_bench.boards import AVRDUDE_PART, BOARDS
 from hil_bench.errors import RunError, UserError
-from hil_bench.vmcu import _rel
+from hil_bench.paths import FIRMWARE_DIR, rel
 
-ROOT = Path(__file__).resolve().parent.parent
-DEFAULT_HEX = ROOT / "firmware" / "build" / "avr" / "hil_fw.hex"
-PART = "m328p"
-
-
-@dataclass(frozen=True)
-class Board:
-    programmer: str
-    baud: int
-    bootloader: str
-
-
-BOARDS: dict[str, Board] = {
-    "uno": Board("arduino", 115200, "optiboot"),
-    "nano": Board("arduino", 115200, "optiboot (new bootloader)"),
-    "nano-old": Board("arduino", 57600, "ATmegaBOOT (old bootloader)"),
-}
+DEFAULT_HEX = FIRMWARE_DIR / "build" / "avr" / "hil_fw.hex"
 
 # avrdude lines that say nothing about why it failed.
 _NOISE = (
@@ -90,7 +73,7 @@ def avrdude_command(avrdude: str, board: str, port: str, hex_path: Path) -> list
         "-c",
         b.programmer,
         "-p",
-        PART,
+        AVRDUDE_PART,
         "-P",
         port,
         "-b",
@@ -104,7 +87,7 @@ def _check_hex(hex_path: Path) -> None:
     if not hex_path.exists():
         if hex_path.resolve() == DEFAULT_HEX.resolve():
             raise UserError(
-                f"the firmware is not built: {_rel(DEFAULT_HEX)} is missing "
+                f"the firmware is not built: {rel(DEFAULT_HEX)} is missing "
                 "(build it: make -C firmware avr)"
             )
         raise UserError(f"HEX file not found: {hex_path}")
@@ -163,32 +146,3 @@ def flash(
         seconds=seconds,
         output=out,
     )
-
-
-def register(sub: Any) -> None:
-    p = sub.add_parser("flash", help="write the firmware to a board (avrdude)", description=__doc__)
-    p.add_argument("--board", required=True, choices=sorted(BOARDS), help="the board")
-    p.add_argument("--port", required=True, help="its serial port (or a virtual MCU's pty)")
-    p.add_argument(
-        "--hex",
-        type=Path,
-        default=DEFAULT_HEX,
-        help=f"Intel HEX to write (default {_rel(DEFAULT_HEX)})",
-    )
-    p.add_argument("--avrdude", default="avrdude", help="avrdude executable (default: on PATH)")
-    p.set_defaults(func=cmd_flash)
-
-
-def cmd_flash(args: argparse.Namespace) -> int:
-    b = BOARDS[args.board]
-    prepare(args.board, args.port, args.hex, args.avrdude)  # one-line errors before anything
-    print(
-        f"hil-bench flash: {args.hex} -> {args.board} on {args.port} "
-        f"(avrdude -c {b.programmer} -p {PART} -b {b.baud})",
-        file=sys.stderr,
-        flush=True,
-    )
-    res = flash(args.board, args.port, args.hex, avrdude=args.avrdude)
-    size = f"{res.bytes_verified} bytes" if res.bytes_verified is not None else "flash"
-    print(f"hil-bench flash: {size} written and verified in {res.seconds:.1f} s")
-    return 0

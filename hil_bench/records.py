@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import math
+import operator
 from pathlib import Path
 from typing import Any
 
@@ -17,6 +18,7 @@ import numpy as np
 
 ARRAYS_FILE = "arrays.npy"
 SUMMARY_FILE = "summary.json"
+FLUSH_EVERY = 25  # rows between hand-overs to a streaming rerun recorder (it batches further)
 
 # (name, dtype, unit/meaning) - the recording's columns, also documented in docs/bench.md
 COLUMNS: list[tuple[str, str, str]] = [
@@ -59,6 +61,10 @@ COLUMNS: list[tuple[str, str, str]] = [
 DTYPE = np.dtype([(n, t) for n, t, _ in COLUMNS])
 
 
+NAMES = tuple(DTYPE.names)
+_ROW = operator.itemgetter(*NAMES)  # a row dict -> its values in COLUMNS order
+
+
 class ArrayRecorder:
     """Rows written into a pre-sized memory-mapped .npy file."""
 
@@ -68,35 +74,58 @@ class ArrayRecorder:
         self.arr = np.lib.format.open_memmap(path, mode="w+", dtype=DTYPE, shape=(rows,))
         self.rows = 0
 
-    def write(self, row: tuple[Any, ...]) -> None:
-        """One row in COLUMNS order, without the trailing ``valid``."""
-        self.arr[self.rows] = (*row, 1)
+    def write(self, row: dict[str, Any]) -> None:
+        """One row by column name: every name of COLUMNS but ``valid`` (a KeyError names
+        a column nobody filled)."""
+        row["valid"] = 1
+        self.arr[self.rows] = _ROW(row)
         self.rows += 1
-
-    def flush(self) -> None:
-        self.arr.flush()
 
     def close(self) -> None:
         self.arr.flush()
         del self.arr
 
 
-class MemoryRecorder:
+class MemoryRecorder(ArrayRecorder):
     """The same rows kept in memory, for runs that write no files."""
 
     def __init__(self, rows: int) -> None:
         self.arr = np.zeros(rows, dtype=DTYPE)
         self.rows = 0
 
-    def write(self, row: tuple[Any, ...]) -> None:
-        self.arr[self.rows] = (*row, 1)
-        self.rows += 1
-
-    def flush(self) -> None:
-        pass
-
     def close(self) -> None:
         pass
+
+
+class Recording:
+    """A run's recorders: the arrays, and the rerun recording if asked for. ``stream``
+    hands rows to rerun as the run goes (HIL runs: a viewer may watch); otherwise rerun
+    gets them all in one batch at the end (SIL runs: the arrays were on disk as it went)."""
+
+    def __init__(self, arrays: ArrayRecorder, rerun: Any = None, stream: bool = True) -> None:
+        self.arrays, self.rerun, self.stream = arrays, rerun, stream
+
+    @property
+    def rows(self) -> int:
+        return self.arrays.rows
+
+    def write(self, row: dict[str, Any]) -> None:
+        a = self.arrays
+        a.write(row)
+        if self.stream and self.rerun is not None and a.rows % FLUSH_EVERY == 0:
+            self.rerun.flush(a.arr, a.rows)
+
+    def close(self) -> np.ndarray:
+        """Flush and close everything; returns a copy of the recorded rows."""
+        a = self.arrays
+        arr = np.array(a.arr[: a.rows])
+        try:
+            if self.rerun is not None:
+                self.rerun.flush(arr, len(arr), final=True)
+                self.rerun.close()
+        finally:
+            a.close()
+        return arr
 
 
 def load_arrays(path: Path | str) -> np.ndarray:

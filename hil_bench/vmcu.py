@@ -2,12 +2,12 @@
 
 ``VirtualMCU`` runs ``sim/build/hil-vmcu`` (built with ``make -C sim`` when needed) and
 gives the port its UART0 is on; the bench, avrdude or any serial tool opens that port as
-if it were a board. ``hil-bench vmcu`` runs it standalone. See docs/vmcu.md.
+if it were a board. ``hil-bench vmcu`` (hil_bench.commands.vmcu) runs it standalone. See
+docs/vmcu.md.
 """
 
 from __future__ import annotations
 
-import argparse
 import collections
 import contextlib
 import os
@@ -21,52 +21,20 @@ import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from types import FrameType, TracebackType
-from typing import IO, Any
+from types import TracebackType
+from typing import IO
 
+from hil_bench.boards import BOARDS, F_CPU, MCU
+from hil_bench.build import VMCU_BIN, build_sim
 from hil_bench.errors import RunError, UserError
+from hil_bench.paths import FIRMWARE_DIR, SIM_DIR, rel
 
-ROOT = Path(__file__).resolve().parent.parent
-SIM_DIR = ROOT / "sim"
-VMCU_BIN = SIM_DIR / "build" / "hil-vmcu"
-DEFAULT_ELF = ROOT / "firmware" / "build" / "avr" / "hil_fw.elf"
-DEFAULT_LINK = Path("/tmp/hil-bench-vmcu")
-ARDUINO_BOOTLOADERS = Path("/usr/share/arduino/hardware/arduino/avr/bootloaders")
+DEFAULT_ELF = FIRMWARE_DIR / "build" / "avr" / "hil_fw.elf"
 MODES = ("lockstep", "realtime")
 
 # Exit status of hil-vmcu (sim/hil_vmcu.c).
 EXIT_STOPPED, EXIT_RUNTIME, EXIT_USAGE, EXIT_CRASHED, EXIT_HALTED = 0, 1, 2, 3, 4
 
-
-def _rel(path: Path) -> str:
-    """A path as the user knows it: relative to the project root when inside it."""
-    try:
-        return str(path.relative_to(ROOT))
-    except ValueError:
-        return str(path)
-
-
-@dataclass(frozen=True)
-class Bootloader:
-    hex: Path
-    baud: int
-    note: str
-
-
-# The Uno's (and the new Nano's) optiboot is built by sim/Makefile from the source in
-# Debian's arduino-core-avr: the package's prebuilt optiboot_atmega328.hex is 532 bytes and
-# runs past the end of the flash (see sim/Makefile). ATmegaBOOT is used as shipped.
-BOOTLOADERS: dict[str, Bootloader] = {
-    "uno": Bootloader(
-        SIM_DIR / "build" / "boot" / "optiboot_atmega328.hex", 115200, "optiboot 4.4"
-    ),
-    "nano": Bootloader(
-        SIM_DIR / "build" / "boot" / "optiboot_atmega328.hex", 115200, "optiboot 4.4"
-    ),
-    "nano-old": Bootloader(
-        ARDUINO_BOOTLOADERS / "atmega" / "ATmegaBOOT_168_atmega328.hex", 57600, "ATmegaBOOT"
-    ),
-}
 
 _REPORT_RE = re.compile(
     r"ran (?P<cycles>\d+) cycles \((?P<emu>[\d.]+) s emulated\) in (?P<wall>[\d.]+) s: "
@@ -74,10 +42,6 @@ _REPORT_RE = re.compile(
 )
 _READY_RE = re.compile(r"UART0 on (?P<pty>/\S+)")
 _ERROR_PREFIX = "hil-vmcu: error: "
-
-_build_lock = threading.Lock()
-_built = False
-
 
 @dataclass(frozen=True)
 class VmcuReport:
@@ -108,40 +72,11 @@ def _last_line(text: str) -> str:
     return lines[-1] if lines else ""
 
 
-def build_sim(targets: tuple[str, ...] = ()) -> Path:
-    """Build sim/ (``make -C sim [targets]``) once per process; returns hil-vmcu's path."""
-    global _built
-    with _build_lock:
-        if _built and not targets:
-            return VMCU_BIN
-        make = shutil.which("make")
-        if make is None:
-            if VMCU_BIN.exists() and not targets:
-                return VMCU_BIN
-            raise UserError("cannot build the virtual MCU: make not found (apt-get install make)")
-        try:
-            r = subprocess.run(
-                [make, "-C", str(SIM_DIR), "--no-print-directory", "-s", *targets],
-                capture_output=True,
-                text=True,
-                timeout=300,
-            )
-        except subprocess.TimeoutExpired as e:
-            raise UserError("building the virtual MCU (make -C sim) timed out") from e
-        if r.returncode != 0:
-            raise UserError(
-                f"cannot build the virtual MCU (make -C sim): {_last_line(r.stderr + r.stdout)}"
-            )
-        if not targets:
-            _built = True
-        return VMCU_BIN
-
-
 def resolve_bootloader(name: str | os.PathLike[str]) -> Path:
     """A board name (uno, nano, nano-old) or a path to an Intel HEX bootloader."""
     key = str(name)
-    if key in BOOTLOADERS:
-        path = BOOTLOADERS[key].hex
+    if key in BOARDS:
+        path = BOARDS[key].bootloader_hex
         if not path.exists():
             raise UserError(
                 f"bootloader for {key} not found: {path} (needs Debian's arduino-core-avr"
@@ -152,7 +87,7 @@ def resolve_bootloader(name: str | os.PathLike[str]) -> Path:
     path = Path(name)
     if not path.exists():
         raise UserError(
-            f"bootloader not found: {name} (give a HEX file or one of {', '.join(BOOTLOADERS)})"
+            f"bootloader not found: {name} (give a HEX file or one of {', '.join(BOARDS)})"
         )
     return path
 
@@ -162,7 +97,7 @@ def _check_elf(elf: Path) -> None:
         return
     if elf.resolve() == DEFAULT_ELF.resolve():
         raise UserError(
-            f"the firmware is not built: {_rel(DEFAULT_ELF)} is missing "
+            f"the firmware is not built: {rel(DEFAULT_ELF)} is missing "
             "(build it: make -C firmware avr)"
         )
     raise UserError(f"ELF not found: {elf}")
@@ -191,8 +126,8 @@ class VirtualMCU:
         vcd: str | os.PathLike[str] | None = None,
         gdb_port: int | None = None,
         *,
-        mcu: str = "atmega328p",
-        freq: int = 16_000_000,
+        mcu: str = MCU,
+        freq: int = F_CPU,
         step_ms: float | None = None,
         reset_on_open: bool | None = None,
         flash_out: str | os.PathLike[str] | None = None,
@@ -461,88 +396,3 @@ class VirtualMCU:
             if line.startswith(_ERROR_PREFIX):
                 return line[len(_ERROR_PREFIX) :]
         return _last_line(self.output).removeprefix("hil-vmcu: ")
-
-
-# -- hil-bench vmcu ---------------------------------------------------------------------
-
-
-def register(sub: Any) -> None:
-    p = sub.add_parser(
-        "vmcu",
-        help="run the firmware in the virtual MCU (simavr), UART0 on a pty",
-        description=__doc__,
-    )
-    what = p.add_mutually_exclusive_group()
-    what.add_argument(
-        "--elf",
-        type=Path,
-        help=f"firmware ELF (default: {_rel(DEFAULT_ELF)})",
-    )
-    what.add_argument(
-        "--bootloader",
-        choices=sorted(BOOTLOADERS),
-        help="start with this board's bootloader and empty application flash, "
-        "ready for hil-bench flash",
-    )
-    p.add_argument(
-        "--link",
-        type=Path,
-        default=DEFAULT_LINK,
-        help=f"symlink to the pty (default {DEFAULT_LINK})",
-    )
-    p.add_argument(
-        "--mode",
-        choices=MODES,
-        help="lockstep (fast, for CI) or realtime; default lockstep, realtime with --bootloader",
-    )
-    p.add_argument("--vcd", type=Path, help="write a VCD trace (UART0 bytes, ports B, C, D)")
-    p.add_argument("--gdb", type=int, metavar="PORT", help="GDB server on PORT (starts halted)")
-    p.add_argument(
-        "--step-ms",
-        type=float,
-        help="lockstep: emulated time from one burst of input to the next (default 10)",
-    )
-    p.add_argument("--flash-out", type=Path, help="save the flash as Intel HEX on exit")
-    p.add_argument("-v", "--verbose", action="store_true", help="show simavr's messages")
-    p.set_defaults(func=cmd_vmcu)
-
-
-def cmd_vmcu(args: argparse.Namespace) -> int:
-    def on_term(signum: int, frame: FrameType | None) -> None:
-        raise KeyboardInterrupt
-
-    old = signal.signal(signal.SIGTERM, on_term)
-    mcu = VirtualMCU(
-        elf=args.elf,
-        bootloader=args.bootloader,
-        link=args.link,
-        mode=args.mode,
-        vcd=args.vcd,
-        gdb_port=args.gdb,
-        step_ms=args.step_ms,
-        flash_out=args.flash_out,
-        verbose=args.verbose,
-        echo_stderr=args.verbose,
-    )
-    try:
-        with mcu:
-            what = (
-                f"bootloader {args.bootloader} ({BOOTLOADERS[args.bootloader].baud} baud)"
-                if args.bootloader
-                else str(mcu.elf)
-            )
-            print(mcu.port, flush=True)
-            print(
-                f"hil-bench vmcu: {what} on {mcu.port} -> {mcu.pty}, "
-                f"{args.mode or ('realtime' if args.bootloader else 'lockstep')}; "
-                "Ctrl-C stops it",
-                file=sys.stderr,
-                flush=True,
-            )
-            with contextlib.suppress(KeyboardInterrupt):
-                mcu.wait()
-    finally:
-        signal.signal(signal.SIGTERM, old)
-    if mcu.report is not None:
-        print(f"hil-bench vmcu: {mcu.report.line}", file=sys.stderr)
-    return 0

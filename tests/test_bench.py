@@ -54,7 +54,7 @@ def test_lockstep_run_stays_up_and_writes_a_complete_run_directory(lockstep_runs
 def test_vmcu_firmware_is_built_for_the_runs_baud(tmp_path, run_cli):
     """--baud with the virtual MCU is the firmware's USART speed (simavr paces the UART by
     UBRR, not the pty), and the wire-time floor is computed for it."""
-    from hil_bench.bench.hil import rtt_limit_ms
+    from hil_bench.runner.summary import rtt_limit_ms
 
     res = run_cli("run", "--mode", "lockstep", "--baud", "1000000", "--duration", "1",
                   "--quiet", "--out", str(tmp_path / "run"), "--json", str(tmp_path / "s.json"))
@@ -180,8 +180,7 @@ def test_dashboard_renders_a_run_offscreen(lockstep_runs, tmp_path, run_cli):
     (["--faults", "drop=2"], "faults: drop='2': expected a probability in [0, 1]"),
     (["--faults", "nope=1"], "faults: unknown"),
     (["--baud", "0"], "--baud 0: must be a positive number"),
-    (["--rate", "50"], "--rate 50 Hz differs from"),
-    (["--rate", "0"], "--rate 0: must be a positive rate"),
+    (["--rate", "100"], "unrecognized arguments: --rate"),  # the rate is config/'s
     (["--baud", "3000000"], "building the firmware failed: "),  # USART cannot make it
 ])
 def test_bad_run_options_are_one_line_errors(args, expect, tmp_path, run_cli):

@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 
 from hil_bench.config import load_run
-from hil_bench.core import FLAG_BALANCING, FLAG_TILT_CUTOFF, Abi, Core, load_lib, params_for_run
+from hil_bench.core import Abi, Core, load_lib, params_for_run
+from hil_bench.link.protocol import Flag
 from hil_bench.plant import Plant
 from hil_bench.plant.dynamics import make_deriv
 from hil_bench.plant.sensors import SensorFrame
@@ -31,6 +32,26 @@ def test_struct_layouts_match_the_library():
         ctypes.sizeof(Sensor),
         ctypes.sizeof(Output),
     )
+
+
+def test_every_field_offset_and_constant_is_checked_against_the_core():
+    """Sizes alone miss two fields of one type swapped: the layout check compares each
+    field's name, offset and size with the compiled core's, and the shared constants."""
+    from hil_bench.core import CONSTANTS, MIRRORS, Params, c_fields, check_layout, py_fields
+
+    lib = load_lib()
+    check_layout(lib, "core")  # the real mirrors agree
+    assert [f[0] for f in c_fields(lib, 0)] == [n for n, _ in Params._fields_]
+    fields = list(Params._fields_)
+    i, j = fields.index(("k_pitch", ctypes.c_float)), fields.index(("k_rate", ctypes.c_float))
+    fields[i], fields[j] = fields[j], fields[i]
+    swapped = type("Params", (ctypes.Structure,), {"_fields_": fields})
+    assert ctypes.sizeof(swapped) == ctypes.sizeof(Params)  # a size check would pass
+    assert py_fields(swapped) != py_fields(Params)
+    with pytest.raises(RuntimeError, match="k_rate"):
+        check_layout(lib, "core", {**MIRRORS, 0: swapped})
+    with pytest.raises(RuntimeError, match="HIL_DUTY_FULL_SCALE"):
+        check_layout(lib, "core", constants={**CONSTANTS, "HIL_DUTY_FULL_SCALE": 32768})
 
 
 def _plant_accel(pp, state, tau):
@@ -81,11 +102,11 @@ def test_mode_none_gives_zero_duty_and_tilt_cutoff_stops_motors():
         assert tuple(out.duty) == (0, 0) and out.flags == 0
     core = Core(params_for_run(load_run("paper-nodelay", controller="mpc+tdc")))
     out = core.step(SensorFrame(gyro=0, acc_x=0, acc_z=8192, enc_l=0, enc_r=0))
-    assert out.flags & FLAG_BALANCING
+    assert out.flags & Flag.BALANCING
     tilted = SensorFrame(gyro=0, acc_x=-4000, acc_z=4000, enc_l=0, enc_r=0)  # 45 deg
     core = Core(params_for_run(load_run("paper-nodelay", controller="mpc+tdc")))
     out = core.step(tilted)
-    assert out.flags & FLAG_TILT_CUTOFF and tuple(out.duty) == (0, 0)
+    assert out.flags & Flag.TILT_CUTOFF and tuple(out.duty) == (0, 0)
 
 
 def test_reset_forgets_history_but_keeps_the_vehicle_estimates():
@@ -124,10 +145,10 @@ def test_sanitizer_build_runs_every_scenario_clean(root):
     ).stdout.strip()
     code = (
         "from hil_bench.config import list_scenarios, load_run\n"
-        "from hil_bench.sil import run_sil\n"
+        "from hil_bench.api import run_config\n"
         "for n in list_scenarios():\n"
         "    for c in ('none', 'mpc', 'mpc+tdc'):\n"
-        "        run_sil(load_run(n, controller=c, duration_s=2.0))\n"
+        "        run_config(load_run(n, controller=c, duration_s=2.0))\n"
         "print('clean')\n"
     )
     env = {

@@ -10,12 +10,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from hil_bench.api import run_config
 from hil_bench.config import load_run
 from hil_bench.core import params_for_run, params_hash
 from hil_bench.link import Actuate, Flag, Link, Sensor, Status, StatusRequest, open_transport
 from hil_bench.link.protocol import PROTOCOL_VERSION, ErrorCode, encode_frame
 from hil_bench.plant import Plant
-from hil_bench.sil import run_sil
 from hil_bench.vmcu import VirtualMCU
 
 ELF = Path(__file__).resolve().parent.parent / "firmware" / "build" / "avr" / "hil_fw.elf"
@@ -92,7 +92,7 @@ def test_firmware_duties_equal_the_host_build_on_a_recorded_sequence(firmware):
     the hot path would show here within a few hundred samples, because with the plant out
     of the loop the controller's own loops amplify any difference (docs/firmware.md)."""
     run = load_run("paper-delay2", duration_s=5.0)
-    rec, _ = run_sil(run)
+    rec = run_config(run).arrays
     duty_diff, pitch_diff = [], []
     with VirtualMCU(firmware, mode="lockstep") as mcu:
         link = Link(open_transport(mcu.port, BAUD))
@@ -198,7 +198,7 @@ def test_a_duplicated_sensor_frame_is_answered_again_without_a_second_step(firmw
     """A link that duplicates frames must not make the controller step twice on one sample:
     the firmware answers the repeated SENSOR with the very same ACTUATE bytes."""
     run = load_run("paper-delay2", duration_s=1.0)
-    rec, _ = run_sil(run)
+    rec = run_config(run).arrays
     with VirtualMCU(firmware, mode="lockstep") as mcu:
         port = open_transport(mcu.port, BAUD)
         link = Link(port)

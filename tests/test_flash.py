@@ -10,8 +10,10 @@ import pytest
 from vmcu_helpers import read_hex, run_command, wait_for_echo
 
 from hil_bench import flash
+from hil_bench.boards import BOARDS
+from hil_bench.commands import flash as flash_cmd
 from hil_bench.errors import RunError, UserError
-from hil_bench.vmcu import BOOTLOADERS, VirtualMCU
+from hil_bench.vmcu import VirtualMCU
 
 needs_avrdude = pytest.mark.skipif(shutil.which("avrdude") is None, reason="avrdude missing")
 
@@ -25,14 +27,14 @@ def fw(testfw: Path) -> Path:
 @pytest.mark.parametrize("board", ["nano-old", "uno"])
 def test_flash_virtual_board(fw: Path, tmp_path: Path, board: str) -> None:
     boot = "nano-old" if board == "nano-old" else "uno"
-    if not BOOTLOADERS[boot].hex.exists():
+    if not BOARDS[boot].bootloader_hex.exists():
         pytest.skip(f"no bootloader for {boot} (Debian's arduino-core-avr)")
     app = fw / "echo.hex"
     saved = tmp_path / "flash.hex"
     with VirtualMCU(bootloader=boot, flash_out=saved) as mcu:
         t0 = time.monotonic()
         code, line = run_command(
-            flash.register, ["flash", "--board", board, "--port", mcu.port, "--hex", str(app)]
+            flash_cmd.register, ["flash", "--board", board, "--port", mcu.port, "--hex", str(app)]
         )
         t_flash = time.monotonic() - t0
         assert code == 0, line
@@ -40,7 +42,7 @@ def test_flash_virtual_board(fw: Path, tmp_path: Path, board: str) -> None:
     mem = read_hex(saved)
     want = read_hex(app)
     assert {a: mem.get(a) for a in want} == want  # what avrdude verified is in the flash
-    boot_base = min(read_hex(BOOTLOADERS[boot].hex))
+    boot_base = min(read_hex(BOARDS[boot].bootloader_hex))
     assert all(a in want or a >= boot_base or v == 0xFF for a, v in mem.items())
     print(
         f"\n{board}: {len(want)} bytes written and verified in {t_flash:.2f} s, "
@@ -59,7 +61,7 @@ def test_missing_hex(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None
     port = tmp_path / "tty"
     port.touch()
     code, line = run_command(
-        flash.register,
+        flash_cmd.register,
         ["flash", "--board", "uno", "--port", str(port), "--hex", str(tmp_path / "no.hex")],
     )
     assert code == 2
@@ -86,7 +88,7 @@ def test_not_a_hex(tmp_path: Path) -> None:
 
 def test_missing_port(fw: Path, capsys: pytest.CaptureFixture[str]) -> None:
     code, line = run_command(
-        flash.register,
+        flash_cmd.register,
         ["flash", "--board", "nano", "--port", "/dev/ttyNOPE9", "--hex", str(fw / "echo.hex")],
     )
     assert code == 2

@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from hil_bench.bench.hil import HilOptions, run_on_vmcu
+from hil_bench.api import run_config
 from hil_bench.config import load_run
 from hil_bench.link import FaultConfig, Flag, Hello, Link, PtyPair, Sensor, Status, open_transport
 from hil_bench.link.protocol import StreamDecoder, encode_frame
@@ -30,9 +30,7 @@ ELF = Path(__file__).resolve().parent.parent / "firmware" / "build" / "avr" / "h
 
 def faulty_run(tmp_path: Path, spec: str, duration: float = 3.0) -> dict[str, Any]:
     run = load_run("paper-delay2", duration_s=duration)
-    opts = HilOptions(port="", target="vmcu", mode="realtime", status_line=False,
-                      faults=FaultConfig.parse(spec))
-    s = run_on_vmcu(run, opts, tmp_path / "run")
+    s = run_config(run, target="vmcu", faults=FaultConfig.parse(spec), out=tmp_path / "run").summary
     print(f"\n{spec}: fell {s['fell']}, misses {s['deadline_misses']}, injected "
           f"{s['faults']}, bench saw crc {s['crc_errors']} framing {s['framing_errors']} "
           f"gaps {s['dropped_frames']} dup {s['duplicate_frames']}; MCU {s['mcu_status']}")
@@ -110,24 +108,15 @@ class _Blackout:
 
 
 def test_link_loss_of_200_ms_engages_the_failsafe_and_control_resumes(tmp_path):
-    from hil_bench.bench import hil
-    from hil_bench.fwbuild import build_firmware
-    from hil_bench.scenario_io import write_resolved
-
     run = load_run("paper-delay2", duration_s=4.0)
     out = tmp_path / "run"
-    out.mkdir()
-    write_resolved(run, out / "scenario.toml")
-    elf = build_firmware(run, out / "scenario.toml")
     holder: dict[str, _Blackout] = {}
 
-    def open_port(port: str, baud: int) -> _Blackout:
-        holder["t"] = _Blackout(open_transport(port, baud), 1.5, 1.7)
+    def wrap(transport: Any) -> _Blackout:
+        holder["t"] = _Blackout(transport, 1.5, 1.7)
         return holder["t"]
 
-    with VirtualMCU(elf, mode="realtime") as mcu:
-        s = hil.run_hil(run, HilOptions(port=mcu.port, target="vmcu", status_line=False), out,
-                        open_port=open_port)
+    s = run_config(run, target="vmcu", out=out, wrap_transport=wrap).summary
     arr = load_arrays(out)
     print(f"\nblackout: {holder['t'].lost} frames lost, {s['deadline_misses']} misses, "
           f"{s['failsafe_events']} failsafe events, fell {s['fell']}")

@@ -5,9 +5,9 @@ import json
 import numpy as np
 import pytest
 
+from hil_bench.api import run_config
 from hil_bench.config import list_scenarios, load_run
 from hil_bench.records import load_arrays
-from hil_bench.sil import run_sil
 
 SUMMARY_KEYS = {
     "scenario",
@@ -26,18 +26,18 @@ SUMMARY_KEYS = {
 
 @pytest.mark.parametrize("name", list_scenarios())
 def test_every_scenario_stays_up_with_mpc_tdc_and_falls_without_control(name):
-    _, up = run_sil(load_run(name, controller="mpc+tdc"))
+    up = run_config(load_run(name, controller="mpc+tdc")).summary
     assert not up["fell"], up
     assert up["max_abs_pitch_deg"] < 10.0
-    _, down = run_sil(load_run(name, controller="none"))
+    down = run_config(load_run(name, controller="none")).summary
     assert down["fell"], down
     assert down["max_abs_torque_nm"] == 0.0
 
 
 def test_same_seed_gives_identical_arrays_and_another_seed_does_not():
-    a, _ = run_sil(load_run("paper-delay2", duration_s=2.0, seed=5))
-    b, _ = run_sil(load_run("paper-delay2", duration_s=2.0, seed=5))
-    c, _ = run_sil(load_run("paper-delay2", duration_s=2.0, seed=6))
+    a = run_config(load_run("paper-delay2", duration_s=2.0, seed=5)).arrays
+    b = run_config(load_run("paper-delay2", duration_s=2.0, seed=5)).arrays
+    c = run_config(load_run("paper-delay2", duration_s=2.0, seed=6)).arrays
     assert a.tobytes() == b.tobytes()  # bit for bit, NaN columns included
     assert not np.array_equal(a["gyro"], c["gyro"])
 

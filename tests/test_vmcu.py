@@ -19,6 +19,7 @@ import pytest
 from vmcu_helpers import open_port, roundtrip, run_command, ticks
 
 from hil_bench import vmcu
+from hil_bench.commands import vmcu as vmcu_cmd
 from hil_bench.errors import RunError, UserError
 from hil_bench.vmcu import VirtualMCU
 
@@ -143,7 +144,7 @@ def test_missing_elf_is_a_user_error(tmp_path: Path) -> None:
 
 def test_default_elf_not_built(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setattr(vmcu, "DEFAULT_ELF", tmp_path / "firmware/build/avr/hil_fw.elf")
-    code, line = run_command(vmcu.register, ["vmcu"])
+    code, line = run_command(vmcu_cmd.register, ["vmcu"])
     assert code == 2
     assert "firmware is not built" in line and "make -C firmware" in line
     print(f"\n{line}")
@@ -228,7 +229,7 @@ def test_gdb_server(fw: Path) -> None:
 def test_cli_vmcu_runs_until_ctrl_c(fw: Path, tmp_path: Path, root: Path) -> None:
     link = tmp_path / "vmcu-tty"
     code = (
-        "import argparse, sys; from hil_bench import vmcu; "
+        "import argparse, sys; from hil_bench.commands import vmcu; "
         "p = argparse.ArgumentParser(); s = p.add_subparsers(); vmcu.register(s); "
         "a = p.parse_args(sys.argv[1:]); sys.exit(a.func(a))"
     )

@@ -12,6 +12,8 @@
  * so no overflow interrupt wakes the CPU), Timer2 motor PWM (OC2A left, OC2B right;
  * direction on PD4 left, PD7 right).
  */
+#include "target_gen.h" /* F_CPU, HIL_PERIOD_CYCLES of this build */
+
 #include <avr/interrupt.h>
 #include <avr/io.h>
 #include <avr/sleep.h>
@@ -27,7 +29,6 @@
 #define HIL_BUILD_ID 0ul
 #endif
 #define FAILSAFE_MS 50u
-#define PERIOD_CYCLES (F_CPU / 100ul)
 #define STACK_PAINT 0xC5u
 
 static hil_ctrl_t ctrl;
@@ -134,7 +135,7 @@ static void send_hello(void) {
 }
 
 static void send_status(void) {
-    tx_msg.u.status.flags = (uint8_t)(last_flags | (failsafe ? HIL_PROTO_FLAG_FAILSAFE : 0u));
+    tx_msg.u.status.flags = (uint8_t)(last_flags | (failsafe ? HIL_FLAG_FAILSAFE : 0u));
     tx_msg.u.status.uptime_ms = now_ms();
     tx_msg.u.status.rx = dec.count;
     tx_msg.u.status.error = error_code;
@@ -165,7 +166,7 @@ static void on_sensor(const hil_proto_msg_t *m) {
     hil_ctrl_step(&ctrl, &s, &out);
     const uint32_t cycles = 8ul * (uint16_t)(timer1_now() - t0);
     set_motors(out.duty[0], out.duty[1]);
-    if (cycles > PERIOD_CYCLES) error_code = HIL_PROTO_ERR_STEP_OVERRUN;
+    if (cycles > HIL_PERIOD_CYCLES) error_code = HIL_PROTO_ERR_STEP_OVERRUN;
     last_flags = out.flags;
 
     hil_proto_actuate_t *a = &tx_msg.u.actuate;

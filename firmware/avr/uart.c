@@ -1,18 +1,17 @@
 /*
  * uart.c - USART0 driver: RX ISR fills a ring the main loop drains; TX ring drained by the
- * data-register-empty ISR. The baud rate comes from BAUD at build time (util/setbaud.h
+ * data-register-empty ISR. The baud rate comes from BAUD (target_gen.h) at build time (util/setbaud.h
  * picks U2X): 16 MHz divides 250k, 500k and 1M exactly; 115,200 is 2.1 % off.
  */
 #include "uart.h"
+
+#include "target_gen.h" /* F_CPU and BAUD of this build */
 
 #include <avr/interrupt.h>
 #include <avr/io.h>
 #include <avr/sleep.h>
 #include <util/atomic.h>
 
-#ifndef BAUD
-#define BAUD 500000ul
-#endif
 #define BAUD_TOL 3
 #include <util/setbaud.h>
 

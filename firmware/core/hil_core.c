@@ -93,7 +93,7 @@ enum { TH = 0, XD = 1, THD = 2, NS = 3 };
 
 /* Generalised forces without the motor torque (centripetal, friction, gravity) and the
  * mass matrix's off-diagonal term and inverse determinant at state s.
- * Mass matrix and forces: DESIGN.md section 3 / docs/model.md. */
+ * Mass matrix and forces: docs/model.md. */
 static void forces(const hil_model_t *k, const float s[NS], float sn, float cs, float *q1,
                    float *q2, float *m12, float *inv_det) {
     const float w_rel = s[XD] * k->inv_r - s[THD]; /* wheel speed relative to the body */
@@ -366,7 +366,7 @@ void hil_ctrl_step(hil_ctrl_t *c, const hil_sensor_t *s, hil_output_t *out) {
     out->i_cmd = i_cmd;
     out->v_cmd = v;
     out->flags = flags;
-    out->duty[0] = (int16_t)lroundf(duty * 32767.0f);
+    out->duty[0] = (int16_t)lroundf(duty * (float)HIL_DUTY_FULL_SCALE);
     out->duty[1] = out->duty[0];
 }
 

@@ -5,7 +5,8 @@
  * Portable C99: no AVR headers, no malloc, float only. The same sources are built for the
  * host (a shared library that Python loads for software-in-the-loop runs) and for the
  * ATmega328P firmware. Python mirrors hil_params_t, hil_sensor_t and hil_output_t with
- * ctypes (hil_bench/core.py); hil_core_abi() lets it check that the layouts agree.
+ * ctypes (hil_bench/core.py); hil_core_fields() and hil_core_constants() (hil_layout.c) let
+ * it check every field's offset and size and every constant it shares with the core.
  */
 #ifndef HIL_CORE_H
 #define HIL_CORE_H
@@ -30,7 +31,10 @@ extern "C" {
 #define HIL_MOTOR_SERIES 0u /* series-wound: tau = K i|i|, EMF = K |i| w (paper eq. 25-31) */
 #define HIL_MOTOR_PM 1u     /* permanent magnet: tau = K i, EMF = Ke w */
 
-/* Output flags (hil_output_t.flags). */
+/* Duty in Q15: +-HIL_DUTY_FULL_SCALE = +-100 % PWM (hil_output_t.duty, on the wire). */
+#define HIL_DUTY_FULL_SCALE 32767
+
+/* Output flags (hil_output_t.flags; ACTUATE and STATUS carry them). */
 #define HIL_FLAG_BALANCING 0x01u /* closed-loop control active */
 #define HIL_FLAG_SATURATED 0x02u /* current limit or duty limit clipped the command */
 #define HIL_FLAG_TILT_CUTOFF 0x04u /* |pitch estimate| beyond tilt_cutoff: motors off */
@@ -93,7 +97,7 @@ typedef struct {
 
 /* Result of one control step: the duty to apply and diagnostics. */
 typedef struct {
-    int16_t duty[2]; /* left, right; Q15: +-32767 = +-100 % */
+    int16_t duty[2]; /* left, right; Q15 (HIL_DUTY_FULL_SCALE) */
     uint8_t flags;   /* HIL_FLAG_* */
     uint8_t pad[3];
     float pitch;       /* estimated pitch [rad] */
@@ -168,7 +172,7 @@ void hil_model_affine(const hil_params_t *p, const float s[4], float *fx, float 
  * and both are little-endian IEEE-754, so host, firmware and Python agree on it. */
 uint32_t hil_params_hash(const hil_params_t *p);
 
-/* Sizes of the public structs, for the Python side's layout check. */
+/* Sizes of the public structs (ctrl: what a host caller must allocate). */
 typedef struct {
     uint16_t params;
     uint16_t sensor;
@@ -176,6 +180,26 @@ typedef struct {
     uint16_t ctrl;
 } hil_core_abi_t;
 void hil_core_abi(hil_core_abi_t *abi);
+
+/* Layout and constants for a binding's checks (hil_layout.c; the firmware does not call
+ * them, so the linker drops them from the AVR image). */
+typedef struct {
+    const char *name;
+    uint16_t offset;
+    uint16_t size;
+} hil_field_t;
+#define HIL_STRUCT_PARAMS 0u
+#define HIL_STRUCT_SENSOR 1u
+#define HIL_STRUCT_OUTPUT 2u
+/* The fields of one public struct in declaration order (NULL for an unknown struct). */
+const hil_field_t *hil_core_fields(uint8_t which, uint8_t *count);
+
+typedef struct {
+    const char *name;
+    int32_t value;
+} hil_const_t;
+/* The constants a binding shares with the core (modes, flags, limits, duty scale). */
+const hil_const_t *hil_core_constants(uint8_t *count);
 
 #ifdef __cplusplus
 }

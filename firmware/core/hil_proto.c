@@ -5,17 +5,8 @@
 
 #include <string.h>
 
-#include "hil_core.h"
-
 /* The float fields are sent as IEEE-754 binary32; avr-gcc's float (and double) is that. */
 typedef char hil_proto_float_is_32_bits[(sizeof(float) == 4) ? 1 : -1];
-/* ACTUATE carries the core's output flags unchanged. */
-typedef char hil_proto_flags_match_core[(HIL_PROTO_FLAG_BALANCING == HIL_FLAG_BALANCING &&
-                                         HIL_PROTO_FLAG_SATURATED == HIL_FLAG_SATURATED &&
-                                         HIL_PROTO_FLAG_TILT_CUTOFF == HIL_FLAG_TILT_CUTOFF &&
-                                         HIL_PROTO_FLAG_FAILSAFE == HIL_FLAG_FAILSAFE)
-                                            ? 1
-                                            : -1];
 
 /* ---- CRC ---------------------------------------------------------------------------- */
 

@@ -21,10 +21,6 @@ extern "C" {
 
 #define HIL_PROTO_VERSION 1u
 
-/* Recommended link speed: exact on a 16 MHz AVR, SENSOR + ACTUATE take 1.1 ms of the
- * 10 ms period (docs/protocol.md, "Timing"). */
-#define HIL_PROTO_DEFAULT_BAUD 500000ul
-
 /* Frame sizes (bytes). COBS adds one byte per started 254 bytes, so one for any raw frame
  * we allow; the delimiter adds one more. */
 #define HIL_PROTO_HEADER_LEN 3u /* type, seq */
@@ -53,11 +49,8 @@ extern "C" {
 #define HIL_PROTO_ACTUATE_LEN 23u
 #define HIL_PROTO_STATUS_LEN 24u
 
-/* ACTUATE.flags and STATUS.flags: the same bits as HIL_FLAG_* in hil_core.h. */
-#define HIL_PROTO_FLAG_BALANCING 0x01u
-#define HIL_PROTO_FLAG_SATURATED 0x02u
-#define HIL_PROTO_FLAG_TILT_CUTOFF 0x04u
-#define HIL_PROTO_FLAG_FAILSAFE 0x08u
+/* ACTUATE.flags and STATUS.flags carry the core's HIL_FLAG_* bits (hil_core.h); duties
+ * are the core's Q15 values (HIL_DUTY_FULL_SCALE). */
 
 /* STATUS.error: the most recent error the firmware saw (0: none). */
 #define HIL_PROTO_ERR_NONE 0u
@@ -89,7 +82,7 @@ typedef struct {
     uint16_t echo_seq; /* header seq of the SENSOR this answers */
     int16_t duty_l;    /* Q15: +-32767 = +-100 % */
     int16_t duty_r;
-    uint8_t flags;   /* HIL_PROTO_FLAG_* */
+    uint8_t flags;   /* HIL_FLAG_* */
     uint32_t cycles; /* control step duration [CPU cycles] */
     float pitch;     /* estimated pitch [rad] */
     float torque;    /* total torque demand, both wheels [N m] */
@@ -105,7 +98,7 @@ typedef struct {
 } hil_proto_counters_t;
 
 typedef struct {
-    uint8_t flags;      /* HIL_PROTO_FLAG_* of the last control step */
+    uint8_t flags;      /* HIL_FLAG_* of the last control step */
     uint32_t uptime_ms; /* since reset */
     hil_proto_counters_t rx;
     uint8_t error;       /* HIL_PROTO_ERR_* */

@@ -11,8 +11,8 @@ from typing import Any
 
 import numpy as np
 
-from hil_bench.commands.sim import add_run_options
-from hil_bench.config import load_run
+from hil_bench.commands.common import add_run_options, load
+from hil_bench.link.protocol import DUTY_FULL_SCALE
 from hil_bench.records import write_json
 
 
@@ -29,7 +29,7 @@ def differences(a: np.ndarray, b: np.ndarray) -> dict[str, float]:
     n = min(len(a), len(b))
     a, b = a[:n], b[:n]
     ok = (a["missed"] == 0) & (b["missed"] == 0)
-    duty = np.abs(a["duty_l"][ok].astype(float) - b["duty_l"][ok].astype(float)) / 32767.0
+    duty = np.abs(a["duty_l"][ok].astype(float) - b["duty_l"][ok].astype(float)) / DUTY_FULL_SCALE
     torque = np.abs(a["tau_cmd"][ok].astype(float) - b["tau_cmd"][ok].astype(float))
     return {
         "max_abs_pitch_diff_rad": float(np.max(np.abs(a["pitch"] - b["pitch"]), initial=0.0)),
@@ -41,25 +41,22 @@ def differences(a: np.ndarray, b: np.ndarray) -> dict[str, float]:
 
 
 def cmd_compare(args: argparse.Namespace) -> int:
-    from hil_bench.bench.hil import HilOptions, run_on_vmcu
-    from hil_bench.records import load_arrays
-    from hil_bench.sil import run_sil
+    from hil_bench.api import run_config
 
-    run = load_run(args.scenario, controller=args.controller, delay=args.delay,
-                   duration_s=args.duration if args.duration is not None else 5.0,
-                   seed=args.seed, predict_delay=args.predict_delay)
+    run = load(args, duration=5.0)
     out = args.out or Path("runs") / f"compare-{run.name}"
     arrays: dict[str, np.ndarray] = {}
     runs: dict[str, dict[str, Any]] = {}
-    arrays["sil"], s = run_sil(run, out / "sil")
-    runs["sil"] = {"deadline_misses": 0, "fell": s["fell"], "recording": str(out / "sil")}
+    res = run_config(run, target="sil", out=out / "sil")
+    arrays["sil"] = res.arrays
+    runs["sil"] = {"deadline_misses": 0, "fell": res.summary["fell"], "recording": str(res.dir)}
     for mode in ("lockstep", "realtime"):
-        opts = HilOptions(port="", target="vmcu", mode=mode, status_line=False)
-        s = run_on_vmcu(run, opts, out / mode)
-        arrays[f"hil-{mode}"] = load_arrays(out / mode)
+        res = run_config(run, target="vmcu", mode=mode, out=out / mode)
+        s = res.summary
+        arrays[f"hil-{mode}"] = res.arrays
         runs[f"hil-{mode}"] = {"deadline_misses": s["deadline_misses"], "fell": s["fell"],
                                "lateness_us_p99": s["lateness_us"]["p99"],
-                               "recording": str(out / mode)}
+                               "recording": str(res.dir)}
     pairs = [{"a": a, "b": b, **differences(arrays[a], arrays[b])}
              for a, b in itertools.combinations(arrays, 2)]
     print(f"{run.name}, {run.scenario.controller.mode}, {run.steps} samples, seed "

@@ -59,7 +59,7 @@ def register(sub: Any) -> None:
 
 
 def run_cases(duration: float | None = None) -> dict[str, tuple[np.ndarray, dict[str, Any]]]:
-    from hil_bench.sil import run_sil
+    from hil_bench.api import run_config
 
     results = {}
     for c in CASES:
@@ -70,7 +70,8 @@ def run_cases(duration: float | None = None) -> dict[str, tuple[np.ndarray, dict
             predict_delay=c.predict_delay,
             duration_s=duration,
         )
-        arr, summary = run_sil(run)
+        res = run_config(run, target="sil")
+        arr, summary = res.arrays, res.summary
         pitch = arr["pitch"]
         # Oscillation about the mean lean: the part a controller can act on (the mean is
         # the lean-back that balances the rider's mean lean torque, see docs/results.md).

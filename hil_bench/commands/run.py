@@ -5,15 +5,14 @@ from __future__ import annotations
 
 import argparse
 import datetime as dt
-import os
 import subprocess
 import sys
 from pathlib import Path
 from typing import Any
 
-from hil_bench.commands.sim import add_run_options, print_summary
-from hil_bench.config import load_run
+from hil_bench.commands.common import add_run_options, exit_code, load, print_summary
 from hil_bench.errors import UserError
+from hil_bench.link.protocol import DEFAULT_BAUD
 from hil_bench.records import write_json
 
 RUNS_DIR = Path("runs")
@@ -26,9 +25,9 @@ def register(sub: Any) -> None:
     target.add_argument("--vmcu", action="store_true",
                         help="the firmware in the virtual MCU (simavr); the default")
     target.add_argument("--port", help="serial port of a board running the firmware")
-    p.add_argument("--baud", type=int, default=500_000, help="link speed (default 500000)")
+    p.add_argument("--baud", type=int, default=DEFAULT_BAUD,
+                   help=f"link speed (default {DEFAULT_BAUD})")
     p.add_argument("--mode", choices=("realtime", "lockstep"), default="realtime")
-    p.add_argument("--rate", type=float, default=None, help="sample rate [Hz] (config: 100)")
     p.add_argument("--faults", default=None,
                    help="inject link faults, e.g. drop=0.01,corrupt=0.001,seed=1 "
                         "(docs/protocol.md)")
@@ -58,27 +57,13 @@ def default_run_dir(name: str, target: str) -> Path:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    from hil_bench.bench.hil import HilOptions, check_rate, run_hil, run_on_vmcu
-    from hil_bench.link import FaultConfig, open_transport
+    from hil_bench.api import run_config
+    from hil_bench.runner.targets import check_target
 
-    run = load_run(args.scenario, controller=args.controller, delay=args.delay,
-                   duration_s=args.duration, seed=args.seed, predict_delay=args.predict_delay)
-    faults = None
-    if args.faults:
-        try:
-            faults = FaultConfig.parse(args.faults)
-        except ValueError as e:
-            raise UserError(str(e)) from None  # "faults: drop=...: ..." names the option
-    if args.baud <= 0:
-        raise UserError(f"--baud {args.baud}: must be a positive number of bits per second")
-    if args.rate is not None and not args.rate > 0:
-        raise UserError(f"--rate {args.rate:g}: must be a positive rate in Hz")
-    rate_hz = args.rate if args.rate is not None else run.vehicle.sampling.rate_hz
-    check_rate(run, rate_hz)
-    target = "serial" if args.port else "vmcu"
-    out = args.out or default_run_dir(run.name, target)
-    if args.port and not os.path.exists(args.port) and "://" not in args.port:
-        raise UserError(f"serial port {args.port} does not exist")
+    cfg = load(args)
+    target = args.port or "vmcu"
+    t = check_target(target, args.mode, args.baud, args.faults)  # before starting anything
+    out = args.out or default_run_dir(cfg.name, t.kind)
     viewer = None
     if args.viewer or args.serve:
         from hil_bench.viz.rerun_log import LiveViewer
@@ -89,31 +74,25 @@ def cmd_run(args: argparse.Namespace) -> int:
     dashboard = None
     if args.dashboard:
         dashboard = subprocess.Popen([sys.executable, "-m", "hil_bench.viz.dashboard", str(out)])
-    opts = HilOptions(port=args.port or "", target=target, mode=args.mode, baud=args.baud,
-                      rate_hz=rate_hz, faults=faults,
-                      status_line=not args.quiet, live_url=viewer.url if viewer else None)
     try:
-        if target == "serial":
-            summary = run_hil(run, opts, out, open_port=open_transport)
-        else:
-            summary = run_on_vmcu(run, opts, out)
+        res = run_config(cfg, target=target, mode=t.mode, baud=t.baud, faults=t.faults, out=out,
+                         live_url=viewer.url if viewer else None, status_line=not args.quiet)
     finally:
         if viewer is not None:
             viewer.close()
         if dashboard is not None:
             print("dashboard: still open; close its window when done")
-    print_summary(summary)
-    print(f"timing: {summary['deadline_misses']} deadline misses, RTT p50 "
-          f"{_ms(summary['rtt_ms']['p50'])} p99 {_ms(summary['rtt_ms']['p99'])} "
-          f"(floor {summary['rtt_limit_ms']:.2f} ms), lateness p99 "
-          f"{_us(summary['lateness_us']['p99'])}, control step "
-          f"{summary['fw_cycles']['p50']:,.0f} cycles")
-    if summary.get("stopped_by"):
-        print(f"stopped by {summary['stopped_by']} after {summary['steps']} steps")
+    s = res.summary
+    print_summary(s)
+    print(f"timing: {s['deadline_misses']} deadline misses, RTT p50 "
+          f"{_ms(s['rtt_ms']['p50'])} p99 {_ms(s['rtt_ms']['p99'])} "
+          f"(floor {s['rtt_limit_ms']:.2f} ms), lateness p99 "
+          f"{_us(s['lateness_us']['p99'])}, control step "
+          f"{s['fw_cycles']['p50']:,.0f} cycles")
     print(f"recording: {out}  (open it with: hil-bench replay {out})")
     if args.json:
-        write_json(args.json, summary)
-    return 130 if summary.get("stopped_by") else 0
+        write_json(args.json, s)
+    return exit_code(s)
 
 
 def _ms(v: float | None) -> str:

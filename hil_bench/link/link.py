@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import time
 from collections import deque
 from collections.abc import Callable
@@ -28,10 +29,11 @@ from hil_bench.link.transport import Transport, read_available
 class Link:
     """Frames over a transport (pyserial port, FdTransport, FaultyTransport...).
 
-    send() numbers frames with this end's counter (+1 per frame, wraps). recv() returns
-    frames in arrival order; duplicates (same seq again) are counted and not returned,
-    late (reordered) frames are returned and counted. Round-trip times are measured from
-    send(Sensor) to the Actuate that echoes its seq.
+    send() numbers frames with this end's counter (+1 per frame, wraps); resend() sends the
+    last frame again with the same seq. recv() returns frames in arrival order; duplicates
+    (same seq again) are counted and not returned, late (reordered) frames are returned and
+    counted. Round-trip times are measured from send(Sensor) to the arrival of the Actuate
+    that echoes its seq (the one measurement: await_actuate returns it too).
     """
 
     def __init__(
@@ -44,8 +46,11 @@ class Link:
         self.rtt = RttTracker()
         self.recent_errors: deque[ErrorEvent] = deque(maxlen=32)  # for diagnostics
         self._pending: deque[Frame] = deque()
+        self._rtt_of: dict[int, float] = {}  # echo seq -> RTT [s] of Actuates not yet taken
+        self._last_wire = b""
         self._tx_seq = 0
         self._frames_sent = 0
+        self._frames_resent = 0
         self._bytes_sent = 0
         self._bytes_received = 0
 
@@ -58,10 +63,19 @@ class Link:
         data = encode_frame(msg, seq)
         if isinstance(msg, Sensor):
             self.rtt.sent(seq, self.clock())
+        self._write(data)
+        self._last_wire = data
+        return seq
+
+    def resend(self) -> None:
+        """The last frame again, same seq (its RTT still counts from the first send)."""
+        self._write(self._last_wire)
+        self._frames_resent += 1
+
+    def _write(self, data: bytes) -> None:
         self.transport.write(data)
         self._frames_sent += 1
         self._bytes_sent += len(data)
-        return seq
 
     # -- receiving --
 
@@ -101,8 +115,44 @@ class Link:
             elif self.rx_seq.update(ev.seq) == "duplicate":
                 continue
             if isinstance(ev.msg, Actuate):
-                self.rtt.answered(ev.msg.echo_seq, now)
+                rtt = self.rtt.answered(ev.msg.echo_seq, now)
+                if rtt is not None:
+                    if len(self._rtt_of) >= 1024:  # answers nobody waited for: forget them
+                        self._rtt_of.clear()
+                    self._rtt_of[ev.msg.echo_seq] = rtt
             self._pending.append(ev)
+
+    # -- the answer to a SENSOR --
+
+    def await_actuate(
+        self,
+        seq: int,
+        reply_by: float,
+        on_status: Callable[[Status], None],
+        resend_every: float | None = None,
+    ) -> tuple[Actuate, float] | None:
+        """The ACTUATE answering SENSOR ``seq`` and its round trip [s], or None after
+        ``reply_by`` (on this link's clock). Answers to earlier samples are skipped; STATUS
+        frames the MCU sends on its own (failsafe) go to ``on_status``. With
+        ``resend_every``, the SENSOR is sent again (same seq) after each such wait."""
+        next_resend = math.inf if resend_every is None else self.clock() + resend_every
+        while True:
+            now = self.clock()
+            if now >= reply_by:
+                return None
+            if now >= next_resend:
+                self.resend()
+                next_resend = now + (resend_every or 0.0)
+            frame = self.recv(min(reply_by, next_resend) - now)
+            if frame is None:
+                continue
+            m = frame.msg
+            if isinstance(m, Status):
+                on_status(m)
+            elif isinstance(m, Actuate):
+                rtt = self._rtt_of.pop(m.echo_seq, math.nan)
+                if m.echo_seq == seq:
+                    return m, rtt
 
     # -- requests --
 
@@ -128,6 +178,7 @@ class Link:
             self.decoder.counts,
             self.rx_seq,
             self._frames_sent,
+            self._frames_resent,
             self._bytes_sent,
             self._bytes_received,
         )

@@ -17,6 +17,7 @@ from typing import ClassVar
 
 PROTOCOL_VERSION = 1
 DEFAULT_BAUD = 500_000  # exact on a 16 MHz AVR; see docs/protocol.md "Timing"
+DUTY_FULL_SCALE = 32767  # Q15 duty: +-32767 = +-100 % PWM (HIL_DUTY_FULL_SCALE of the core)
 BITS_PER_BYTE = 10  # 8N1: start + 8 data + stop
 
 HEADER = struct.Struct("<BH")  # type, seq
@@ -123,7 +124,7 @@ class Actuate:
     TYPE: ClassVar[MsgType] = MsgType.ACTUATE
     FORMAT: ClassVar[str] = "<HhhBIfff"
     echo_seq: int
-    duty_l: int  # Q15: +-32767 = +-100 %
+    duty_l: int  # Q15: +-DUTY_FULL_SCALE = +-100 %
     duty_r: int
     flags: int  # Flag bits
     cycles: int  # control step duration [CPU cycles]

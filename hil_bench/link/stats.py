@@ -127,12 +127,19 @@ class LinkStats:
     late: int
     seq_resets: int
     frames_sent: int
+    frames_resent: int  # of frames_sent: the same frame again (same seq), after no answer
     bytes_sent: int
     bytes_received: int
 
     @classmethod
     def collect(
-        cls, counts: DecodeCounts, seq: SeqTracker, sent: int, tx_bytes: int, rx_bytes: int
+        cls,
+        counts: DecodeCounts,
+        seq: SeqTracker,
+        sent: int,
+        resent: int,
+        tx_bytes: int,
+        rx_bytes: int,
     ) -> LinkStats:
         return cls(
             frames_ok=counts.frames_ok,
@@ -145,6 +152,7 @@ class LinkStats:
             late=seq.late,
             seq_resets=seq.resets,
             frames_sent=sent,
+            frames_resent=resent,
             bytes_sent=tx_bytes,
             bytes_received=rx_bytes,
         )

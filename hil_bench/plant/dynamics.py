@@ -1,4 +1,4 @@
-"""Equations of motion of the TWPTR with its two motors (DESIGN.md section 3).
+"""Equations of motion of the TWPTR with its two motors (docs/model.md).
 
 Generalised coordinates q = [x, theta]: x the axle position (no slip, wheel angle x/r),
 theta the body pitch (0 upright, + forward). Euler-Lagrange:
@@ -104,17 +104,36 @@ def make_deriv(
 
 
 def rk4_step(deriv: Deriv, t: float, y: State, h: float, vl: float, vr: float) -> State:
-    """One classic fourth-order Runge-Kutta step of length h (voltages held)."""
-    k1 = deriv(t, y, vl, vr)
+    """One classic fourth-order Runge-Kutta step of length h (voltages held). Written out
+    per component: twice as fast in CPython as loops over zip, the same operations."""
+    y0, y1, y2, y3, y4, y5 = y
+    a0, a1, a2, a3, a4, a5 = deriv(t, y, vl, vr)
     hh = 0.5 * h
-    k2 = deriv(t + hh, tuple(a + hh * b for a, b in zip(y, k1, strict=True)), vl, vr)
-    k3 = deriv(t + hh, tuple(a + hh * b for a, b in zip(y, k2, strict=True)), vl, vr)
-    k4 = deriv(t + h, tuple(a + h * b for a, b in zip(y, k3, strict=True)), vl, vr)
+    b0, b1, b2, b3, b4, b5 = deriv(
+        t + hh,
+        (y0 + hh * a0, y1 + hh * a1, y2 + hh * a2, y3 + hh * a3, y4 + hh * a4, y5 + hh * a5),
+        vl,
+        vr,
+    )
+    c0, c1, c2, c3, c4, c5 = deriv(
+        t + hh,
+        (y0 + hh * b0, y1 + hh * b1, y2 + hh * b2, y3 + hh * b3, y4 + hh * b4, y5 + hh * b5),
+        vl,
+        vr,
+    )
+    d0, d1, d2, d3, d4, d5 = deriv(
+        t + h, (y0 + h * c0, y1 + h * c1, y2 + h * c2, y3 + h * c3, y4 + h * c4, y5 + h * c5),
+        vl, vr,
+    )  # fmt: skip
     h6 = h / 6.0
-    return tuple(
-        a + h6 * (b1 + 2.0 * (b2 + b3) + b4)
-        for a, b1, b2, b3, b4 in zip(y, k1, k2, k3, k4, strict=True)
-    )  # type: ignore[return-value]
+    return (
+        y0 + h6 * (a0 + 2.0 * (b0 + c0) + d0),
+        y1 + h6 * (a1 + 2.0 * (b1 + c1) + d1),
+        y2 + h6 * (a2 + 2.0 * (b2 + c2) + d2),
+        y3 + h6 * (a3 + 2.0 * (b3 + c3) + d3),
+        y4 + h6 * (a4 + 2.0 * (b4 + c4) + d4),
+        y5 + h6 * (a5 + 2.0 * (b5 + c5) + d5),
+    )
 
 
 def mechanical_energy(mech: MechParams, y: State) -> float:

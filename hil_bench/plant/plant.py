@@ -1,7 +1,7 @@
 """The plant a run steps: dynamics, motor delay line, H-bridge, sensors, ground contact.
 
-Timing (DESIGN.md section 3, the same for SIL and HIL): sample k is taken at t_k = k T from
-the state at t_k; the duty computed from it acts from t_(k+1+d) for one period (zero-order
+Timing (the same for SIL and HIL, docs/model.md): sample k is taken at t_k = k T from the
+state at t_k; the duty computed from it acts from t_(k+1+d) for one period (zero-order
 hold), one period of computation latency plus d periods of motor response delay.
 """
 
@@ -12,11 +12,10 @@ from collections import deque
 from dataclasses import dataclass
 
 from hil_bench.config import RunConfig
+from hil_bench.link.protocol import DUTY_FULL_SCALE
 from hil_bench.plant.disturbance import lean_torque, push_force
 from hil_bench.plant.dynamics import MechParams, MotorParams, State, make_deriv, rk4_step
 from hil_bench.plant.sensors import SensorFrame, Sensors
-
-DUTY_FULL_SCALE = 32767  # Q15 duty: +-32767 = +-100 %
 
 
 @dataclass(frozen=True)
@@ -145,6 +144,13 @@ class Plant:
         self.t = self.k * pp.period
 
     # --- values for recording ---------------------------------------------------------
+
+    def columns(self) -> dict[str, float]:
+        """The plant's recorded columns (records.COLUMNS) at the current time."""
+        x, pitch, speed, rate, il, ir = self.y
+        return {"x": x, "pitch": pitch, "speed": speed, "pitch_rate": rate, "i_l": il,
+                "i_r": ir, "motor_torque": self.motor_torque(), "lean_torque": self.lean_torque(),
+                "push_force": self.push_force()}
 
     def motor_torque(self) -> float:
         """Summed torque of both motors at the current state [N m]."""

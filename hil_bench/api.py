@@ -1,0 +1,151 @@
+"""The Python API: one function runs one experiment; the CLI commands are thin wrappers.
+
+    import hil_bench
+    res = hil_bench.run("paper-delay2", target="sil", duration=2.0, seed=1)
+    res.summary["max_abs_pitch_deg"], res.arrays["pitch"], res.dir
+
+docs/api.md describes every keyword.
+"""
+
+from __future__ import annotations
+
+import contextlib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from hil_bench.config import RunConfig, load_run
+from hil_bench.link import FaultConfig
+from hil_bench.link.protocol import DEFAULT_BAUD
+from hil_bench.plant import Plant
+from hil_bench.records import (
+    ARRAYS_FILE,
+    SUMMARY_FILE,
+    ArrayRecorder,
+    MemoryRecorder,
+    Recording,
+    write_json,
+)
+from hil_bench.runner.loop import LoopResult, run_loop
+from hil_bench.runner.pacing import make_pacer
+from hil_bench.runner.summary import summarize, timing
+from hil_bench.runner.targets import Opened, Target, Wrap, check_target, open_endpoint
+from hil_bench.scenario_io import write_resolved
+
+
+@dataclass
+class Result:
+    """What a run gives: ``summary`` (the keys of summary.json), ``arrays`` (a numpy
+    structured array with the columns of records.COLUMNS, one row per sample) and ``dir``
+    (the run directory, or None when nothing was written)."""
+
+    summary: dict[str, Any]
+    arrays: np.ndarray
+    dir: Path | None
+
+
+def run(
+    scenario: str = "paper-delay2",
+    *,
+    target: str = "sil",
+    mode: str | None = None,
+    controller: str | None = None,
+    delay: int | None = None,
+    predict_delay: int | None = None,
+    duration: float | None = None,
+    seed: int | None = None,
+    faults: str | FaultConfig | None = None,
+    baud: int = DEFAULT_BAUD,
+    out: str | Path | None = None,
+    rerun: bool = True,
+    live_url: str | None = None,
+    status_line: bool = False,
+) -> Result:
+    """Run ``scenario`` (a name in config/scenarios/ or a TOML path) against ``target``:
+    "sil", "vmcu" or a serial port. Bad values raise UserError before any work; a run that
+    cannot complete (MCU gone, link dead) raises RunError after writing what it recorded."""
+    cfg = load_run(scenario, controller=controller, delay=delay, duration_s=duration,
+                   seed=seed, predict_delay=predict_delay)
+    return run_config(cfg, target=target, mode=mode, faults=faults, baud=baud, out=out,
+                      rerun=rerun, live_url=live_url, status_line=status_line)
+
+
+def run_config(
+    cfg: RunConfig,
+    *,
+    target: str = "sil",
+    mode: str | None = None,
+    faults: str | FaultConfig | None = None,
+    baud: int = DEFAULT_BAUD,
+    out: str | Path | None = None,
+    rerun: bool = True,
+    live_url: str | None = None,
+    status_line: bool = False,
+    wrap_transport: Wrap | None = None,
+) -> Result:
+    """``run`` of a configuration already resolved (hil_bench.config.load_run).
+    ``wrap_transport`` puts a transport of the caller's around the serial port's."""
+    t = check_target(target, mode, baud, faults)
+    out = Path(out) if out is not None else None
+    with contextlib.ExitStack() as stack:
+        opened = open_endpoint(cfg, t, stack, wrap_transport)
+        firmware = {**opened.endpoint.firmware_info(), **opened.firmware_extra}
+        recording = _recording(cfg, out, firmware, rerun and out is not None, live_url,
+                               stream=t.kind != "sil")
+        plant = Plant(cfg)
+        loop = LoopResult()
+        try:
+            loop = run_loop(plant, opened.endpoint, make_pacer(t.mode, plant.params.period),
+                            recording, cfg.steps, status_line=status_line)
+        finally:
+            ok = loop.error is None and loop.steps == recording.rows
+            extra = opened.endpoint.finish(ok)
+            arr = recording.close()
+            summary = _summary(cfg, t, opened, arr, plant, loop, extra, firmware, out)
+            _write_summary(out, summary)  # before a dead virtual MCU's error leaves the block
+    if opened.vmcu is not None and opened.vmcu.report is not None:
+        summary["vmcu"] = opened.vmcu.report.line  # its exit report, now that it has stopped
+        _write_summary(out, summary)
+    if loop.error is not None:
+        raise loop.error
+    return Result(summary, arr, out)
+
+
+def _write_summary(out: Path | None, summary: dict[str, Any]) -> None:
+    if out is not None:
+        write_json(out / SUMMARY_FILE, summary)
+
+
+def _recording(cfg: RunConfig, out: Path | None, firmware: dict[str, Any], rerun: bool,
+               live_url: str | None, stream: bool) -> Recording:
+    """The run directory's files (or memory only when ``out`` is None)."""
+    if out is None:
+        return Recording(MemoryRecorder(cfg.steps))
+    out.mkdir(parents=True, exist_ok=True)
+    write_resolved(cfg, out / "scenario.toml")
+    write_json(out / "firmware.json", firmware)
+    rr = None
+    if rerun:
+        from hil_bench.viz.rerun_log import RerunRecorder
+
+        rr = RerunRecorder(out / "recording.rrd", f"{cfg.name}-{out.name}", live_url)
+    return Recording(ArrayRecorder(out / ARRAYS_FILE, cfg.steps), rr, stream=stream)
+
+
+def _summary(cfg: RunConfig, t: Target, opened: Opened, arr: np.ndarray, plant: Plant,
+             loop: LoopResult, extra: dict[str, Any], firmware: dict[str, Any],
+             out: Path | None) -> dict[str, Any]:
+    s = summarize(arr, cfg, target=opened.endpoint.target, fall_time=plant.fall_time)
+    if t.kind != "sil":
+        s.update({"mode": t.mode, "baud": t.baud, "port": opened.endpoint.port,
+                  "wall_s": loop.wall_s, "cpu_s": loop.cpu_s,
+                  "logging_share": loop.log_s / loop.wall_s if loop.wall_s > 0 else None,
+                  "deadline_misses": loop.misses, **extra,
+                  **timing(arr, baud=t.baud, f_cpu=firmware["f_cpu"]), "firmware": firmware})
+    s.update({"completed": loop.completed and loop.error is None, "stopped_by": loop.stopped_by,
+              "error": None if loop.error is None else str(loop.error)})
+    if out is not None:
+        s["recording"] = str(out)
+    return s

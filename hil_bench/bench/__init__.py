@@ -1,1 +1,0 @@
-"""HIL runs: the plant against the firmware over a serial link."""

@@ -1,0 +1,50 @@
+"""What the run commands share: their options, and how a summary is printed."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+from typing import Any
+
+from hil_bench.config import CONTROLLER_MODES, RunConfig, load_run
+
+
+def add_run_options(p: argparse.ArgumentParser) -> None:
+    """Options every kind of run takes (sim here; the HIL run adds its own)."""
+    p.add_argument("--scenario", default="paper-delay2", help="name in config/scenarios/ or a path")
+    p.add_argument("--controller", choices=CONTROLLER_MODES, help="override the scenario's mode")
+    p.add_argument("--delay", type=int, help="plant motor delay d [samples]")
+    p.add_argument("--predict-delay", type=int, help="delay the MPC predictor assumes [samples]")
+    p.add_argument("--duration", type=float, help="run length [s]")
+    p.add_argument("--seed", type=int, help="sensor noise seed")
+    p.add_argument("--out", type=Path,
+                   help="run directory to write (arrays.npy, recording.rrd, summary.json, ...)")
+    p.add_argument("--json", type=Path, help="write the summary as JSON to this path")
+
+
+def load(args: argparse.Namespace, duration: float | None = None) -> RunConfig:
+    """The scenario of ``args`` with its overrides (``duration`` when --duration is absent)."""
+    return load_run(args.scenario, controller=args.controller, delay=args.delay,
+                    predict_delay=args.predict_delay, seed=args.seed,
+                    duration_s=args.duration if args.duration is not None else duration)
+
+
+def print_summary(s: dict[str, Any]) -> None:
+    fell = f"FELL at {s['fall_time_s']:.2f} s" if s["fell"] else "stayed up"
+    print(
+        f"{s['scenario']} [{s['controller']}, d={s['delay_samples']}, {s['target']}]: "
+        f"{s['steps']} steps, {s['duration_s']:.2f} s, {fell}; "
+        f"max |pitch| {s['max_abs_pitch_deg']:.3f} deg (rms {s['rms_pitch_deg']:.3f}), "
+        f"max |torque| {s['max_abs_torque_nm']:.1f} N m, max |duty| {s['max_abs_duty']:.3f}"
+    )
+    if s.get("stopped_by"):
+        print(f"stopped by {s['stopped_by']} after {s['steps']} steps")
+
+
+def exit_code(s: dict[str, Any]) -> int:
+    """0 for a run that ran (a fall is a result), 130 when Ctrl-C ended it, 128+n for
+    another signal."""
+    import signal
+
+    stopped = s.get("stopped_by")
+    return 0 if not stopped else 128 + int(signal.Signals[stopped])

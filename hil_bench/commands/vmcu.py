@@ -1,0 +1,92 @@
+"""``hil-bench vmcu``: the firmware (or a board's bootloader) in the virtual MCU, standalone,
+its UART0 on a pty behind a fixed symlink, until Ctrl-C (docs/vmcu.md)."""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import signal
+import sys
+from pathlib import Path
+from types import FrameType
+from typing import Any
+
+from hil_bench.boards import BOARDS
+from hil_bench.paths import rel
+from hil_bench.vmcu import DEFAULT_ELF, MODES, VirtualMCU
+
+DEFAULT_LINK = Path("/tmp/hil-bench-vmcu")
+
+
+def register(sub: Any) -> None:
+    p = sub.add_parser(
+        "vmcu",
+        help="run the firmware in the virtual MCU (simavr), UART0 on a pty",
+        description=__doc__,
+    )
+    what = p.add_mutually_exclusive_group()
+    what.add_argument("--elf", type=Path, help=f"firmware ELF (default: {rel(DEFAULT_ELF)})")
+    what.add_argument(
+        "--bootloader",
+        choices=sorted(BOARDS),
+        help="start with this board's bootloader and empty application flash, "
+        "ready for hil-bench flash",
+    )
+    p.add_argument("--link", type=Path, default=DEFAULT_LINK,
+                   help=f"symlink to the pty (default {DEFAULT_LINK})")
+    p.add_argument(
+        "--mode",
+        choices=MODES,
+        help="lockstep (fast, for CI) or realtime; default lockstep, realtime with --bootloader",
+    )
+    p.add_argument("--vcd", type=Path, help="write a VCD trace (UART0 bytes, ports B, C, D)")
+    p.add_argument("--gdb", type=int, metavar="PORT", help="GDB server on PORT (starts halted)")
+    p.add_argument(
+        "--step-ms",
+        type=float,
+        help="lockstep: emulated time from one burst of input to the next (default 10)",
+    )
+    p.add_argument("--flash-out", type=Path, help="save the flash as Intel HEX on exit")
+    p.add_argument("-v", "--verbose", action="store_true", help="show simavr's messages")
+    p.set_defaults(func=cmd_vmcu)
+
+
+def cmd_vmcu(args: argparse.Namespace) -> int:
+    def on_term(signum: int, frame: FrameType | None) -> None:
+        raise KeyboardInterrupt
+
+    old = signal.signal(signal.SIGTERM, on_term)
+    mcu = VirtualMCU(
+        elf=args.elf,
+        bootloader=args.bootloader,
+        link=args.link,
+        mode=args.mode,
+        vcd=args.vcd,
+        gdb_port=args.gdb,
+        step_ms=args.step_ms,
+        flash_out=args.flash_out,
+        verbose=args.verbose,
+        echo_stderr=args.verbose,
+    )
+    try:
+        with mcu:
+            what = (
+                f"bootloader {args.bootloader} ({BOARDS[args.bootloader].baud} baud)"
+                if args.bootloader
+                else str(mcu.elf)
+            )
+            print(mcu.port, flush=True)
+            print(
+                f"hil-bench vmcu: {what} on {mcu.port} -> {mcu.pty}, "
+                f"{args.mode or ('realtime' if args.bootloader else 'lockstep')}; "
+                "Ctrl-C stops it",
+                file=sys.stderr,
+                flush=True,
+            )
+            with contextlib.suppress(KeyboardInterrupt):
+                mcu.wait()
+    finally:
+        signal.signal(signal.SIGTERM, old)
+    if mcu.report is not None:
+        print(f"hil-bench vmcu: {mcu.report.line}", file=sys.stderr)
+    return 0

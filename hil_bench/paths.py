@@ -1,0 +1,19 @@
+"""Where the project's parts live: the one definition of the project root and its folders."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+CONFIG_DIR = ROOT / "config"
+SCENARIO_DIR = CONFIG_DIR / "scenarios"
+FIRMWARE_DIR = ROOT / "firmware"
+SIM_DIR = ROOT / "sim"
+
+
+def rel(path: Path) -> str:
+    """A path as the user knows it: relative to the project root when inside it."""
+    try:
+        return str(path.relative_to(ROOT))
+    except ValueError:
+        return str(path)

@@ -1,0 +1,1 @@
+"""Runs: the one step loop, its controller endpoints and pacers, and the run summary."""

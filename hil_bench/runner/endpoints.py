@@ -1,0 +1,195 @@
+"""Controller endpoints: what answers the plant's sensor frames with motor commands.
+
+Both have one shape. ``submit(k, frame)`` hands over sample k's raw sensors and returns
+when (for the pacer's deadline); the plant then integrates over [t_k, t_(k+1)) while the
+controller computes; ``collect(k, reply_by)`` returns the command's recorded columns (a
+dict by records.COLUMNS name), or None when no answer came by ``reply_by`` (None: wait as
+long as the controller needs). After a miss,
+``held()`` gives what acts instead. ``CoreEndpoint`` is the host build of the C core,
+in-process; ``SerialEndpoint`` is an MCU over a serial link (the virtual MCU or a board).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+import zlib
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from hil_bench.core import Core, Params, params_hash
+from hil_bench.errors import RunError
+from hil_bench.link import Actuate, Flag, Link, Sensor, Status, Stop, check_hello
+from hil_bench.plant.sensors import SensorFrame
+
+NAN = math.nan
+LOCKSTEP_TIMEOUT_S = 2.0  # no ACTUATE for this long in lockstep: the MCU is dead
+LOCKSTEP_RESEND_S = 0.1  # lockstep: send the same SENSOR again (same seq) after this long
+DEAD_AFTER_S = 2.0  # real time: no ACTUATE for this long: the link is dead
+
+
+class CoreEndpoint:
+    """The controller core's host build: it answers every sample at once."""
+
+    target = "sil"
+
+    def __init__(self, params: Params) -> None:
+        self.core = Core(params)
+        self.params = params
+        self._frame: SensorFrame | None = None
+
+    def submit(self, k: int, frame: SensorFrame) -> float:
+        """Hand over sample k; returns when (perf_counter), for the pacer's deadline."""
+        self._frame = frame
+        return time.perf_counter()
+
+    def collect(self, k: int, reply_by: float | None) -> dict[str, Any]:
+        assert self._frame is not None
+        o = self.core.step(self._frame)
+        return {
+            "duty_l": o.duty[0], "duty_r": o.duty[1], "flags": o.flags,
+            "est_pitch": o.pitch, "est_rate": o.pitch_rate, "est_speed": o.speed,
+            "accel_des": o.accel_des, "tau_mpc": o.tau_mpc, "h_hat": o.h_hat,
+            "tau_cmd": o.tau_cmd, "i_cmd": o.i_cmd, "v_cmd": o.v_cmd,
+            "fw_cycles": 0, "rtt_ms": NAN,
+        }  # fmt: skip
+
+    def held(self) -> dict[str, Any]:
+        raise AssertionError("the core always answers")
+
+    def firmware_info(self) -> dict[str, Any]:
+        """What ran as the "firmware" of a SIL run: the host build of the controller core."""
+        lib = Path(self.core.lib._name)
+        return {"target": "host", "library": str(lib),
+                "build_id": f"0x{zlib.crc32(lib.read_bytes()):08x}",  # of the library's bytes
+                "param_hash": f"0x{params_hash(self.params):08x}"}
+
+    def finish(self, ok: bool) -> dict[str, Any]:
+        return {}
+
+
+@dataclasses.dataclass
+class _McuEvents:
+    """What the MCU said besides ACTUATE, and the endpoint's own bookkeeping of gaps."""
+
+    failsafe_events: int = 0  # unsolicited STATUS: the MCU's failsafe engaged
+    mcu_failsafe: bool = False
+    missed_in_a_row: int = 0
+
+    def on_status(self, s: Status) -> None:
+        if s.flags & Flag.FAILSAFE and not self.mcu_failsafe:
+            self.failsafe_events += 1
+            self.mcu_failsafe = True
+
+
+class SerialEndpoint:
+    """Firmware on an MCU at the other end of ``link``. ``check_alive`` raises when the MCU
+    is known to be gone (the virtual MCU's process); ``port`` names it in errors."""
+
+    def __init__(self, link: Link, port: str, target: str, period: float,
+                 check_alive: Callable[[], None] | None = None) -> None:
+        self.link, self.port, self.target, self.period = link, port, target, period
+        self.check_alive = check_alive or (lambda: None)
+        self.events = _McuEvents()
+        self.hello = None
+        self._seq = 0
+        self._sent = 0.0
+        self._last = (0, 0)
+
+    def handshake(self, params: Params) -> None:
+        """HELLO, checked against the run's parameters. A board resets when its port opens
+        (DTR) and runs its bootloader first: ~1-2 s, hence more tries for a board."""
+        try:
+            self.hello = self.link.hello(timeout=0.5, tries=8 if self.target == "serial" else 4)
+        except RunError as e:
+            raise RunError(f"{self.port}: {e}") from None
+        check_hello(self.hello, param_hash=params_hash(params), mode=params.mode)
+
+    def submit(self, k: int, frame: SensorFrame) -> float:
+        msg = Sensor(t_us=int(round(k * self.period * 1e6)) & 0xFFFFFFFF, gyro=frame.gyro,
+                     acc_x=frame.acc_x, acc_z=frame.acc_z, enc_l=frame.enc_l, enc_r=frame.enc_r)
+        self._seq = self.link.send(msg)
+        self._sent = self.link.clock()
+        return self._sent
+
+    def collect(self, k: int, reply_by: float | None) -> dict[str, Any] | None:
+        if reply_by is None:  # lockstep: lost frames are sent again; a repeat is answered in kind
+            got = self.link.await_actuate(self._seq, self._sent + LOCKSTEP_TIMEOUT_S,
+                                          self.events.on_status, LOCKSTEP_RESEND_S)
+            if got is None:
+                self.check_alive()
+                raise RunError(f"{self.port}: no ACTUATE for sample {k} within "
+                               f"{LOCKSTEP_TIMEOUT_S:g} s: the MCU stopped answering")
+        else:
+            got = self.link.await_actuate(self._seq, reply_by, self.events.on_status)
+            if got is None:
+                return None
+        a, rtt = got
+        self.events.missed_in_a_row = 0
+        self.events.mcu_failsafe = bool(a.flags & Flag.FAILSAFE)
+        self._last = (a.duty_l, a.duty_r)
+        return _actuate_columns(a, rtt * 1e3)
+
+    def held(self) -> dict[str, Any]:
+        """After a miss the last command stays (zero once the MCU said it went to failsafe);
+        misses for DEAD_AFTER_S in a row end the run."""
+        ev = self.events
+        ev.missed_in_a_row += 1
+        if ev.missed_in_a_row * self.period >= DEAD_AFTER_S:
+            self.check_alive()
+            raise RunError(f"{self.port}: no ACTUATE for {DEAD_AFTER_S:g} s: "
+                           "the link is dead or the MCU stopped")
+        if ev.mcu_failsafe:
+            self._last = (0, 0)  # the MCU said it switched its outputs off
+        return {**_MISSED, "duty_l": self._last[0], "duty_r": self._last[1]}
+
+    def firmware_info(self) -> dict[str, Any]:
+        h = self.hello
+        assert h is not None
+        return {"build_id": f"0x{h.build_id:08x}", "param_hash": f"0x{h.param_hash:08x}",
+                "protocol_version": h.version, "f_cpu": h.f_cpu, "mode": h.mode}
+
+    def finish(self, ok: bool) -> dict[str, Any]:
+        """STOP (when the link still works), then the link's and the MCU's report."""
+        status = _stop_mcu(self.link) if ok else None
+        stats = self.link.stats()  # after STOP, so it covers the same frames as the faults
+        return {
+            "failsafe_events": self.events.failsafe_events,
+            "resent_frames": stats.frames_resent,
+            "crc_errors": stats.crc_errors,
+            "framing_errors": stats.framing_errors,
+            "dropped_frames": stats.seq_gaps,
+            "duplicate_frames": stats.duplicates,
+            "mcu_status": None if status is None else dataclasses.asdict(status),
+            "faults": {k: v for k, v in self.link.report().items() if k != "link"} or None,
+        }
+
+
+# What a missed sample records besides the held duty: no answer, so no diagnostics.
+_MISSED: dict[str, Any] = {
+    "flags": 0, "est_pitch": NAN, "est_rate": NAN, "est_speed": NAN, "accel_des": NAN,
+    "tau_mpc": NAN, "h_hat": NAN, "tau_cmd": NAN, "i_cmd": NAN, "v_cmd": NAN,
+    "fw_cycles": 0, "rtt_ms": NAN,
+}  # fmt: skip
+
+
+def _actuate_columns(a: Actuate, rtt_ms: float) -> dict[str, Any]:
+    """An ACTUATE's columns: it carries the duty, flags, pitch, torque, h_hat and cycles."""
+    return {**_MISSED, "duty_l": a.duty_l, "duty_r": a.duty_r, "flags": a.flags,
+            "est_pitch": a.pitch, "h_hat": a.h_hat, "tau_cmd": a.torque,
+            "fw_cycles": a.cycles, "rtt_ms": rtt_ms}
+
+
+def _stop_mcu(link: Link) -> Status | None:
+    """STOP: the MCU zeroes its duty now; its STATUS answer closes the run's report."""
+    for _ in range(3):  # a lost frame or a stalled machine: ask again
+        try:
+            link.send(Stop())
+            frame = link.recv_type(Status, 0.5)
+        except OSError:
+            return None
+        if frame is not None:
+            return frame.msg  # type: ignore[return-value]
+    return None

@@ -1,0 +1,163 @@
+"""The one step loop of every run: the plant, a controller endpoint, a pacer, a recording.
+
+Per sample k: the pacer starts the step (real time: at t_k), the plant gives its raw
+sensors, the endpoint gets them (``submit``); the plant integrates over [t_k, t_(k+1))
+while the controller computes; the endpoint's answer is collected by the pacer's deadline
+(``collect``), or the held command acts (a deadline miss); the command joins the plant's
+delay line, so it acts from t_(k+1+d); the row is recorded by column name. SIL and HIL
+runs differ only in the endpoint and the pacer, so they step the same plant the same way.
+"""
+
+from __future__ import annotations
+
+import gc
+import math
+import signal
+import sys
+import threading
+import time
+from dataclasses import dataclass
+from types import FrameType
+from typing import Any, Protocol
+
+import serial
+
+from hil_bench.errors import RunError
+from hil_bench.link.protocol import DUTY_FULL_SCALE
+from hil_bench.plant import Plant
+from hil_bench.plant.sensors import SensorFrame
+from hil_bench.records import Recording
+
+STATUS_EVERY_S = 0.5
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+
+
+class Endpoint(Protocol):
+    target: str
+
+    def submit(self, k: int, frame: SensorFrame) -> float: ...
+    def collect(self, k: int, reply_by: float | None) -> dict[str, Any] | None: ...
+    def held(self) -> dict[str, Any]: ...
+
+
+class Pacer(Protocol):
+    name: str
+    t0: float  # when the run's time started (perf_counter)
+
+    def start(self) -> None: ...
+    def begin(self, k: int) -> float: ...
+    def reply_by(self, k: int, sent: float) -> float | None: ...
+
+
+@dataclass
+class LoopResult:
+    """How the loop ended, and what it measured of itself."""
+
+    steps: int = 0
+    misses: int = 0
+    completed: bool = False  # all steps ran
+    stopped_by: str | None = None  # the signal that ended it early
+    error: RunError | None = None  # what ended it early otherwise
+    wall_s: float = 0.0
+    cpu_s: float = 0.0  # the bench process, all threads
+    log_s: float = 0.0  # wall time spent recording (arrays + rerun)
+
+
+class StopFlag:
+    """SIGINT, SIGTERM and SIGHUP end the run at the next sample instead of killing it
+    mid-write. Signals can only be caught in the main thread; elsewhere this does nothing."""
+
+    def __init__(self) -> None:
+        self.signal: int | None = None
+        self._old: dict[int, Any] = {}
+
+    def __enter__(self) -> StopFlag:
+        if threading.current_thread() is threading.main_thread():
+            for sig in STOP_SIGNALS:
+                self._old[sig] = signal.signal(sig, self._handle)
+        return self
+
+    def _handle(self, signum: int, frame: FrameType | None) -> None:
+        self.signal = signum
+
+    def __exit__(self, *exc: object) -> None:
+        for sig, old in self._old.items():
+            signal.signal(sig, old)
+
+
+def run_loop(plant: Plant, endpoint: Endpoint, pacer: Pacer, recording: Recording,
+             steps: int, *, status_line: bool = False) -> LoopResult:
+    """Step the run ``steps`` times or until a signal or a RunError ends it."""
+    res = LoopResult()
+    period = plant.params.period
+    sense, integrate, queue, columns = plant.sense, plant.integrate, plant.queue, plant.columns
+    submit, collect, held = endpoint.submit, endpoint.collect, endpoint.held
+    begin, reply_by, write = pacer.begin, pacer.reply_by, recording.write
+    clock, next_status = time.perf_counter, 0.0
+    gc.collect()
+    gc.disable()  # no collector pauses inside the loop
+    cpu0 = time.process_time()
+    pacer.start()
+    try:
+        with StopFlag() as flag:
+            for k in range(steps):
+                if flag.signal is not None:
+                    res.stopped_by = signal.Signals(flag.signal).name
+                    break
+                lateness_us = begin(k)
+                f = sense()
+                row = columns()
+                sent = submit(k, f)
+                integrate()  # [t_k, t_(k+1)) while the controller computes
+                reply = collect(k, reply_by(k, sent))
+                missed = reply is None
+                if missed:
+                    reply = held()
+                    res.misses += 1
+                queue(reply["duty_l"], reply["duty_r"])
+                t_log = clock()
+                row.update(reply)
+                row.update(k=k, t=k * period, gyro=f.gyro, acc_x=f.acc_x, acc_z=f.acc_z,
+                           enc_l=f.enc_l, enc_r=f.enc_r, duty_act_l=plant.duty_acting[0],
+                           duty_act_r=plant.duty_acting[1], lateness_us=lateness_us,
+                           missed=int(missed))
+                write(row)
+                res.log_s += clock() - t_log
+                if status_line and clock() >= next_status:
+                    next_status = clock() + STATUS_EVERY_S
+                    _status(row, res.misses)
+            else:
+                res.completed = True
+    except RunError as e:
+        res.error = e
+    except (OSError, serial.SerialException) as e:  # the port or the disk failed under it
+        res.error = failure(endpoint, e)
+    finally:
+        res.wall_s = clock() - pacer.t0
+        res.cpu_s = time.process_time() - cpu0
+        res.steps = recording.rows
+        gc.enable()
+        if status_line:
+            print(file=sys.stderr)
+    return res
+
+
+def failure(endpoint: Endpoint, e: Exception) -> RunError:
+    """The error for an OSError under the loop; the MCU's own death says more, if known."""
+    port = getattr(endpoint, "port", None)
+    error = RunError(f"{port}: the link failed: {e}" if port else f"the run failed: {e}")
+    check_alive = getattr(endpoint, "check_alive", None)
+    if check_alive is not None:
+        try:
+            check_alive()
+        except RunError as dead:
+            error = dead
+    return error
+
+
+def _status(row: dict[str, Any], misses: int) -> None:
+    rtt = row["rtt_ms"]
+    rtt_s = f"{rtt:5.2f} ms" if math.isfinite(rtt) else "   -  "
+    print(f"\rt {row['t']:6.2f} s  pitch {math.degrees(row['pitch']):+6.2f} deg  duty "
+          f"{row['duty_l'] / DUTY_FULL_SCALE:+.3f}  misses {misses}  rtt {rtt_s}", end="",
+          file=sys.stderr, flush=True)

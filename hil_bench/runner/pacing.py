@@ -1,0 +1,69 @@
+"""Pacers: when each step starts and how long the controller may take to answer.
+
+``Lockstep`` never waits for the clock: the plant advances as soon as the controller has
+answered (a SIL run, whose controller answers at once, and HIL lockstep runs). ``Realtime``
+starts step k at t0 + k T on an absolute schedule (sleep to just before, then spin: no
+drift) and gives the controller until t_(k+1): a later answer is a deadline miss. After a
+stall of the bench itself the MCU still gets one full period from its SENSOR.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+SPIN_S = 0.001  # sleep to this long before a deadline, then spin
+START_DELAY_S = 0.05  # from the pacer's start to the first step
+
+
+class Lockstep:
+    """No clock: every step starts at once and waits for its answer (reply_by None)."""
+
+    name = "lockstep"
+    t0 = 0.0
+
+    def start(self) -> None:
+        self.t0 = time.perf_counter()
+
+    def begin(self, k: int) -> float:
+        """Wait for step k's start; its lateness [us] (NaN: not paced)."""
+        return math.nan
+
+    def reply_by(self, k: int, sent: float) -> float | None:
+        return None
+
+
+class Realtime:
+    """Steps on wall-clock deadlines t0 + k ``period``."""
+
+    name = "realtime"
+
+    def __init__(self, period: float) -> None:
+        self.period = period
+        self.t0 = 0.0
+
+    def start(self) -> None:
+        """The schedule's origin t0, a moment from now (time for the first step's set-up)."""
+        self.t0 = time.perf_counter() + START_DELAY_S
+
+    def begin(self, k: int) -> float:
+        deadline = self.t0 + k * self.period
+        wait_until(deadline)
+        return (time.perf_counter() - deadline) * 1e6
+
+    def reply_by(self, k: int, sent: float) -> float:
+        """Until t_(k+1), or a full period from the SENSOR if the step itself started late."""
+        return max(self.t0 + (k + 1) * self.period, sent + self.period)
+
+
+def make_pacer(mode: str, period: float) -> Lockstep | Realtime:
+    return Realtime(period) if mode == "realtime" else Lockstep()
+
+
+def wait_until(deadline: float) -> None:
+    """Sleep to SPIN_S before the deadline, then spin: sleep alone overshoots ~1 ms."""
+    remaining = deadline - time.perf_counter()
+    if remaining > SPIN_S:
+        time.sleep(remaining - SPIN_S)
+    while time.perf_counter() < deadline:
+        pass

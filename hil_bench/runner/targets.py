@@ -1,0 +1,114 @@
+"""What a run's ``target`` names, made ready: "sil" (the core's host build in-process),
+"vmcu" (the firmware built for the run, in a virtual MCU started for it) or a serial port
+(a board already flashed). Each gives a controller endpoint; what it started is stopped by
+the ExitStack it is entered into."""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import tempfile
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from hil_bench.build import build_firmware
+from hil_bench.config import RunConfig
+from hil_bench.core import Params, params_for_run, params_hash
+from hil_bench.errors import UserError
+from hil_bench.link import FaultConfig, FaultyTransport, Link, open_transport
+from hil_bench.link.protocol import DEFAULT_BAUD
+from hil_bench.link.transport import Transport
+from hil_bench.runner.endpoints import CoreEndpoint, SerialEndpoint
+from hil_bench.scenario_io import write_resolved
+
+MODES = ("realtime", "lockstep")
+
+
+@dataclass(frozen=True)
+class Target:
+    """A checked target: ``kind`` "sil", "vmcu" or "serial" (a board at ``port``)."""
+
+    kind: str
+    mode: str  # the pacer: "lockstep" or "realtime"
+    port: str = ""
+    baud: int = DEFAULT_BAUD
+    faults: FaultConfig | None = None
+
+
+def check_target(target: str, mode: str | None, baud: int,
+                 faults: str | FaultConfig | None) -> Target:
+    """The run's target and link options, checked before any work (UserError: exit 2)."""
+    kind = target if target in ("sil", "vmcu") else "serial"
+    if mode is not None and mode not in MODES:
+        raise UserError(f"--mode {mode!r}: must be one of {', '.join(MODES)}")
+    if isinstance(baud, bool) or not isinstance(baud, int) or baud <= 0:
+        raise UserError(f"--baud {baud}: must be a positive number of bits per second")
+    if isinstance(faults, str):
+        try:
+            faults = FaultConfig.parse(faults)
+        except ValueError as e:
+            raise UserError(str(e)) from None  # "faults: drop=...: ..." names the option
+    if faults is not None and kind == "sil":
+        raise UserError("--faults: link faults need a link: give a HIL target (vmcu or a port)")
+    if kind == "serial" and not os.path.exists(target) and "://" not in target:
+        raise UserError(f"serial port {target} does not exist")
+    default_mode = "lockstep" if kind == "sil" else "realtime"
+    return Target(kind, mode or default_mode, target if kind == "serial" else "", baud, faults)
+
+
+def firmware_for(run: RunConfig, baud: int) -> Path:
+    """The firmware ELF for ``run``'s parameters with its USART at ``baud`` (built if
+    needed; the virtual MCU's UART is paced by the firmware's own baud setting). Built from
+    a scratch copy of the scenario: a failed build leaves no half run directory."""
+    with tempfile.TemporaryDirectory(prefix="hil-bench-build-") as tmp:
+        write_resolved(run, Path(tmp) / "scenario.toml")
+        return build_firmware(params_hash(params_for_run(run)), Path(tmp) / "scenario.toml",
+                              baud)
+
+
+@dataclass
+class Opened:
+    """A target made ready: its endpoint, what firmware.json adds for it, and the virtual
+    MCU if one was started (its exit report is known once ``stack`` has closed)."""
+
+    endpoint: CoreEndpoint | SerialEndpoint
+    firmware_extra: dict[str, Any]
+    vmcu: Any = None
+
+
+Wrap = Callable[[Transport], Transport]
+
+
+def open_endpoint(run: RunConfig, t: Target, stack: contextlib.ExitStack,
+                  wrap: Wrap | None = None) -> Opened:
+    """The endpoint for target ``t``, handshake done. Everything started for it is closed
+    by ``stack``. ``wrap`` may put a transport of its own around the port's (a test's
+    link fault, say), inside the fault injection of ``t.faults``."""
+    params = params_for_run(run)
+    if t.kind == "sil":
+        return Opened(CoreEndpoint(params), {})
+    if t.kind == "serial":
+        return Opened(_serial_endpoint(run, t, t.port, params, None, stack, wrap), {})
+    from hil_bench.vmcu import VirtualMCU
+
+    elf = firmware_for(run, t.baud)
+    mcu = stack.enter_context(VirtualMCU(elf, mode=t.mode))
+    ep = _serial_endpoint(run, t, mcu.port, params, mcu.check, stack, wrap)
+    return Opened(ep, {"elf": str(elf)}, mcu)
+
+
+def _serial_endpoint(run: RunConfig, t: Target, port: str, params: Params,
+                     check_alive: Callable[[], None] | None, stack: contextlib.ExitStack,
+                     wrap: Wrap | None) -> SerialEndpoint:
+    transport: Transport = open_transport(port, t.baud)
+    stack.callback(transport.close)
+    if wrap is not None:
+        transport = wrap(transport)
+    if t.faults is not None and t.faults.active:
+        transport = FaultyTransport(transport, t.faults)
+    ep = SerialEndpoint(Link(transport), port, t.kind, 1.0 / run.vehicle.sampling.rate_hz,
+                        check_alive)
+    ep.handshake(params)
+    return ep
