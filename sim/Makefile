@@ -47,9 +47,10 @@ $(B)/boot/optiboot_atmega328.elf: $(OPTIBOOT_SRC)/optiboot.c Makefile
 $(B)/boot/optiboot_atmega328.hex: $(B)/boot/optiboot_atmega328.elf
 	$(AVR_OBJCOPY) -O ihex -j .text -j .version --set-section-flags .version=alloc,load $< $@
 
-$(B)/hil-vmcu: hil_vmcu.c Makefile
+VMCU_SRC := hil_vmcu.c vmcu_args.c vmcu_load.c vmcu_pace.c vmcu_pty.c
+$(B)/hil-vmcu: $(VMCU_SRC) $(wildcard *.h) Makefile
 	@mkdir -p $(@D)
-	$(CC) $(CFLAGS) $(WARN) -std=gnu11 $(SIMAVR_ISYSTEM) -o $@ hil_vmcu.c $(LDLIBS)
+	$(CC) $(CFLAGS) $(WARN) -std=gnu11 $(SIMAVR_ISYSTEM) -o $@ $(VMCU_SRC) $(LDLIBS)
 
 testfw: $(TESTFW)
 

@@ -1,0 +1,10 @@
+/*
+ * vmcu_args.h: hil-vmcu's command line (vmcu_args.c).
+ */
+#ifndef VMCU_ARGS_H
+#define VMCU_ARGS_H
+
+/* the options into g, with their defaults; --help exits 0, a bad option exits 2 */
+void parse_args(int argc, char **argv);
+
+#endif /* VMCU_ARGS_H */
