@@ -21,7 +21,7 @@ static void usage(FILE *f)
 	      "                      (without --elf) empty application flash\n"
 	      "  --mcu NAME          MCU of the board (checked against the ELF; needed if the\n"
 	      "                      ELF has no .mmcu section; default atmega328p with a bootloader)\n"
-	      "  --freq HZ           clock of the board (same rules; default 16000000 with a bootloader)\n"
+	      "  --freq HZ           clock of the board (same rules; needed with a bootloader alone)\n"
 	      "  --link PATH         symlink to the pty's slave end\n"
 	      "  --mode MODE         realtime or lockstep (default lockstep; realtime with a\n"
 	      "                      bootloader, whose timeouts run on the MCU's clock)\n"
@@ -135,6 +135,6 @@ void parse_args(int argc, char **argv)
 		if (!g.mcu)
 			g.mcu = "atmega328p";
 		if (!g.freq)
-			g.freq = 16000000;
+			die(EXIT_USAGE, "a bootloader HEX does not give the board's clock: give --freq");
 	}
 }
