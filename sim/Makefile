@@ -15,7 +15,9 @@ LDLIBS  := -lsimavr -lelf -lutil -lpthread
 
 AVR_CC     ?= avr-gcc
 AVR_OBJCOPY ?= avr-objcopy
-AVR_CFLAGS := -mmcu=atmega328p -DF_CPU=16000000UL -Os -std=gnu99 -Wall -Wextra -Werror
+# the clock of the test firmware and of optiboot (the Uno's 16 MHz)
+F_CPU      := 16000000
+AVR_CFLAGS := -mmcu=atmega328p -DF_CPU=$(F_CPU)UL -Os -std=gnu99 -Wall -Wextra -Werror
 MMCU       := -DWITH_MMCU $(SIMAVR_ISYSTEM) -DMMCU_NAME='"atmega328p"'
 
 B  := build
@@ -34,7 +36,7 @@ all: $(B)/hil-vmcu $(if $(wildcard $(OPTIBOOT_SRC)/optiboot.c),boot)
 # instruction at 0x7ffe. The size flags below bring the same source down to 502 bytes.
 OPTIBOOT_CFLAGS := -g -Wall -Os -fno-inline-small-functions -fno-split-wide-types -mshort-calls \
     -mstrict-X -fno-tree-scev-cprop -fno-jump-tables -mrelax -fno-move-loop-invariants \
-    -mmcu=atmega328p -DF_CPU=16000000L -DLED_START_FLASHES=3 -DBAUD_RATE=115200
+    -mmcu=atmega328p -DF_CPU=$(F_CPU)L -DLED_START_FLASHES=3 -DBAUD_RATE=115200
 OPTIBOOT_LDFLAGS := -Wl,--section-start=.text=0x7e00 -Wl,--section-start=.version=0x7ffe \
     -Wl,--relax -Wl,--gc-sections -nostartfiles -nostdlib
 boot: $(B)/boot/optiboot_atmega328.hex
@@ -47,10 +49,19 @@ $(B)/boot/optiboot_atmega328.elf: $(OPTIBOOT_SRC)/optiboot.c Makefile
 $(B)/boot/optiboot_atmega328.hex: $(B)/boot/optiboot_atmega328.elf
 	$(AVR_OBJCOPY) -O ihex -j .text -j .version --set-section-flags .version=alloc,load $< $@
 
+# hil-vmcu from its parts (vmcu.h lists them). -MMD -MP write each object's header
+# dependencies next to it (build/obj/*.d), so that editing a header rebuilds what uses it.
 VMCU_SRC := hil_vmcu.c vmcu_args.c vmcu_load.c vmcu_pace.c vmcu_pty.c
-$(B)/hil-vmcu: $(VMCU_SRC) $(wildcard *.h) Makefile
+VMCU_OBJ := $(VMCU_SRC:%.c=$(B)/obj/%.o)
+
+$(B)/hil-vmcu: $(VMCU_OBJ)
+	$(CC) $(CFLAGS) $(LDFLAGS) -o $@ $(VMCU_OBJ) $(LDLIBS)
+
+$(B)/obj/%.o: %.c Makefile
 	@mkdir -p $(@D)
-	$(CC) $(CFLAGS) $(WARN) -std=gnu11 $(SIMAVR_ISYSTEM) -o $@ $(VMCU_SRC) $(LDLIBS)
+	$(CC) $(CFLAGS) $(WARN) -std=gnu11 $(SIMAVR_ISYSTEM) -MMD -MP -c -o $@ $<
+
+-include $(VMCU_OBJ:.o=.d)
 
 testfw: $(TESTFW)
 
@@ -76,11 +87,11 @@ $(TB)/nommcu.elf: testfw/testfw.c Makefile
 # ELFs for the wrong MCU: one says so in .mmcu, one only by its architecture
 $(TB)/tiny85.elf: testfw/testfw.c Makefile
 	@mkdir -p $(@D)
-	$(AVR_CC) -mmcu=attiny85 -DF_CPU=16000000UL -Os -Wall -Wextra -Werror -DNOTHING \
+	$(AVR_CC) -mmcu=attiny85 -DF_CPU=$(F_CPU)UL -Os -Wall -Wextra -Werror -DNOTHING \
 	    -DWITH_MMCU $(SIMAVR_ISYSTEM) -DMMCU_NAME='"attiny85"' -o $@ $<
 $(TB)/m2560.elf: testfw/testfw.c Makefile
 	@mkdir -p $(@D)
-	$(AVR_CC) -mmcu=atmega2560 -DF_CPU=16000000UL -Os -Wall -Wextra -Werror -DNOTHING -o $@ $<
+	$(AVR_CC) -mmcu=atmega2560 -DF_CPU=$(F_CPU)UL -Os -Wall -Wextra -Werror -DNOTHING -o $@ $<
 
 $(TB)/%.hex: $(TB)/%.elf
 	$(AVR_OBJCOPY) -O ihex -j .text -j .data $< $@
