@@ -7,7 +7,7 @@ cd "$(dirname "$0")/.."
 PKGS=(build-essential gcc-avr avr-libc simavr libsimavr-dev libelf-dev avrdude
       arduino-core-avr socat python3 python3-venv clang libclang-rt-14-dev
       libgl1 libegl1 libxkbcommon0 libfontconfig1 libglib2.0-0 libdbus-1-3  # Qt offscreen
-      procps)
+      procps clang-format)
 missing=()
 for p in "${PKGS[@]}"; do
     dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || missing+=("$p")

@@ -48,7 +48,7 @@
 #include "vmcu_pace.h"
 #include "vmcu_pty.h"
 
-#define OP_SLEEP 0x9588u
+#define OP_SLEEP  0x9588u
 #define OP_ERASED 0xffffu
 
 struct vmcu g = {
@@ -138,8 +138,8 @@ static void setup_vcd(void)
 	avr_vcd_add_signal(&vcd, g.uart->io.irq + UART_IRQ_INPUT, 8, "uart0_rx");
 	const char ports[] = "BCD";
 	for (int i = 0; ports[i]; i++) {
-		avr_irq_t *irq = avr_io_getirq(g.avr, AVR_IOCTL_IOPORT_GETIRQ(ports[i]),
-		                               IOPORT_IRQ_PIN_ALL);
+		avr_irq_t *irq =
+			avr_io_getirq(g.avr, AVR_IOCTL_IOPORT_GETIRQ(ports[i]), IOPORT_IRQ_PIN_ALL);
 		char name[8] = "portX";
 		name[4] = ports[i];
 		if (irq)
@@ -179,12 +179,11 @@ static void report(void)
 		snprintf(extra, sizeof(extra), ", stopped %.3f s waiting for input",
 		         (double)g.frozen_ns / 1e9);
 	else if (g.lag_events)
-		snprintf(extra, sizeof(extra), ", fell behind real time %" PRIu64 " times",
-		         g.lag_events);
+		snprintf(extra, sizeof(extra), ", fell behind real time %" PRIu64 " times", g.lag_events);
 	fprintf(stderr,
 	        "hil-vmcu: ran %" PRIu64 " cycles (%.6f s emulated) in %.3f s: %.2fx real time, "
-	        "%.1f M cycles/s, %.0f%% awake, %.1f M awake cycles/s, rx %" PRIu64
-	        " tx %" PRIu64 " bytes%s [%s%s]\n",
+	        "%.1f M cycles/s, %.0f%% awake, %.1f M awake cycles/s, rx %" PRIu64 " tx %" PRIu64
+	        " bytes%s [%s%s]\n",
 	        (uint64_t)c, emu, wall, wall > 0 ? emu / wall : 0.0,
 	        wall > 0 ? (double)c / wall / 1e6 : 0.0, c ? 100.0 * awake / (double)c : 0.0,
 	        wall > 0 ? awake / wall / 1e6 : 0.0, g.rx_bytes, g.tx_bytes, baud,
@@ -324,8 +323,8 @@ int main(int argc, char **argv)
 			continue;
 		}
 		if (state == cpu_Crashed || crash_pending)
-			finish(EXIT_CRASHED, "firmware crashed at PC 0x%04x after %" PRIu64 " cycles%s%s",
-			       pc, (uint64_t)g.avr->cycle, last_error[0] ? ": " : "", last_error);
+			finish(EXIT_CRASHED, "firmware crashed at PC 0x%04x after %" PRIu64 " cycles%s%s", pc,
+			       (uint64_t)g.avr->cycle, last_error[0] ? ": " : "", last_error);
 		if (state == cpu_Done)
 			finish(EXIT_HALTED, "firmware stopped at PC 0x%04x after %" PRIu64 " cycles", pc,
 			       (uint64_t)g.avr->cycle);

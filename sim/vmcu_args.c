@@ -42,8 +42,22 @@ static void usage(FILE *f)
 
 void parse_args(int argc, char **argv)
 {
-	enum { O_ELF = 256, O_BOOT, O_MCU, O_FREQ, O_LINK, O_MODE, O_STEP, O_RESET,
-	       O_NORESET, O_VCD, O_GDB, O_FLASHOUT, O_CYCLES, O_PARENT };
+	enum {
+		O_ELF = 256,
+		O_BOOT,
+		O_MCU,
+		O_FREQ,
+		O_LINK,
+		O_MODE,
+		O_STEP,
+		O_RESET,
+		O_NORESET,
+		O_VCD,
+		O_GDB,
+		O_FLASHOUT,
+		O_CYCLES,
+		O_PARENT
+	};
 	static const struct option opts[] = {
 		{"elf", required_argument, 0, O_ELF},
 		{"bootloader", required_argument, 0, O_BOOT},

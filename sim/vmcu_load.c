@@ -22,13 +22,13 @@ static const struct {
 	const char *mcu;
 	int arch;
 } mcu_arch[] = {
-	{"atmega328p", 5}, {"atmega328", 5}, {"atmega168p", 5}, {"atmega168", 5},
-	{"atmega32", 5},   {"atmega16", 5},  {"atmega644p", 5}, {"atmega644", 5},
-	{"atmega324p", 5}, {"atmega164p", 5}, {"atmega32u4", 5}, {"atmega169p", 5},
-	{"atmega88", 4},   {"atmega88p", 4}, {"atmega48", 4},   {"atmega8", 4},
+	{"atmega328p", 5},  {"atmega328", 5},   {"atmega168p", 5}, {"atmega168", 5},
+	{"atmega32", 5},    {"atmega16", 5},    {"atmega644p", 5}, {"atmega644", 5},
+	{"atmega324p", 5},  {"atmega164p", 5},  {"atmega32u4", 5}, {"atmega169p", 5},
+	{"atmega88", 4},    {"atmega88p", 4},   {"atmega48", 4},   {"atmega8", 4},
 	{"atmega1280", 51}, {"atmega1281", 51}, {"atmega128", 51}, {"atmega1284p", 51},
-	{"atmega2560", 6}, {"atmega2561", 6}, {"attiny85", 25}, {"attiny45", 25},
-	{"attiny25", 25},  {"attiny84", 25}, {"attiny44", 25},  {"attiny2313", 25},
+	{"atmega2560", 6},  {"atmega2561", 6},  {"attiny85", 25},  {"attiny45", 25},
+	{"attiny25", 25},   {"attiny84", 25},   {"attiny44", 25},  {"attiny2313", 25},
 	{"attiny13", 25},
 };
 
@@ -79,8 +79,8 @@ static void load_elf(void)
 			die(EXIT_USAGE, "%s has no .mmcu section naming its MCU: give --mcu", g.elf);
 		int want = arch_of_mcu(g.mcu);
 		if (want >= 0 && arch != want)
-			die(EXIT_USAGE, "%s is built for AVR architecture avr%d, not for %s (avr%d)",
-			    g.elf, arch, g.mcu, want);
+			die(EXIT_USAGE, "%s is built for AVR architecture avr%d, not for %s (avr%d)", g.elf,
+			    arch, g.mcu, want);
 		snprintf(fw.mmcu, sizeof(fw.mmcu), "%s", g.mcu);
 	}
 	if (fw.frequency && g.freq && fw.frequency != g.freq)
@@ -98,8 +98,9 @@ static void load_elf(void)
 static void check_elf_fits(void)
 {
 	if ((uint64_t)fw.flashbase + fw.flashsize > (uint64_t)g.avr->flashend + 1)
-		die(EXIT_USAGE, "%s has %" PRIu32 " bytes of code, more than the %" PRIu32
-		    " bytes of flash of the %s", g.elf, fw.flashsize, g.avr->flashend + 1, g.mcu);
+		die(EXIT_USAGE,
+		    "%s has %" PRIu32 " bytes of code, more than the %" PRIu32 " bytes of flash of the %s",
+		    g.elf, fw.flashsize, g.avr->flashend + 1, g.mcu);
 }
 
 static void make_avr(void)
@@ -117,7 +118,7 @@ static int hexval(const char *p, int n)
 	int v = 0;
 	for (int i = 0; i < n; i++) {
 		char c = p[i];
-		int d = c >= '0' && c <= '9' ? c - '0'
+		int d = c >= '0' && c <= '9'   ? c - '0'
 		        : c >= 'A' && c <= 'F' ? c - 'A' + 10
 		        : c >= 'a' && c <= 'f' ? c - 'a' + 10
 		                               : -1;

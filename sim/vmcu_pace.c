@@ -20,11 +20,11 @@
 #include "vmcu_pace.h"
 #include "vmcu_pty.h"
 
-#define IO_PERIOD_US 100u       /* emulated time between two services of the pty */
+#define IO_PERIOD_US 100u        /* emulated time between two services of the pty */
 #define LAG_LIMIT_NS 250000000LL /* realtime: further behind than this, re-anchor */
-#define PACE_SLACK_NS 500000LL   /* realtime: wait only when this far ahead of wall time
-                                  * (each wait oversleeps by ~60 us; PWM timers make the
-                                  * AVR's sleeps as short as 128 us) */
+/* realtime: wait only when this far ahead of wall time (each wait oversleeps by ~60 us;
+ * PWM timers make the AVR's sleeps as short as 128 us) */
+#define PACE_SLACK_NS 500000LL
 
 static avr_io_t io; /* our own module: its reset hook re-arms the pty timer */
 static avr_cycle_count_t io_period, step;

@@ -37,8 +37,16 @@ typedef struct {
 	uint32_t head, tail; /* free-running; count = head - tail */
 } queue_t;
 
-static uint32_t q_count(const queue_t *q) { return q->head - q->tail; }
-static uint32_t q_room(const queue_t *q) { return QSIZE - q_count(q); }
+static uint32_t q_count(const queue_t *q)
+{
+	return q->head - q->tail;
+}
+
+static uint32_t q_room(const queue_t *q)
+{
+	return QSIZE - q_count(q);
+}
+
 static void q_put(queue_t *q, uint8_t b)
 {
 	if (q_room(q)) {
@@ -54,10 +62,25 @@ static queue_t rxq, txq;
 static uint64_t tx_dropped;
 static int sigpipe[2] = {-1, -1};
 
-uint32_t pty_rx_count(void) { return q_count(&rxq); }
-uint32_t pty_tx_count(void) { return q_count(&txq); }
-void pty_rx_discard(void) { rxq.tail = rxq.head; }
-const char *pty_name(void) { return slave; }
+uint32_t pty_rx_count(void)
+{
+	return q_count(&rxq);
+}
+
+uint32_t pty_tx_count(void)
+{
+	return q_count(&txq);
+}
+
+void pty_rx_discard(void)
+{
+	rxq.tail = rxq.head;
+}
+
+const char *pty_name(void)
+{
+	return slave;
+}
 
 /* ------------------------------------------------------------------ signals */
 
@@ -185,7 +208,8 @@ static void client_event(int open)
 		msg("client %s the port", open ? "opened" : "closed");
 	if (open && g.reset_on_open)
 		g.reset_pending = 1; /* the DTR pulse of a real board's auto-reset */
-	if (!open) /* what it has sent is still delivered; what it did not read is lost */
+	/* on close, what it has sent is still delivered; what it did not read is lost */
+	if (!open)
 		txq.tail = txq.head;
 }
 
@@ -329,10 +353,9 @@ void find_uart(void)
  * which simavr moves its bytes: the pty itself has none. */
 unsigned long uart0_baud(void)
 {
-	static const char *const at_0xc0[] = {"atmega48", "atmega88", "atmega168", "atmega328",
-	                                      "atmega164", "atmega324", "atmega644", "atmega1284",
-	                                      "atmega1280", "atmega1281", "atmega2560",
-	                                      "atmega2561"};
+	static const char *const at_0xc0[] = {"atmega48",   "atmega88",   "atmega168",  "atmega328",
+	                                      "atmega164",  "atmega324",  "atmega644",  "atmega1284",
+	                                      "atmega1280", "atmega1281", "atmega2560", "atmega2561"};
 	int known = 0;
 	for (size_t i = 0; g.avr && i < sizeof(at_0xc0) / sizeof(at_0xc0[0]); i++)
 		known |= strncmp(g.avr->mmcu, at_0xc0[i], strlen(at_0xc0[i])) == 0;

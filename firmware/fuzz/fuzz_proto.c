@@ -21,87 +21,87 @@ int LLVMFuzzerTestOneInput(const uint8_t *data, size_t size);
 
 static void fail(const char *what)
 {
-    fprintf(stderr, "fuzz_proto: contract violated: %s\n", what);
-    abort();
+	fprintf(stderr, "fuzz_proto: contract violated: %s\n", what);
+	abort();
 }
 
 static uint32_t total(const hil_proto_counters_t *c)
 {
-    return c->frames_ok + c->crc_errors + c->framing_errors + c->unknown_types;
+	return c->frames_ok + c->crc_errors + c->framing_errors + c->unknown_types;
 }
 
 /* Decode a complete wire frame with a fresh decoder; expect exactly one OK at the end. */
 static void expect_frame(const uint8_t *wire, size_t n, hil_proto_msg_t *out)
 {
-    hil_proto_decoder_t d;
-    size_t i;
-    hil_proto_decoder_init(&d);
-    for (i = 0; i < n; i++) {
-        hil_proto_result_t r = hil_proto_decoder_push(&d, wire[i], out);
-        if (r != (i + 1 == n ? HIL_PROTO_OK : HIL_PROTO_NONE))
-            fail("encoded frame did not decode");
-    }
+	hil_proto_decoder_t d;
+	size_t i;
+	hil_proto_decoder_init(&d);
+	for (i = 0; i < n; i++) {
+		hil_proto_result_t r = hil_proto_decoder_push(&d, wire[i], out);
+		if (r != (i + 1 == n ? HIL_PROTO_OK : HIL_PROTO_NONE))
+			fail("encoded frame did not decode");
+	}
 }
 
 /* The frame must survive encode -> decode -> encode unchanged. */
 static void check_roundtrip(const hil_proto_msg_t *m)
 {
-    uint8_t a[HIL_PROTO_MAX_WIRE], b[HIL_PROTO_MAX_WIRE];
-    hil_proto_msg_t back;
-    size_t na = hil_proto_encode(m, a, sizeof a), nb;
-    if (na == 0 || na > HIL_PROTO_MAX_WIRE)
-        fail("valid message did not encode");
-    memset(&back, 0, sizeof back);
-    expect_frame(a, na, &back);
-    if (back.type != m->type || back.seq != m->seq)
-        fail("header changed in round trip");
-    nb = hil_proto_encode(&back, b, sizeof b);
-    if (nb != na || memcmp(a, b, na) != 0)
-        fail("payload changed in round trip");
+	uint8_t a[HIL_PROTO_MAX_WIRE], b[HIL_PROTO_MAX_WIRE];
+	hil_proto_msg_t back;
+	size_t na = hil_proto_encode(m, a, sizeof a), nb;
+	if (na == 0 || na > HIL_PROTO_MAX_WIRE)
+		fail("valid message did not encode");
+	memset(&back, 0, sizeof back);
+	expect_frame(a, na, &back);
+	if (back.type != m->type || back.seq != m->seq)
+		fail("header changed in round trip");
+	nb = hil_proto_encode(&back, b, sizeof b);
+	if (nb != na || memcmp(a, b, na) != 0)
+		fail("payload changed in round trip");
 }
 
 static const uint8_t known_types[6] = {
-    HIL_PROTO_HELLO_REQ, HIL_PROTO_SENSOR, HIL_PROTO_STATUS_REQ,
-    HIL_PROTO_HELLO,     HIL_PROTO_ACTUATE, HIL_PROTO_STATUS,
+	HIL_PROTO_HELLO_REQ, HIL_PROTO_SENSOR,  HIL_PROTO_STATUS_REQ,
+	HIL_PROTO_HELLO,     HIL_PROTO_ACTUATE, HIL_PROTO_STATUS,
 };
 
 int LLVMFuzzerTestOneInput(const uint8_t *data, size_t size)
 {
-    hil_proto_decoder_t d;
-    hil_proto_msg_t m, probe;
-    uint32_t events = 0;
-    uint8_t wire[HIL_PROTO_MAX_WIRE];
-    size_t i, n, take;
+	hil_proto_decoder_t d;
+	hil_proto_msg_t m, probe;
+	uint32_t events = 0;
+	uint8_t wire[HIL_PROTO_MAX_WIRE];
+	size_t i, n, take;
 
-    /* 1 + 2: the input as a byte stream. */
-    hil_proto_decoder_init(&d);
-    for (i = 0; i < size; i++) {
-        hil_proto_result_t r = hil_proto_decoder_push(&d, data[i], &m);
-        if (r != HIL_PROTO_NONE)
-            events++;
-        if (r == HIL_PROTO_OK)
-            check_roundtrip(&m);
-        if (d.len > sizeof d.buf || d.enc_len > HIL_PROTO_MAX_ENC)
-            fail("decoder state out of bounds");
-    }
-    if (total(&d.count) != events)
-        fail("an error was not counted, or counted twice");
+	/* 1 + 2: the input as a byte stream. */
+	hil_proto_decoder_init(&d);
+	for (i = 0; i < size; i++) {
+		hil_proto_result_t r = hil_proto_decoder_push(&d, data[i], &m);
+		if (r != HIL_PROTO_NONE)
+			events++;
+		if (r == HIL_PROTO_OK)
+			check_roundtrip(&m);
+		if (d.len > sizeof d.buf || d.enc_len > HIL_PROTO_MAX_ENC)
+			fail("decoder state out of bounds");
+	}
+	if (total(&d.count) != events)
+		fail("an error was not counted, or counted twice");
 
-    /* 3: resync. A message with fields taken from the input, any values. */
-    memset(&probe, 0, sizeof probe);
-    probe.type = known_types[(size ? data[0] : 0u) % 6u];
-    probe.seq = (uint16_t)(size > 2 ? (data[1] | (data[2] << 8)) : 0);
-    take = size < sizeof probe.u ? size : sizeof probe.u;
-    memcpy(&probe.u, data, take);
-    n = hil_proto_encode(&probe, wire, sizeof wire);
-    if (n == 0)
-        fail("probe did not encode");
-    hil_proto_decoder_push(&d, 0, &m); /* may end a garbage frame: any result */
-    for (i = 0; i < n; i++) {
-        hil_proto_result_t r = hil_proto_decoder_push(&d, wire[i], &m);
-        if (r != (i + 1 == n ? HIL_PROTO_OK : HIL_PROTO_NONE))
-            fail("no resync at the delimiter");
-    }
-    check_roundtrip(&m);
-    return 0;
+	/* 3: resync. A message with fields taken from the input, any values. */
+	memset(&probe, 0, sizeof probe);
+	probe.type = known_types[(size ? data[0] : 0u) % 6u];
+	probe.seq = (uint16_t)(size > 2 ? (data[1] | (data[2] << 8)) : 0);
+	take = size < sizeof probe.u ? size : sizeof probe.u;
+	memcpy(&probe.u, data, take);
+	n = hil_proto_encode(&probe, wire, sizeof wire);
+	if (n == 0)
+		fail("probe did not encode");
+	hil_proto_decoder_push(&d, 0, &m); /* may end a garbage frame: any result */
+	for (i = 0; i < n; i++) {
+		hil_proto_result_t r = hil_proto_decoder_push(&d, wire[i], &m);
+		if (r != (i + 1 == n ? HIL_PROTO_OK : HIL_PROTO_NONE))
+			fail("no resync at the delimiter");
+	}
+	check_roundtrip(&m);
+	return 0;
 }

@@ -105,10 +105,10 @@ ISR(TIMER2_COMPA_vect)
 
 static void timer_init(void)
 {
-	TCCR2A = _BV(WGM21);             /* CTC */
-	OCR2A = 249;                      /* 16 MHz / 64 / 250 = 1 kHz */
+	TCCR2A = _BV(WGM21); /* CTC */
+	OCR2A = 249;         /* 16 MHz / 64 / 250 = 1 kHz */
 	TIMSK2 = _BV(OCIE2A);
-	TCCR2B = _BV(CS22);               /* clk/64 */
+	TCCR2B = _BV(CS22); /* clk/64 */
 }
 #endif
 
