@@ -16,11 +16,13 @@ run: setup
 
 test: setup
 	.venv/bin/ruff check .
+	bash scripts/check-c-format.sh
 	$(PY) -m pytest -q
 	$(MAKE) -s -C firmware fuzz FUZZ_SECONDS=$(FUZZ_SECONDS)
 
 lint: setup
 	.venv/bin/ruff check .
+	bash scripts/check-c-format.sh
 	.venv/bin/ruff format --check hil_bench tests scripts
 
 reproduce: setup

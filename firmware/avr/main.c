@@ -53,186 +53,222 @@ extern uint8_t _end;
 extern uint8_t __stack;
 
 void paint_stack(void) __attribute__((naked, used, section(".init3")));
-void paint_stack(void) {
-    uint8_t *p = &_end;
-    while (p <= &__stack) *p++ = STACK_PAINT;
+void paint_stack(void)
+{
+	uint8_t *p = &_end;
+	while (p <= &__stack)
+		*p++ = STACK_PAINT;
 }
 
 /* Bytes between the end of static data and the deepest stack use so far. */
-uint16_t stack_free(void) {
-    const uint8_t *p = &_end;
-    while (p <= &__stack && *p == STACK_PAINT) p++;
-    return (uint16_t)(p - &_end);
+uint16_t stack_free(void)
+{
+	const uint8_t *p = &_end;
+	while (p <= &__stack && *p == STACK_PAINT)
+		p++;
+	return (uint16_t)(p - &_end);
 }
 
 /* Save and clear the reset cause before the watchdog can fire again. */
 void early_init(void) __attribute__((naked, used, section(".init3")));
-void early_init(void) {
-    mcusr_at_boot = MCUSR;
-    MCUSR = 0;
-    wdt_disable();
+void early_init(void)
+{
+	mcusr_at_boot = MCUSR;
+	MCUSR = 0;
+	wdt_disable();
 }
 
-ISR(TIMER0_COMPA_vect) { ms_ticks++; }
-
-static uint32_t now_ms(void) {
-    uint32_t t;
-    ATOMIC_BLOCK(ATOMIC_RESTORESTATE) { t = ms_ticks; }
-    return t;
+ISR(TIMER0_COMPA_vect)
+{
+	ms_ticks++;
 }
 
-static uint16_t timer1_now(void) {
-    uint16_t t;
-    ATOMIC_BLOCK(ATOMIC_RESTORESTATE) { t = TCNT1; } /* 16-bit read: TEMP register */
-    return t;
+static uint32_t now_ms(void)
+{
+	uint32_t t;
+	ATOMIC_BLOCK(ATOMIC_RESTORESTATE)
+	{
+		t = ms_ticks;
+	}
+	return t;
 }
 
-static void timers_init(void) {
-    TCCR0A = (uint8_t)(1u << WGM01); /* CTC */
-    OCR0A = (uint8_t)(F_CPU / 64ul / 1000ul - 1ul);
-    TCCR0B = (uint8_t)((1u << CS01) | (1u << CS00)); /* clk/64 */
-    TIMSK0 = (uint8_t)(1u << OCIE0A);
-    TCCR1A = 0;
-    TCCR1B = (uint8_t)(1u << CS11); /* clk/8 */
-    /* Timer2 fast PWM, non-inverting on OC2A (PB3) and OC2B (PD3), clk/8: 7.8 kHz. */
-    TCCR2A = (uint8_t)((1u << COM2A1) | (1u << COM2B1) | (1u << WGM21) | (1u << WGM20));
-    TCCR2B = (uint8_t)(1u << CS21);
-    OCR2A = 0;
-    OCR2B = 0;
-    DDRB |= (uint8_t)(1u << PB3);
-    DDRD |= (uint8_t)((1u << PD3) | (1u << PD4) | (1u << PD7));
+static uint16_t timer1_now(void)
+{
+	uint16_t t;
+	ATOMIC_BLOCK(ATOMIC_RESTORESTATE)
+	{
+		t = TCNT1;
+	} /* 16-bit read: TEMP register */
+	return t;
 }
 
-static void set_motors(int16_t left, int16_t right) {
-    const uint16_t l = (uint16_t)(left < 0 ? -left : left);
-    const uint16_t r = (uint16_t)(right < 0 ? -right : right);
-    OCR2A = (uint8_t)(l >> 7);
-    OCR2B = (uint8_t)(r >> 7);
-    if (left < 0) PORTD |= (uint8_t)(1u << PD4); else PORTD &= (uint8_t)~(1u << PD4);
-    if (right < 0) PORTD |= (uint8_t)(1u << PD7); else PORTD &= (uint8_t)~(1u << PD7);
+static void timers_init(void)
+{
+	TCCR0A = (uint8_t)(1u << WGM01); /* CTC */
+	OCR0A = (uint8_t)(F_CPU / 64ul / 1000ul - 1ul);
+	TCCR0B = (uint8_t)((1u << CS01) | (1u << CS00)); /* clk/64 */
+	TIMSK0 = (uint8_t)(1u << OCIE0A);
+	TCCR1A = 0;
+	TCCR1B = (uint8_t)(1u << CS11); /* clk/8 */
+	/* Timer2 fast PWM, non-inverting on OC2A (PB3) and OC2B (PD3), clk/8: 7.8 kHz. */
+	TCCR2A = (uint8_t)((1u << COM2A1) | (1u << COM2B1) | (1u << WGM21) | (1u << WGM20));
+	TCCR2B = (uint8_t)(1u << CS21);
+	OCR2A = 0;
+	OCR2B = 0;
+	DDRB |= (uint8_t)(1u << PB3);
+	DDRD |= (uint8_t)((1u << PD3) | (1u << PD4) | (1u << PD7));
 }
 
-static uint8_t send_into(uint8_t type, uint8_t *buf) {
-    tx_msg.type = type;
-    tx_msg.seq = tx_seq++;
-    const uint8_t n = (uint8_t)hil_proto_encode(&tx_msg, buf, HIL_PROTO_MAX_WIRE);
-    uart_write(buf, n);
-    return n;
+static void set_motors(int16_t left, int16_t right)
+{
+	const uint16_t l = (uint16_t)(left < 0 ? -left : left);
+	const uint16_t r = (uint16_t)(right < 0 ? -right : right);
+	OCR2A = (uint8_t)(l >> 7);
+	OCR2B = (uint8_t)(r >> 7);
+	if (left < 0)
+		PORTD |= (uint8_t)(1u << PD4);
+	else
+		PORTD &= (uint8_t) ~(1u << PD4);
+	if (right < 0)
+		PORTD |= (uint8_t)(1u << PD7);
+	else
+		PORTD &= (uint8_t) ~(1u << PD7);
 }
 
-static void send(uint8_t type) {
-    uint8_t buf[HIL_PROTO_MAX_WIRE];
-    send_into(type, buf);
+static uint8_t send_into(uint8_t type, uint8_t *buf)
+{
+	tx_msg.type = type;
+	tx_msg.seq = tx_seq++;
+	const uint8_t n = (uint8_t)hil_proto_encode(&tx_msg, buf, HIL_PROTO_MAX_WIRE);
+	uart_write(buf, n);
+	return n;
 }
 
-static void send_hello(void) {
-    tx_msg.u.hello.version = HIL_PROTO_VERSION;
-    tx_msg.u.hello.build_id = HIL_BUILD_ID;
-    tx_msg.u.hello.param_hash = hil_params_hash(&HIL_PARAMS);
-    tx_msg.u.hello.f_cpu = F_CPU;
-    tx_msg.u.hello.mode = HIL_PARAMS.mode;
-    send(HIL_PROTO_HELLO);
+static void send(uint8_t type)
+{
+	uint8_t buf[HIL_PROTO_MAX_WIRE];
+	send_into(type, buf);
 }
 
-static void send_status(void) {
-    tx_msg.u.status.flags = (uint8_t)(last_flags | (failsafe ? HIL_FLAG_FAILSAFE : 0u));
-    tx_msg.u.status.uptime_ms = now_ms();
-    tx_msg.u.status.rx = dec.count;
-    tx_msg.u.status.error = error_code;
-    tx_msg.u.status.stack_free = stack_free();
-    send(HIL_PROTO_STATUS);
+static void send_hello(void)
+{
+	tx_msg.u.hello.version = HIL_PROTO_VERSION;
+	tx_msg.u.hello.build_id = HIL_BUILD_ID;
+	tx_msg.u.hello.param_hash = hil_params_hash(&HIL_PARAMS);
+	tx_msg.u.hello.f_cpu = F_CPU;
+	tx_msg.u.hello.mode = HIL_PARAMS.mode;
+	send(HIL_PROTO_HELLO);
 }
 
-static void on_sensor(const hil_proto_msg_t *m) {
-    hil_sensor_t s;
-    hil_output_t out;
-    if (!failsafe && last_act_len && m->seq == last_sensor_seq) {
-        uart_write(last_act, last_act_len); /* the same sample again: the same answer */
-        return;
-    }
-    last_sensor_seq = m->seq;
-    last_sensor_ms = now_ms(); /* the failsafe counts from the frame's arrival */
-    if (failsafe) {
-        hil_ctrl_reset(&ctrl); /* resume from a clean state, not from stale history */
-        failsafe = 0;
-    }
-    s.gyro = m->u.sensor.gyro;
-    s.acc_x = m->u.sensor.acc_x;
-    s.acc_z = m->u.sensor.acc_z;
-    s.pad = 0;
-    s.enc_l = m->u.sensor.enc_l;
-    s.enc_r = m->u.sensor.enc_r;
-    const uint16_t t0 = timer1_now();
-    hil_ctrl_step(&ctrl, &s, &out);
-    const uint32_t cycles = 8ul * (uint16_t)(timer1_now() - t0);
-    set_motors(out.duty[0], out.duty[1]);
-    if (cycles > HIL_PERIOD_CYCLES) error_code = HIL_PROTO_ERR_STEP_OVERRUN;
-    last_flags = out.flags;
-
-    hil_proto_actuate_t *a = &tx_msg.u.actuate;
-    a->echo_seq = m->seq;
-    a->duty_l = out.duty[0];
-    a->duty_r = out.duty[1];
-    a->flags = out.flags;
-    a->cycles = cycles;
-    a->pitch = out.pitch;
-    a->torque = out.tau_cmd;
-    a->h_hat = out.h_hat;
-    last_act_len = send_into(HIL_PROTO_ACTUATE, last_act);
+static void send_status(void)
+{
+	tx_msg.u.status.flags = (uint8_t)(last_flags | (failsafe ? HIL_FLAG_FAILSAFE : 0u));
+	tx_msg.u.status.uptime_ms = now_ms();
+	tx_msg.u.status.rx = dec.count;
+	tx_msg.u.status.error = error_code;
+	tx_msg.u.status.stack_free = stack_free();
+	send(HIL_PROTO_STATUS);
 }
 
-static void check_failsafe(void) {
-    if (failsafe) return;
-    if (now_ms() - last_sensor_ms >= FAILSAFE_MS) {
-        failsafe = 1;
-        set_motors(0, 0);
-        error_code = HIL_PROTO_ERR_TIMEOUT;
-        send_status();
-    }
+static void on_sensor(const hil_proto_msg_t *m)
+{
+	hil_sensor_t s;
+	hil_output_t out;
+	if (!failsafe && last_act_len && m->seq == last_sensor_seq) {
+		uart_write(last_act, last_act_len); /* the same sample again: the same answer */
+		return;
+	}
+	last_sensor_seq = m->seq;
+	last_sensor_ms = now_ms(); /* the failsafe counts from the frame's arrival */
+	if (failsafe) {
+		hil_ctrl_reset(&ctrl); /* resume from a clean state, not from stale history */
+		failsafe = 0;
+	}
+	s.gyro = m->u.sensor.gyro;
+	s.acc_x = m->u.sensor.acc_x;
+	s.acc_z = m->u.sensor.acc_z;
+	s.pad = 0;
+	s.enc_l = m->u.sensor.enc_l;
+	s.enc_r = m->u.sensor.enc_r;
+	const uint16_t t0 = timer1_now();
+	hil_ctrl_step(&ctrl, &s, &out);
+	const uint32_t cycles = 8ul * (uint16_t)(timer1_now() - t0);
+	set_motors(out.duty[0], out.duty[1]);
+	if (cycles > HIL_PERIOD_CYCLES)
+		error_code = HIL_PROTO_ERR_STEP_OVERRUN;
+	last_flags = out.flags;
+
+	hil_proto_actuate_t *a = &tx_msg.u.actuate;
+	a->echo_seq = m->seq;
+	a->duty_l = out.duty[0];
+	a->duty_r = out.duty[1];
+	a->flags = out.flags;
+	a->cycles = cycles;
+	a->pitch = out.pitch;
+	a->torque = out.tau_cmd;
+	a->h_hat = out.h_hat;
+	last_act_len = send_into(HIL_PROTO_ACTUATE, last_act);
 }
 
-int main(void) {
-    if (mcusr_at_boot & (1u << WDRF)) error_code = HIL_PROTO_ERR_WATCHDOG;
-    if (hil_params_hash(&HIL_PARAMS) != HIL_PARAMS_HASH) error_code = HIL_PROTO_ERR_PARAMS;
-    hil_ctrl_init(&ctrl, &HIL_PARAMS);
-    hil_proto_decoder_init(&dec);
-    timers_init();
-    uart_init();
-    wdt_enable(WDTO_120MS);
-    sei();
-    send_hello();
+static void check_failsafe(void)
+{
+	if (failsafe)
+		return;
+	if (now_ms() - last_sensor_ms >= FAILSAFE_MS) {
+		failsafe = 1;
+		set_motors(0, 0);
+		error_code = HIL_PROTO_ERR_TIMEOUT;
+		send_status();
+	}
+}
 
-    for (;;) {
-        uint8_t b;
-        wdt_reset();
-        while (uart_getc(&b)) {
-            if (hil_proto_decoder_push(&dec, b, &rx_msg) != HIL_PROTO_OK) continue;
-            if (rx_msg.type == HIL_PROTO_SENSOR) {
-                on_sensor(&rx_msg);
-            } else if (rx_msg.type == HIL_PROTO_HELLO_REQ) {
-                send_hello();
-            } else if (rx_msg.type == HIL_PROTO_STATUS_REQ) {
-                send_status();
-            } else if (rx_msg.type == HIL_PROTO_STOP) {
-                set_motors(0, 0);
-                failsafe = 1;
-                send_status();
-            }
-            wdt_reset();
-        }
-        if (uart_rx_overruns && error_code == HIL_PROTO_ERR_NONE) {
-            error_code = HIL_PROTO_ERR_RX_OVERRUN;
-        }
-        check_failsafe();
-        /* Sleep until the next interrupt (a byte, the 1 ms tick) unless a byte is waiting. */
-        set_sleep_mode(SLEEP_MODE_IDLE);
-        cli();
-        if (!uart_rx_pending()) {
-            sleep_enable();
-            sei();
-            sleep_cpu();
-            sleep_disable();
-        }
-        sei();
-    }
+int main(void)
+{
+	if (mcusr_at_boot & (1u << WDRF))
+		error_code = HIL_PROTO_ERR_WATCHDOG;
+	if (hil_params_hash(&HIL_PARAMS) != HIL_PARAMS_HASH)
+		error_code = HIL_PROTO_ERR_PARAMS;
+	hil_ctrl_init(&ctrl, &HIL_PARAMS);
+	hil_proto_decoder_init(&dec);
+	timers_init();
+	uart_init();
+	wdt_enable(WDTO_120MS);
+	sei();
+	send_hello();
+
+	for (;;) {
+		uint8_t b;
+		wdt_reset();
+		while (uart_getc(&b)) {
+			if (hil_proto_decoder_push(&dec, b, &rx_msg) != HIL_PROTO_OK)
+				continue;
+			if (rx_msg.type == HIL_PROTO_SENSOR) {
+				on_sensor(&rx_msg);
+			} else if (rx_msg.type == HIL_PROTO_HELLO_REQ) {
+				send_hello();
+			} else if (rx_msg.type == HIL_PROTO_STATUS_REQ) {
+				send_status();
+			} else if (rx_msg.type == HIL_PROTO_STOP) {
+				set_motors(0, 0);
+				failsafe = 1;
+				send_status();
+			}
+			wdt_reset();
+		}
+		if (uart_rx_overruns && error_code == HIL_PROTO_ERR_NONE) {
+			error_code = HIL_PROTO_ERR_RX_OVERRUN;
+		}
+		check_failsafe();
+		/* Sleep until the next interrupt (a byte, the 1 ms tick) unless a byte is waiting. */
+		set_sleep_mode(SLEEP_MODE_IDLE);
+		cli();
+		if (!uart_rx_pending()) {
+			sleep_enable();
+			sei();
+			sleep_cpu();
+			sleep_disable();
+		}
+		sei();
+	}
 }

@@ -20,141 +20,141 @@ extern "C" {
 
 /* Longest motor delay (samples) the torque history can align to. */
 #define HIL_MAX_DELAY 6
-#define HIL_HIST_LEN (HIL_MAX_DELAY + 2)
+#define HIL_HIST_LEN  (HIL_MAX_DELAY + 2)
 
 /* Controller modes (hil_params_t.mode). */
-#define HIL_MODE_NONE 0u    /* duty always 0: the open-loop plant (paper Fig. 9) */
-#define HIL_MODE_MPC 1u     /* upper layer only */
+#define HIL_MODE_NONE    0u /* duty always 0: the open-loop plant (paper Fig. 9) */
+#define HIL_MODE_MPC     1u /* upper layer only */
 #define HIL_MODE_MPC_TDC 2u /* upper layer + time-delay control */
 
 /* Motor types (hil_params_t.motor_type). */
 #define HIL_MOTOR_SERIES 0u /* series-wound: tau = K i|i|, EMF = K |i| w (paper eq. 25-31) */
-#define HIL_MOTOR_PM 1u     /* permanent magnet: tau = K i, EMF = Ke w */
+#define HIL_MOTOR_PM     1u /* permanent magnet: tau = K i, EMF = Ke w */
 
 /* Duty in Q15: +-HIL_DUTY_FULL_SCALE = +-100 % PWM (hil_output_t.duty, on the wire). */
 #define HIL_DUTY_FULL_SCALE 32767
 
 /* Output flags (hil_output_t.flags; ACTUATE and STATUS carry them). */
-#define HIL_FLAG_BALANCING 0x01u /* closed-loop control active */
-#define HIL_FLAG_SATURATED 0x02u /* current limit or duty limit clipped the command */
+#define HIL_FLAG_BALANCING   0x01u /* closed-loop control active */
+#define HIL_FLAG_SATURATED   0x02u /* current limit or duty limit clipped the command */
 #define HIL_FLAG_TILT_CUTOFF 0x04u /* |pitch estimate| beyond tilt_cutoff: motors off */
-#define HIL_FLAG_FAILSAFE 0x08u /* set by the firmware when frames stop (not by the core) */
+#define HIL_FLAG_FAILSAFE    0x08u /* set by the firmware when frames stop (not by the core) */
 
 /* Parameters, all SI units. Filled from config/ (the one source of truth). */
 typedef struct {
-    /* The controller's model of the vehicle (paper Table 1; the plant may differ). */
-    float M;   /* body mass without wheels [kg] */
-    float m;   /* mass of one wheel [kg] */
-    float l;   /* axle to body centre of gravity [m] */
-    float Ip;  /* body pitch inertia about its own COG [kg m^2] */
-    float Iw;  /* inertia of one wheel [kg m^2] */
-    float r;   /* wheel radius [m] */
-    float g;   /* gravity [m/s^2] */
-    float b_m; /* viscous friction body-wheel, both wheels [N m s/rad] */
-    float b_w; /* rolling friction, both wheels [N m s/rad] */
-    /* Motor (per wheel) and H-bridge. */
-    float K;     /* series: tau = K i|i| [N m/A^2]; pm: tau = K i [N m/A] */
-    float Ke;    /* pm back-EMF constant [V s/rad] (series uses K) */
-    float R;     /* winding resistance [ohm] */
-    float L;     /* winding inductance [H] */
-    float v_bat; /* battery voltage [V] */
-    float i_max; /* current limit [A] */
-    /* Sampling and sensor scales. */
-    float T;                /* sample period [s] */
-    float gyro_lsb_per_dps; /* gyro scale [LSB/(deg/s)] */
-    float acc_lsb_per_g;    /* accelerometer scale [LSB/g], g = 9.80665 m/s^2 */
-    float acc_height;       /* accelerometer height above the axle [m] */
-    float enc_cpr;          /* encoder counts per wheel revolution (relative to body) */
-    /* Estimator. */
-    float comp_tau;    /* complementary filter time constant [s] */
-    float speed_alpha; /* wheel-speed low-pass: weight of the newest sample (0, 1] */
-    /* Upper layer: desired pitch acceleration at the predicted state,
-     * theta''_des = -(k_pitch theta + k_rate theta' + k_speed x'). */
-    float k_pitch; /* [1/s^2] */
-    float k_rate;  /* [1/s] */
-    float k_speed; /* [rad/(m s)] */
-    /* Lower layer: time-delay control. */
-    float tdc_gain;  /* fraction of the estimate h_hat fed back, [0, 1] */
-    float tdc_alpha; /* low-pass on h_hat: weight of the newest sample (0, 1] */
-    float h_max;     /* clamp on |h_hat| [rad/s^2] */
-    float tilt_cutoff; /* motors off beyond this |pitch estimate| [rad] */
-    uint8_t mode;          /* HIL_MODE_* */
-    uint8_t motor_type;    /* HIL_MOTOR_* */
-    uint8_t predict_delay; /* motor delay the MPC predictor assumes [samples] (paper: 0) */
-    uint8_t tdc_delay;     /* motor delay [samples] that TDC and the accelerometer
-                            * compensation align the torque history to */
+	/* The controller's model of the vehicle (paper Table 1; the plant may differ). */
+	float M;   /* body mass without wheels [kg] */
+	float m;   /* mass of one wheel [kg] */
+	float l;   /* axle to body centre of gravity [m] */
+	float Ip;  /* body pitch inertia about its own COG [kg m^2] */
+	float Iw;  /* inertia of one wheel [kg m^2] */
+	float r;   /* wheel radius [m] */
+	float g;   /* gravity [m/s^2] */
+	float b_m; /* viscous friction body-wheel, both wheels [N m s/rad] */
+	float b_w; /* rolling friction, both wheels [N m s/rad] */
+	/* Motor (per wheel) and H-bridge. */
+	float K;     /* series: tau = K i|i| [N m/A^2]; pm: tau = K i [N m/A] */
+	float Ke;    /* pm back-EMF constant [V s/rad] (series uses K) */
+	float R;     /* winding resistance [ohm] */
+	float L;     /* winding inductance [H] */
+	float v_bat; /* battery voltage [V] */
+	float i_max; /* current limit [A] */
+	/* Sampling and sensor scales. */
+	float T;                /* sample period [s] */
+	float gyro_lsb_per_dps; /* gyro scale [LSB/(deg/s)] */
+	float acc_lsb_per_g;    /* accelerometer scale [LSB/g], g = 9.80665 m/s^2 */
+	float acc_height;       /* accelerometer height above the axle [m] */
+	float enc_cpr;          /* encoder counts per wheel revolution (relative to body) */
+	/* Estimator. */
+	float comp_tau;    /* complementary filter time constant [s] */
+	float speed_alpha; /* wheel-speed low-pass: weight of the newest sample (0, 1] */
+	/* Upper layer: desired pitch acceleration at the predicted state,
+	 * theta''_des = -(k_pitch theta + k_rate theta' + k_speed x'). */
+	float k_pitch; /* [1/s^2] */
+	float k_rate;  /* [1/s] */
+	float k_speed; /* [rad/(m s)] */
+	/* Lower layer: time-delay control. */
+	float tdc_gain;        /* fraction of the estimate h_hat fed back, [0, 1] */
+	float tdc_alpha;       /* low-pass on h_hat: weight of the newest sample (0, 1] */
+	float h_max;           /* clamp on |h_hat| [rad/s^2] */
+	float tilt_cutoff;     /* motors off beyond this |pitch estimate| [rad] */
+	uint8_t mode;          /* HIL_MODE_* */
+	uint8_t motor_type;    /* HIL_MOTOR_* */
+	uint8_t predict_delay; /* motor delay the MPC predictor assumes [samples] (paper: 0) */
+	uint8_t tdc_delay;     /* motor delay [samples] that TDC and the accelerometer
+	                        * compensation align the torque history to */
 } hil_params_t;
 
 /* Raw sensor values of one sample, as the real parts give them. */
 typedef struct {
-    int16_t gyro;  /* pitch rate, +forward */
-    int16_t acc_x; /* specific force along the body's forward axis */
-    int16_t acc_z; /* specific force along the body's up axis */
-    int16_t pad;
-    int32_t enc_l; /* wheel angle relative to the body, counts */
-    int32_t enc_r;
+	int16_t gyro;  /* pitch rate, +forward */
+	int16_t acc_x; /* specific force along the body's forward axis */
+	int16_t acc_z; /* specific force along the body's up axis */
+	int16_t pad;
+	int32_t enc_l; /* wheel angle relative to the body, counts */
+	int32_t enc_r;
 } hil_sensor_t;
 
 /* Result of one control step: the duty to apply and diagnostics. */
 typedef struct {
-    int16_t duty[2]; /* left, right; Q15 (HIL_DUTY_FULL_SCALE) */
-    uint8_t flags;   /* HIL_FLAG_* */
-    uint8_t pad[3];
-    float pitch;       /* estimated pitch [rad] */
-    float pitch_rate;  /* estimated pitch rate [rad/s] */
-    float speed;       /* estimated axle speed x' [m/s] */
-    float pred_pitch;  /* predicted state where the new command will act */
-    float pred_rate;
-    float pred_speed;
-    float accel_des;   /* desired pitch acceleration at that state [rad/s^2] */
-    float tau_mpc;     /* upper layer torque, both wheels [N m] */
-    float h_hat;       /* TDC estimate of the unknown pitch dynamics [rad/s^2] */
-    float tau_cmd;     /* total torque demand after TDC and limits [N m] */
-    float i_cmd;       /* current demand per wheel [A] */
-    float v_cmd;       /* voltage demand per wheel [V] */
+	int16_t duty[2]; /* left, right; Q15 (HIL_DUTY_FULL_SCALE) */
+	uint8_t flags;   /* HIL_FLAG_* */
+	uint8_t pad[3];
+	float pitch;      /* estimated pitch [rad] */
+	float pitch_rate; /* estimated pitch rate [rad/s] */
+	float speed;      /* estimated axle speed x' [m/s] */
+	float pred_pitch; /* predicted state where the new command will act */
+	float pred_rate;
+	float pred_speed;
+	float accel_des; /* desired pitch acceleration at that state [rad/s^2] */
+	float tau_mpc;   /* upper layer torque, both wheels [N m] */
+	float h_hat;     /* TDC estimate of the unknown pitch dynamics [rad/s^2] */
+	float tau_cmd;   /* total torque demand after TDC and limits [N m] */
+	float i_cmd;     /* current demand per wheel [A] */
+	float v_cmd;     /* voltage demand per wheel [V] */
 } hil_output_t;
 
 /* Constants derived from the parameters once, so a step divides as little as possible
  * (a float division costs ~450 cycles on the AVR, a multiplication ~130). */
 typedef struct {
-    float m11;        /* M + 2m + 2 Iw / r^2 */
-    float m22;        /* Ip + M l^2 */
-    float m11m22;     /* m11 m22 */
-    float m22_r;      /* m22 / r */
-    float ml;         /* M l */
-    float mgl;        /* M g l */
-    float inv_r;      /* 1 / r */
-    float b_m;        /* body-wheel friction */
-    float b_m_r;      /* b_m / r */
-    float b_w_r2;     /* b_w / r^2 */
-    float inv_T;      /* 1 / T */
-    float comp_a;     /* complementary filter weight of the gyro path */
-    float gyro_scale; /* LSB -> rad/s */
-    float acc_scale;  /* LSB -> m/s^2 */
-    float enc_scale;  /* encoder-sum counts per period -> rad/s of one wheel */
-    float inv_K;      /* 1 / K */
-    float inv_v_bat;  /* 1 / v_bat */
+	float m11;        /* M + 2m + 2 Iw / r^2 */
+	float m22;        /* Ip + M l^2 */
+	float m11m22;     /* m11 m22 */
+	float m22_r;      /* m22 / r */
+	float ml;         /* M l */
+	float mgl;        /* M g l */
+	float inv_r;      /* 1 / r */
+	float b_m;        /* body-wheel friction */
+	float b_m_r;      /* b_m / r */
+	float b_w_r2;     /* b_w / r^2 */
+	float inv_T;      /* 1 / T */
+	float comp_a;     /* complementary filter weight of the gyro path */
+	float gyro_scale; /* LSB -> rad/s */
+	float acc_scale;  /* LSB -> m/s^2 */
+	float enc_scale;  /* encoder-sum counts per period -> rad/s of one wheel */
+	float inv_K;      /* 1 / K */
+	float inv_v_bat;  /* 1 / v_bat */
 } hil_model_t;
 
 /* Controller state: allocate statically (firmware) or with hil_core_abi() sizes (Python). */
 typedef struct {
-    const hil_params_t *p;
-    hil_model_t k;
-    uint8_t started;      /* samples seen since init or reset, saturating at 2 */
-    uint8_t have_pitch;   /* the pitch estimate is initialised (kept by reset) */
-    uint8_t hist_head;
-    float pitch;          /* complementary-filter pitch [rad] */
-    float speed;          /* filtered axle speed [m/s] */
-    float prev_rate;      /* last gyro rate [rad/s] */
-    float sn, cs;         /* sine and cosine of the last pitch estimate */
-    uint32_t prev_enc_sum; /* last sum of both encoder counts (wrapping) */
-    float prev_fx;        /* model coefficients at the previous sample (TDC, estimator) */
-    float prev_bx;
-    float prev_f;
-    float prev_b;
-    float h_hat;
-    float i_prev;         /* last current demand per wheel [A] */
-    float tau_hist[HIL_HIST_LEN]; /* commanded torques, newest at hist_head */
+	const hil_params_t *p;
+	hil_model_t k;
+	uint8_t started;    /* samples seen since init or reset, saturating at 2 */
+	uint8_t have_pitch; /* the pitch estimate is initialised (kept by reset) */
+	uint8_t hist_head;
+	float pitch;           /* complementary-filter pitch [rad] */
+	float speed;           /* filtered axle speed [m/s] */
+	float prev_rate;       /* last gyro rate [rad/s] */
+	float sn, cs;          /* sine and cosine of the last pitch estimate */
+	uint32_t prev_enc_sum; /* last sum of both encoder counts (wrapping) */
+	float prev_fx;         /* model coefficients at the previous sample (TDC, estimator) */
+	float prev_bx;
+	float prev_f;
+	float prev_b;
+	float h_hat;
+	float i_prev;                 /* last current demand per wheel [A] */
+	float tau_hist[HIL_HIST_LEN]; /* commanded torques, newest at hist_head */
 } hil_ctrl_t;
 
 void hil_ctrl_init(hil_ctrl_t *c, const hil_params_t *p);
@@ -174,19 +174,19 @@ uint32_t hil_params_hash(const hil_params_t *p);
 
 /* Sizes of the public structs (ctrl: what a host caller must allocate). */
 typedef struct {
-    uint16_t params;
-    uint16_t sensor;
-    uint16_t output;
-    uint16_t ctrl;
+	uint16_t params;
+	uint16_t sensor;
+	uint16_t output;
+	uint16_t ctrl;
 } hil_core_abi_t;
 void hil_core_abi(hil_core_abi_t *abi);
 
 /* Layout and constants for a binding's checks (hil_layout.c; the firmware does not call
  * them, so the linker drops them from the AVR image). */
 typedef struct {
-    const char *name;
-    uint16_t offset;
-    uint16_t size;
+	const char *name;
+	uint16_t offset;
+	uint16_t size;
 } hil_field_t;
 #define HIL_STRUCT_PARAMS 0u
 #define HIL_STRUCT_SENSOR 1u
@@ -195,8 +195,8 @@ typedef struct {
 const hil_field_t *hil_core_fields(uint8_t which, uint8_t *count);
 
 typedef struct {
-    const char *name;
-    int32_t value;
+	const char *name;
+	int32_t value;
 } hil_const_t;
 /* The constants a binding shares with the core (modes, flags, limits, duty scale). */
 const hil_const_t *hil_core_constants(uint8_t *count);

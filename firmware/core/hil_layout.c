@@ -7,63 +7,85 @@
 
 #include "hil_core.h"
 
-#define FIELD(type, name) {#name, (uint16_t)offsetof(type, name), (uint16_t)sizeof(((type *)0)->name)}
+#define MEMBER_SIZE(type, name) ((uint16_t)sizeof(((type *)0)->name))
+/* A braced initializer in a macro: clang-format 14 would spread it over four lines. */
+/* clang-format off */
+#define FIELD(type, name) {#name, (uint16_t)offsetof(type, name), MEMBER_SIZE(type, name)}
+#define CONST(name) {#name, (int32_t)(name)}
+/* clang-format on */
 #define COUNT(a) ((uint8_t)(sizeof(a) / sizeof((a)[0])))
 
 static const hil_field_t params_fields[] = {
-    FIELD(hil_params_t, M), FIELD(hil_params_t, m), FIELD(hil_params_t, l),
-    FIELD(hil_params_t, Ip), FIELD(hil_params_t, Iw), FIELD(hil_params_t, r),
-    FIELD(hil_params_t, g), FIELD(hil_params_t, b_m), FIELD(hil_params_t, b_w),
-    FIELD(hil_params_t, K), FIELD(hil_params_t, Ke), FIELD(hil_params_t, R),
-    FIELD(hil_params_t, L), FIELD(hil_params_t, v_bat), FIELD(hil_params_t, i_max),
-    FIELD(hil_params_t, T), FIELD(hil_params_t, gyro_lsb_per_dps),
-    FIELD(hil_params_t, acc_lsb_per_g), FIELD(hil_params_t, acc_height),
-    FIELD(hil_params_t, enc_cpr), FIELD(hil_params_t, comp_tau),
-    FIELD(hil_params_t, speed_alpha), FIELD(hil_params_t, k_pitch),
-    FIELD(hil_params_t, k_rate), FIELD(hil_params_t, k_speed), FIELD(hil_params_t, tdc_gain),
-    FIELD(hil_params_t, tdc_alpha), FIELD(hil_params_t, h_max),
-    FIELD(hil_params_t, tilt_cutoff), FIELD(hil_params_t, mode),
-    FIELD(hil_params_t, motor_type), FIELD(hil_params_t, predict_delay),
-    FIELD(hil_params_t, tdc_delay),
+	FIELD(hil_params_t, M),
+	FIELD(hil_params_t, m),
+	FIELD(hil_params_t, l),
+	FIELD(hil_params_t, Ip),
+	FIELD(hil_params_t, Iw),
+	FIELD(hil_params_t, r),
+	FIELD(hil_params_t, g),
+	FIELD(hil_params_t, b_m),
+	FIELD(hil_params_t, b_w),
+	FIELD(hil_params_t, K),
+	FIELD(hil_params_t, Ke),
+	FIELD(hil_params_t, R),
+	FIELD(hil_params_t, L),
+	FIELD(hil_params_t, v_bat),
+	FIELD(hil_params_t, i_max),
+	FIELD(hil_params_t, T),
+	FIELD(hil_params_t, gyro_lsb_per_dps),
+	FIELD(hil_params_t, acc_lsb_per_g),
+	FIELD(hil_params_t, acc_height),
+	FIELD(hil_params_t, enc_cpr),
+	FIELD(hil_params_t, comp_tau),
+	FIELD(hil_params_t, speed_alpha),
+	FIELD(hil_params_t, k_pitch),
+	FIELD(hil_params_t, k_rate),
+	FIELD(hil_params_t, k_speed),
+	FIELD(hil_params_t, tdc_gain),
+	FIELD(hil_params_t, tdc_alpha),
+	FIELD(hil_params_t, h_max),
+	FIELD(hil_params_t, tilt_cutoff),
+	FIELD(hil_params_t, mode),
+	FIELD(hil_params_t, motor_type),
+	FIELD(hil_params_t, predict_delay),
+	FIELD(hil_params_t, tdc_delay),
 };
 
 static const hil_field_t sensor_fields[] = {
-    FIELD(hil_sensor_t, gyro), FIELD(hil_sensor_t, acc_x), FIELD(hil_sensor_t, acc_z),
-    FIELD(hil_sensor_t, pad),  FIELD(hil_sensor_t, enc_l), FIELD(hil_sensor_t, enc_r),
+	FIELD(hil_sensor_t, gyro), FIELD(hil_sensor_t, acc_x), FIELD(hil_sensor_t, acc_z),
+	FIELD(hil_sensor_t, pad),  FIELD(hil_sensor_t, enc_l), FIELD(hil_sensor_t, enc_r),
 };
 
 static const hil_field_t output_fields[] = {
-    FIELD(hil_output_t, duty),       FIELD(hil_output_t, flags),
-    FIELD(hil_output_t, pad),        FIELD(hil_output_t, pitch),
-    FIELD(hil_output_t, pitch_rate), FIELD(hil_output_t, speed),
-    FIELD(hil_output_t, pred_pitch), FIELD(hil_output_t, pred_rate),
-    FIELD(hil_output_t, pred_speed), FIELD(hil_output_t, accel_des),
-    FIELD(hil_output_t, tau_mpc),    FIELD(hil_output_t, h_hat),
-    FIELD(hil_output_t, tau_cmd),    FIELD(hil_output_t, i_cmd),
-    FIELD(hil_output_t, v_cmd),
+	FIELD(hil_output_t, duty),       FIELD(hil_output_t, flags),
+	FIELD(hil_output_t, pad),        FIELD(hil_output_t, pitch),
+	FIELD(hil_output_t, pitch_rate), FIELD(hil_output_t, speed),
+	FIELD(hil_output_t, pred_pitch), FIELD(hil_output_t, pred_rate),
+	FIELD(hil_output_t, pred_speed), FIELD(hil_output_t, accel_des),
+	FIELD(hil_output_t, tau_mpc),    FIELD(hil_output_t, h_hat),
+	FIELD(hil_output_t, tau_cmd),    FIELD(hil_output_t, i_cmd),
+	FIELD(hil_output_t, v_cmd),
 };
 
 const hil_field_t *hil_core_fields(uint8_t which, uint8_t *count)
 {
-    switch (which) {
-    case HIL_STRUCT_PARAMS: *count = COUNT(params_fields); return params_fields;
-    case HIL_STRUCT_SENSOR: *count = COUNT(sensor_fields); return sensor_fields;
-    case HIL_STRUCT_OUTPUT: *count = COUNT(output_fields); return output_fields;
-    default: *count = 0; return NULL;
-    }
+	switch (which) {
+	case HIL_STRUCT_PARAMS: *count = COUNT(params_fields); return params_fields;
+	case HIL_STRUCT_SENSOR: *count = COUNT(sensor_fields); return sensor_fields;
+	case HIL_STRUCT_OUTPUT: *count = COUNT(output_fields); return output_fields;
+	default: *count = 0; return NULL;
+	}
 }
 
-#define CONST(name) {#name, (int32_t)(name)}
-
 static const hil_const_t constants[] = {
-    CONST(HIL_MAX_DELAY),      CONST(HIL_MODE_NONE),        CONST(HIL_MODE_MPC),
-    CONST(HIL_MODE_MPC_TDC),   CONST(HIL_MOTOR_SERIES),     CONST(HIL_MOTOR_PM),
-    CONST(HIL_DUTY_FULL_SCALE), CONST(HIL_FLAG_BALANCING),  CONST(HIL_FLAG_SATURATED),
-    CONST(HIL_FLAG_TILT_CUTOFF), CONST(HIL_FLAG_FAILSAFE),
+	CONST(HIL_MAX_DELAY),        CONST(HIL_MODE_NONE),      CONST(HIL_MODE_MPC),
+	CONST(HIL_MODE_MPC_TDC),     CONST(HIL_MOTOR_SERIES),   CONST(HIL_MOTOR_PM),
+	CONST(HIL_DUTY_FULL_SCALE),  CONST(HIL_FLAG_BALANCING), CONST(HIL_FLAG_SATURATED),
+	CONST(HIL_FLAG_TILT_CUTOFF), CONST(HIL_FLAG_FAILSAFE),
 };
 
 const hil_const_t *hil_core_constants(uint8_t *count)
 {
-    *count = COUNT(constants);
-    return constants;
+	*count = COUNT(constants);
+	return constants;
 }

@@ -12,344 +12,341 @@ typedef char hil_proto_float_is_32_bits[(sizeof(float) == 4) ? 1 : -1];
 
 uint16_t hil_proto_crc16(uint16_t crc, const uint8_t *data, size_t len)
 {
-    /* Bitwise, no table: ~100 AVR cycles per byte, 3k cycles per frame, and no flash table.
-     * Same result as avr-libc's _crc_xmodem_update() started from 0xFFFF. */
-    size_t i;
-    uint8_t bit;
-    for (i = 0; i < len; i++) {
-        crc = (uint16_t)(crc ^ ((uint16_t)data[i] << 8));
-        for (bit = 0; bit < 8; bit++) {
-            if (crc & 0x8000u)
-                crc = (uint16_t)((uint16_t)(crc << 1) ^ 0x1021u);
-            else
-                crc = (uint16_t)(crc << 1);
-        }
-    }
-    return crc;
+	/* Bitwise, no table: ~100 AVR cycles per byte, 3k cycles per frame, and no flash table.
+	 * Same result as avr-libc's _crc_xmodem_update() started from 0xFFFF. */
+	size_t i;
+	uint8_t bit;
+	for (i = 0; i < len; i++) {
+		crc = (uint16_t)(crc ^ ((uint16_t)data[i] << 8));
+		for (bit = 0; bit < 8; bit++) {
+			if (crc & 0x8000u)
+				crc = (uint16_t)((uint16_t)(crc << 1) ^ 0x1021u);
+			else
+				crc = (uint16_t)(crc << 1);
+		}
+	}
+	return crc;
 }
 
 /* ---- COBS --------------------------------------------------------------------------- */
 
 size_t hil_proto_cobs_encode(const uint8_t *src, size_t n, uint8_t *dst, size_t cap)
 {
-    size_t code_pos = 0; /* where the current block's code byte goes */
-    size_t out = 1;
-    uint8_t code = 1; /* 1 + data bytes in the current block */
-    size_t i;
+	size_t code_pos = 0; /* where the current block's code byte goes */
+	size_t out = 1;
+	uint8_t code = 1; /* 1 + data bytes in the current block */
+	size_t i;
 
-    if (cap < 1)
-        return 0;
-    for (i = 0; i < n; i++) {
-        if (src[i] == 0) {
-            dst[code_pos] = code;
-            code_pos = out;
-            code = 1;
-            if (out >= cap)
-                return 0;
-            out++;
-        } else {
-            if (out >= cap)
-                return 0;
-            dst[out++] = src[i];
-            code++;
-            /* A full block (254 data bytes) implies no zero; the next block is opened only
-             * if input follows, so a run ending the input needs no extra 0x01 (canonical). */
-            if (code == 0xFFu && i + 1 < n) {
-                dst[code_pos] = code;
-                code_pos = out;
-                code = 1;
-                if (out >= cap)
-                    return 0;
-                out++;
-            }
-        }
-    }
-    dst[code_pos] = code;
-    return out;
+	if (cap < 1)
+		return 0;
+	for (i = 0; i < n; i++) {
+		if (src[i] == 0) {
+			dst[code_pos] = code;
+			code_pos = out;
+			code = 1;
+			if (out >= cap)
+				return 0;
+			out++;
+		} else {
+			if (out >= cap)
+				return 0;
+			dst[out++] = src[i];
+			code++;
+			/* A full block (254 data bytes) implies no zero; the next block is opened only
+			 * if input follows, so a run ending the input needs no extra 0x01 (canonical). */
+			if (code == 0xFFu && i + 1 < n) {
+				dst[code_pos] = code;
+				code_pos = out;
+				code = 1;
+				if (out >= cap)
+					return 0;
+				out++;
+			}
+		}
+	}
+	dst[code_pos] = code;
+	return out;
 }
 
 /* ---- little-endian fields ----------------------------------------------------------- */
 
 static void put_u16(uint8_t *p, uint16_t v)
 {
-    p[0] = (uint8_t)v;
-    p[1] = (uint8_t)(v >> 8);
+	p[0] = (uint8_t)v;
+	p[1] = (uint8_t)(v >> 8);
 }
 
 static void put_u32(uint8_t *p, uint32_t v)
 {
-    p[0] = (uint8_t)v;
-    p[1] = (uint8_t)(v >> 8);
-    p[2] = (uint8_t)(v >> 16);
-    p[3] = (uint8_t)(v >> 24);
+	p[0] = (uint8_t)v;
+	p[1] = (uint8_t)(v >> 8);
+	p[2] = (uint8_t)(v >> 16);
+	p[3] = (uint8_t)(v >> 24);
 }
 
 static void put_f32(uint8_t *p, float f)
 {
-    uint32_t v;
-    memcpy(&v, &f, sizeof v);
-    put_u32(p, v);
+	uint32_t v;
+	memcpy(&v, &f, sizeof v);
+	put_u32(p, v);
 }
 
 static uint16_t get_u16(const uint8_t *p)
 {
-    return (uint16_t)((uint16_t)p[0] | (uint16_t)((uint16_t)p[1] << 8));
+	return (uint16_t)((uint16_t)p[0] | (uint16_t)((uint16_t)p[1] << 8));
 }
 
 static uint32_t get_u32(const uint8_t *p)
 {
-    return (uint32_t)p[0] | ((uint32_t)p[1] << 8) | ((uint32_t)p[2] << 16) |
-           ((uint32_t)p[3] << 24);
+	return (uint32_t)p[0] | ((uint32_t)p[1] << 8) | ((uint32_t)p[2] << 16) | ((uint32_t)p[3] << 24);
 }
 
 /* Two's complement on every target we build for (conversion is implementation-defined in
  * C99, modulo 2^N in gcc and clang). */
 static int16_t get_i16(const uint8_t *p)
 {
-    return (int16_t)get_u16(p);
+	return (int16_t)get_u16(p);
 }
 
 static int32_t get_i32(const uint8_t *p)
 {
-    return (int32_t)get_u32(p);
+	return (int32_t)get_u32(p);
 }
 
 static float get_f32(const uint8_t *p)
 {
-    uint32_t v = get_u32(p);
-    float f;
-    memcpy(&f, &v, sizeof f);
-    return f;
+	uint32_t v = get_u32(p);
+	float f;
+	memcpy(&f, &v, sizeof f);
+	return f;
 }
 
 /* ---- messages ----------------------------------------------------------------------- */
 
 int hil_proto_payload_len(uint8_t type)
 {
-    switch (type) {
-    case HIL_PROTO_HELLO_REQ: return (int)HIL_PROTO_HELLO_REQ_LEN;
-    case HIL_PROTO_SENSOR: return (int)HIL_PROTO_SENSOR_LEN;
-    case HIL_PROTO_STATUS_REQ: return (int)HIL_PROTO_STATUS_REQ_LEN;
-    case HIL_PROTO_STOP: return (int)HIL_PROTO_STOP_LEN;
-    case HIL_PROTO_HELLO: return (int)HIL_PROTO_HELLO_LEN;
-    case HIL_PROTO_ACTUATE: return (int)HIL_PROTO_ACTUATE_LEN;
-    case HIL_PROTO_STATUS: return (int)HIL_PROTO_STATUS_LEN;
-    default: return -1;
-    }
+	switch (type) {
+	case HIL_PROTO_HELLO_REQ: return (int)HIL_PROTO_HELLO_REQ_LEN;
+	case HIL_PROTO_SENSOR: return (int)HIL_PROTO_SENSOR_LEN;
+	case HIL_PROTO_STATUS_REQ: return (int)HIL_PROTO_STATUS_REQ_LEN;
+	case HIL_PROTO_STOP: return (int)HIL_PROTO_STOP_LEN;
+	case HIL_PROTO_HELLO: return (int)HIL_PROTO_HELLO_LEN;
+	case HIL_PROTO_ACTUATE: return (int)HIL_PROTO_ACTUATE_LEN;
+	case HIL_PROTO_STATUS: return (int)HIL_PROTO_STATUS_LEN;
+	default: return -1;
+	}
 }
 
 /* Write the payload of msg to p (room for HIL_PROTO_MAX_PAYLOAD). The type is known. */
 static void pack_payload(const hil_proto_msg_t *m, uint8_t *p)
 {
-    switch (m->type) {
-    case HIL_PROTO_HELLO:
-        p[0] = m->u.hello.version;
-        put_u32(p + 1, m->u.hello.build_id);
-        put_u32(p + 5, m->u.hello.param_hash);
-        put_u32(p + 9, m->u.hello.f_cpu);
-        p[13] = m->u.hello.mode;
-        break;
-    case HIL_PROTO_SENSOR:
-        put_u32(p, m->u.sensor.t_us);
-        put_u16(p + 4, (uint16_t)m->u.sensor.gyro);
-        put_u16(p + 6, (uint16_t)m->u.sensor.acc_x);
-        put_u16(p + 8, (uint16_t)m->u.sensor.acc_z);
-        put_u32(p + 10, (uint32_t)m->u.sensor.enc_l);
-        put_u32(p + 14, (uint32_t)m->u.sensor.enc_r);
-        break;
-    case HIL_PROTO_ACTUATE:
-        put_u16(p, m->u.actuate.echo_seq);
-        put_u16(p + 2, (uint16_t)m->u.actuate.duty_l);
-        put_u16(p + 4, (uint16_t)m->u.actuate.duty_r);
-        p[6] = m->u.actuate.flags;
-        put_u32(p + 7, m->u.actuate.cycles);
-        put_f32(p + 11, m->u.actuate.pitch);
-        put_f32(p + 15, m->u.actuate.torque);
-        put_f32(p + 19, m->u.actuate.h_hat);
-        break;
-    case HIL_PROTO_STATUS:
-        p[0] = m->u.status.flags;
-        put_u32(p + 1, m->u.status.uptime_ms);
-        put_u32(p + 5, m->u.status.rx.frames_ok);
-        put_u32(p + 9, m->u.status.rx.crc_errors);
-        put_u32(p + 13, m->u.status.rx.framing_errors);
-        put_u32(p + 17, m->u.status.rx.unknown_types);
-        p[21] = m->u.status.error;
-        put_u16(p + 22, m->u.status.stack_free);
-        break;
-    default: /* HELLO_REQ, STATUS_REQ, STOP: no payload */
-        break;
-    }
+	switch (m->type) {
+	case HIL_PROTO_HELLO:
+		p[0] = m->u.hello.version;
+		put_u32(p + 1, m->u.hello.build_id);
+		put_u32(p + 5, m->u.hello.param_hash);
+		put_u32(p + 9, m->u.hello.f_cpu);
+		p[13] = m->u.hello.mode;
+		break;
+	case HIL_PROTO_SENSOR:
+		put_u32(p, m->u.sensor.t_us);
+		put_u16(p + 4, (uint16_t)m->u.sensor.gyro);
+		put_u16(p + 6, (uint16_t)m->u.sensor.acc_x);
+		put_u16(p + 8, (uint16_t)m->u.sensor.acc_z);
+		put_u32(p + 10, (uint32_t)m->u.sensor.enc_l);
+		put_u32(p + 14, (uint32_t)m->u.sensor.enc_r);
+		break;
+	case HIL_PROTO_ACTUATE:
+		put_u16(p, m->u.actuate.echo_seq);
+		put_u16(p + 2, (uint16_t)m->u.actuate.duty_l);
+		put_u16(p + 4, (uint16_t)m->u.actuate.duty_r);
+		p[6] = m->u.actuate.flags;
+		put_u32(p + 7, m->u.actuate.cycles);
+		put_f32(p + 11, m->u.actuate.pitch);
+		put_f32(p + 15, m->u.actuate.torque);
+		put_f32(p + 19, m->u.actuate.h_hat);
+		break;
+	case HIL_PROTO_STATUS:
+		p[0] = m->u.status.flags;
+		put_u32(p + 1, m->u.status.uptime_ms);
+		put_u32(p + 5, m->u.status.rx.frames_ok);
+		put_u32(p + 9, m->u.status.rx.crc_errors);
+		put_u32(p + 13, m->u.status.rx.framing_errors);
+		put_u32(p + 17, m->u.status.rx.unknown_types);
+		p[21] = m->u.status.error;
+		put_u16(p + 22, m->u.status.stack_free);
+		break;
+	default: /* HELLO_REQ, STATUS_REQ, STOP: no payload */ break;
+	}
 }
 
 /* Read a payload whose length has been checked against the type. */
 static void unpack_payload(uint8_t type, const uint8_t *p, hil_proto_msg_t *m)
 {
-    switch (type) {
-    case HIL_PROTO_HELLO:
-        m->u.hello.version = p[0];
-        m->u.hello.build_id = get_u32(p + 1);
-        m->u.hello.param_hash = get_u32(p + 5);
-        m->u.hello.f_cpu = get_u32(p + 9);
-        m->u.hello.mode = p[13];
-        break;
-    case HIL_PROTO_SENSOR:
-        m->u.sensor.t_us = get_u32(p);
-        m->u.sensor.gyro = get_i16(p + 4);
-        m->u.sensor.acc_x = get_i16(p + 6);
-        m->u.sensor.acc_z = get_i16(p + 8);
-        m->u.sensor.enc_l = get_i32(p + 10);
-        m->u.sensor.enc_r = get_i32(p + 14);
-        break;
-    case HIL_PROTO_ACTUATE:
-        m->u.actuate.echo_seq = get_u16(p);
-        m->u.actuate.duty_l = get_i16(p + 2);
-        m->u.actuate.duty_r = get_i16(p + 4);
-        m->u.actuate.flags = p[6];
-        m->u.actuate.cycles = get_u32(p + 7);
-        m->u.actuate.pitch = get_f32(p + 11);
-        m->u.actuate.torque = get_f32(p + 15);
-        m->u.actuate.h_hat = get_f32(p + 19);
-        break;
-    case HIL_PROTO_STATUS:
-        m->u.status.flags = p[0];
-        m->u.status.uptime_ms = get_u32(p + 1);
-        m->u.status.rx.frames_ok = get_u32(p + 5);
-        m->u.status.rx.crc_errors = get_u32(p + 9);
-        m->u.status.rx.framing_errors = get_u32(p + 13);
-        m->u.status.rx.unknown_types = get_u32(p + 17);
-        m->u.status.error = p[21];
-        m->u.status.stack_free = get_u16(p + 22);
-        break;
-    default:
-        break;
-    }
+	switch (type) {
+	case HIL_PROTO_HELLO:
+		m->u.hello.version = p[0];
+		m->u.hello.build_id = get_u32(p + 1);
+		m->u.hello.param_hash = get_u32(p + 5);
+		m->u.hello.f_cpu = get_u32(p + 9);
+		m->u.hello.mode = p[13];
+		break;
+	case HIL_PROTO_SENSOR:
+		m->u.sensor.t_us = get_u32(p);
+		m->u.sensor.gyro = get_i16(p + 4);
+		m->u.sensor.acc_x = get_i16(p + 6);
+		m->u.sensor.acc_z = get_i16(p + 8);
+		m->u.sensor.enc_l = get_i32(p + 10);
+		m->u.sensor.enc_r = get_i32(p + 14);
+		break;
+	case HIL_PROTO_ACTUATE:
+		m->u.actuate.echo_seq = get_u16(p);
+		m->u.actuate.duty_l = get_i16(p + 2);
+		m->u.actuate.duty_r = get_i16(p + 4);
+		m->u.actuate.flags = p[6];
+		m->u.actuate.cycles = get_u32(p + 7);
+		m->u.actuate.pitch = get_f32(p + 11);
+		m->u.actuate.torque = get_f32(p + 15);
+		m->u.actuate.h_hat = get_f32(p + 19);
+		break;
+	case HIL_PROTO_STATUS:
+		m->u.status.flags = p[0];
+		m->u.status.uptime_ms = get_u32(p + 1);
+		m->u.status.rx.frames_ok = get_u32(p + 5);
+		m->u.status.rx.crc_errors = get_u32(p + 9);
+		m->u.status.rx.framing_errors = get_u32(p + 13);
+		m->u.status.rx.unknown_types = get_u32(p + 17);
+		m->u.status.error = p[21];
+		m->u.status.stack_free = get_u16(p + 22);
+		break;
+	default: break;
+	}
 }
 
 size_t hil_proto_encode(const hil_proto_msg_t *msg, uint8_t *out, size_t cap)
 {
-    uint8_t raw[HIL_PROTO_MAX_RAW];
-    int plen = hil_proto_payload_len(msg->type);
-    size_t n, enc;
-    uint16_t crc;
+	uint8_t raw[HIL_PROTO_MAX_RAW];
+	int plen = hil_proto_payload_len(msg->type);
+	size_t n, enc;
+	uint16_t crc;
 
-    if (plen < 0)
-        return 0;
-    raw[0] = msg->type;
-    put_u16(raw + 1, msg->seq);
-    pack_payload(msg, raw + HIL_PROTO_HEADER_LEN);
-    n = HIL_PROTO_HEADER_LEN + (size_t)plen;
-    crc = hil_proto_crc16(HIL_PROTO_CRC_INIT, raw, n);
-    put_u16(raw + n, crc);
-    n += HIL_PROTO_CRC_LEN;
+	if (plen < 0)
+		return 0;
+	raw[0] = msg->type;
+	put_u16(raw + 1, msg->seq);
+	pack_payload(msg, raw + HIL_PROTO_HEADER_LEN);
+	n = HIL_PROTO_HEADER_LEN + (size_t)plen;
+	crc = hil_proto_crc16(HIL_PROTO_CRC_INIT, raw, n);
+	put_u16(raw + n, crc);
+	n += HIL_PROTO_CRC_LEN;
 
-    if (cap < 1)
-        return 0;
-    enc = hil_proto_cobs_encode(raw, n, out, cap - 1); /* keep room for the delimiter */
-    if (enc == 0)
-        return 0;
-    out[enc] = 0;
-    return enc + 1;
+	if (cap < 1)
+		return 0;
+	enc = hil_proto_cobs_encode(raw, n, out, cap - 1); /* keep room for the delimiter */
+	if (enc == 0)
+		return 0;
+	out[enc] = 0;
+	return enc + 1;
 }
 
 /* ---- streaming decoder -------------------------------------------------------------- */
 
 static void start_frame(hil_proto_decoder_t *d)
 {
-    d->len = 0;
-    d->enc_len = 0;
-    d->left = 0;
-    d->code = 0;
-    d->discard = 0;
+	d->len = 0;
+	d->enc_len = 0;
+	d->left = 0;
+	d->code = 0;
+	d->discard = 0;
 }
 
 void hil_proto_decoder_init(hil_proto_decoder_t *d)
 {
-    memset(d, 0, sizeof *d);
+	memset(d, 0, sizeof *d);
 }
 
 static void append(hil_proto_decoder_t *d, uint8_t v)
 {
-    /* Cannot overflow: each COBS byte yields at most one decoded byte and the first yields
-     * none, so len < enc_len <= HIL_PROTO_MAX_ENC = sizeof buf + 1. Checked all the same. */
-    if (d->len < sizeof d->buf)
-        d->buf[d->len++] = v;
+	/* Cannot overflow: each COBS byte yields at most one decoded byte and the first yields
+	 * none, so len < enc_len <= HIL_PROTO_MAX_ENC = sizeof buf + 1. Checked all the same. */
+	if (d->len < sizeof d->buf)
+		d->buf[d->len++] = v;
 }
 
 /* A delimiter ended a frame whose COBS blocks were all complete: check and parse it. */
 static hil_proto_result_t finish(hil_proto_decoder_t *d, hil_proto_msg_t *msg)
 {
-    size_t body;
-    uint16_t crc;
-    int plen;
+	size_t body;
+	uint16_t crc;
+	int plen;
 
-    if (d->len < HIL_PROTO_MIN_RAW)
-        return HIL_PROTO_E_FRAMING;
-    body = (size_t)d->len - HIL_PROTO_CRC_LEN;
-    crc = hil_proto_crc16(HIL_PROTO_CRC_INIT, d->buf, body);
-    if (crc != get_u16(d->buf + body))
-        return HIL_PROTO_E_CRC;
-    plen = hil_proto_payload_len(d->buf[0]);
-    if (plen < 0)
-        return HIL_PROTO_E_UNKNOWN;
-    if ((size_t)plen != body - HIL_PROTO_HEADER_LEN)
-        return HIL_PROTO_E_FRAMING;
-    msg->type = d->buf[0];
-    msg->seq = get_u16(d->buf + 1);
-    unpack_payload(msg->type, d->buf + HIL_PROTO_HEADER_LEN, msg);
-    return HIL_PROTO_OK;
+	if (d->len < HIL_PROTO_MIN_RAW)
+		return HIL_PROTO_E_FRAMING;
+	body = (size_t)d->len - HIL_PROTO_CRC_LEN;
+	crc = hil_proto_crc16(HIL_PROTO_CRC_INIT, d->buf, body);
+	if (crc != get_u16(d->buf + body))
+		return HIL_PROTO_E_CRC;
+	plen = hil_proto_payload_len(d->buf[0]);
+	if (plen < 0)
+		return HIL_PROTO_E_UNKNOWN;
+	if ((size_t)plen != body - HIL_PROTO_HEADER_LEN)
+		return HIL_PROTO_E_FRAMING;
+	msg->type = d->buf[0];
+	msg->seq = get_u16(d->buf + 1);
+	unpack_payload(msg->type, d->buf + HIL_PROTO_HEADER_LEN, msg);
+	return HIL_PROTO_OK;
 }
 
 static hil_proto_result_t count(hil_proto_decoder_t *d, hil_proto_result_t r)
 {
-    switch (r) {
-    case HIL_PROTO_OK: d->count.frames_ok++; break;
-    case HIL_PROTO_E_CRC: d->count.crc_errors++; break;
-    case HIL_PROTO_E_FRAMING: /* fall through */
-    case HIL_PROTO_E_OVERSIZE: d->count.framing_errors++; break;
-    case HIL_PROTO_E_UNKNOWN: d->count.unknown_types++; break;
-    case HIL_PROTO_NONE: break;
-    }
-    return r;
+	switch (r) {
+	case HIL_PROTO_OK: d->count.frames_ok++; break;
+	case HIL_PROTO_E_CRC: d->count.crc_errors++; break;
+	case HIL_PROTO_E_FRAMING: /* fall through */
+	case HIL_PROTO_E_OVERSIZE: d->count.framing_errors++; break;
+	case HIL_PROTO_E_UNKNOWN: d->count.unknown_types++; break;
+	case HIL_PROTO_NONE: break;
+	}
+	return r;
 }
 
 hil_proto_result_t hil_proto_decoder_push(hil_proto_decoder_t *d, uint8_t byte,
                                           hil_proto_msg_t *msg)
 {
-    hil_proto_result_t r;
+	hil_proto_result_t r;
 
-    if (byte == 0) { /* delimiter: the frame in progress ends here */
-        if (d->discard || d->enc_len == 0)
-            r = HIL_PROTO_NONE; /* oversize was counted already; or an idle delimiter */
-        else if (d->left != 0)
-            r = HIL_PROTO_E_FRAMING; /* the last COBS block was cut short */
-        else
-            r = finish(d, msg);
-        start_frame(d);
-        return count(d, r);
-    }
-    if (d->discard)
-        return HIL_PROTO_NONE;
-    if (d->enc_len >= HIL_PROTO_MAX_ENC) {
-        d->discard = 1;
-        return count(d, HIL_PROTO_E_OVERSIZE);
-    }
-    d->enc_len++;
-    if (d->left == 0) { /* a code byte starts the next block */
-        if (d->code != 0 && d->code != 0xFFu)
-            append(d, 0); /* the zero that ended the previous block */
-        d->code = byte;
-        d->left = (uint8_t)(byte - 1u);
-    } else {
-        append(d, byte);
-        d->left--;
-    }
-    return HIL_PROTO_NONE;
+	if (byte == 0) { /* delimiter: the frame in progress ends here */
+		if (d->discard || d->enc_len == 0)
+			r = HIL_PROTO_NONE; /* oversize was counted already; or an idle delimiter */
+		else if (d->left != 0)
+			r = HIL_PROTO_E_FRAMING; /* the last COBS block was cut short */
+		else
+			r = finish(d, msg);
+		start_frame(d);
+		return count(d, r);
+	}
+	if (d->discard)
+		return HIL_PROTO_NONE;
+	if (d->enc_len >= HIL_PROTO_MAX_ENC) {
+		d->discard = 1;
+		return count(d, HIL_PROTO_E_OVERSIZE);
+	}
+	d->enc_len++;
+	if (d->left == 0) { /* a code byte starts the next block */
+		if (d->code != 0 && d->code != 0xFFu)
+			append(d, 0); /* the zero that ended the previous block */
+		d->code = byte;
+		d->left = (uint8_t)(byte - 1u);
+	} else {
+		append(d, byte);
+		d->left--;
+	}
+	return HIL_PROTO_NONE;
 }
 
 void hil_proto_abi(hil_proto_abi_t *abi)
 {
-    abi->msg = (uint16_t)sizeof(hil_proto_msg_t);
-    abi->decoder = (uint16_t)sizeof(hil_proto_decoder_t);
-    abi->off_u = (uint16_t)offsetof(hil_proto_msg_t, u);
+	abi->msg = (uint16_t)sizeof(hil_proto_msg_t);
+	abi->decoder = (uint16_t)sizeof(hil_proto_decoder_t);
+	abi->off_u = (uint16_t)offsetof(hil_proto_msg_t, u);
 }
