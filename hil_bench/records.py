@@ -20,7 +20,8 @@ ARRAYS_FILE = "arrays.npy"
 SUMMARY_FILE = "summary.json"
 FLUSH_EVERY = 25  # rows between hand-overs to a streaming rerun recorder (it batches further)
 
-# (name, dtype, unit/meaning) - the recording's columns, also documented in docs/bench.md
+# (name, dtype, unit/meaning) - the recording's columns; docs/bench.md's table is
+# columns_markdown() (tests/test_docs.py holds them equal)
 COLUMNS: list[tuple[str, str, str]] = [
     ("k", "i4", "sample index"),
     ("t", "f8", "plant time t_k [s]"),
@@ -42,7 +43,8 @@ COLUMNS: list[tuple[str, str, str]] = [
     ("duty_r", "i2", "duty commanded from sample k, right [Q15]"),
     ("duty_act_l", "i2", "duty acting over [t_k, t_k+1), left [Q15]"),
     ("duty_act_r", "i2", "duty acting over [t_k, t_k+1), right [Q15]"),
-    ("flags", "u1", "controller flags (balancing 1, saturated 2, tilt cutoff 4, failsafe 8)"),
+    ("flags", "u1", "controller flags of the step (balancing 1, saturated 2, tilt cutoff 4); "
+     "the failsafe bit 8 is never set here: ACTUATE does not carry it, only STATUS"),
     ("est_pitch", "f4", "controller pitch estimate [rad]"),
     ("est_rate", "f4", "controller pitch rate [rad/s]"),
     ("est_speed", "f4", "controller axle speed [m/s]"),
@@ -126,6 +128,13 @@ class Recording:
         finally:
             a.close()
         return arr
+
+
+def columns_markdown() -> str:
+    """The table of COLUMNS as docs/bench.md shows it."""
+    lines = ["| column | type | meaning |", "|---|---|---|"]
+    lines += [f"| `{n}` | {t} | {m} |" for n, t, m in COLUMNS]
+    return "\n".join(lines) + "\n"
 
 
 def load_arrays(path: Path | str) -> np.ndarray:

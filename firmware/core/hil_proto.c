@@ -40,28 +40,22 @@ size_t hil_proto_cobs_encode(const uint8_t *src, size_t n, uint8_t *dst, size_t 
 	if (cap < 1)
 		return 0;
 	for (i = 0; i < n; i++) {
-		if (src[i] == 0) {
+		if (src[i] != 0) {
+			if (out >= cap)
+				return 0;
+			dst[out++] = src[i];
+			code++;
+		}
+		/* A zero closes the block; so does a full one (254 data bytes, which implies no
+		 * zero), but only if input follows, so a run ending the input needs no extra 0x01
+		 * (canonical). */
+		if (src[i] == 0 || (code == 0xFFu && i + 1 < n)) {
 			dst[code_pos] = code;
 			code_pos = out;
 			code = 1;
 			if (out >= cap)
 				return 0;
 			out++;
-		} else {
-			if (out >= cap)
-				return 0;
-			dst[out++] = src[i];
-			code++;
-			/* A full block (254 data bytes) implies no zero; the next block is opened only
-			 * if input follows, so a run ending the input needs no extra 0x01 (canonical). */
-			if (code == 0xFFu && i + 1 < n) {
-				dst[code_pos] = code;
-				code_pos = out;
-				code = 1;
-				if (out >= cap)
-					return 0;
-				out++;
-			}
 		}
 	}
 	dst[code_pos] = code;
