@@ -17,19 +17,21 @@ from typing import Any
 import numpy as np
 
 from hil_bench.config import RunConfig, load_run
+from hil_bench.errors import RunError, UserError
 from hil_bench.link import FaultConfig
 from hil_bench.link.protocol import DEFAULT_BAUD
 from hil_bench.plant import Plant
 from hil_bench.records import (
     ARRAYS_FILE,
-    SUMMARY_FILE,
     ArrayRecorder,
     MemoryRecorder,
     Recording,
     write_json,
 )
+from hil_bench.rundir import SUMMARY_FILE, Claimed, claim_run_dir, discard_run_files
 from hil_bench.runner.loop import LoopResult, run_loop
 from hil_bench.runner.pacing import make_pacer
+from hil_bench.runner.stop import StopSignals
 from hil_bench.runner.summary import summarize, timing
 from hil_bench.runner.targets import Opened, Target, Wrap, check_target, open_endpoint
 from hil_bench.scenario_io import write_resolved
@@ -59,6 +61,7 @@ def run(
     faults: str | FaultConfig | None = None,
     baud: int = DEFAULT_BAUD,
     out: str | Path | None = None,
+    force: bool = False,
     rerun: bool = True,
     live_url: str | None = None,
     status_line: bool = False,
@@ -69,7 +72,7 @@ def run(
     cfg = load_run(scenario, controller=controller, delay=delay, duration_s=duration,
                    seed=seed, predict_delay=predict_delay)
     return run_config(cfg, target=target, mode=mode, faults=faults, baud=baud, out=out,
-                      rerun=rerun, live_url=live_url, status_line=status_line)
+                      force=force, rerun=rerun, live_url=live_url, status_line=status_line)
 
 
 def run_config(
@@ -79,33 +82,54 @@ def run_config(
     mode: str | None = None,
     faults: str | FaultConfig | None = None,
     baud: int = DEFAULT_BAUD,
-    out: str | Path | None = None,
+    out: str | Path | Claimed | None = None,
+    force: bool = False,
     rerun: bool = True,
     live_url: str | None = None,
     status_line: bool = False,
     wrap_transport: Wrap | None = None,
 ) -> Result:
     """``run`` of a configuration already resolved (hil_bench.config.load_run).
-    ``wrap_transport`` puts a transport of the caller's around the serial port's."""
-    t = check_target(target, mode, baud, faults)
-    out = Path(out) if out is not None else None
-    with contextlib.ExitStack() as stack:
-        opened = open_endpoint(cfg, t, stack, wrap_transport)
-        firmware = {**opened.endpoint.firmware_info(), **opened.firmware_extra}
-        recording = _recording(cfg, out, firmware, rerun and out is not None, live_url,
-                               stream=t.kind != "sil")
-        plant = Plant(cfg)
-        loop = LoopResult()
+    ``out`` must not exist (``force``: it may be a finished run's directory, replaced), or
+    be a ``rundir.Claimed`` directory made for this run; ``wrap_transport`` puts a
+    transport of the caller's around the serial port's."""
+    t = check_target(target, mode, baud, faults if faults is not None else cfg.faults)
+    check_steps(cfg)
+    run_dir = _claim(out, force)
+    with StopSignals():  # for the whole run: a signal during the shutdown only hurries it
         try:
-            loop = run_loop(plant, opened.endpoint, make_pacer(t.mode, plant.params.period),
-                            recording, cfg.steps, status_line=status_line)
-        finally:
-            ok = loop.error is None and loop.steps == recording.rows
-            extra = opened.endpoint.finish(ok)
+            return _execute(cfg, t, run_dir, rerun, live_url, status_line, wrap_transport)
+        except UserError as e:
+            if run_dir is not None and not isinstance(e, RunError):
+                discard_run_files(run_dir)  # it never started: leave nothing behind
+            raise
+
+
+def _execute(cfg: RunConfig, t: Target, out: Path | None, rerun: bool, live_url: str | None,
+             status_line: bool, wrap: Wrap | None) -> Result:
+    recording = _recording(cfg, out, rerun, live_url, stream=t.kind != "sil")
+    plant, loop, opened, extra, firmware = Plant(cfg), LoopResult(), None, {}, {}
+    try:
+        with contextlib.ExitStack() as stack:
+            try:
+                opened = open_endpoint(cfg, t, stack, wrap)
+            except RunError as e:  # the MCU did not answer, or said something impossible
+                loop.error = e
+            if opened is not None:
+                firmware = {**opened.endpoint.firmware_info(), **opened.firmware_extra}
+                if out is not None:
+                    write_json(out / "firmware.json", firmware)
+                try:
+                    loop = run_loop(plant, opened.endpoint, make_pacer(t.mode, plant.params.period),
+                                    recording, cfg.steps, status_line=status_line)
+                finally:
+                    extra = opened.endpoint.finish(loop.error is None)
             arr = recording.close()
             summary = _summary(cfg, t, opened, arr, plant, loop, extra, firmware, out)
             _write_summary(out, summary)  # before a dead virtual MCU's error leaves the block
-    if opened.vmcu is not None and opened.vmcu.report is not None:
+    finally:
+        arr = recording.close()
+    if opened is not None and opened.vmcu is not None and opened.vmcu.report is not None:
         summary["vmcu"] = opened.vmcu.report.line  # its exit report, now that it has stopped
         _write_summary(out, summary)
     if loop.error is not None:
@@ -113,37 +137,52 @@ def run_config(
     return Result(summary, arr, out)
 
 
+def _claim(out: str | Path | Claimed | None, force: bool) -> Path | None:
+    if out is None:
+        return None
+    return out.path if isinstance(out, Claimed) else claim_run_dir(Path(out), force)
+
+
+def check_steps(cfg: RunConfig) -> None:
+    """A run of less than one sample would record nothing."""
+    if cfg.steps < 1:
+        rate = cfg.vehicle.sampling.rate_hz
+        raise UserError(f"--duration {cfg.scenario.duration_s:g}: shorter than one sample "
+                        f"({1e3 / rate:g} ms at {rate:g} Hz)")
+
+
 def _write_summary(out: Path | None, summary: dict[str, Any]) -> None:
     if out is not None:
         write_json(out / SUMMARY_FILE, summary)
 
 
-def _recording(cfg: RunConfig, out: Path | None, firmware: dict[str, Any], rerun: bool,
-               live_url: str | None, stream: bool) -> Recording:
+def _recording(cfg: RunConfig, out: Path | None, rerun: bool, live_url: str | None,
+               stream: bool) -> Recording:
     """The run directory's files (or memory only when ``out`` is None)."""
     if out is None:
         return Recording(MemoryRecorder(cfg.steps))
-    out.mkdir(parents=True, exist_ok=True)
     write_resolved(cfg, out / "scenario.toml")
-    write_json(out / "firmware.json", firmware)
+    arrays = ArrayRecorder(out / ARRAYS_FILE)
     rr = None
     if rerun:
         from hil_bench.viz.rerun_log import RerunRecorder
 
         rr = RerunRecorder(out / "recording.rrd", f"{cfg.name}-{out.name}", live_url)
-    return Recording(ArrayRecorder(out / ARRAYS_FILE, cfg.steps), rr, stream=stream)
+    return Recording(arrays, rr, stream=stream)
 
 
-def _summary(cfg: RunConfig, t: Target, opened: Opened, arr: np.ndarray, plant: Plant,
+def _summary(cfg: RunConfig, t: Target, opened: Opened | None, arr: np.ndarray, plant: Plant,
              loop: LoopResult, extra: dict[str, Any], firmware: dict[str, Any],
              out: Path | None) -> dict[str, Any]:
-    s = summarize(arr, cfg, target=opened.endpoint.target, fall_time=plant.fall_time)
+    s = summarize(arr, cfg, target=t.kind, fall_time=plant.fall_time)
     if t.kind != "sil":
-        s.update({"mode": t.mode, "baud": t.baud, "port": opened.endpoint.port,
+        port = opened.endpoint.port if opened is not None else t.port
+        s.update({"mode": t.mode, "baud": t.baud, "port": port,
                   "wall_s": loop.wall_s, "cpu_s": loop.cpu_s,
                   "logging_share": loop.log_s / loop.wall_s if loop.wall_s > 0 else None,
                   "deadline_misses": loop.misses, **extra,
-                  **timing(arr, baud=t.baud, f_cpu=firmware["f_cpu"]), "firmware": firmware})
+                  **timing(arr, baud=t.baud, f_cpu=firmware.get("f_cpu")),
+                  "firmware": firmware or None})
     s.update({"completed": loop.completed and loop.error is None, "stopped_by": loop.stopped_by,
               "error": None if loop.error is None else str(loop.error)})
     if out is not None:

@@ -42,6 +42,10 @@ def main(argv: list[str] | None = None) -> int:
     except UserError as e:
         print(f"hil-bench: error: {e}", file=sys.stderr)
         return e.code
+    except OSError as e:  # a full disk or a failing device under the command: one line
+        where = f"{e.filename}: " if e.filename else ""
+        print(f"hil-bench: error: {where}{e.strerror or e}", file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
         print("hil-bench: interrupted", file=sys.stderr)
         return 130

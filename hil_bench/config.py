@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from hil_bench.errors import UserError
+from hil_bench.link.faults import FaultConfig
 from hil_bench.paths import CONFIG_DIR, SCENARIO_DIR
 
 CONTROLLER_MODES = ("none", "mpc", "mpc+tdc")
@@ -211,6 +212,7 @@ class Mismatch:
 
 @dataclass(frozen=True)
 class Scenario:
+    name: str = p("")  # the run's name; "" means the file's name
     description: str = p("")
     duration_s: float = p(10.0, lo=0.0, hi=1e6, lo_open=True)
     seed: int = p(0, lo=0, hi=2**32 - 1)
@@ -315,6 +317,7 @@ class RunConfig:
     vehicle: Vehicle
     controller: ControllerSettings
     source: Path
+    faults: FaultConfig | None = None  # the scenario's [faults] table (HIL runs)
 
     @property
     def tdc_delay(self) -> int:
@@ -353,7 +356,9 @@ def load_run(
 ) -> RunConfig:
     """Load a scenario and what it refers to, then apply command-line overrides."""
     path = scenario_path(name_or_path)
-    sc: Scenario = load_file(Scenario, path)
+    raw = _read_toml(path)
+    faults = _faults(raw.pop("faults", None), path)
+    sc: Scenario = build(Scenario, raw, str(path))
     overrides: dict[str, Any] = {}
     ctl: dict[str, Any] = {}
     where = "command line"
@@ -378,7 +383,19 @@ def load_run(
     sc = dataclasses.replace(sc, **overrides)
     vehicle = load_file(Vehicle, _relative(path, sc.vehicle))
     settings = load_file(ControllerSettings, _relative(path, sc.controller_settings))
-    return RunConfig(path.stem, sc, vehicle, settings, path)
+    return RunConfig(sc.name or path.stem, sc, vehicle, settings, path, faults)
+
+
+def _faults(table: Any, path: Path) -> FaultConfig | None:
+    """A scenario's [faults] table: link fault injection, as --faults gives it."""
+    if table is None:
+        return None
+    if not isinstance(table, dict):
+        raise ConfigError(f"{path}: 'faults' must be a table, got {table!r}")
+    try:
+        return FaultConfig.from_dict(table)
+    except ValueError as e:
+        raise ConfigError(f"{path}: {e}") from None
 
 
 def _relative(scenario_file: Path, ref: str) -> Path:

@@ -1,9 +1,13 @@
 """Run recordings: one structured numpy array per run, written as the run goes.
 
-``arrays.npy`` is a numpy .npy file of a structured array with one row per sample. It is
-created full-size at the start (a memory map), and each row is written when its step ends,
-with ``valid`` set last: a run that crashes or is interrupted leaves a loadable file whose
-valid rows are everything recorded. ``load_arrays`` returns just those rows.
+``arrays.npy`` is a numpy .npy file of a structured array with one row per sample. It grows
+as the run goes, a chunk of CHUNK_ROWS rows at a time: each chunk's disk space is allocated
+(posix_fallocate) before the file's header says it is there and before any row goes into it
+through the memory map, so a full disk is an OSError at a chunk boundary, never a SIGBUS on a
+page of a sparse file. Each row is written whole, ``valid`` included: a run that crashes or is
+interrupted leaves a loadable file whose valid rows are everything recorded (at most one
+chunk of unused rows more); ``close`` cuts the file to exactly the rows written.
+``load_arrays`` returns the valid rows.
 """
 
 from __future__ import annotations
@@ -11,13 +15,15 @@ from __future__ import annotations
 import json
 import math
 import operator
+import os
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from hil_bench.rundir import write_text
+
 ARRAYS_FILE = "arrays.npy"
-SUMMARY_FILE = "summary.json"
 FLUSH_EVERY = 25  # rows between hand-overs to a streaming rerun recorder (it batches further)
 
 # (name, dtype, unit/meaning) - the recording's columns; docs/bench.md's table is
@@ -67,33 +73,73 @@ NAMES = tuple(DTYPE.names)
 _ROW = operator.itemgetter(*NAMES)  # a row dict -> its values in COLUMNS order
 
 
-class ArrayRecorder:
-    """Rows written into a pre-sized memory-mapped .npy file."""
+CHUNK_ROWS = 1024  # rows the arrays file grows by (160 kB)
+HEADER_LEN = 4096  # bytes of the .npy header: room for the shape to grow, page-aligned data
 
-    def __init__(self, path: Path, rows: int) -> None:
-        path.parent.mkdir(parents=True, exist_ok=True)
+
+def npy_header(rows: int) -> bytes:
+    """A .npy (version 1.0) header for ``rows`` rows of DTYPE, padded to HEADER_LEN."""
+    d = {"descr": np.lib.format.dtype_to_descr(DTYPE), "fortran_order": False, "shape": (rows,)}
+    text = repr(d).encode("latin1")
+    size = (HEADER_LEN - 10).to_bytes(2, "little")  # after the magic, version and this
+    return b"\x93NUMPY\x01\x00" + size + text.ljust(HEADER_LEN - 11) + b"\n"
+
+
+class ArrayRecorder:
+    """Rows written into a .npy file that grows by chunks, through a memory map."""
+
+    def __init__(self, path: Path) -> None:
         self.path = path
-        self.arr = np.lib.format.open_memmap(path, mode="w+", dtype=DTYPE, shape=(rows,))
+        self.fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_EXCL, 0o644)
         self.rows = 0
+        self.capacity = 0
+        self.arr: np.ndarray = np.zeros(0, dtype=DTYPE)
+        self._grow()
+
+    def _grow(self) -> None:
+        """Allocate the next chunk on disk, then map it (OSError when the disk is full)."""
+        new = self.capacity + CHUNK_ROWS
+        try:
+            os.posix_fallocate(self.fd, HEADER_LEN + self.capacity * DTYPE.itemsize,
+                               CHUNK_ROWS * DTYPE.itemsize)
+        except OSError as e:
+            raise OSError(e.errno, f"{self.path}: {e.strerror}") from None
+        os.pwrite(self.fd, npy_header(new), 0)
+        self.arr = np.memmap(self.path, dtype=DTYPE, mode="r+", offset=HEADER_LEN,
+                             shape=(new,))
+        self.capacity = new
 
     def write(self, row: dict[str, Any]) -> None:
         """One row by column name: every name of COLUMNS but ``valid`` (a KeyError names
         a column nobody filled)."""
+        if self.rows == self.capacity:
+            self._grow()
         row["valid"] = 1
         self.arr[self.rows] = _ROW(row)
         self.rows += 1
 
     def close(self) -> None:
-        self.arr.flush()
+        """The file holds exactly the rows written, its header says so."""
+        if self.fd < 0:
+            return
         del self.arr
+        os.pwrite(self.fd, npy_header(self.rows), 0)
+        os.ftruncate(self.fd, HEADER_LEN + self.rows * DTYPE.itemsize)
+        os.close(self.fd)
+        self.fd = -1
 
 
-class MemoryRecorder(ArrayRecorder):
+class MemoryRecorder:
     """The same rows kept in memory, for runs that write no files."""
 
     def __init__(self, rows: int) -> None:
         self.arr = np.zeros(rows, dtype=DTYPE)
         self.rows = 0
+
+    def write(self, row: dict[str, Any]) -> None:
+        row["valid"] = 1
+        self.arr[self.rows] = _ROW(row)
+        self.rows += 1
 
     def close(self) -> None:
         pass
@@ -104,8 +150,10 @@ class Recording:
     hands rows to rerun as the run goes (HIL runs: a viewer may watch); otherwise rerun
     gets them all in one batch at the end (SIL runs: the arrays were on disk as it went)."""
 
-    def __init__(self, arrays: ArrayRecorder, rerun: Any = None, stream: bool = True) -> None:
+    def __init__(self, arrays: ArrayRecorder | MemoryRecorder, rerun: Any = None,
+                 stream: bool = True) -> None:
         self.arrays, self.rerun, self.stream = arrays, rerun, stream
+        self._closed: np.ndarray | None = None
 
     @property
     def rows(self) -> int:
@@ -118,9 +166,11 @@ class Recording:
             self.rerun.flush(a.arr, a.rows)
 
     def close(self) -> np.ndarray:
-        """Flush and close everything; returns a copy of the recorded rows."""
+        """Flush and close everything (once); returns a copy of the recorded rows."""
+        if self._closed is not None:
+            return self._closed
         a = self.arrays
-        arr = np.array(a.arr[: a.rows])
+        arr = self._closed = np.array(a.arr[: a.rows])
         try:
             if self.rerun is not None:
                 self.rerun.flush(arr, len(arr), final=True)
@@ -149,9 +199,7 @@ def load_arrays(path: Path | str) -> np.ndarray:
 def write_json(path: Path, data: dict[str, Any]) -> None:
     """Write atomically (temp file + rename), so a reader never sees half a file."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(json.dumps(_clean(data), indent=2) + "\n")
-    tmp.replace(path)
+    write_text(path, json.dumps(_clean(data), indent=2) + "\n")
 
 
 def _clean(v: Any) -> Any:

@@ -9,6 +9,7 @@ from pathlib import Path
 from typing import Any
 
 from hil_bench.config import RunConfig
+from hil_bench.rundir import write_text
 
 
 def _scalar(v: Any) -> str:
@@ -31,9 +32,12 @@ def dumps(data: dict[str, Any], prefix: str = "") -> str:
 
 
 def write_resolved(run: RunConfig, path: Path) -> None:
+    """scenario.toml (named as the run, with its [faults]) and the two files it names."""
     sc = dataclasses.asdict(run.scenario)
-    sc.update(vehicle="vehicle.toml", controller_settings="controller.toml")
+    sc.update(name=run.name, vehicle="vehicle.toml", controller_settings="controller.toml")
+    if run.faults is not None:
+        sc["faults"] = run.faults.as_table()
     header = f"# resolved from {run.source} with command-line overrides applied\n"
-    path.write_text(header + f'# scenario name: "{run.name}"\n' + dumps(sc) + "\n")
-    (path.parent / "vehicle.toml").write_text(dumps(dataclasses.asdict(run.vehicle)) + "\n")
-    (path.parent / "controller.toml").write_text(dumps(dataclasses.asdict(run.controller)) + "\n")
+    write_text(path, header + dumps(sc) + "\n")
+    write_text(path.parent / "vehicle.toml", dumps(dataclasses.asdict(run.vehicle)) + "\n")
+    write_text(path.parent / "controller.toml", dumps(dataclasses.asdict(run.controller)) + "\n")

@@ -14,8 +14,8 @@ def test_the_column_table_in_docs_bench_md_is_records_columns(root):
 def test_no_file_of_the_project_cites_a_file_outside_the_repository(root):
     files = subprocess.run(["git", "ls-files"], cwd=root, capture_output=True, text=True,
                            check=True).stdout.split()
-    design = "DESIGN" + ".md"  # spelled apart, so this file does not cite it either
+    design, shared = "DESIGN" + ".md", "../" + "shared/"  # apart: this file cites neither
     cited = [f for f in files if (root / f).is_file() and not f.endswith(".png")
              and (design in (text := (root / f).read_text(errors="replace"))
-                  or "../shared/" in text)]
+                  or shared in text)]
     assert cited == []

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import datetime as dt
+import math
 import os
 import platform
 import sys
@@ -104,11 +105,19 @@ def table(r: dict[str, Any]) -> str:
 def cmd_bench(args: argparse.Namespace) -> int:
     from hil_bench import benchmarks as b
     from hil_bench.errors import UserError
+    from hil_bench.rundir import check_out_dir, write_text
+    from hil_bench.runner import stop
+    from hil_bench.runner.stop import StopSignals
+    from hil_bench.runner.stop import exit_code as stop_exit_code
 
     parts = [p.strip() for p in args.only.split(",") if p.strip()]
     bad = [p for p in parts if p not in PARTS]
     if bad:
         raise UserError(f"--only: unknown part {bad[0]!r} (known: {', '.join(PARTS)})")
+    if "soak" in parts and not (math.isfinite(args.soak_minutes) and args.soak_minutes > 0):
+        raise UserError(f"--soak-minutes {args.soak_minutes:g}: must be a positive number "
+                        "of minutes")
+    check_out_dir(args.out, "--out")
     q = args.quick
     result: dict[str, Any] = {"machine": machine()}
     runners = {
@@ -120,13 +129,19 @@ def cmd_bench(args: argparse.Namespace) -> int:
                                               rate_duration=2.0) if q
                              else b.bench_realtime()),
     }
-    for part in parts:
-        print(f"bench: {part} ...", file=sys.stderr, flush=True)
-        result[part] = runners[part]()
+    with StopSignals():  # a signal ends the part under way; the parts done are written
+        for part in parts:
+            print(f"bench: {part} ...", file=sys.stderr, flush=True)
+            figures = runners[part]()
+            if stop.requested():
+                break
+            result[part] = figures
+    result["stopped_by"] = stop.requested()
     md = table(result)
-    args.out.mkdir(parents=True, exist_ok=True)
     write_json(args.out / "bench.json", result)
-    (args.out / "bench.md").write_text(md)
+    write_text(args.out / "bench.md", md)
     print(md)
+    if result["stopped_by"]:
+        print(f"stopped by {result['stopped_by']}: {len(result) - 2} of {len(parts)} parts")
     print(f"written: {args.out}/bench.json, {args.out}/bench.md")
-    return 0
+    return stop_exit_code(result["stopped_by"])

@@ -7,6 +7,8 @@ from pathlib import Path
 from typing import Any
 
 from hil_bench.config import CONTROLLER_MODES, RunConfig, load_run
+from hil_bench.rundir import check_out_file
+from hil_bench.runner.stop import exit_code as stop_exit_code
 
 
 def add_run_options(p: argparse.ArgumentParser) -> None:
@@ -18,8 +20,16 @@ def add_run_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--duration", type=float, help="run length [s]")
     p.add_argument("--seed", type=int, help="sensor noise seed")
     p.add_argument("--out", type=Path,
-                   help="run directory to write (arrays.npy, recording.rrd, summary.json, ...)")
+                   help="run directory to create (arrays.npy, recording.rrd, summary.json, ...)")
+    p.add_argument("--force", action="store_true",
+                   help="--out may be a finished run's directory: replace that run")
     p.add_argument("--json", type=Path, help="write the summary as JSON to this path")
+
+
+def check_outputs(args: argparse.Namespace) -> None:
+    """--json is written at the end: check it can be, before any work."""
+    if args.json is not None:
+        check_out_file(args.json, "--json")
 
 
 def load(args: argparse.Namespace, duration: float | None = None) -> RunConfig:
@@ -42,9 +52,6 @@ def print_summary(s: dict[str, Any]) -> None:
 
 
 def exit_code(s: dict[str, Any]) -> int:
-    """0 for a run that ran (a fall is a result), 130 when Ctrl-C ended it, 128+n for
-    another signal."""
-    import signal
-
-    stopped = s.get("stopped_by")
-    return 0 if not stopped else 128 + int(signal.Signals[stopped])
+    """0 for a run that ran (a fall is a result), 130 when Ctrl-C ended it, 128 + n for
+    signal n."""
+    return stop_exit_code(s.get("stopped_by"))

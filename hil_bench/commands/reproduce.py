@@ -14,8 +14,13 @@ from typing import Any
 
 import numpy as np
 
+from hil_bench.api import check_steps
 from hil_bench.config import load_run
 from hil_bench.records import write_json
+from hil_bench.rundir import check_out_dir, write_text
+from hil_bench.runner import stop
+from hil_bench.runner.stop import StopSignals
+from hil_bench.runner.stop import exit_code as stop_exit_code
 
 PAPER_PITCH_CHANGE = -44.0  # % change of max displacement with TDC, paper section 3
 PAPER_TORQUE_CHANGE = -7.0  # % change of max torque with TDC
@@ -59,10 +64,13 @@ def register(sub: Any) -> None:
 
 
 def run_cases(duration: float | None = None) -> dict[str, tuple[np.ndarray, dict[str, Any]]]:
+    """Every case as a SIL run; a stop signal ends the case under way and the rest."""
     from hil_bench.api import run_config
 
     results = {}
     for c in CASES:
+        if stop.requested():
+            break
         run = load_run(
             c.scenario,
             controller=c.controller,
@@ -72,13 +80,15 @@ def run_cases(duration: float | None = None) -> dict[str, tuple[np.ndarray, dict
         )
         res = run_config(run, target="sil")
         arr, summary = res.arrays, res.summary
+        summary["case"] = c.key
+        summary["label"] = c.label
+        results[c.key] = (arr, summary)
+        if summary["stopped_by"]:
+            break
         pitch = arr["pitch"]
         # Oscillation about the mean lean: the part a controller can act on (the mean is
         # the lean-back that balances the rider's mean lean torque, see docs/results.md).
         summary["max_abs_pitch_dev_deg"] = float(np.degrees(np.max(np.abs(pitch - pitch.mean()))))
-        summary["case"] = c.key
-        summary["label"] = c.label
-        results[c.key] = (arr, summary)
     return results
 
 
@@ -172,10 +182,21 @@ def export_figures(res: dict[str, tuple[np.ndarray, dict[str, Any]]], out: Path)
 
 
 def cmd_reproduce(args: argparse.Namespace) -> int:
-    res = run_cases(args.duration)
+    if args.duration is not None:
+        check_steps(load_run(CASES[0].scenario, duration_s=args.duration))
+    check_out_dir(args.out, "--out")
+    with StopSignals():
+        res = run_cases(args.duration)
+    stopped = stop.requested() or next((s["stopped_by"] for _, s in res.values()
+                                         if s["stopped_by"]), None)
+    if stopped:  # not every case ran: the table needs them all
+        write_json(args.out / "results.json", {"cases": [s for _, s in res.values()],
+                                               "stopped_by": stopped})
+        print(f"stopped by {stopped} after {len(res)} of {len(CASES)} cases; "
+              f"written: {args.out}/results.json")
+        return stop_exit_code(stopped)
     table = table_markdown(res)
-    args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "results.md").write_text(table)
+    write_text(args.out / "results.md", table)
     write_json(args.out / "results.json", {
         "cases": [s for _, s in res.values()],
         "tdc_changes": comparisons(res),

@@ -4,18 +4,22 @@
 from __future__ import annotations
 
 import argparse
-import datetime as dt
 import subprocess
 import sys
 from pathlib import Path
 from typing import Any
 
-from hil_bench.commands.common import add_run_options, exit_code, load, print_summary
+from hil_bench.commands.common import (
+    add_run_options,
+    check_outputs,
+    exit_code,
+    load,
+    print_summary,
+)
 from hil_bench.errors import UserError
 from hil_bench.link.protocol import DEFAULT_BAUD
 from hil_bench.records import write_json
-
-RUNS_DIR = Path("runs")
+from hil_bench.rundir import Claimed, claim_run_dir, default_run_dir
 
 
 def register(sub: Any) -> None:
@@ -51,19 +55,16 @@ def register(sub: Any) -> None:
     d.set_defaults(func=cmd_dashboard)
 
 
-def default_run_dir(name: str, target: str) -> Path:
-    stamp = dt.datetime.now().strftime("%Y%m%d-%H%M%S")
-    return RUNS_DIR / f"{stamp}-{name}-{target}"
-
-
 def cmd_run(args: argparse.Namespace) -> int:
-    from hil_bench.api import run_config
+    from hil_bench.api import check_steps, run_config
     from hil_bench.runner.targets import check_target
 
     cfg = load(args)
     target = args.port or "vmcu"
-    t = check_target(target, args.mode, args.baud, args.faults)  # before starting anything
-    out = args.out or default_run_dir(cfg.name, t.kind)
+    t = check_target(target, args.mode, args.baud, args.faults or cfg.faults)  # before work
+    check_steps(cfg)
+    check_outputs(args)
+    out = claim_run_dir(args.out, args.force) if args.out else default_run_dir(cfg.name, t.kind)
     viewer = None
     if args.viewer or args.serve:
         from hil_bench.viz.rerun_log import LiveViewer
@@ -75,13 +76,16 @@ def cmd_run(args: argparse.Namespace) -> int:
     if args.dashboard:
         dashboard = subprocess.Popen([sys.executable, "-m", "hil_bench.viz.dashboard", str(out)])
     try:
-        res = run_config(cfg, target=target, mode=t.mode, baud=t.baud, faults=t.faults, out=out,
-                         live_url=viewer.url if viewer else None, status_line=not args.quiet)
+        res = run_config(cfg, target=target, mode=t.mode, baud=t.baud, faults=t.faults,
+                         out=Claimed(out), live_url=viewer.url if viewer else None,
+                         status_line=not args.quiet)
     finally:
         if viewer is not None:
             viewer.close()
         if dashboard is not None:
-            print("dashboard: still open; close its window when done")
+            code = dashboard.poll()
+            print("dashboard: still open; close its window when done" if code is None
+                  else f"dashboard: exited with status {code}")
     s = res.summary
     print_summary(s)
     print(f"timing: {s['deadline_misses']} deadline misses, RTT p50 "

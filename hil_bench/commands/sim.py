@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
-from hil_bench.commands.common import add_run_options, exit_code, load, print_summary
+from hil_bench.commands.common import add_run_options, check_outputs, exit_code, load, print_summary
 from hil_bench.records import write_json
 
 
@@ -18,7 +18,8 @@ def register(sub: Any) -> None:
 def cmd_sim(args: argparse.Namespace) -> int:
     from hil_bench.api import run_config  # after argument parsing: numpy is not free
 
-    res = run_config(load(args), target="sil", out=args.out)
+    check_outputs(args)
+    res = run_config(load(args), target="sil", out=args.out, force=args.force)
     print_summary(res.summary)
     if args.out:
         print(f"recording: {args.out}/arrays.npy (hil_bench.records.load_arrays reads it); "

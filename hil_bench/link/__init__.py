@@ -3,8 +3,9 @@
 docs/protocol.md is the spec; firmware/core/hil_proto.c is the firmware's implementation.
 """
 
+from hil_bench.link.checks import check_actuate, check_hello, check_status
 from hil_bench.link.faults import FaultConfig, FaultCounts, FaultyTransport
-from hil_bench.link.link import Link, check_hello
+from hil_bench.link.link import Link
 from hil_bench.link.protocol import (
     DEFAULT_BAUD,
     MAX_WIRE,
@@ -63,7 +64,9 @@ __all__ = [
     "StatusRequest",
     "Stop",
     "StreamDecoder",
+    "check_actuate",
     "check_hello",
+    "check_status",
     "crc16",
     "decode_frame",
     "encode_frame",

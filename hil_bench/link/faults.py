@@ -102,6 +102,12 @@ class FaultConfig:
             kw["direction"] = d
         return cls(**kw)  # type: ignore[arg-type]
 
+    def as_table(self) -> dict[str, object]:
+        """The scenario [faults] table form; FaultConfig.from_dict(c.as_table()) == c."""
+        return {"drop": self.drop, "corrupt": self.corrupt, "dup": self.dup,
+                "delay": self.delay, "delay_ms": self.delay_ms, "garbage": self.garbage,
+                "garbage_max": self.garbage_max, "seed": self.seed, "dir": self.direction}
+
     def __str__(self) -> str:
         """The CLI form; FaultConfig.parse(str(c)) == c."""
         return (

@@ -7,9 +7,8 @@ import time
 from collections import deque
 from collections.abc import Callable
 
-from hil_bench.errors import RunError, UserError
+from hil_bench.errors import RunError
 from hil_bench.link.protocol import (
-    PROTOCOL_VERSION,
     Actuate,
     ErrorEvent,
     Frame,
@@ -195,19 +194,3 @@ class Link:
 
     def close(self) -> None:
         self.transport.close()
-
-
-def check_hello(hello: Hello, *, param_hash: int | None = None, mode: int | None = None) -> None:
-    """Refuse to run against firmware that does not match (docs/protocol.md, Handshake)."""
-    if hello.version != PROTOCOL_VERSION:
-        raise UserError(
-            f"firmware speaks protocol version {hello.version}, the bench {PROTOCOL_VERSION}:"
-            " build and flash matching firmware"
-        )
-    if param_hash is not None and hello.param_hash != param_hash:
-        raise UserError(
-            f"firmware parameter hash 0x{hello.param_hash:08x} differs from the config's"
-            f" 0x{param_hash:08x}: rebuild the firmware from this config"
-        )
-    if mode is not None and hello.mode != mode:
-        raise UserError(f"firmware controller mode {hello.mode}, the scenario wants {mode}")

@@ -12,12 +12,9 @@ from __future__ import annotations
 
 import gc
 import math
-import signal
 import sys
-import threading
 import time
 from dataclasses import dataclass
-from types import FrameType
 from typing import Any, Protocol
 
 import serial
@@ -27,9 +24,10 @@ from hil_bench.link.protocol import DUTY_FULL_SCALE
 from hil_bench.plant import Plant
 from hil_bench.plant.sensors import SensorFrame
 from hil_bench.records import Recording
+from hil_bench.runner import stop
+from hil_bench.runner.stop import StopSignals
 
 STATUS_EVERY_S = 0.5
-STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 
 
 class Endpoint(Protocol):
@@ -63,28 +61,6 @@ class LoopResult:
     log_s: float = 0.0  # wall time spent recording (arrays + rerun)
 
 
-class StopFlag:
-    """SIGINT, SIGTERM and SIGHUP end the run at the next sample instead of killing it
-    mid-write. Signals can only be caught in the main thread; elsewhere this does nothing."""
-
-    def __init__(self) -> None:
-        self.signal: int | None = None
-        self._old: dict[int, Any] = {}
-
-    def __enter__(self) -> StopFlag:
-        if threading.current_thread() is threading.main_thread():
-            for sig in STOP_SIGNALS:
-                self._old[sig] = signal.signal(sig, self._handle)
-        return self
-
-    def _handle(self, signum: int, frame: FrameType | None) -> None:
-        self.signal = signum
-
-    def __exit__(self, *exc: object) -> None:
-        for sig, old in self._old.items():
-            signal.signal(sig, old)
-
-
 def run_loop(plant: Plant, endpoint: Endpoint, pacer: Pacer, recording: Recording,
              steps: int, *, status_line: bool = False) -> LoopResult:
     """Step the run ``steps`` times or until a signal or a RunError ends it."""
@@ -99,10 +75,10 @@ def run_loop(plant: Plant, endpoint: Endpoint, pacer: Pacer, recording: Recordin
     cpu0 = time.process_time()
     pacer.start()
     try:
-        with StopFlag() as flag:
+        with StopSignals():
             for k in range(steps):
-                if flag.signal is not None:
-                    res.stopped_by = signal.Signals(flag.signal).name
+                if stop.requested():
+                    res.stopped_by = stop.requested()
                     break
                 lateness_us = begin(k)
                 f = sense()

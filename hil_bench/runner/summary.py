@@ -40,14 +40,14 @@ def summarize(arr: np.ndarray, run: RunConfig, *, target: str,
     }
 
 
-def timing(arr: np.ndarray, *, baud: int, f_cpu: int) -> dict[str, Any]:
+def timing(arr: np.ndarray, *, baud: int, f_cpu: int | None) -> dict[str, Any]:
     """A HIL run's timing: round trips against their physical floor, lateness, the MCU's
     control step (over the samples it answered)."""
     cycles = arr["fw_cycles"][arr["missed"] == 0].astype(float)
     med_cycles = float(np.median(cycles)) if len(cycles) else 0.0
     return {
         "rtt_ms": percentiles(arr["rtt_ms"].astype(float)),
-        "rtt_limit_ms": rtt_limit_ms(baud, med_cycles, f_cpu),
+        "rtt_limit_ms": rtt_limit_ms(baud, med_cycles, f_cpu) if f_cpu else None,
         "lateness_us": percentiles(arr["lateness_us"].astype(float)),
         "fw_cycles": {"p50": med_cycles, "max": float(cycles.max()) if len(cycles) else 0.0},
     }

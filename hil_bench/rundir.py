@@ -1,0 +1,156 @@
+"""Run directories and output paths: a run owns its directory, and every file of it appears
+whole.
+
+A run directory is created exclusively (``os.mkdir`` fails if it exists), so two runs can
+never share one, even when started in the same second: the default name gets a suffix
+until the creation succeeds. An existing directory given as the output is refused, unless it
+is a finished hil-bench run directory and ``force`` is given; then its run files are
+replaced and nothing else in it is touched. Files written whole (JSON, TOML) go to a
+temporary name and are renamed into place.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import datetime as dt
+import json
+import os
+import shutil
+import tempfile
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+from hil_bench.errors import UserError
+
+RUNS_DIR = Path("runs")
+SUMMARY_FILE = "summary.json"
+# Every file a run writes; --force replaces these and only these.
+RUN_FILES = ("arrays.npy", "recording.rrd", SUMMARY_FILE, "firmware.json", "scenario.toml",
+             "vehicle.toml", "controller.toml")
+
+
+@dataclass(frozen=True)
+class Claimed:
+    """A directory already created for one run (by default_run_dir or claim_run_dir)."""
+
+    path: Path
+
+
+def default_run_dir(name: str, target: str, base: Path = RUNS_DIR) -> Path:
+    """A new directory ``base/<time>-<name>-<target>`` (``-2``, ``-3``... when taken)."""
+    stamp = dt.datetime.now().strftime("%Y%m%d-%H%M%S")
+    _mkdir_parents(base, "--out")
+    for n in range(1, 10_000):
+        path = base / f"{stamp}-{name}-{target}{'' if n == 1 else f'-{n}'}"
+        try:
+            path.mkdir()
+            return path
+        except FileExistsError:
+            continue
+        except OSError as e:
+            raise UserError(f"cannot create the run directory {path}: {e.strerror}") from None
+    raise UserError(f"{base}: no free run directory name for {stamp}-{name}-{target}")
+
+
+def claim_run_dir(out: Path, force: bool = False) -> Path:
+    """Create ``out`` for a run, or with ``force`` take over a finished run's directory."""
+    return claim_dir(out, force, is_finished_run, RUN_FILES)
+
+
+def claim_dir(out: Path, force: bool, finished: Callable[[Path], bool],
+              contents: tuple[str, ...]) -> Path:
+    """Create ``out``; or, with ``force`` and when ``finished(out)``, remove ``contents``
+    (files or directories hil-bench wrote there) and take it over."""
+    _mkdir_parents(out.parent, "--out")
+    try:
+        out.mkdir()
+        return out
+    except FileExistsError:
+        pass
+    except OSError as e:
+        raise UserError(f"--out {out}: cannot create it: {e.strerror}") from None
+    if not out.is_dir():
+        raise UserError(f"--out {out}: exists and is not a directory")
+    if not force:
+        raise UserError(f"--out {out}: exists; give a new directory (or --force to replace "
+                        "a finished run there)")
+    if not finished(out):
+        raise UserError(f"--out {out}: --force replaces only what a finished hil-bench run "
+                        "wrote, and this directory holds something else (or no summary)")
+    for name in contents:
+        target = out / name
+        if target.is_dir() and not target.is_symlink():
+            shutil.rmtree(target)
+        else:
+            target.unlink(missing_ok=True)
+    _check_writable(out, "--out")
+    return out
+
+
+def is_finished_run(path: Path) -> bool:
+    """A directory hil-bench wrote a run into, with its summary: nothing of the user's."""
+    try:
+        s = json.loads((path / SUMMARY_FILE).read_text())
+    except (OSError, ValueError):
+        return False
+    extra = {p.name for p in path.iterdir()} - set(RUN_FILES)
+    return isinstance(s, dict) and {"scenario", "target", "steps"} <= s.keys() and not extra
+
+
+def check_out_dir(path: Path, option: str) -> None:
+    """A directory a command writes its own files into (created if missing)."""
+    if path.exists() and not path.is_dir():
+        raise UserError(f"{option} {path}: is a file, not a directory")
+    _mkdir_parents(path, option)
+    _check_writable(path, option)
+
+
+def check_out_file(path: Path, option: str) -> None:
+    """A file the command will write at the end: its directory must exist and take files,
+    and it must not be a directory (checked before any work)."""
+    if path.is_dir():
+        raise UserError(f"{option} {path}: is a directory; give a file name")
+    _mkdir_parents(path.parent, option)
+    _check_writable(path.parent, option)
+
+
+def discard_run_files(path: Path) -> None:
+    """Take back a run directory whose run never started: its run files, then the directory
+    if nothing else is in it."""
+    for name in RUN_FILES:
+        (path / name).unlink(missing_ok=True)
+    with contextlib.suppress(OSError):
+        path.rmdir()
+
+
+def write_text(path: Path, text: str) -> None:
+    """Write atomically (temp file + rename), so a reader never sees half a file."""
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w") as fh:
+            fh.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def _mkdir_parents(path: Path, option: str) -> None:
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except FileExistsError:
+        raise UserError(f"{option} {path}: a part of the path is a file") from None
+    except NotADirectoryError:
+        raise UserError(f"{option} {path}: a part of the path is a file") from None
+    except OSError as e:
+        raise UserError(f"{option} {path}: cannot create it: {e.strerror}") from None
+
+
+def _check_writable(directory: Path, option: str) -> None:
+    try:
+        fd, tmp = tempfile.mkstemp(dir=directory, prefix=".hil-bench-write-test.")
+    except OSError as e:
+        raise UserError(f"{option} {directory}: cannot write there: {e.strerror}") from None
+    os.close(fd)
+    os.unlink(tmp)
