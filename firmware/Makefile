@@ -23,9 +23,11 @@ all: avr host
 host: build/host/libhilcore.so
 sanitize: build/sanitize/libhilcore.so
 
+# Each product is written under a temporary name and renamed into place: a process that
+# loads it meanwhile (a running SIL run, a virtual MCU) never sees half a file.
 build/host/libhilcore.so: $(CORE_SRC) $(CORE_HDR) Makefile
 	@mkdir -p $(@D)
-	$(HOST_CC) $(HOST_CFLAGS) -shared -o $@ $(CORE_SRC) -lm
+	$(HOST_CC) $(HOST_CFLAGS) -shared -o $@.tmp $(CORE_SRC) -lm && mv -f $@.tmp $@
 
 build/sanitize/libhilcore.so: $(CORE_SRC) $(CORE_HDR) Makefile
 	@mkdir -p $(@D)
@@ -61,10 +63,11 @@ $(AVR_BUILD)/target_gen.h: $(AVR_BUILD)/params_gen.h
 $(AVR_BUILD)/hil_fw.elf: $(AVR_SRC) $(AVR_HDR) $(GEN) Makefile
 	@mkdir -p $(@D)
 	avr-gcc $(AVR_CFLAGS) -DHIL_BUILD_ID=0x$$(cat $(AVR_SRC) $(AVR_HDR) $(GEN) \
-	    | cksum | awk '{printf "%08x", $$1}')ul -Wl,--gc-sections -o $@ $(AVR_SRC) -lm
+	    | cksum | awk '{printf "%08x", $$1}')ul -Wl,--gc-sections -o $@.tmp $(AVR_SRC) -lm \
+	    && mv -f $@.tmp $@
 
 $(AVR_BUILD)/hil_fw.hex: $(AVR_BUILD)/hil_fw.elf
-	avr-objcopy -O ihex -R .eeprom $< $@
+	avr-objcopy -O ihex -R .eeprom $< $@.tmp && mv -f $@.tmp $@
 	@avr-size -C --mcu=$(MCU) $<
 	@set -- $$(avr-size -A $< | awk '$$1==".text"{t=$$2} $$1==".data"{d=$$2} \
 	    $$1==".bss"{b=$$2} $$1==".noinit"{n=$$2} END{print t+d, d+b+n}'); \

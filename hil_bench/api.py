@@ -28,7 +28,13 @@ from hil_bench.records import (
     Recording,
     write_json,
 )
-from hil_bench.rundir import SUMMARY_FILE, Claimed, claim_run_dir, discard_run_files
+from hil_bench.rundir import (
+    SUMMARY_FILE,
+    Claimed,
+    claim_run_dir,
+    discard_run_files,
+    reserve_space,
+)
 from hil_bench.runner.loop import LoopResult, run_loop
 from hil_bench.runner.pacing import make_pacer
 from hil_bench.runner.stop import StopSignals
@@ -107,7 +113,13 @@ def run_config(
 
 def _execute(cfg: RunConfig, t: Target, out: Path | None, rerun: bool, live_url: str | None,
              status_line: bool, wrap: Wrap | None) -> Result:
-    recording = _recording(cfg, out, rerun, live_url, stream=t.kind != "sil")
+    try:
+        reserve = reserve_space(out) if out is not None else None
+        recording = _recording(cfg, out, rerun, live_url, stream=t.kind != "sil")
+    except UserError:  # a full or read-only disk: the run cannot start; take its files back
+        if out is not None:
+            discard_run_files(out)
+        raise
     plant, loop, opened, extra, firmware = Plant(cfg), LoopResult(), None, {}, {}
     try:
         with contextlib.ExitStack() as stack:
@@ -123,8 +135,12 @@ def _execute(cfg: RunConfig, t: Target, out: Path | None, rerun: bool, live_url:
                     loop = run_loop(plant, opened.endpoint, make_pacer(t.mode, plant.params.period),
                                     recording, cfg.steps, status_line=status_line)
                 finally:
-                    extra = opened.endpoint.finish(loop.error is None)
+                    extra, late = opened.endpoint.finish(loop.error is None)
+                    loop.error = loop.error or late
             arr = recording.close()
+            loop.error = loop.error or recording.error
+            if reserve is not None:
+                reserve.unlink()  # room for the summary, should the disk be full
             summary = _summary(cfg, t, opened, arr, plant, loop, extra, firmware, out)
             _write_summary(out, summary)  # before a dead virtual MCU's error leaves the block
     finally:

@@ -10,6 +10,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
+from hil_bench.errors import UserError
 from hil_bench.paths import SIM_DIR
 
 MCU = "atmega328p"
@@ -36,3 +37,38 @@ BOARDS: dict[str, Board] = {
     "nano": Board("arduino", 115200, "optiboot 4.4 (new bootloader)", OPTIBOOT_HEX),
     "nano-old": Board("arduino", 57600, "ATmegaBOOT (old bootloader)", ATMEGABOOT_HEX),
 }
+
+
+USART_TOLERANCE = 0.03  # avr-libc's util/setbaud.h BAUD_TOL (percent) as the firmware builds it
+STANDARD_BAUDS = (9600, 19200, 38400, 57600, 76800, 115200, 230400, 250000, 500000, 1000000,
+                  2000000)
+
+
+def usart_error(baud: int, f_cpu: int = F_CPU) -> float:
+    """The smallest relative rate error the AVR's USART gets for ``baud`` (UBRR 0..4095,
+    normal or double speed), as util/setbaud.h computes UBRR."""
+    best = float("inf")
+    for div in (16, 8):
+        ubrr = round(f_cpu / (div * baud)) - 1
+        if 0 <= ubrr <= 4095:
+            best = min(best, abs(f_cpu / (div * (ubrr + 1)) - baud) / baud)
+    return best
+
+
+def usart_rates(f_cpu: int = F_CPU) -> tuple[list[int], list[int]]:
+    """The standard rates the USART makes exactly, and those it makes within tolerance."""
+    ok = [b for b in STANDARD_BAUDS if usart_error(b, f_cpu) <= USART_TOLERANCE]
+    exact = [b for b in ok if usart_error(b, f_cpu) == 0.0]
+    return exact, [b for b in ok if b not in exact]
+
+
+def check_usart_baud(baud: int, f_cpu: int = F_CPU) -> None:
+    """The firmware's USART must make ``baud`` within tolerance (UserError naming --baud)."""
+    err = usart_error(baud, f_cpu)
+    if err > USART_TOLERANCE:
+        exact, near = usart_rates(f_cpu)
+        got = "no UBRR setting" if err == float("inf") else f"{100 * err:.1f} % off at best"
+        raise UserError(
+            f"--baud {baud}: the {MCU}'s USART at {f_cpu / 1e6:g} MHz cannot make it ({got}); "
+            f"exact rates: {', '.join(map(str, exact))}; within {100 * USART_TOLERANCE:g} %: "
+            f"{', '.join(map(str, near))}")

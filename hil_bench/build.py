@@ -3,14 +3,19 @@ a run's parameters and the virtual MCU. One wrapper, one way of saying why a bui
 
 Each parameter set and baud rate gets its own firmware build directory,
 firmware/build/avr-<param hash>-<baud>/, so runs of different scenarios or link speeds do
-not rebuild each other's firmware.
+not rebuild each other's firmware. Builds of one thing by several processes at once take
+turns (a file lock); the Makefiles write each product under a temporary name and rename it
+into place, so no process ever loads a half-written library or ELF.
 """
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import os
 import subprocess
 import threading
+from collections.abc import Iterator
 from pathlib import Path
 
 from hil_bench.errors import UserError
@@ -31,11 +36,27 @@ def make_failure(res: subprocess.CompletedProcess[str]) -> str:
     return errors[0] if errors else lines[-1]
 
 
-def make(directory: Path, *targets: str, what: str) -> None:
-    """``make -s -C directory targets``; UserError naming ``what`` and the cause on failure."""
+@contextlib.contextmanager
+def build_lock(name: str) -> Iterator[None]:
+    """One build of ``name`` at a time across processes (concurrent runs, test workers):
+    an exclusive flock on a file of the build cache, held while make runs."""
+    locks = FIRMWARE_DIR / "build" / "locks"
+    locks.mkdir(parents=True, exist_ok=True)
+    with open(locks / f"{name}.lock", "a") as fh:
+        fcntl.flock(fh, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(fh, fcntl.LOCK_UN)
+
+
+def make(directory: Path, *targets: str, what: str, lock: str) -> None:
+    """``make -s -C directory targets`` under ``build_lock(lock)``; UserError naming
+    ``what`` and the cause on failure."""
     cmd = ["make", "-s", "--no-print-directory", "-C", str(directory), *targets]
     try:
-        res = subprocess.run(cmd, capture_output=True, text=True, timeout=MAKE_TIMEOUT_S)
+        with build_lock(lock):
+            res = subprocess.run(cmd, capture_output=True, text=True, timeout=MAKE_TIMEOUT_S)
     except FileNotFoundError:
         raise UserError(f"cannot build {what}: 'make' not found (run make setup)") from None
     except subprocess.TimeoutExpired:
@@ -50,7 +71,7 @@ def build_host_lib() -> Path:
     override = os.environ.get("HIL_BENCH_CORE_LIB")
     if override:
         return Path(override)
-    make(FIRMWARE_DIR, "host", what="the controller core")
+    make(FIRMWARE_DIR, "host", what="the controller core", lock="host")
     return HOST_LIB
 
 
@@ -59,7 +80,7 @@ def build_firmware(param_hash: int, scenario_file: Path, baud: int) -> Path:
     ``param_hash``), its USART at ``baud``; returns the ELF's path."""
     build = f"build/avr-{param_hash:08x}-{baud}"
     make(FIRMWARE_DIR, "avr", f"SCENARIO={scenario_file.resolve()}", f"AVR_BUILD={build}",
-         f"BAUD={baud}", what="the firmware")
+         f"BAUD={baud}", what="the firmware", lock=build.removeprefix("build/"))
     return FIRMWARE_DIR / build / "hil_fw.elf"
 
 
@@ -72,6 +93,6 @@ def build_sim(*targets: str) -> Path:
     global _sim_built
     with _sim_lock:
         if not _sim_built or targets:
-            make(SIM_DIR, *targets, what="the virtual MCU (make -C sim)")
+            make(SIM_DIR, *targets, what="the virtual MCU (make -C sim)", lock="sim")
             _sim_built = _sim_built or not targets
     return VMCU_BIN

@@ -15,10 +15,11 @@ import argparse
 import ctypes
 from pathlib import Path
 
-from hil_bench.boards import F_CPU
+from hil_bench.boards import F_CPU, check_usart_baud
 from hil_bench.config import RunConfig, load_run
 from hil_bench.core import Params, params_for_run, params_hash
 from hil_bench.link.protocol import DEFAULT_BAUD
+from hil_bench.rundir import write_text
 
 
 def params_header(params: Params, source: str) -> str:
@@ -64,9 +65,9 @@ def target_header(run: RunConfig, baud: int, source: str) -> str:
 
 
 def _write_if_changed(path: Path, text: str) -> None:
-    """Keep make's timestamps: a header is rewritten only when its text changes."""
+    """Keep make's timestamps: a header is rewritten (whole) only when its text changes."""
     if not path.exists() or path.read_text() != text:
-        path.write_text(text)
+        write_text(path, text)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -76,6 +77,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--baud", type=int, default=DEFAULT_BAUD, help="the USART's link speed")
     ap.add_argument("-o", "--output", type=Path, required=True, help="the build directory")
     args = ap.parse_args(argv)
+    check_usart_baud(args.baud)
     run = load_run(args.scenario, controller=args.controller)
     params = params_for_run(run)
     source = f"scenario {run.name} ({run.source.name})"

@@ -18,3 +18,8 @@ class RunError(UserError):
 
     def __init__(self, message: str) -> None:
         super().__init__(message, code=1)
+
+
+class StorageError(RunError):
+    """A file of the run could not be written (full disk, read-only, I/O error): exit 1,
+    the message names the path and the cause."""

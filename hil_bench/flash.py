@@ -46,8 +46,8 @@ def last_meaningful_line(text: str) -> str:
     """avrdude's last words that say something, as one line.
 
     Its farewell and the pty's modem-line noise are skipped; when the last line only sums
-    up (``read from file ... failed``, ``unable to open programmer``), the line before it,
-    which says why, comes first.
+    up (``read from file ... failed``, ``unable to open programmer``), the error before it
+    that says why (the first of them: later ones may be details) comes first.
     """
     lines = [
         ln.strip()
@@ -61,9 +61,8 @@ def last_meaningful_line(text: str) -> str:
         return re.sub(r"^avrdude( OS)?( error| warning)?:\s*", "", line)
 
     last = short(lines[-1])
-    if len(lines) >= 2 and re.search(r"error|not in sync|not responding", lines[-2], re.I):
-        return f"{short(lines[-2])}; {last}"
-    return last
+    causes = [ln for ln in lines[:-1] if re.search(r"error|not in sync|not responding", ln, re.I)]
+    return f"{short(causes[0])}; {last}" if causes else last
 
 
 def avrdude_command(avrdude: str, board: str, port: str, hex_path: Path) -> list[str]:

@@ -21,6 +21,7 @@ from typing import Any
 
 import numpy as np
 
+from hil_bench.errors import StorageError
 from hil_bench.rundir import write_text
 
 ARRAYS_FILE = "arrays.npy"
@@ -74,6 +75,8 @@ _ROW = operator.itemgetter(*NAMES)  # a row dict -> its values in COLUMNS order
 
 
 CHUNK_ROWS = 1024  # rows the arrays file grows by (160 kB)
+MIN_FREE_BYTES = 256 * 1024  # a streaming recording stops below this much free disk
+
 HEADER_LEN = 4096  # bytes of the .npy header: room for the shape to grow, page-aligned data
 
 
@@ -90,7 +93,10 @@ class ArrayRecorder:
 
     def __init__(self, path: Path) -> None:
         self.path = path
-        self.fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_EXCL, 0o644)
+        try:
+            self.fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_EXCL, 0o644)
+        except OSError as e:
+            raise StorageError(f"{path}: {e.strerror}") from None
         self.rows = 0
         self.capacity = 0
         self.arr: np.ndarray = np.zeros(0, dtype=DTYPE)
@@ -103,7 +109,7 @@ class ArrayRecorder:
             os.posix_fallocate(self.fd, HEADER_LEN + self.capacity * DTYPE.itemsize,
                                CHUNK_ROWS * DTYPE.itemsize)
         except OSError as e:
-            raise OSError(e.errno, f"{self.path}: {e.strerror}") from None
+            raise StorageError(f"{self.path}: {e.strerror}") from None
         os.pwrite(self.fd, npy_header(new), 0)
         self.arr = np.memmap(self.path, dtype=DTYPE, mode="r+", offset=HEADER_LEN,
                              shape=(new,))
@@ -154,6 +160,7 @@ class Recording:
                  stream: bool = True) -> None:
         self.arrays, self.rerun, self.stream = arrays, rerun, stream
         self._closed: np.ndarray | None = None
+        self.error: StorageError | None = None  # the rerun recording could not be finished
 
     @property
     def rows(self) -> int:
@@ -163,7 +170,16 @@ class Recording:
         a = self.arrays
         a.write(row)
         if self.stream and self.rerun is not None and a.rows % FLUSH_EVERY == 0:
+            self._check_space()
             self.rerun.flush(a.arr, a.rows)
+
+    def _check_space(self) -> None:
+        """The rerun SDK writes in a thread of its own and says nothing when the disk is
+        full: stop the run while there is room left for its last batch and the summary."""
+        st = os.fstatvfs(self.arrays.fd)  # type: ignore[union-attr]
+        if st.f_bavail * st.f_frsize < MIN_FREE_BYTES:
+            raise StorageError(f"{self.rerun.path}: less than {MIN_FREE_BYTES // 1024} KiB "
+                               "left on the device")
 
     def close(self) -> np.ndarray:
         """Flush and close everything (once); returns a copy of the recorded rows."""
@@ -173,8 +189,12 @@ class Recording:
         arr = self._closed = np.array(a.arr[: a.rows])
         try:
             if self.rerun is not None:
-                self.rerun.flush(arr, len(arr), final=True)
-                self.rerun.close()
+                try:
+                    self.rerun.flush(arr, len(arr), final=True)
+                finally:
+                    self.rerun.close()
+        except StorageError as e:  # the arrays are complete: say so, and go on
+            self.error = e
         finally:
             a.close()
         return arr

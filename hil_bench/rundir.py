@@ -21,13 +21,15 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-from hil_bench.errors import UserError
+from hil_bench.errors import StorageError, UserError
 
 RUNS_DIR = Path("runs")
 SUMMARY_FILE = "summary.json"
 # Every file a run writes; --force replaces these and only these.
+RESERVE_FILE = ".hil-bench-reserve"
+RESERVE_BYTES = 64 * 1024  # kept free for the summary of a run that filled the disk
 RUN_FILES = ("arrays.npy", "recording.rrd", SUMMARY_FILE, "firmware.json", "scenario.toml",
-             "vehicle.toml", "controller.toml")
+             "vehicle.toml", "controller.toml", RESERVE_FILE, "recording.rrd.part")
 
 
 @dataclass(frozen=True)
@@ -124,13 +126,33 @@ def discard_run_files(path: Path) -> None:
         path.rmdir()
 
 
+def reserve_space(run_dir: Path) -> Path:
+    """Set RESERVE_BYTES of the disk aside in the run directory; the run deletes the file
+    before it writes its summary, so even a run that filled the disk can write one."""
+    path = run_dir / RESERVE_FILE
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+    try:
+        os.posix_fallocate(fd, 0, RESERVE_BYTES)
+    except OSError as e:
+        raise StorageError(f"{run_dir}: no room for a run: {e.strerror}") from None
+    finally:
+        os.close(fd)
+    return path
+
+
 def write_text(path: Path, text: str) -> None:
     """Write atomically (temp file + rename), so a reader never sees half a file."""
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    except OSError as e:
+        raise StorageError(f"{path}: {e.strerror}") from None
     try:
         with os.fdopen(fd, "w") as fh:
             fh.write(text)
         os.replace(tmp, path)
+    except OSError as e:
+        Path(tmp).unlink(missing_ok=True)
+        raise StorageError(f"{path}: {e.strerror}") from None
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise

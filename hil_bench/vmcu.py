@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import collections
 import contextlib
+import math
 import os
 import re
 import shutil
@@ -138,6 +139,9 @@ class VirtualMCU:
     ) -> None:
         if mode is not None and mode not in MODES:
             raise UserError(f"unknown mode {mode!r} (realtime or lockstep)")
+        if step_ms is not None and not (math.isfinite(step_ms) and step_ms >= 0):
+            # 0 is meaningful: every burst of input at once (docs/vmcu.md)
+            raise UserError(f"--step-ms {step_ms:g}: must be a number of milliseconds >= 0")
         self.elf = Path(elf) if elf is not None else None
         if self.elf is None and bootloader is None:
             self.elf = DEFAULT_ELF

@@ -55,7 +55,7 @@ VMCU_SRC := hil_vmcu.c vmcu_args.c vmcu_load.c vmcu_pace.c vmcu_pty.c
 VMCU_OBJ := $(VMCU_SRC:%.c=$(B)/obj/%.o)
 
 $(B)/hil-vmcu: $(VMCU_OBJ)
-	$(CC) $(CFLAGS) $(LDFLAGS) -o $@ $(VMCU_OBJ) $(LDLIBS)
+	$(CC) $(CFLAGS) $(LDFLAGS) -o $@.tmp $(VMCU_OBJ) $(LDLIBS) && mv -f $@.tmp $@
 
 $(B)/obj/%.o: %.c Makefile
 	@mkdir -p $(@D)

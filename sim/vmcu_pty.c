@@ -179,9 +179,10 @@ void make_link(void)
 	unlink(tmp);
 	if (symlink(slave, tmp) != 0 || rename(tmp, g.link) != 0) {
 		int e = errno;
+		const char *link = g.link;
 		unlink(tmp);
-		g.link = NULL;
-		die(EXIT_USAGE, "cannot create the link: %s", strerror(e));
+		g.link = NULL; /* not ours: cleanup must not remove it */
+		die(EXIT_USAGE, "--link %s: cannot create it: %s", link, strerror(e));
 	}
 }
 

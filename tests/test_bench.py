@@ -11,6 +11,7 @@ import time
 import numpy as np
 import pytest
 
+from hil_bench.link.protocol import Flag
 from hil_bench.records import load_arrays
 from hil_bench.viz.rerun_log import count_rows
 from hil_bench.vmcu import VirtualMCU
@@ -113,7 +114,7 @@ def test_sigint_leaves_a_valid_run_directory(tmp_path, root):
         [sys.executable, "-m", "hil_bench", "run", "--duration", "60", "--quiet",
          "--out", str(out)], cwd=root, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.time() + 60
-    while time.time() < deadline and not (out / "recording.rrd").exists():
+    while time.time() < deadline and not (out / "firmware.json").exists():  # handshake done
         time.sleep(0.1)
     time.sleep(1.5)
     proc.send_signal(signal.SIGINT)
@@ -127,7 +128,7 @@ def test_sigint_leaves_a_valid_run_directory(tmp_path, root):
     rows = count_rows(out / "recording.rrd")  # closed cleanly: rerun reads it all back
     assert rows["/pitch/plant"] == len(arr) + 1
     status = s["mcu_status"]
-    assert status is not None and status["flags"] & 0x08, s  # STOP answered: duty 0
+    assert status is not None and status["flags"] & Flag.FAILSAFE, s  # STOP answered: duty 0
 
 
 def test_missing_port_is_a_one_line_error(run_cli):
@@ -181,7 +182,8 @@ def test_dashboard_renders_a_run_offscreen(lockstep_runs, tmp_path, run_cli):
     (["--faults", "nope=1"], "faults: unknown"),
     (["--baud", "0"], "--baud 0: must be a positive number"),
     (["--rate", "100"], "unrecognized arguments: --rate"),  # the rate is config/'s
-    (["--baud", "3000000"], "building the firmware failed: "),  # USART cannot make it
+    (["--baud", "3000000"], "--baud 3000000: the atmega328p's USART at 16 MHz cannot make it"),
+    (["--baud", "230400"], "--baud 230400: the atmega328p's USART at 16 MHz cannot make it (3.5"),
 ])
 def test_bad_run_options_are_one_line_errors(args, expect, tmp_path, run_cli):
     res = run_cli("run", *args, "--duration", "1", "--out", str(tmp_path / "run"))

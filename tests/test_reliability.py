@@ -140,7 +140,7 @@ def test_a_killed_virtual_mcu_stops_the_run_with_exit_1_and_a_complete_directory
         time.sleep(0.2)
         res = subprocess.run(["pgrep", "-P", str(proc.pid), "hil-vmcu"], capture_output=True,
                              text=True)
-        if res.stdout.strip() and (out / "recording.rrd").exists():
+        if res.stdout.strip() and (out / "firmware.json").exists():  # the handshake is done
             vmcu_pid = int(res.stdout.split()[0])
     assert vmcu_pid is not None, "no virtual MCU found"
     time.sleep(1.5)

@@ -16,10 +16,10 @@ from hil_bench.commands.common import (
     load,
     print_summary,
 )
-from hil_bench.errors import UserError
+from hil_bench.errors import RunError, UserError
 from hil_bench.link.protocol import DEFAULT_BAUD
 from hil_bench.records import write_json
-from hil_bench.rundir import Claimed, claim_run_dir, default_run_dir
+from hil_bench.rundir import Claimed, check_out_file, claim_run_dir, default_run_dir
 
 
 def register(sub: Any) -> None:
@@ -122,5 +122,10 @@ def cmd_dashboard(args: argparse.Namespace) -> int:
 
     if not (args.run_dir / "arrays.npy").exists():
         raise UserError(f"{args.run_dir}: no arrays.npy there (not a run directory)")
+    if args.png is not None:
+        check_out_file(args.png, "--png")
     argv = [str(args.run_dir)] + (["--png", str(args.png)] if args.png else [])
-    return dashboard_main(argv)
+    code = dashboard_main(argv)
+    if args.png is not None and not (args.png.is_file() and args.png.stat().st_size > 0):
+        raise RunError(f"--png {args.png}: the dashboard wrote nothing there")
+    return code

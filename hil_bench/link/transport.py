@@ -54,9 +54,14 @@ def open_transport(
     low-latency mode; ptys and others refuse, which is fine. A port that cannot be opened
     is a UserError naming it.
     """
+    # A device is opened exclusively (an flock): a second bench on the same port would steal
+    # frames from the first. URL transports (socket://, loop://) have nothing to lock.
+    kw = {} if "://" in url else {"exclusive": True}
     try:
-        port = serial.serial_for_url(url, baudrate=baudrate, timeout=timeout)
+        port = serial.serial_for_url(url, baudrate=baudrate, timeout=timeout, **kw)
     except (serial.SerialException, ValueError, OSError) as e:
+        if "exclusively lock" in str(e):
+            raise UserError(f"{url} is in use by another process") from None
         raise UserError(f"cannot open serial port {url}: {e}") from None
     if low_latency and hasattr(port, "set_low_latency_mode"):
         try:

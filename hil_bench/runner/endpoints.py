@@ -21,8 +21,19 @@ from typing import Any
 
 from hil_bench.core import Core, Params, params_hash
 from hil_bench.errors import RunError
-from hil_bench.link import Actuate, Flag, Link, Sensor, Status, Stop, check_hello
+from hil_bench.link import (
+    Actuate,
+    Flag,
+    Link,
+    Sensor,
+    Status,
+    Stop,
+    check_actuate,
+    check_hello,
+    check_status,
+)
 from hil_bench.plant.sensors import SensorFrame
+from hil_bench.runner import stop
 
 NAN = math.nan
 LOCKSTEP_TIMEOUT_S = 2.0  # no ACTUATE for this long in lockstep: the MCU is dead
@@ -66,8 +77,8 @@ class CoreEndpoint:
                 "build_id": f"0x{zlib.crc32(lib.read_bytes()):08x}",  # of the library's bytes
                 "param_hash": f"0x{params_hash(self.params):08x}"}
 
-    def finish(self, ok: bool) -> dict[str, Any]:
-        return {}
+    def finish(self, ok: bool) -> tuple[dict[str, Any], RunError | None]:
+        return {}, None
 
 
 @dataclasses.dataclass
@@ -79,6 +90,7 @@ class _McuEvents:
     missed_in_a_row: int = 0
 
     def on_status(self, s: Status) -> None:
+        check_status(s)
         if s.flags & Flag.FAILSAFE and not self.mcu_failsafe:
             self.failsafe_events += 1
             self.mcu_failsafe = True
@@ -127,6 +139,7 @@ class SerialEndpoint:
             if got is None:
                 return None
         a, rtt = got
+        check_actuate(a)
         self.events.missed_in_a_row = 0
         self.events.mcu_failsafe = bool(a.flags & Flag.FAILSAFE)
         self._last = (a.duty_l, a.duty_r)
@@ -151,9 +164,15 @@ class SerialEndpoint:
         return {"build_id": f"0x{h.build_id:08x}", "param_hash": f"0x{h.param_hash:08x}",
                 "protocol_version": h.version, "f_cpu": h.f_cpu, "mode": h.mode}
 
-    def finish(self, ok: bool) -> dict[str, Any]:
-        """STOP (when the link still works), then the link's and the MCU's report."""
-        status = _stop_mcu(self.link) if ok else None
+    def finish(self, ok: bool) -> tuple[dict[str, Any], RunError | None]:
+        """STOP (when the link still works), then the link's and the MCU's report, and the
+        error if the MCU's last STATUS was impossible."""
+        status, error = None, None
+        if ok:
+            try:
+                status = _stop_mcu(self.link)
+            except RunError as e:
+                error = e
         stats = self.link.stats()  # after STOP, so it covers the same frames as the faults
         return {
             "failsafe_events": self.events.failsafe_events,
@@ -164,7 +183,7 @@ class SerialEndpoint:
             "duplicate_frames": stats.duplicates,
             "mcu_status": None if status is None else dataclasses.asdict(status),
             "faults": {k: v for k, v in self.link.report().items() if k != "link"} or None,
-        }
+        }, error
 
 
 # What a missed sample records besides the held duty: no answer, so no diagnostics.
@@ -183,13 +202,17 @@ def _actuate_columns(a: Actuate, rtt_ms: float) -> dict[str, Any]:
 
 
 def _stop_mcu(link: Link) -> Status | None:
-    """STOP: the MCU zeroes its duty now; its STATUS answer closes the run's report."""
+    """STOP: the MCU zeroes its duty now; its STATUS answer closes the run's report. After
+    a second stop signal, one STOP and no waiting for its answer."""
     for _ in range(3):  # a lost frame or a stalled machine: ask again
         try:
             link.send(Stop())
-            frame = link.recv_type(Status, 0.5)
+            frame = None if stop.hurry() else link.recv_type(Status, 0.5)
         except OSError:
             return None
         if frame is not None:
+            check_status(frame.msg)  # type: ignore[arg-type]
             return frame.msg  # type: ignore[return-value]
+        if stop.hurry():
+            return None
     return None

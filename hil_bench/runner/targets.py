@@ -13,10 +13,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from hil_bench.boards import check_usart_baud
 from hil_bench.build import build_firmware
 from hil_bench.config import RunConfig
 from hil_bench.core import Params, params_for_run, params_hash
-from hil_bench.errors import UserError
+from hil_bench.errors import RunError, UserError
 from hil_bench.link import FaultConfig, FaultyTransport, Link, open_transport
 from hil_bench.link.protocol import DEFAULT_BAUD
 from hil_bench.link.transport import Transport
@@ -54,6 +55,8 @@ def check_target(target: str, mode: str | None, baud: int,
         raise UserError("--faults: link faults need a link: give a HIL target (vmcu or a port)")
     if kind == "serial" and not os.path.exists(target) and "://" not in target:
         raise UserError(f"serial port {target} does not exist")
+    if kind == "vmcu":
+        check_usart_baud(baud)  # the firmware is built for it
     default_mode = "lockstep" if kind == "sil" else "realtime"
     return Target(kind, mode or default_mode, target if kind == "serial" else "", baud, faults)
 
@@ -110,5 +113,10 @@ def _serial_endpoint(run: RunConfig, t: Target, port: str, params: Params,
         transport = FaultyTransport(transport, t.faults)
     ep = SerialEndpoint(Link(transport), port, t.kind, 1.0 / run.vehicle.sampling.rate_hz,
                         check_alive)
-    ep.handshake(params)
+    try:
+        ep.handshake(params)
+    except RunError as e:
+        if t.faults is not None and t.faults.active:  # the likelier cause: say so
+            raise RunError(f"{e} (with the link faults {t.faults} injected)") from None
+        raise
     return ep

@@ -1,8 +1,9 @@
 """A live pyqtgraph dashboard of a run: the panels of the rerun blueprint at ~30 fps.
 
 It runs in a process of its own and reads the run's arrays.npy, which the bench writes into
-a shared memory map as it goes: nothing of the plotting reaches the bench loop (a busy
-Python thread in the loop's process would cost it milliseconds of lateness).
+a shared memory map as it goes (the file grows by chunks: the map is opened again when it
+has grown): nothing of the plotting reaches the bench loop (a busy Python thread in the
+loop's process would cost it milliseconds of lateness).
 
     python -m hil_bench.viz.dashboard RUN_DIR            # watch a run (or view a finished one)
     python -m hil_bench.viz.dashboard RUN_DIR --png F    # render once to a PNG (headless)
@@ -25,22 +26,23 @@ WINDOW_S = 10.0  # seconds of history shown
 COLORS = ["#1f77b4", "#d62728", "#2ca02c", "#ff7f0e"]
 
 
-def _open(run_dir: Path, wait_s: float) -> np.ndarray:
-    path = run_dir / ARRAYS_FILE
+def _wait_for(path: Path, wait_s: float) -> Path:
     deadline = time.monotonic() + wait_s
     while not path.exists():
         if time.monotonic() > deadline:
             raise SystemExit(f"hil-bench dashboard: error: {path} does not exist")
         time.sleep(0.1)
-    return np.load(path, mmap_mode="r")
+    return path
 
 
 class Dashboard:
-    def __init__(self, arr: np.ndarray, title: str) -> None:
+    def __init__(self, path: Path, title: str) -> None:
         import pyqtgraph as pg
 
         pg.setConfigOptions(antialias=False, background="w", foreground="k")
-        self.arr = arr
+        self.path = path
+        self._size = -1
+        self.arr = self._reload()
         self.win = pg.GraphicsLayoutWidget(title=title)
         self.win.resize(1400, 900)
         self.curves: list[tuple[object, str, float]] = []
@@ -59,9 +61,17 @@ class Dashboard:
                 curve = plot.plot(pen=pg.mkPen(COLORS[j % len(COLORS)], width=1.5), name=label)
                 self.curves.append((curve, col, scale))
 
+    def _reload(self) -> np.ndarray:
+        """The arrays as the file holds them now (mapped again after it grew)."""
+        size = self.path.stat().st_size
+        if size != self._size:
+            self.arr = np.load(self.path, mmap_mode="r")
+            self._size = size
+        return self.arr
+
     def update(self) -> int:
         """Redraw the last WINDOW_S seconds; returns the number of rows shown."""
-        valid = np.asarray(self.arr["valid"])
+        valid = np.asarray(self._reload()["valid"])
         n = int(np.count_nonzero(valid))
         if n == 0:
             return 0
@@ -85,8 +95,7 @@ def main(argv: list[str] | None = None) -> int:
     import pyqtgraph as pg
 
     app = pg.mkQApp("hil-bench dashboard")
-    arr = _open(args.run_dir, wait_s=30.0)
-    dash = Dashboard(arr, f"hil-bench: {args.run_dir}")
+    dash = Dashboard(_wait_for(args.run_dir / ARRAYS_FILE, 30.0), f"hil-bench: {args.run_dir}")
     dash.win.show()
     if args.png:
         from pyqtgraph.exporters import ImageExporter

@@ -11,12 +11,16 @@ hour, and a run that crashes has no footer anyway. rerun reads such files by sca
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 import warnings
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
+
+from hil_bench.errors import StorageError
 
 # rerun warns on every footerless file sink; that is this module's choice, not news. Set
 # before rerun is first imported; a RUST_LOG of the user's own wins.
@@ -66,14 +70,16 @@ class RerunRecorder:
 
         self._rr = rr
         self.path = path
+        self.part = path.with_name(path.name + ".part")  # renamed to ``path`` when complete
         # Rows per batch: 4 a second while a viewer watches, else one a second (every batch
         # is one chunk per series, ~1.5 kB of overhead each in the file).
         self.batch_rows = 25 if live_url else 100
         self.rec = rr.RecordingStream("hil-bench", recording_id=name)
         if live_url is None:
-            self.rec.save(str(path), default_blueprint=blueprint(), write_footer=False)
+            self.rec.save(str(self.part), default_blueprint=blueprint(), write_footer=False)
         else:
-            self.rec.set_sinks(rr.FileSink(str(path), write_footer=False), rr.GrpcSink(live_url),
+            self.rec.set_sinks(rr.FileSink(str(self.part), write_footer=False),
+                               rr.GrpcSink(live_url),
                                default_blueprint=blueprint())
         for entity, _, _, label in SERIES:
             self.rec.log(entity, rr.SeriesLines(names=label), static=True)
@@ -83,6 +89,10 @@ class RerunRecorder:
         """Send rows [sent, rows) of the run's arrays once a batch is full (or ``final``)."""
         if rows - self.sent < (1 if final else self.batch_rows):
             return
+        with self._storage():
+            self._send(arr, rows)
+
+    def _send(self, arr: np.ndarray, rows: int) -> None:
         rr = self._rr
         part = arr[self.sent : rows]
         times = rr.TimeColumn(TIMELINE, duration=np.asarray(part["t"], dtype=np.float64))
@@ -93,8 +103,26 @@ class RerunRecorder:
         self.sent = rows
 
     def close(self) -> None:
-        self.rec.flush()
-        self.rec.disconnect()
+        """Finish the file and give it its name; a file that could not be finished (a full
+        disk) is removed rather than left half-written."""
+        try:
+            with self._storage():
+                self.rec.flush()
+                self.rec.disconnect()
+                os.replace(self.part, self.path)
+        except StorageError:
+            self.part.unlink(missing_ok=True)
+            raise
+
+    @contextlib.contextmanager
+    def _storage(self) -> Iterator[None]:
+        """The SDK's file writer fails with a RuntimeError (a full disk, say): a StorageError
+        naming the file."""
+        try:
+            yield
+        except (RuntimeError, OSError) as e:
+            raise StorageError(f"{self.path}: the rerun recording could not be written ({e});"
+                               " the arrays are complete") from None
 
 
 def count_rows(path: Path) -> dict[str, int]:
@@ -138,12 +166,26 @@ class LiveViewer:
                 "--expect-data-soon"]
         if kind == "serve":
             args += ["--serve-web", "--web-viewer-port", str(self.WEB_PORT)]
-        self.proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        # A session of its own: the rerun on PATH is a wrapper that starts the viewer binary
+        # as its child, and close() must end both.
+        self.proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                                     start_new_session=True)
         self.url = f"rerun+http://127.0.0.1:{self.GRPC_PORT}/proxy"
         self.web_url = (f"http://127.0.0.1:{self.WEB_PORT}/?url={self.url}"
                         if kind == "serve" else None)
 
     def close(self) -> None:
         """The viewer stays open for the user (native); the web server stops with the run."""
-        if self.web_url is not None:
-            self.proc.terminate()
+        if self.web_url is None:
+            return
+        import signal
+        import subprocess
+
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(self.proc.pid, signal.SIGTERM)
+        try:
+            self.proc.wait(5.0)
+        except subprocess.TimeoutExpired:
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(self.proc.pid, signal.SIGKILL)
+            self.proc.wait()
