@@ -99,7 +99,9 @@ def run_config(
     ``out`` must not exist (``force``: it may be a finished run's directory, replaced), or
     be a ``rundir.Claimed`` directory made for this run; ``wrap_transport`` puts a
     transport of the caller's around the serial port's."""
-    t = check_target(target, mode, baud, faults if faults is not None else cfg.faults)
+    if faults is None and target != "sil":
+        faults = cfg.faults  # the scenario's [faults]: link faults, for runs with a link
+    t = check_target(target, mode, baud, faults)
     check_steps(cfg)
     run_dir = _claim(out, force)
     with StopSignals():  # for the whole run: a signal during the shutdown only hurries it

@@ -269,3 +269,9 @@ def test_serve_listens_on_loopback_only(tmp_path, root):
         proc.communicate(timeout=60)
     assert seen, "the rerun servers never listened"
     assert seen == {"0100007F"}, seen  # 127.0.0.1, nothing on 0.0.0.0 or other interfaces
+    assert proc.returncode == 130
+    deadline = time.time() + 10  # the web server the run started is gone with it
+    while time.time() < deadline and (_listening(LiveViewer.GRPC_PORT)
+                                      or _listening(LiveViewer.WEB_PORT)):
+        time.sleep(0.2)
+    assert not _listening(LiveViewer.GRPC_PORT) and not _listening(LiveViewer.WEB_PORT)

@@ -24,7 +24,10 @@ from hil_bench.errors import StorageError
 
 # rerun warns on every footerless file sink; that is this module's choice, not news. Set
 # before rerun is first imported; a RUST_LOG of the user's own wins.
-os.environ.setdefault("RUST_LOG", "warn,re_log_encoding::rrd::file_sink=error")
+# Its file writer's own errors (a full disk) are off too: RerunRecorder turns them into the
+# run's one error line.
+os.environ.setdefault("RUST_LOG", "warn,re_log_encoding::rrd::file_sink=off,"
+                                  "re_sdk::recording_stream=off")
 
 DEG = math.degrees(1.0)
 Q15 = 1.0 / 32767.0
