@@ -12,7 +12,7 @@ setup:
 
 # The main job: paper-delay2 with mpc+tdc, real time, against the virtual MCU, 10 s.
 run: setup
-	$(PY) -m hil_bench run --scenario paper-delay2 --duration 10 --out $(RUN_DIR)
+	$(PY) -m hil_bench run --scenario paper-delay2 --duration 10 --out $(RUN_DIR) --force
 
 test: setup
 	.venv/bin/ruff check .

@@ -168,3 +168,14 @@ def test_last_meaningful_line() -> None:
     assert flash.last_meaningful_line(out2) == (
         "address 0x10001 out of range at line 2 of big.hex; read from file big.hex failed"
     )
+    out3 = (  # avrdude 7.1 on a HEX with a bad checksum: the cause is two lines up
+        "avrdude: erasing chip\n"
+        "avrdude error: checksum mismatch at line 2 of bad.hex\n"
+        "        checksum=0xaa, computed checksum=0xe0\n"
+        "avrdude error: read from file bad.hex failed\n"
+        'avrdude OS error: ioctl("TIOCMGET"): Inappropriate ioctl for device\n'
+        "\navrdude done.  Thank you.\n"
+    )
+    assert flash.last_meaningful_line(out3) == (
+        "checksum mismatch at line 2 of bad.hex; read from file bad.hex failed"
+    )
