@@ -1,3 +1,4 @@
 from hil_bench.cli import main
 
-raise SystemExit(main())
+if __name__ == "__main__":  # not when a worker process (Dask, multiprocessing) imports it
+    raise SystemExit(main())

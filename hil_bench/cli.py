@@ -16,6 +16,7 @@ COMMAND_MODULES = [
     "hil_bench.commands.run",
     "hil_bench.commands.compare",
     "hil_bench.commands.bench",
+    "hil_bench.commands.sweep",
     "hil_bench.commands.vmcu",
     "hil_bench.commands.flash",
 ]

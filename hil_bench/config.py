@@ -409,3 +409,53 @@ def _relative(scenario_file: Path, ref: str) -> Path:
 
 def to_dict(obj: Any) -> dict[str, Any]:
     return dataclasses.asdict(obj)
+
+
+# --- values set by dotted key (a sweep's grid) --------------------------------------------
+
+# Short names for the scenario's most swept keys.
+SHORT_KEYS = {"controller": "controller.mode", "predict_delay": "controller.predict_delay",
+              "tdc_delay": "controller.tdc_delay"}
+_SECTIONS = (("scenario", Scenario), ("controller_settings", ControllerSettings),
+             ("vehicle", Vehicle))
+
+
+def section_of(key: str) -> tuple[str, str]:
+    """Which file a dotted key belongs to and the key within it: "vehicle." or
+    "controller_settings." says so; else the first of scenario, controller settings and
+    vehicle whose top-level key or table it names."""
+    key = SHORT_KEYS.get(key, key)
+    head, _, rest = key.partition(".")
+    if head in ("vehicle", "controller_settings") and rest:
+        return head, rest
+    for name, cls in _SECTIONS:
+        if head in {f.name for f in dataclasses.fields(cls)}:
+            return name, key
+    raise ConfigError(f"unknown key '{key}' (not a key of the scenario, controller.toml or "
+                      "vehicle.toml)")
+
+
+def apply_values(cfg: RunConfig, values: dict[str, Any], where: str) -> RunConfig:
+    """``cfg`` with each dotted key of ``values`` set, checked exactly as in a file (a bad
+    key or value is a ConfigError naming ``where`` and the key)."""
+    tables = {"scenario": dataclasses.asdict(cfg.scenario),
+              "controller_settings": dataclasses.asdict(cfg.controller),
+              "vehicle": dataclasses.asdict(cfg.vehicle)}
+    for key, value in values.items():
+        try:
+            section, path = section_of(key)
+        except ConfigError as e:
+            raise ConfigError(f"{where}: {e}") from None
+        table = tables[section]
+        *parents, last = path.split(".")
+        for p in parents:
+            table = table.get(p) if isinstance(table.get(p), dict) else None  # type: ignore[assignment]
+            if table is None:
+                raise ConfigError(f"{where}: unknown key '{key}'")
+        if last not in table or isinstance(table[last], dict):
+            raise ConfigError(f"{where}: unknown key '{key}' (not a value of {section})")
+        table[last] = value
+    return dataclasses.replace(
+        cfg, scenario=build(Scenario, tables["scenario"], where),
+        controller=build(ControllerSettings, tables["controller_settings"], where),
+        vehicle=build(Vehicle, tables["vehicle"], where))

@@ -1,0 +1,159 @@
+"""hil-bench sweep on a real Dask cluster: results equal the single runs, resume, a killed
+sweep completes every point once, failures are rows, an existing scheduler, bad specs."""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pyarrow.parquet as pq
+import pytest
+
+from hil_bench.api import run_config
+from hil_bench.sweep.spec import load_spec, points
+
+SPEC = """[sweep]
+scenario = "paper-delay2"
+target = "sil"
+duration_s = {duration}
+seeds = 2
+
+[grid]
+controller = ["mpc", "mpc+tdc"]
+delay = [0, 2]
+"mismatch.mass" = [1.0, 1.2]
+"""
+
+
+def write_spec(tmp_path: Path, duration: float = 2.0, name: str = "small") -> Path:
+    spec = tmp_path / f"{name}.toml"
+    spec.write_text(SPEC.format(duration=duration))
+    return spec
+
+
+def sweep(*args: str, cwd: Path, timeout: float = 300) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "hil_bench", "sweep", *args], cwd=cwd,
+                          capture_output=True, text=True, timeout=timeout)
+
+
+def test_a_sweep_on_two_workers_equals_the_single_runs_and_resumes(tmp_path):
+    spec = write_spec(tmp_path)
+    res = sweep(str(spec), "--workers", "2", "--out", str(tmp_path / "out"), "--json",
+                str(tmp_path / "s.json"), cwd=tmp_path)
+    assert res.returncode == 0, res.stderr
+    s = json.loads((tmp_path / "s.json").read_text())
+    assert (s["points"], s["computed"], s["skipped"], s["failed"]) == (16, 16, 0, 0)
+    assert s["engine"] == "dask" and s["workers"] == 2
+    assert s["scheduler"].startswith("tcp://127.0.0.1:")
+    table = pq.read_table(tmp_path / "out" / "results.parquet").to_pylist()
+    assert len({r["point_id"] for r in table}) == 16
+    by_id = {r["point_id"]: r for r in table}
+    for p in points(load_spec(spec)):  # each row is the single run of its point, to the bit
+        single = run_config(p.cfg).summary
+        r = by_id[p.point_id]
+        assert r["error"] == "" and r["seed"] == p.seed
+        assert r["controller"] == p.values["controller"]
+        for key in ("max_abs_pitch_deg", "rms_pitch_deg", "max_abs_torque_nm", "fell",
+                    "max_abs_est_error_deg", "steps", "saturated_steps"):
+            assert r[key] == single[key], key
+    again = sweep(str(spec), "--workers", "2", "--out", str(tmp_path / "out"), cwd=tmp_path)
+    assert again.returncode == 0, again.stderr
+    assert "0 computed (0 failed), 16 already done" in again.stdout
+    assert pq.read_table(tmp_path / "out" / "results.parquet").num_rows == 16
+
+
+def test_a_killed_sweep_resumes_and_completes_every_point_once(tmp_path):
+    spec = write_spec(tmp_path, duration=20.0, name="long")
+    out = tmp_path / "out"
+    proc = subprocess.Popen([sys.executable, "-m", "hil_bench", "sweep", str(spec),
+                             "--workers", "2", "--out", str(out)], cwd=tmp_path,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)
+    results = out / "results.parquet"
+    deadline = time.time() + 120
+    while time.time() < deadline and not (results.exists() and pq.read_table(results).num_rows):
+        time.sleep(0.1)
+    import os
+
+    os.killpg(proc.pid, signal.SIGKILL)  # the sweep and its workers, no clean-up at all
+    proc.communicate(timeout=30)
+    partial = pq.read_table(results).num_rows  # readable after the kill
+    assert 0 < partial < 16
+    res = sweep(str(spec), "--workers", "2", "--out", str(out), cwd=tmp_path)
+    assert res.returncode == 0, res.stderr
+    ids = pq.read_table(results).column("point_id").to_pylist()
+    assert len(ids) == 16 == len(set(ids))
+    print(f"\nkilled with {partial} of 16 points written; the resume computed the other "
+          f"{16 - partial}")
+
+
+def test_a_failing_point_is_a_row_with_its_error_and_the_sweep_goes_on(tmp_path):
+    """A real failure of one point's run: its --record directory cannot be created (a file
+    is in the way); the other points run and are recorded."""
+    spec = write_spec(tmp_path)
+    out = tmp_path / "out"
+    victim = points(load_spec(spec))[5]
+    (out / "points").mkdir(parents=True)
+    (out / "points" / victim.point_id).write_text("in the way\n")
+    res = sweep(str(spec), "--workers", "2", "--out", str(out), "--record", cwd=tmp_path)
+    assert res.returncode == 0, res.stderr
+    assert f"point {victim.point_id}" in res.stderr and "failed" in res.stderr
+    rows = {r["point_id"]: r for r in pq.read_table(out / "results.parquet").to_pylist()}
+    assert len(rows) == 16
+    assert "exists and is not a directory" in rows[victim.point_id]["error"]
+    assert sum(1 for r in rows.values() if r["error"]) == 1
+    assert len(list((out / "points").iterdir())) == 16  # 15 run directories and the file
+
+
+def test_an_existing_scheduler_runs_the_sweep_and_the_json_names_it(tmp_path):
+    sched_file = tmp_path / "scheduler.json"
+    procs = [subprocess.Popen([sys.executable, "-m", "distributed.cli.dask_scheduler",
+                               "--host", "127.0.0.1", "--port", "0", "--no-dashboard",
+                               "--scheduler-file", str(sched_file)], cwd=tmp_path,
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)]
+    try:
+        deadline = time.time() + 30
+        while time.time() < deadline and not sched_file.exists():
+            time.sleep(0.1)
+        address = json.loads(sched_file.read_text())["address"]
+        procs.append(subprocess.Popen([sys.executable, "-m", "distributed.cli.dask_worker",
+                                       address, "--nworkers", "1", "--nthreads", "1",
+                                       "--no-dashboard"], cwd=tmp_path,
+                                      stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
+        spec = write_spec(tmp_path)
+        res = sweep(str(spec), "--scheduler", address, "--out", str(tmp_path / "out"),
+                    "--json", str(tmp_path / "s.json"), cwd=tmp_path)
+        assert res.returncode == 0, res.stderr
+        s = json.loads((tmp_path / "s.json").read_text())
+        assert s["scheduler"] == address and s["computed"] == 16 and s["workers"] == 1
+    finally:
+        for p in reversed(procs):
+            p.terminate()
+            try:
+                p.wait(20)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
+
+
+@pytest.mark.parametrize("text, expect", [
+    ("[sweep]\nscenaro = 'x'\n[grid]\ndelay = [0]\n", "unknown key 'sweep.scenaro'"),
+    ("[sweep]\n[grid]\n", "the grid is empty"),
+    ("[grid]\n'mismatch.mass' = [1.0, 20.0]\n", "key 'mismatch.mass' = 20.0 is out of range"),
+    ("[grid]\n'mpc.kp' = [1.0]\n", "unknown key 'mpc.kp'"),
+    ("[grid]\ndelay = 2\n", "key 'grid.delay' must be a non-empty list"),
+    ("[sweep]\nseeds = 0\n[grid]\ndelay = [0]\n", "key 'sweep.seeds' = 0"),
+    ("[sweep]\ntarget = 'board'\n[grid]\ndelay = [0]\n", "key 'sweep.target' = 'board'"),
+    ("[sweep]\nduration_s = 0.001\n[grid]\ndelay = [0]\n", "shorter than one sample"),
+])
+def test_a_bad_spec_is_one_line_before_any_work(tmp_path, text, expect):
+    spec = tmp_path / "bad.toml"
+    spec.write_text(text)
+    res = sweep(str(spec), "--out", str(tmp_path / "out"), cwd=tmp_path, timeout=60)
+    lines = res.stderr.strip().splitlines()
+    assert res.returncode == 2 and len(lines) == 1 and expect in lines[0], res.stderr
+    assert not (tmp_path / "out").exists()
