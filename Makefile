@@ -5,7 +5,7 @@ PY := .venv/bin/python
 RUN_DIR ?= runs/latest
 FUZZ_SECONDS ?= 10
 
-.PHONY: setup run test lint reproduce bench clean
+.PHONY: setup run test lint reproduce robustness bench clean
 setup:
 	@bash scripts/bootstrap.sh
 	@$(MAKE) -s -C firmware host
@@ -27,6 +27,12 @@ lint: setup
 
 reproduce: setup
 	QT_QPA_PLATFORM=offscreen $(PY) -m hil_bench reproduce --out docs/figures
+
+# The robustness map: a Dask sweep of ~3,000 SIL runs (about a minute on 2 cores), then
+# docs/robustness.md and its figures. Results are kept in runs/robustness (resumed).
+robustness: setup
+	rm -rf runs/robustness
+	QT_QPA_PLATFORM=offscreen $(PY) scripts/robustness.py
 
 bench: setup
 	$(PY) -m hil_bench bench --out runs/bench

@@ -204,6 +204,43 @@ def bench_realtime(duration: float = 60.0, rates: tuple[float, ...] = (200.0, 50
     return out
 
 
+# --- sweeps on Dask ---------------------------------------------------------------------
+
+
+SWEEP_SPEC = """[sweep]
+scenario = "paper-delay2"
+target = "sil"
+duration_s = {duration}
+seeds = {seeds}
+
+[grid]
+controller = ["mpc", "mpc+tdc"]
+delay = [0, 1, 2, 3]
+"""
+
+
+def bench_sweep(duration: float = 5.0, seeds: int = 8, repeats: int = 2) -> dict[str, Any]:
+    """A SIL sweep (2 controllers x 4 delays x ``seeds`` seeds) on 1 and on 2 local
+    workers, alternately ``repeats`` times: points/s and plant steps/s of each (the
+    cluster's start-up left out), and the ratio of their medians."""
+    from hil_bench.sweep.driver import run_sweep
+
+    rates: dict[int, list[dict[str, float]]] = {1: [], 2: []}
+    with tempfile.TemporaryDirectory() as tmp:
+        spec = Path(tmp) / "bench.toml"
+        spec.write_text(SWEEP_SPEC.format(duration=duration, seeds=seeds))
+        for i in range(repeats):
+            for workers in (1, 2):
+                s = run_sweep(spec, workers=workers, out=Path(tmp) / f"w{workers}-{i}")
+                rates[workers].append({"points_per_s": s["points_per_s"],
+                                       "steps_per_s": s["steps_per_s"]})
+    med = {w: {k: statistics.median(r[k] for r in v) for k in ("points_per_s", "steps_per_s")}
+           for w, v in rates.items()}
+    return {"points": 8 * seeds, "steps_per_point": int(duration * 100),
+            "one_worker": med[1], "two_workers": med[2],
+            "scaling": med[2]["points_per_s"] / med[1]["points_per_s"]}
+
+
 # --- soak -----------------------------------------------------------------------------
 
 

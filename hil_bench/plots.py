@@ -59,3 +59,41 @@ def export_panels(
     exporter.export(str(path))
     win.close()
     return path
+
+
+def export_heatmaps(path: Path, title: str, maps: list[tuple[str, np.ndarray]],
+                    x: list[str], y: list[str], xlabel: str, ylabel: str,
+                    levels: tuple[float, float], width: int = 1200) -> Path:
+    """One PNG: ``maps`` side by side, each (title, values[len(y), len(x)]) on a common
+    colour scale ``levels``, every cell labelled with its value (NaN: blank)."""
+    pg, app = _app()
+    from pyqtgraph.exporters import ImageExporter
+
+    win = pg.GraphicsLayoutWidget()
+    win.resize(width, 420)
+    win.addLabel(title, row=0, col=0, colspan=len(maps))
+    cmap = pg.colormap.get("viridis")
+    for i, (name, values) in enumerate(maps):
+        plot = win.addPlot(row=1, col=i, title=name)
+        img = pg.ImageItem(np.nan_to_num(values.T, nan=levels[0]))
+        img.setLookupTable(cmap.getLookupTable(nPts=256))
+        img.setLevels(levels)
+        plot.addItem(img)
+        plot.getAxis("bottom").setTicks([[(j + 0.5, s) for j, s in enumerate(x)]])
+        plot.getAxis("left").setTicks([[(j + 0.5, s) for j, s in enumerate(y)]])
+        plot.setLabel("bottom", xlabel)
+        plot.setLabel("left", ylabel)
+        for (r, c), v in np.ndenumerate(values):
+            if np.isfinite(v):
+                dark = v < levels[0] + 0.6 * (levels[1] - levels[0])  # viridis: dark below
+                label = pg.TextItem(f"{v:.2g}", color="w" if dark else "k", anchor=(0.5, 0.5))
+                label.setPos(c + 0.5, r + 0.5)
+                plot.addItem(label)
+    win.show()
+    app.processEvents()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    exporter = ImageExporter(win.scene())
+    exporter.parameters()["width"] = width
+    exporter.export(str(path))
+    win.close()
+    return path

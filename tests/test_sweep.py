@@ -157,3 +157,27 @@ def test_a_bad_spec_is_one_line_before_any_work(tmp_path, text, expect):
     lines = res.stderr.strip().splitlines()
     assert res.returncode == 2 and len(lines) == 1 and expect in lines[0], res.stderr
     assert not (tmp_path / "out").exists()
+
+
+def test_a_vmcu_sweep_agrees_with_the_sil_points_it_shares(tmp_path):
+    """The firmware in virtual MCUs (one per worker, built once per parameter set): the
+    same figures as the host build of the core, to the bit. (paper-delay2: its estimator
+    stays within the core's own trig series; a push beyond them reaches libm's atan2f, whose
+    last bits differ between avr-libc and glibc, docs/firmware.md.)"""
+    figures = ("fell", "max_abs_pitch_deg", "rms_pitch_deg", "max_abs_torque_nm",
+               "max_abs_duty", "max_abs_est_error_deg", "saturated_steps", "steps")
+    text = ('[sweep]\nscenario = "paper-delay2"\ntarget = "{t}"\nduration_s = 2.0\n'
+            'seeds = [3]\n[grid]\ncontroller = ["mpc", "mpc+tdc"]\ndelay = [0, 2]\n')
+    rows = {}
+    for target in ("sil", "vmcu"):
+        spec = tmp_path / f"{target}.toml"
+        spec.write_text(text.format(t=target))
+        res = sweep(str(spec), "--workers", "2", "--out", str(tmp_path / target), cwd=tmp_path)
+        assert res.returncode == 0, res.stderr
+        table = pq.read_table(tmp_path / target / "results.parquet").to_pylist()
+        rows[target] = {(r["controller"], r["delay"]): r for r in table}
+    assert len(rows["vmcu"]) == 4 and all(r["error"] == "" for r in rows["vmcu"].values())
+    for key, hil in rows["vmcu"].items():
+        assert hil["deadline_misses"] == 0 and hil["fw_cycles.p50"] > 1000
+        for f in figures:
+            assert hil[f] == rows["sil"][key][f], (key, f)

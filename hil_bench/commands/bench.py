@@ -14,8 +14,8 @@ from typing import Any
 
 from hil_bench.records import DTYPE, write_json
 
-PARTS = ("sil", "link", "firmware", "realtime", "soak")
-DEFAULT_PARTS = ("sil", "link", "firmware", "realtime")  # the soak takes half an hour
+PARTS = ("sil", "link", "firmware", "realtime", "sweep", "soak")
+DEFAULT_PARTS = ("sil", "link", "firmware", "realtime", "sweep")  # the soak: half an hour
 
 
 def register(sub: Any) -> None:
@@ -87,6 +87,16 @@ def table(r: dict[str, Any]) -> str:
             rows.append((f"real time {rate} Hz at {t['fast_baud']:,} baud", got, ""))
         rows.append(("highest rate without a deadline miss [Hz]",
                      _f(t["highest_zero_miss_rate_hz"]), ">= 200"))
+    if "sweep" in r:
+        w = r["sweep"]
+        rows += [(f"sweep, 1 worker: points/s / plant steps/s ({w['points']} points of "
+                  f"{w['steps_per_point']} steps)",
+                  f"{w['one_worker']['points_per_s']:.1f} / "
+                  f"{_f(w['one_worker']['steps_per_s'])}", ""),
+                 ("sweep, 2 workers: points/s / plant steps/s",
+                  f"{w['two_workers']['points_per_s']:.1f} / "
+                  f"{_f(w['two_workers']['steps_per_s'])}", ">= 200,000 steps/s"),
+                 ("sweep scaling, 2 workers / 1 worker", f"{w['scaling']:.2f}x", ">= 1.8x")]
     if "soak" in r:
         k = r["soak"]
         rows += [(f"soak {k['minutes']:g} min real time: deadline misses",
@@ -125,6 +135,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
         "link": lambda: b.bench_link(frames=5000 if q else 50_000, repeats=3 if q else 5),
         "firmware": lambda: b.bench_firmware(duration=2.0 if q else 10.0),
         "soak": lambda: b.bench_soak(args.soak_minutes),
+        "sweep": lambda: b.bench_sweep(duration=2.0 if q else 5.0, seeds=2 if q else 8),
         "realtime": lambda: (b.bench_realtime(duration=2.0, rates=(200.0,),
                                               rate_duration=2.0) if q
                              else b.bench_realtime()),

@@ -70,7 +70,8 @@ def run_loop(plant: Plant, endpoint: Endpoint, pacer: Pacer, recording: Recordin
     submit, collect, held = endpoint.submit, endpoint.collect, endpoint.held
     begin, reply_by, write = pacer.begin, pacer.reply_by, recording.write
     clock, next_status = time.perf_counter, 0.0
-    gc.collect()
+    if pacer.name == "realtime":
+        gc.collect()  # a clean heap first: 7 ms here, 50 in a busy worker, so only then
     gc.disable()  # no collector pauses inside the loop
     cpu0 = time.process_time()
     pacer.start()

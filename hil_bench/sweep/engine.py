@@ -41,6 +41,14 @@ def run_batch(points: list[Point], target: str, record: str | None) -> list[dict
     return rows
 
 
+def warm_up() -> None:
+    """On every worker, before the points: load (and if needed build) the core library, so
+    that a worker's one-time start-up is not counted as the points' time."""
+    from hil_bench.core import load_lib
+
+    load_lib()
+
+
 def batches(points: list[Point], target: str, workers: int) -> list[list[Point]]:
     """Tasks of about BATCH_S each, but at least four per worker while points last."""
     if not points:

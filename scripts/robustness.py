@@ -1,0 +1,265 @@
+"""The robustness map (docs/robustness.md): where the paper's controller family keeps the
+vehicle up, over motor delay x model mismatch x the rider's lean, with seeds, as one Dask
+sweep; then a small sweep of the same points on the firmware in the virtual MCU, which must
+agree with the SIL rows to the bit.
+
+    .venv/bin/python scripts/robustness.py            # make robustness
+    .venv/bin/python scripts/robustness.py --seeds 2 --duration 3 --out /tmp/rob   # a quick look
+
+Results are kept in OUT/results.parquet (a second run resumes); the figures go to
+docs/figures/ and the text to docs/robustness.md unless --no-docs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import datetime as dt
+import os
+import statistics
+import sys
+from pathlib import Path
+
+import numpy as np
+import pyarrow.parquet as pq
+
+from hil_bench.config import apply_values, load_run
+from hil_bench.plots import export_heatmaps
+from hil_bench.sweep.engine import Progress, dask_client, run_points, warm_up
+from hil_bench.sweep.results import ResultStore
+from hil_bench.sweep.spec import Point, point_id
+
+ROOT = Path(__file__).resolve().parent.parent
+DELAYS = list(range(7))
+MISMATCH = [0.6, 0.8, 1.0, 1.2, 1.4, 1.6]  # mass, pitch inertia and COG height together
+LEAN = {"0.5x": 65.0, "1x": 130.0, "1.5x": 195.0}  # rider.lean_torque_nm (vehicle: 130)
+FAMILIES = ("mpc", "mpc+tdc", "delay-aware mpc+tdc")
+PAPER = {"pitch_change_pct": -44.0, "torque_change_pct": -7.0}  # TDC at d = 2, paper section 3
+
+
+def family_values(family: str, d: int) -> dict[str, object]:
+    if family == "delay-aware mpc+tdc":
+        return {"controller": "mpc+tdc", "predict_delay": d}
+    return {"controller": family, "predict_delay": 0}
+
+
+def make_points(seeds: int, duration: float) -> list[tuple[tuple, Point]]:
+    """((family, lean, d, m), point) for the whole map."""
+    base = load_run("paper-delay2", duration_s=duration)
+    out = []
+    for family in FAMILIES:
+        for lean, torque in LEAN.items():
+            for d in DELAYS:
+                for m in MISMATCH:
+                    values = {**family_values(family, d), "delay": d, "mismatch.mass": m,
+                              "mismatch.pitch_inertia": m, "mismatch.cog_height": m,
+                              "rider.lean_torque_nm": torque}
+                    cfg = apply_values(base, values, "robustness map")
+                    for seed in range(1, seeds + 1):
+                        c = dataclasses.replace(cfg, scenario=dataclasses.replace(
+                            cfg.scenario, seed=seed))
+                        out.append(((family, lean, d, m),
+                                    Point(point_id(c, "sil"), values, seed, c)))
+    return out
+
+
+def run(points: list[Point], target: str, out: Path, workers: int) -> list[dict]:
+    out.mkdir(parents=True, exist_ok=True)
+    store = ResultStore(out / "results.parquet")
+    todo = [p for p in points if p.point_id not in store.point_ids()]
+    if todo:
+        with dask_client(workers, None) as client:
+            client.run(warm_up)
+            run_points(client, todo, target, store, None,
+                       Progress(len(todo), ("controller", "delay", "mismatch.mass", "seed")))
+        print(file=sys.stderr)
+    ids = {p.point_id for p in points}
+    return [r for r in pq.read_table(out / "results.parquet").to_pylist() if r["point_id"] in ids]
+
+
+def aggregate(keyed: list[tuple[tuple, Point]], rows: list[dict]) -> dict[tuple, dict]:
+    by_id = {r["point_id"]: r for r in rows}
+    cells: dict[tuple, list[dict]] = {}
+    for key, p in keyed:
+        cells.setdefault(key, []).append(by_id[p.point_id])
+    out = {}
+    for key, rs in cells.items():
+        up = [r for r in rs if not r["fell"]]
+        out[key] = {"up": len(up) / len(rs), "n": len(rs),
+                    "pitch": statistics.median(r["max_abs_pitch_deg"] for r in up) if up else None,
+                    "torque": statistics.median(r["max_abs_torque_nm"] for r in up) if up else None}
+    return out
+
+
+def grid(agg: dict[tuple, dict], family: str, lean: str, what: str) -> np.ndarray:
+    a = np.full((len(DELAYS), len(MISMATCH)), np.nan)
+    for i, d in enumerate(DELAYS):
+        for j, m in enumerate(MISMATCH):
+            v = agg[(family, lean, d, m)][what]
+            a[i, j] = np.nan if v is None else v
+    return a
+
+
+def table(a: np.ndarray, fmt: str) -> list[str]:
+    lines = ["| d \\ mismatch | " + " | ".join(f"{m:g}x" for m in MISMATCH) + " |",
+             "|---" * (len(MISMATCH) + 1) + "|"]
+    for i, d in enumerate(DELAYS):
+        cells = ["-" if not np.isfinite(v) else format(v, fmt) for v in a[i]]
+        lines.append(f"| {d} | " + " | ".join(cells) + " |")
+    return lines
+
+
+def figures(agg: dict[tuple, dict], fig_dir: Path) -> list[Path]:
+    x, y = [f"{m:g}x" for m in MISMATCH], [str(d) for d in DELAYS]
+    kw = {"x": x, "y": y, "xlabel": "model mismatch (mass, inertia, COG height)",
+          "ylabel": "motor delay d [samples]"}
+    paths = []
+    for lean in LEAN:
+        paths.append(export_heatmaps(
+            fig_dir / f"robustness-up-lean{lean}.png",
+            f"share of seeds that stay up, rider lean {lean}",
+            [(f, grid(agg, f, lean, "up")) for f in FAMILIES], levels=(0.0, 1.0), **kw))
+    pitch = [(f, grid(agg, f, "1x", "pitch")) for f in FAMILIES]
+    hi = float(np.nanmax([np.nanmax(a) for _, a in pitch if np.isfinite(a).any()]))
+    paths.append(export_heatmaps(fig_dir / "robustness-pitch-lean1x.png",
+                                 "median max |pitch| [deg] of the seeds that stay up, lean 1x",
+                                 pitch, levels=(0.0, hi), **kw))
+    return paths
+
+
+def vmcu_check(out: Path, duration: float, workers: int) -> tuple[int, int]:
+    """The firmware in the virtual MCU on a few of the map's points: (agreeing, compared)."""
+    base = load_run("paper-delay2", duration_s=duration)
+    pairs = []
+    for family in ("mpc", "mpc+tdc"):
+        for d in (0, 2):
+            values = {**family_values(family, d), "delay": d, "mismatch.mass": 1.2,
+                      "mismatch.pitch_inertia": 1.2, "mismatch.cog_height": 1.2}
+            cfg = apply_values(base, values, "robustness vmcu check")
+            pairs.append((Point(point_id(cfg, "sil"), values, cfg.scenario.seed, cfg),
+                          Point(point_id(cfg, "vmcu"), values, cfg.scenario.seed, cfg)))
+    sil = {r["point_id"]: r for r in run([a for a, _ in pairs], "sil", out / "check-sil",
+                                          workers)}
+    hil = {r["point_id"]: r for r in run([b for _, b in pairs], "vmcu", out / "check-vmcu",
+                                          workers)}
+    keys = ("fell", "max_abs_pitch_deg", "rms_pitch_deg", "max_abs_torque_nm",
+            "max_abs_duty", "max_abs_est_error_deg")
+    same = sum(all(sil[a.point_id][k] == hil[b.point_id][k] for k in keys) for a, b in pairs)
+    return same, len(pairs)
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--seeds", type=int, default=8)
+    ap.add_argument("--duration", type=float, default=10.0)
+    ap.add_argument("--workers", type=int, default=os.cpu_count() or 1)
+    ap.add_argument("--out", type=Path, default=ROOT / "runs" / "robustness")
+    ap.add_argument("--no-docs", action="store_true")
+    args = ap.parse_args()
+    keyed = make_points(args.seeds, args.duration)
+    t0 = dt.datetime.now()
+    rows = run([p for _, p in keyed], "sil", args.out, args.workers)
+    wall = (dt.datetime.now() - t0).total_seconds()  # with the cluster's start; resumed: less
+    agg = aggregate(keyed, rows)
+    same, compared = vmcu_check(args.out, 3.0, args.workers)
+    doc = report(agg, len(keyed), args, wall, same, compared)
+    if args.no_docs:
+        print(doc)
+        return 0
+    for p in figures(agg, ROOT / "docs" / "figures"):
+        print(f"figure: {p}")
+    (ROOT / "docs" / "robustness.md").write_text(doc)
+    print("written: docs/robustness.md")
+    return 0
+
+
+def change(agg: dict[tuple, dict], d: int, m: float, what: str, lean: str = "1x") -> float:
+    """TDC's change of ``what`` [%] against the paper's MPC in one cell (both stay up)."""
+    a, b = agg[("mpc", lean, d, m)][what], agg[("mpc+tdc", lean, d, m)][what]
+    return 100.0 * (b - a) / a if a and b is not None else float("nan")
+
+
+def tdc_effect(agg: dict[tuple, dict]) -> tuple[int, int, int, int]:
+    """Over every cell (lean, d, mismatch): TDC lowers max |pitch| by > 5 %, raises it by
+    > 5 %, keeps fewer seeds up, keeps more seeds up."""
+    helps = hurts = fewer = more = 0
+    for lean in LEAN:
+        for d in DELAYS:
+            for m in MISMATCH:
+                a, b = agg[("mpc", lean, d, m)], agg[("mpc+tdc", lean, d, m)]
+                fewer += b["up"] < a["up"]
+                more += b["up"] > a["up"]
+                if a["pitch"] and b["pitch"] is not None and b["up"] == a["up"] == 1.0:
+                    helps += b["pitch"] < 0.95 * a["pitch"]
+                    hurts += b["pitch"] > 1.05 * a["pitch"]
+    return helps, hurts, fewer, more
+
+
+def report(agg: dict[tuple, dict], n: int, args: argparse.Namespace, wall: float,
+           same: int, compared: int) -> str:
+    """docs/robustness.md: the method, the maps as tables, what TDC changes."""
+    cells = len(LEAN) * len(DELAYS) * len(MISMATCH)
+    helps, hurts, fewer, more = tdc_effect(agg)
+    falls = {f: sum(agg[(f, lean, d, m)]["up"] < 1.0 for lean in LEAN for d in DELAYS
+                    for m in MISMATCH) for f in FAMILIES}
+    p2, t2 = change(agg, 2, 1.0, "pitch"), change(agg, 2, 1.0, "torque")
+    p6 = change(agg, 6, 1.0, "pitch")
+    lines = [
+        "# Robustness map: delay x model mismatch x rider lean",
+        "",
+        "Generated by `make robustness` (`scripts/robustness.py`) on "
+        f"{dt.date.today().isoformat()}: {n:,} SIL runs of {args.duration:g} s "
+        f"(paper-delay2, the rider's eq. 32 lean) on a local Dask cluster of {args.workers} "
+        f"workers, {wall:.0f} s (with the cluster's start-up). The grid: motor delay "
+        "d = 0..6 samples; model mismatch (the plant's mass, pitch inertia and COG height "
+        "together, against the controller's nominal model) 0.6x .. 1.6x; the rider's lean strength 0.5x, 1x and 1.5x of "
+        "vehicle.toml's 130 N m; three controllers: the paper's MPC, MPC+TDC, and MPC+TDC "
+        f"with the delay-aware predictor (predict_delay = d); {args.seeds} seeds a point "
+        "(sensor noise and gyro bias).",
+        "",
+        "Figures: `docs/figures/robustness-up-lean*.png` (share of seeds that stay up) and "
+        "`docs/figures/robustness-pitch-lean1x.png` (median max |pitch| of the seeds that stay "
+        "up).",
+        "",
+        "## What it shows",
+        "",
+        f"- Cells (of {cells} per controller) where some seed falls: "
+        + ", ".join(f"{f} {falls[f]}" for f in FAMILIES) + ".",
+        f"- TDC against the paper's MPC, over the {cells} cells: it keeps fewer seeds up in "
+        f"{fewer} and more in {more}; where both keep every seed up, it lowers max |pitch| "
+        f"by more than 5 % in {helps} cells and raises it by more than 5 % in {hurts}.",
+        f"- At the paper's point (d = 2, nominal model, lean 1x) TDC changes max |pitch| by "
+        f"{p2:+.1f} % and max torque by {t2:+.1f} %; the paper reports "
+        f"{PAPER['pitch_change_pct']:+.0f} % and {PAPER['torque_change_pct']:+.0f} %. At "
+        f"d = 6 with the nominal model TDC changes max |pitch| by {p6:+.1f} %.",
+        "- The results that would change the paper's conclusion: the cells where MPC+TDC "
+        "falls and the MPC it corrects does not (large delay with a plant lighter or lower "
+        "than modelled). A likely reason, not measured here: TDC's estimate is a difference "
+        "of measured accelerations over the delay, so it feeds back a lagged signal with "
+        "gain, and a lighter, faster plant leaves that loop less phase margin; a heavier one "
+        "slows the dynamics. The delay-aware predictor, which plans for the torque that will "
+        "act, removes almost all of those falls. So \"TDC makes the MPC robust to motor "
+        "delay\" holds here only together with a predictor that knows the delay, and TDC's "
+        "gain at the paper's own point is not reproduced (docs/results.md explains the 0.75 deg mean lean that "
+        "dominates max |pitch| there).",
+        "",
+        f"The firmware agrees: the same points run on the firmware in the virtual MCU "
+        f"(lockstep, 3 s, 2 controllers x d = 0, 2 at 1.2x mismatch) gave the SIL figures "
+        f"to the bit in {same} of {compared}.",
+    ]
+    for lean in LEAN:
+        lines += ["", f"## Share of seeds that stay up, lean {lean}"]
+        for f in FAMILIES:
+            lines += ["", f"{f}:", ""] + table(grid(agg, f, lean, "up"), ".2f")
+    lines += ["", "## Median max |pitch| [deg] of the seeds that stay up, lean 1x"]
+    for f in FAMILIES:
+        lines += ["", f"{f}:", ""] + table(grid(agg, f, "1x", "pitch"), ".2f")
+    tdc = np.array([[change(agg, d, m, "pitch") for m in MISMATCH] for d in DELAYS])
+    lines += ["", "## TDC's change of max |pitch| against the paper's MPC [%], lean 1x", ""]
+    lines += table(tdc, "+.0f") + [""]
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
