@@ -213,7 +213,8 @@ def report(agg: dict[tuple, dict], n: int, args: argparse.Namespace, wall: float
         f"(paper-delay2, the rider's eq. 32 lean) on a local Dask cluster of {args.workers} "
         f"workers, {wall:.0f} s (with the cluster's start-up). The grid: motor delay "
         "d = 0..6 samples; model mismatch (the plant's mass, pitch inertia and COG height "
-        "together, against the controller's nominal model) 0.6x .. 1.6x; the rider's lean strength 0.5x, 1x and 1.5x of "
+        "together, against the controller's nominal model) 0.6x .. 1.6x; the rider's lean "
+        "strength 0.5x, 1x and 1.5x of "
         "vehicle.toml's 130 N m; three controllers: the paper's MPC, MPC+TDC, and MPC+TDC "
         f"with the delay-aware predictor (predict_delay = d); {args.seeds} seeds a point "
         "(sensor noise and gyro bias).",
@@ -241,7 +242,8 @@ def report(agg: dict[tuple, dict], n: int, args: argparse.Namespace, wall: float
         "slows the dynamics. The delay-aware predictor, which plans for the torque that will "
         "act, removes almost all of those falls. So \"TDC makes the MPC robust to motor "
         "delay\" holds here only together with a predictor that knows the delay, and TDC's "
-        "gain at the paper's own point is not reproduced (docs/results.md explains the 0.75 deg mean lean that "
+        "gain at the paper's own point is not reproduced (docs/results.md explains the 0.75 deg "
+        "mean lean that "
         "dominates max |pitch| there).",
         "",
         f"The firmware agrees: the same points run on the firmware in the virtual MCU "
