@@ -7,9 +7,16 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
-from hil_bench.config import load_run
-from hil_bench.plant.disturbance import lean_torque
-from hil_bench.plant.dynamics import linearise, make_deriv, mechanical_energy, rk4_step
+from hil_bench.config import Lean, Push, load_run
+from hil_bench.plant.disturbance import disturbance_params
+from hil_bench.plant.dynamics import (
+    constants,
+    deriv_at,
+    linearise,
+    make_deriv,
+    mechanical_energy,
+    rk4_step,
+)
 from hil_bench.plant.plant import PlantParams
 
 
@@ -64,14 +71,14 @@ def test_linearisation_agrees_with_nonlinear_model(pp):
 
 def test_rk4_conserves_energy_without_friction_and_torque(pp):
     mech = frictionless(pp)
-    deriv = make_deriv(mech, pp.motor, zero, zero)
+    c, d = constants(mech, pp.motor), disturbance_params(Lean(), 0.0, Push(force_n=0.0))
     h = pp.period / pp.substeps  # the default step
     y = (0.0, 0.3, 0.0, 0.0, 0.0, 0.0)  # let it fall and swing through: no ground here
     e0 = mechanical_energy(mech, y)
     scale = 2 * mech.M * mech.g * mech.l  # the energy range the motion spans
     worst = farthest = 0.0
     for k in range(int(10.0 / h)):
-        y = rk4_step(deriv, k * h, y, h, 0.0, 0.0)
+        y = rk4_step(k * h, y, h, 0.0, 0.0, c, d)
         worst = max(worst, abs(mechanical_energy(mech, y) - e0))
         farthest = max(farthest, abs(y[1]))
     assert farthest > 2.0  # it really fell through and swung, far from upright
@@ -79,16 +86,17 @@ def test_rk4_conserves_energy_without_friction_and_torque(pp):
 
 
 def test_rk4_agrees_with_solve_ivp_on_a_nonlinear_trajectory(pp):
-    run = load_run("paper-nodelay")
-    deriv = make_deriv(pp.mech, pp.motor, lean_torque(run.scenario.lean, 130.0), zero)
+    run = load_run("paper-nodelay")  # the plant's own RK4 and disturbances, eq. 32 lean
+    c = constants(pp.mech, pp.motor)
+    d = disturbance_params(run.scenario.lean, 130.0, Push(force_n=0.0))
     vl, vr = 6.0, 4.0  # unequal voltages: both motor channels and the nonlinearity work
     y0 = (0.0, 0.1, 0.0, 0.0, 0.0, 0.0)
     t_end, h = 1.0, pp.period / pp.substeps
     y = y0
     for k in range(int(round(t_end / h))):
-        y = rk4_step(deriv, k * h, y, h, vl, vr)
+        y = rk4_step(k * h, y, h, vl, vr, c, d)
     ref = solve_ivp(
-        lambda t, s: deriv(t, tuple(s), vl, vr),
+        lambda t, s: deriv_at(t, tuple(float(v) for v in s), vl, vr, c, d),
         (0, t_end),
         y0,
         method="DOP853",

@@ -26,6 +26,9 @@ import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
+from hil_bench.plant.disturbance import Disturbance, lean_torque_at, push_at
+from hil_bench.plant.jit import jit
+
 State = tuple[float, float, float, float, float, float]
 Deriv = Callable[[float, State, float, float], State]
 
@@ -54,76 +57,86 @@ class MotorParams:
     i_max: float
 
 
+Constants = tuple[float, float, float, float, float, float, float, float, float, float, float,
+                  float, float, float]
+
+
+def constants(mech: MechParams, motor: MotorParams) -> Constants:
+    """The model's constants, computed once, as the compiled functions take them."""
+    M, l, r, g = mech.M, mech.l, mech.r, mech.g
+    m11 = M + 2.0 * mech.m + 2.0 * mech.Iw / (r * r)
+    m22 = mech.Ip + M * l * l
+    return (m11, m22, M * l, M * g * l, mech.b_m, mech.b_w / (r * r), r, l,
+            1.0 if motor.series else 0.0, motor.K, motor.Ke, motor.R, motor.L, motor.i_max)
+
+
+@jit
+def accel(y: State, vl: float, vr: float, tau_d: float, f: float, c: Constants) -> State:
+    """dy/dt at state y with voltages vl, vr, the rider's torque tau_d and a push f."""
+    m11, m22, Ml, Mgl, bm, bw_r2, r, l, series, K, Ke, R, L, i_max = c
+    th, xd, thd, il, ir = y[1], y[2], y[3], y[4], y[5]
+    sn, cs = math.sin(th), math.cos(th)
+    w = xd / r - thd
+    if series != 0.0:
+        tau = K * (il * abs(il) + ir * abs(ir))
+        dil = (vl - R * il - K * abs(il) * w) / L
+        dir_ = (vr - R * ir - K * abs(ir) * w) / L
+    else:
+        tau = K * (il + ir)
+        dil = (vl - R * il - Ke * w) / L
+        dir_ = (vr - R * ir - Ke * w) / L
+    # The driver's current limit: the current may fall back but not grow past i_max.
+    if (il >= i_max and dil > 0.0) or (il <= -i_max and dil < 0.0):
+        dil = 0.0
+    if (ir >= i_max and dir_ > 0.0) or (ir <= -i_max and dir_ < 0.0):
+        dir_ = 0.0
+    q1 = Ml * sn * thd * thd - bm * w / r - bw_r2 * xd + tau / r + f
+    q2 = Mgl * sn + bm * w - tau + f * l * cs + tau_d
+    m12 = Ml * cs
+    inv_det = 1.0 / (m11 * m22 - m12 * m12)
+    return (xd, thd, (m22 * q1 - m12 * q2) * inv_det, (m11 * q2 - m12 * q1) * inv_det, dil,
+            dir_)
+
+
+@jit
+def deriv_at(t: float, y: State, vl: float, vr: float, c: Constants, d: Disturbance) -> State:
+    """dy/dt of the plant at time t: accel with the scenario's disturbances."""
+    return accel(y, vl, vr, lean_torque_at(t, d), push_at(t, d), c)
+
+
 def make_deriv(
     mech: MechParams,
     motor: MotorParams,
     tau_dist: Callable[[float], float],
     push: Callable[[float], float],
 ) -> Callable[[float, State, float, float], State]:
-    """dy/dt(t, y, v_left, v_right) with every constant bound as a local, for speed."""
-    M, l, r, g = mech.M, mech.l, mech.r, mech.g
-    m11 = M + 2.0 * mech.m + 2.0 * mech.Iw / (r * r)
-    m22 = mech.Ip + M * l * l
-    Ml, Mgl = M * l, M * g * l
-    bm, bw_r2 = mech.b_m, mech.b_w / (r * r)
-    series, K, Ke, R, L, i_max = motor.series, motor.K, motor.Ke, motor.R, motor.L, motor.i_max
-    sin, cos = math.sin, math.cos
-
-    def deriv(t: float, y: State, vl: float, vr: float) -> State:
-        _, th, xd, thd, il, ir = y
-        sn, cs = sin(th), cos(th)
-        w = xd / r - thd
-        if series:
-            tau = K * (il * abs(il) + ir * abs(ir))
-            dil = (vl - R * il - K * abs(il) * w) / L
-            dir_ = (vr - R * ir - K * abs(ir) * w) / L
-        else:
-            tau = K * (il + ir)
-            dil = (vl - R * il - Ke * w) / L
-            dir_ = (vr - R * ir - Ke * w) / L
-        # The driver's current limit: the current may fall back but not grow past i_max.
-        if (il >= i_max and dil > 0.0) or (il <= -i_max and dil < 0.0):
-            dil = 0.0
-        if (ir >= i_max and dir_ > 0.0) or (ir <= -i_max and dir_ < 0.0):
-            dir_ = 0.0
-        f = push(t)
-        q1 = Ml * sn * thd * thd - bm * w / r - bw_r2 * xd + tau / r + f
-        q2 = Mgl * sn + bm * w - tau + f * l * cs + tau_dist(t)
-        m12 = Ml * cs
-        inv_det = 1.0 / (m11 * m22 - m12 * m12)
-        return (
-            xd,
-            thd,
-            (m22 * q1 - m12 * q2) * inv_det,
-            (m11 * q2 - m12 * q1) * inv_det,
-            dil,
-            dir_,
-        )
-
-    return deriv
+    """dy/dt(t, y, v_left, v_right) with any disturbance callables (for analysis)."""
+    c = constants(mech, motor)
+    return lambda t, y, vl, vr: accel(y, vl, vr, tau_dist(t), push(t), c)
 
 
-def rk4_step(deriv: Deriv, t: float, y: State, h: float, vl: float, vr: float) -> State:
-    """One classic fourth-order Runge-Kutta step of length h (voltages held). Written out
-    per component: twice as fast in CPython as loops over zip, the same operations."""
+@jit
+def rk4_step(t: float, y: State, h: float, vl: float, vr: float, c: Constants,
+             d: Disturbance) -> State:
+    """One classic fourth-order Runge-Kutta step of length h (voltages held) of the plant
+    (deriv_at). Written out per component: the same operations as loops over zip, twice as
+    fast in CPython."""
     y0, y1, y2, y3, y4, y5 = y
-    a0, a1, a2, a3, a4, a5 = deriv(t, y, vl, vr)
+    a0, a1, a2, a3, a4, a5 = deriv_at(t, y, vl, vr, c, d)
     hh = 0.5 * h
-    b0, b1, b2, b3, b4, b5 = deriv(
+    b0, b1, b2, b3, b4, b5 = deriv_at(
         t + hh,
         (y0 + hh * a0, y1 + hh * a1, y2 + hh * a2, y3 + hh * a3, y4 + hh * a4, y5 + hh * a5),
-        vl,
-        vr,
-    )
-    c0, c1, c2, c3, c4, c5 = deriv(
+        vl, vr, c, d,
+    )  # fmt: skip
+    c0, c1, c2, c3, c4, c5 = deriv_at(
         t + hh,
         (y0 + hh * b0, y1 + hh * b1, y2 + hh * b2, y3 + hh * b3, y4 + hh * b4, y5 + hh * b5),
-        vl,
-        vr,
-    )
-    d0, d1, d2, d3, d4, d5 = deriv(
+        vl, vr, c, d,
+    )  # fmt: skip
+    d0, d1, d2, d3, d4, d5 = deriv_at(
         t + h, (y0 + h * c0, y1 + h * c1, y2 + h * c2, y3 + h * c3, y4 + h * c4, y5 + h * c5),
-        vl, vr,
+        vl, vr, c, d,
     )  # fmt: skip
     h6 = h / 6.0
     return (
@@ -134,6 +147,26 @@ def rk4_step(deriv: Deriv, t: float, y: State, h: float, vl: float, vr: float) -
         y4 + h6 * (a4 + 2.0 * (b4 + c4) + d4),
         y5 + h6 * (a5 + 2.0 * (b5 + c5) + d5),
     )
+
+
+@jit
+def integrate_substeps(y: State, t0: float, h: float, n: int, vl: float, vr: float,
+                       c: Constants, d: Disturbance, fall_pitch: float
+                       ) -> tuple[State, bool, float]:
+    """``n`` RK4 substeps of length h from t0: the driver's current limit applied exactly
+    after each, ground contact at ``fall_pitch`` ends them. Returns (y, fell, fall time)."""
+    i_max = c[13]
+    for j in range(n):
+        y = rk4_step(t0 + j * h, y, h, vl, vr, c, d)
+        il, ir = y[4], y[5]
+        if abs(il) > i_max or abs(ir) > i_max:  # the driver's limit, exactly
+            il, ir = max(-i_max, min(i_max, il)), max(-i_max, min(i_max, ir))
+            y = (y[0], y[1], y[2], y[3], il, ir)
+        if abs(y[1]) >= fall_pitch:
+            # Ground contact: the body lies on the ground, everything stops.
+            th = math.copysign(fall_pitch, y[1])
+            return (y[0], th, 0.0, 0.0, 0.0, 0.0), True, t0 + (j + 1) * h
+    return y, False, 0.0
 
 
 def mechanical_energy(mech: MechParams, y: State) -> float:

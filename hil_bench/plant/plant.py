@@ -13,8 +13,15 @@ from dataclasses import dataclass
 
 from hil_bench.config import RunConfig
 from hil_bench.link.protocol import DUTY_FULL_SCALE
-from hil_bench.plant.disturbance import lean_torque, push_force
-from hil_bench.plant.dynamics import MechParams, MotorParams, State, make_deriv, rk4_step
+from hil_bench.plant.disturbance import disturbance_params, lean_torque_at, push_at
+from hil_bench.plant.dynamics import (
+    MechParams,
+    MotorParams,
+    State,
+    constants,
+    deriv_at,
+    integrate_substeps,
+)
 from hil_bench.plant.sensors import SensorFrame, Sensors
 
 
@@ -71,9 +78,9 @@ class Plant:
 
     def __init__(self, run: RunConfig) -> None:
         self.params = pp = PlantParams.from_run(run)
-        self._tau_dist = lean_torque(run.scenario.lean, run.vehicle.rider.lean_torque_nm)
-        self._push = push_force(run.scenario.push)
-        self._deriv = make_deriv(pp.mech, pp.motor, self._tau_dist, self._push)
+        sc = run.scenario
+        self._dist = disturbance_params(sc.lean, run.vehicle.rider.lean_torque_nm, sc.push)
+        self._c = constants(pp.mech, pp.motor)
         self.sensors = Sensors(run, pp.mech)
         ini = run.scenario.initial
         self.y: State = (
@@ -95,7 +102,7 @@ class Plant:
 
     def accelerations(self) -> tuple[float, float]:
         """x'' and theta'' at the current state (they do not depend on the voltage)."""
-        d = self._deriv(self.t, self.y, 0.0, 0.0)
+        d = deriv_at(self.t, self.y, 0.0, 0.0, self._c, self._dist)
         return d[2], d[3]
 
     def sense(self) -> SensorFrame:
@@ -124,21 +131,11 @@ class Plant:
         h = pp.period / pp.substeps
         t0 = self.k * pp.period
         y = self.y
-        i_max = pp.motor.i_max
         if not self.fell:
-            for j in range(pp.substeps):
-                y = rk4_step(self._deriv, t0 + j * h, y, h, vl, vr)
-                il, ir = y[4], y[5]
-                if abs(il) > i_max or abs(ir) > i_max:  # the driver's limit, exactly
-                    il, ir = max(-i_max, min(i_max, il)), max(-i_max, min(i_max, ir))
-                    y = (y[0], y[1], y[2], y[3], il, ir)
-                if abs(y[1]) >= pp.fall_pitch:
-                    # Ground contact: the body lies on the ground, everything stops.
-                    th = math.copysign(pp.fall_pitch, y[1])
-                    y = (y[0], th, 0.0, 0.0, 0.0, 0.0)
-                    self.fell = True
-                    self.fall_time = t0 + (j + 1) * h
-                    break
+            y, fell, fall_time = integrate_substeps(y, t0, h, pp.substeps, vl, vr, self._c,
+                                                    self._dist, pp.fall_pitch)
+            if fell:
+                self.fell, self.fall_time = True, fall_time
         self.y = y
         self.k += 1
         self.t = self.k * pp.period
@@ -161,7 +158,7 @@ class Plant:
         return m.K * (il + ir)
 
     def lean_torque(self) -> float:
-        return self._tau_dist(self.t)
+        return lean_torque_at(self.t, self._dist)
 
     def push_force(self) -> float:
-        return self._push(self.t)
+        return push_at(self.t, self._dist)
