@@ -70,8 +70,11 @@ def run(points: list[Point], target: str, out: Path, workers: int) -> list[dict]
     if todo:
         with dask_client(workers, None) as client:
             client.run(warm_up)
-            run_points(client, todo, target, store, None,
-                       Progress(len(todo), ("controller", "delay", "mismatch.mass", "seed")))
+            try:
+                run_points(client, todo, target, store, None,
+                           Progress(len(todo), ("controller", "delay", "mismatch.mass", "seed")))
+            finally:
+                store.compact()
         print(file=sys.stderr)
     ids = {p.point_id for p in points}
     return [r for r in pq.read_table(out / "results.parquet").to_pylist() if r["point_id"] in ids]

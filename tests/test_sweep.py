@@ -67,7 +67,7 @@ def test_a_sweep_on_two_workers_equals_the_single_runs_and_resumes(tmp_path):
 
 
 def test_a_killed_sweep_resumes_and_completes_every_point_once(tmp_path):
-    spec = write_spec(tmp_path, duration=20.0, name="long")
+    spec = write_spec(tmp_path, duration=200.0, name="long")  # ~0.5 s a point
     out = tmp_path / "out"
     proc = subprocess.Popen([sys.executable, "-m", "hil_bench", "sweep", str(spec),
                              "--workers", "2", "--out", str(out)], cwd=tmp_path,

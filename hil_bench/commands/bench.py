@@ -135,7 +135,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
         "link": lambda: b.bench_link(frames=5000 if q else 50_000, repeats=3 if q else 5),
         "firmware": lambda: b.bench_firmware(duration=2.0 if q else 10.0),
         "soak": lambda: b.bench_soak(args.soak_minutes),
-        "sweep": lambda: b.bench_sweep(duration=2.0 if q else 5.0, seeds=2 if q else 8),
+        "sweep": lambda: b.bench_sweep(duration=2.0 if q else 10.0, seeds=2 if q else 16),
         "realtime": lambda: (b.bench_realtime(duration=2.0, rates=(200.0,),
                                               rate_duration=2.0) if q
                              else b.bench_realtime()),

@@ -15,10 +15,10 @@ from hil_bench.rundir import RUNS_DIR, write_text
 from hil_bench.runner import stop
 from hil_bench.runner.stop import StopSignals
 from hil_bench.sweep.engine import Progress, dask_client, run_points, warm_up
-from hil_bench.sweep.results import RESULTS_FILE, ResultStore
+from hil_bench.sweep.results import JOURNAL_DIR, RESULTS_FILE, ResultStore
 from hil_bench.sweep.spec import Spec, load_spec, points
 
-SWEEP_FILES = {RESULTS_FILE, "summary.json", "spec.toml", "points"}
+SWEEP_FILES = {RESULTS_FILE, "summary.json", "spec.toml", "points", JOURNAL_DIR}
 
 
 def sweep_dir(spec: Spec, out: Path | None, resume: bool) -> Path:
@@ -68,8 +68,11 @@ def run_sweep(spec_path: Path, *, workers: int | None = None, scheduler: str | N
                 workers = len(client.scheduler_info()["workers"])
                 client.run(warm_up)
                 t0 = progress.t0 = time.monotonic()  # the points' time, not the cluster's
-                steps = run_points(client, todo, spec.target, store,
-                                   d / "points" if record else None, progress)
+                try:
+                    steps = run_points(client, todo, spec.target, store,
+                                       d / "points" if record else None, progress)
+                finally:
+                    store.compact()
                 wall = time.monotonic() - t0
     if todo:
         print(file=sys.stderr)

@@ -63,6 +63,7 @@ def batches(points: list[Point], target: str, workers: int) -> list[list[Point]]
 def dask_client(workers: int, scheduler: str | None) -> Iterator[Any]:
     """A client of ``scheduler``, or of a LocalCluster of ``workers`` processes it starts
     and stops (no dashboard, 127.0.0.1 only)."""
+    import dask
     from distributed import Client, LocalCluster
 
     if scheduler is not None:
@@ -78,9 +79,12 @@ def dask_client(workers: int, scheduler: str | None) -> Iterator[Any]:
                                 ) from None
             yield client
         return
-    with LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
-                      host="127.0.0.1", dashboard_address=None,
-                      silence_logs=logging.ERROR) as cluster, Client(cluster) as client:
+    # Dask's statistical profiler samples the worker's stacks every 10 ms; with the GIL held
+    # by a point's loop it halves the worker's speed here, and nobody looks at its profile.
+    with dask.config.set({"distributed.worker.profile.enabled": False}), LocalCluster(
+            n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
+            dashboard_address=None, silence_logs=logging.ERROR) as cluster, Client(
+            cluster) as client:
         yield client
 
 

@@ -1,12 +1,17 @@
 """A sweep's results: one row per point in DIR/results.parquet, appended as points finish.
-The file is rewritten whole after each batch (a temporary file renamed into place), so it is
-always a complete Parquet file: a killed sweep's file is readable and holds every point that
-had finished."""
+
+Each finished batch is written at once as a small Parquet file of its own in DIR/.journal/
+(a temporary file renamed into place); every COMPACT_S, and at the end, the journal is folded
+into results.parquet (rewritten whole, renamed into place) and emptied. So results.parquet
+is always a complete Parquet file, and a killed sweep loses no finished point: what is not
+yet in results.parquet is in the journal, which the next run (resume) folds in first. The
+work per batch stays small however large the sweep grows."""
 
 from __future__ import annotations
 
 import math
 import os
+import time
 from pathlib import Path
 from typing import Any
 
@@ -17,6 +22,8 @@ from hil_bench.errors import StorageError
 from hil_bench.sweep.spec import Point
 
 RESULTS_FILE = "results.parquet"
+JOURNAL_DIR = ".journal"
+COMPACT_S = 5.0
 SKIP = {"firmware", "mcu_status", "faults", "recording"}  # nested or per-machine: not columns
 
 
@@ -40,7 +47,14 @@ def row(p: Point, summary: dict[str, Any] | None, error: str = "") -> dict[str, 
 class ResultStore:
     def __init__(self, path: Path) -> None:
         self.path = path
+        self.journal = path.parent / JOURNAL_DIR
         self.table: pa.Table | None = pq.read_table(path) if path.exists() else None
+        self._parts: list[Path] = sorted(self.journal.glob("part-*.parquet"))
+        for part in self._parts:  # a killed sweep's batches
+            self._add(pq.read_table(part))
+        self._last = -COMPACT_S  # the first batch goes straight into the file
+        if self._parts:
+            self.compact()
 
     def point_ids(self) -> set[str]:
         if self.table is None:
@@ -50,18 +64,42 @@ class ResultStore:
     def clear(self) -> None:
         self.table = None
         self.path.unlink(missing_ok=True)
+        for part in self.journal.glob("part-*.parquet"):
+            part.unlink()
+        self._parts = []
 
     def append(self, rows: list[dict[str, Any]]) -> None:
+        """The rows on disk now (a journal part); folded into the file every COMPACT_S."""
         new = pa.Table.from_pylist(rows)
+        self._add(new)
+        self.journal.mkdir(exist_ok=True)
+        part = self.journal / f"part-{time.time_ns()}-{os.getpid()}.parquet"
+        self._write(new, part)
+        self._parts.append(part)
+        if time.monotonic() - self._last >= COMPACT_S:
+            self.compact()
+
+    def compact(self) -> None:
+        """results.parquet from everything so far; the journal's parts are then redundant."""
+        if self.table is not None:
+            self._write(self.table, self.path)
+        for part in self._parts:
+            part.unlink(missing_ok=True)
+        self._parts = []
+        self._last = time.monotonic()
+
+    def _add(self, new: pa.Table) -> None:
         self.table = new if self.table is None else pa.concat_tables(
             [self.table, new], promote_options="permissive")
-        tmp = self.path.with_name(f".{self.path.name}.{os.getpid()}.tmp")
+
+    def _write(self, table: pa.Table, path: Path) -> None:
+        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
         try:
-            pq.write_table(self.table, tmp)
-            os.replace(tmp, self.path)
+            pq.write_table(table, tmp)
+            os.replace(tmp, path)
         except OSError as e:
             tmp.unlink(missing_ok=True)
-            raise StorageError(f"{self.path}: {e.strerror or e}") from None
+            raise StorageError(f"{path}: {e.strerror or e}") from None
 
     @property
     def rows(self) -> int:
