@@ -99,6 +99,15 @@ class Plant:
         # one queued at the end of period k acts in period k + 1 + d).
         self._pending: deque[tuple[int, int]] = deque([(0, 0)] * (1 + pp.delay))
         self.duty_acting: tuple[int, int] = (0, 0)
+        self._warm_up()
+
+    def _warm_up(self) -> None:
+        """Compile (or load) the numba functions now, not in the first step of a real-time
+        run, where it would take hundreds of milliseconds (no state changes here)."""
+        integrate_substeps(self.y, 0.0, 1.0, 0, 0.0, 0.0, self._c, self._dist,
+                           self.params.fall_pitch)
+        deriv_at(0.0, self.y, 0.0, 0.0, self._c, self._dist)
+        lean_torque_at(0.0, self._dist), push_at(0.0, self._dist)
 
     def accelerations(self) -> tuple[float, float]:
         """x'' and theta'' at the current state (they do not depend on the voltage)."""
