@@ -27,13 +27,25 @@ def _app():  # type: ignore[no-untyped-def]
     return pg, pg.mkQApp()
 
 
+def _export(app, win, path: Path, width: int) -> Path:  # type: ignore[no-untyped-def]
+    """Lay ``win`` out (offscreen too), write it to ``path`` as a PNG ``width`` wide."""
+    from pyqtgraph.exporters import ImageExporter
+
+    win.show()
+    app.processEvents()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    exporter = ImageExporter(win.scene())
+    exporter.parameters()["width"] = width
+    exporter.export(str(path))
+    win.close()
+    return path
+
+
 def export_panels(
     path: Path, title: str, panels: list[tuple[str, list[Series]]], width: int = 1000
 ) -> Path:
     """One PNG: ``panels`` stacked vertically, each (y-axis label, series), time on x."""
     pg, app = _app()
-    from pyqtgraph.exporters import ImageExporter
-
     win = pg.GraphicsLayoutWidget()
     win.resize(width, 260 * len(panels) + 40)
     win.addLabel(title, row=0, col=0)
@@ -51,14 +63,7 @@ def export_panels(
             first = plot
         else:
             plot.setXLink(first)
-    win.show()  # lays the plots out over the whole window (offscreen too)
-    app.processEvents()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    exporter = ImageExporter(win.scene())
-    exporter.parameters()["width"] = width
-    exporter.export(str(path))
-    win.close()
-    return path
+    return _export(app, win, path, width)
 
 
 def export_heatmaps(path: Path, title: str, maps: list[tuple[str, np.ndarray]],
@@ -67,8 +72,6 @@ def export_heatmaps(path: Path, title: str, maps: list[tuple[str, np.ndarray]],
     """One PNG: ``maps`` side by side, each (title, values[len(y), len(x)]) on a common
     colour scale ``levels``, every cell labelled with its value (NaN: blank)."""
     pg, app = _app()
-    from pyqtgraph.exporters import ImageExporter
-
     win = pg.GraphicsLayoutWidget()
     win.resize(width, 420)
     win.addLabel(title, row=0, col=0, colspan=len(maps))
@@ -89,11 +92,4 @@ def export_heatmaps(path: Path, title: str, maps: list[tuple[str, np.ndarray]],
                 label = pg.TextItem(f"{v:.2g}", color="w" if dark else "k", anchor=(0.5, 0.5))
                 label.setPos(c + 0.5, r + 0.5)
                 plot.addItem(label)
-    win.show()
-    app.processEvents()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    exporter = ImageExporter(win.scene())
-    exporter.parameters()["width"] = width
-    exporter.export(str(path))
-    win.close()
-    return path
+    return _export(app, win, path, width)
