@@ -53,6 +53,30 @@ class Result:
     arrays: np.ndarray
     dir: Path | None
 
+    def assert_ok(self, *, max_pitch_deg: float | None = None) -> Result:
+        """Fail (AssertionError) unless the vehicle stayed up, the run completed with no
+        deadline miss and, if given, max |pitch| stayed below ``max_pitch_deg``; the
+        message carries the summary's figures and the run directory."""
+        s = self.summary
+        problems = [p for p, bad in (
+            ("it fell", s["fell"]), ("it did not complete", not s.get("completed", True)),
+            (f"{s.get('deadline_misses')} deadline misses", s.get("deadline_misses")),
+            (f"max |pitch| {s['max_abs_pitch_deg']:.3f} deg >= {max_pitch_deg}",
+             max_pitch_deg is not None and s["max_abs_pitch_deg"] >= max_pitch_deg),
+        ) if bad]
+        if problems:
+            raise AssertionError(f"{'; '.join(problems)}: {describe(self)}")
+        return self
+
+
+def describe(res: Result) -> str:
+    """One line of a run's figures and where its directory is."""
+    s = res.summary
+    keys = ("scenario", "controller", "target", "steps", "fell", "fall_time_s",
+            "max_abs_pitch_deg", "max_abs_torque_nm", "deadline_misses", "error")
+    figures = ", ".join(f"{k}={s[k]}" for k in keys if k in s)
+    return f"{figures}; run directory {res.dir}" if res.dir else figures
+
 
 def run(
     scenario: str = "paper-delay2",
@@ -71,6 +95,7 @@ def run(
     rerun: bool = True,
     live_url: str | None = None,
     status_line: bool = False,
+    elf: str | Path | None = None,
 ) -> Result:
     """Run ``scenario`` (a name in config/scenarios/ or a TOML path) against ``target``:
     "sil", "vmcu" or a serial port. Bad values raise UserError before any work; a run that
@@ -78,7 +103,8 @@ def run(
     cfg = load_run(scenario, controller=controller, delay=delay, duration_s=duration,
                    seed=seed, predict_delay=predict_delay)
     return run_config(cfg, target=target, mode=mode, faults=faults, baud=baud, out=out,
-                      force=force, rerun=rerun, live_url=live_url, status_line=status_line)
+                      force=force, rerun=rerun, live_url=live_url, status_line=status_line,
+                      elf=elf)
 
 
 def run_config(
@@ -94,14 +120,16 @@ def run_config(
     live_url: str | None = None,
     status_line: bool = False,
     wrap_transport: Wrap | None = None,
+    elf: str | Path | None = None,
 ) -> Result:
     """``run`` of a configuration already resolved (hil_bench.config.load_run).
     ``out`` must not exist (``force``: it may be a finished run's directory, replaced), or
     be a ``rundir.Claimed`` directory made for this run; ``wrap_transport`` puts a
-    transport of the caller's around the serial port's."""
+    transport of the caller's around the serial port's; ``elf`` runs that firmware in the
+    virtual MCU instead of ours (its HELLO is checked for the protocol only)."""
     if faults is None and target != "sil":
         faults = cfg.faults  # the scenario's [faults]: link faults, for runs with a link
-    t = check_target(target, mode, baud, faults)
+    t = check_target(target, mode, baud, faults, elf)
     check_steps(cfg)
     run_dir = _claim(out, force)
     with StopSignals():  # for the whole run: a signal during the shutdown only hurries it

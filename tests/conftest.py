@@ -12,17 +12,8 @@ import pytest
 _ROOT = Path(__file__).resolve().parent.parent
 
 
-def pytest_addoption(parser: pytest.Parser) -> None:
-    parser.addoption("--port", default=None, help="serial port of a real board (hardware tests)")
-
-
-def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
-    if config.getoption("--port"):
-        return
-    skip = pytest.mark.skip(reason="needs a real board: give its port with --port")
-    for item in items:
-        if "hardware" in item.keywords:
-            item.add_marker(skip)
+# The hardware marker and --hil-port come from hil-bench's own pytest plugin
+# (hil_bench/pytest_plugin.py), which these tests use as any firmware team's would.
 
 
 @pytest.fixture(scope="session")

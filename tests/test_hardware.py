@@ -1,6 +1,6 @@
-"""Against a real board flashed with the firmware: skipped unless --port is given.
+"""Against a real board flashed with the firmware: skipped unless --hil-port is given.
 
-    .venv/bin/python -m pytest tests/test_hardware.py --port /dev/ttyACM0
+    .venv/bin/python -m pytest tests/test_hardware.py --hil-port /dev/ttyACM0
 """
 
 import json
@@ -11,7 +11,7 @@ pytestmark = pytest.mark.hardware
 
 
 def test_realtime_run_against_the_board(request, tmp_path, run_cli):
-    port = request.config.getoption("--port")
+    port = request.config.getoption("--hil-port")
     js = tmp_path / "s.json"
     res = run_cli("run", "--port", port, "--duration", "5", "--quiet", "--out",
                   str(tmp_path / "run"), "--json", str(js), timeout=120)

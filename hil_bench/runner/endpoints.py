@@ -110,14 +110,18 @@ class SerialEndpoint:
         self._sent = 0.0
         self._last = (0, 0)
 
-    def handshake(self, params: Params) -> None:
-        """HELLO, checked against the run's parameters. A board resets when its port opens
-        (DTR) and runs its bootloader first: ~1-2 s, hence more tries for a board."""
+    def handshake(self, params: Params, strict: bool = True) -> None:
+        """HELLO, checked against the run's parameters (``strict``; else the protocol and
+        the fields only). A board resets when its port opens (DTR) and runs its bootloader
+        first: ~1-2 s, hence more tries for a board."""
         try:
             self.hello = self.link.hello(timeout=0.5, tries=8 if self.target == "serial" else 4)
         except RunError as e:
             raise RunError(f"{self.port}: {e}") from None
-        check_hello(self.hello, param_hash=params_hash(params), mode=params.mode)
+        if strict:
+            check_hello(self.hello, param_hash=params_hash(params), mode=params.mode)
+        else:
+            check_hello(self.hello)
 
     def submit(self, k: int, frame: SensorFrame) -> float:
         msg = Sensor(t_us=int(round(k * self.period * 1e6)) & 0xFFFFFFFF, gyro=frame.gyro,

@@ -36,10 +36,11 @@ class Target:
     port: str = ""
     baud: int = DEFAULT_BAUD
     faults: FaultConfig | None = None
+    elf: Path | None = None  # "vmcu": this firmware instead of ours built for the run
 
 
 def check_target(target: str, mode: str | None, baud: int,
-                 faults: str | FaultConfig | None) -> Target:
+                 faults: str | FaultConfig | None, elf: str | Path | None = None) -> Target:
     """The run's target and link options, checked before any work (UserError: exit 2)."""
     kind = target if target in ("sil", "vmcu") else "serial"
     if mode is not None and mode not in MODES:
@@ -55,10 +56,17 @@ def check_target(target: str, mode: str | None, baud: int,
         raise UserError("--faults: link faults need a link: give a HIL target (vmcu or a port)")
     if kind == "serial" and not os.path.exists(target) and "://" not in target:
         raise UserError(f"serial port {target} does not exist")
-    if kind == "vmcu":
-        check_usart_baud(baud)  # the firmware is built for it
+    if elf is not None:
+        elf = Path(elf)
+        if kind != "vmcu":
+            raise UserError(f"--hil-elf {elf}: a firmware ELF runs only in the virtual MCU")
+        if not elf.is_file():
+            raise UserError(f"ELF not found: {elf}")
+    elif kind == "vmcu":
+        check_usart_baud(baud)  # our firmware is built for it
     default_mode = "lockstep" if kind == "sil" else "realtime"
-    return Target(kind, mode or default_mode, target if kind == "serial" else "", baud, faults)
+    return Target(kind, mode or default_mode, target if kind == "serial" else "", baud, faults,
+                  elf)
 
 
 def firmware_for(run: RunConfig, baud: int) -> Path:
@@ -96,7 +104,7 @@ def open_endpoint(run: RunConfig, t: Target, stack: contextlib.ExitStack,
         return Opened(_serial_endpoint(run, t, t.port, params, None, stack, wrap), {})
     from hil_bench.vmcu import VirtualMCU
 
-    elf = firmware_for(run, t.baud)
+    elf = t.elf or firmware_for(run, t.baud)
     mcu = stack.enter_context(VirtualMCU(elf, mode=t.mode))
     ep = _serial_endpoint(run, t, mcu.port, params, mcu.check, stack, wrap)
     return Opened(ep, {"elf": str(elf)}, mcu)
@@ -114,7 +122,7 @@ def _serial_endpoint(run: RunConfig, t: Target, port: str, params: Params,
     ep = SerialEndpoint(Link(transport), port, t.kind, 1.0 / run.vehicle.sampling.rate_hz,
                         check_alive)
     try:
-        ep.handshake(params)
+        ep.handshake(params, strict=t.elf is None)  # a team's own firmware has its own params
     except RunError as e:
         if t.faults is not None and t.faults.active:  # the likelier cause: say so
             raise RunError(f"{e} (with the link faults {t.faults} injected)") from None
