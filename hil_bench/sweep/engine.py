@@ -126,24 +126,20 @@ def run_points(client: Any, todo: list[Point], target: str, store: ResultStore,
     from distributed import as_completed
 
     workers = max(1, len(client.scheduler_info().get("workers", {})))
-    futures = [client.submit(run_batch, b, target, None if record is None else str(record),
-                             pure=False) for b in batches(todo, target, workers)]
+    futures = {client.submit(run_batch, b, target, None if record is None else str(record),
+                             pure=False): b for b in batches(todo, target, workers)}
     steps = 0
     for fut in as_completed(futures):
         if stop.requested():
-            client.cancel(futures)
+            client.cancel(list(futures))
             break
         try:
             rows = fut.result()
         except Exception as e:  # noqa: BLE001 - the worker died under the batch
             rows = [row(p, None, f"worker failed: {type(e).__name__}: {e}")
-                    for p in _points_of(fut, futures, todo, target, workers)]
+                    for p in futures[fut]]
         store.append(rows)
         progress.add(rows)
         steps += sum(int(r.get("steps") or 0) for r in rows)
     return steps
 
-
-def _points_of(fut: Any, futures: list[Any], todo: list[Point], target: str,
-               workers: int) -> list[Point]:
-    return batches(todo, target, workers)[futures.index(fut)]
