@@ -92,6 +92,8 @@ def test_lockstep_is_faster_than_realtime(fw: Path) -> None:
 def test_lockstep_time_stands_still_between_frames(fw: Path) -> None:
     """A 50 ms failsafe would not fire while the host takes its time between frames."""
     with VirtualMCU(fw / "ticks.elf", mode="lockstep") as mcu, open_port(mcu.port) as ser:
+        ticks(ser)  # the first query may still fall into the boot's own step on a busy host
+        time.sleep(0.1)
         a = ticks(ser)
         time.sleep(0.3)
         b = ticks(ser)
