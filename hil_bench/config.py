@@ -17,9 +17,10 @@ from typing import Any
 
 from hil_bench.errors import UserError
 from hil_bench.link.faults import FaultConfig
+from hil_bench.link.protocol import MODE_CODES
 from hil_bench.paths import CONFIG_DIR, SCENARIO_DIR
 
-CONTROLLER_MODES = ("none", "mpc", "mpc+tdc")
+CONTROLLER_MODES = tuple(MODE_CODES)
 MAX_DELAY = 6  # HIL_MAX_DELAY in firmware/core/hil_core.h
 
 

@@ -16,11 +16,11 @@ from pathlib import Path
 
 from hil_bench.build import build_host_lib
 from hil_bench.config import MAX_DELAY, RunConfig
-from hil_bench.link.protocol import DUTY_FULL_SCALE, Flag
+from hil_bench.link.protocol import DUTY_FULL_SCALE, MODE_CODES, Flag
 from hil_bench.plant.plant import motor_params
 from hil_bench.plant.sensors import SensorFrame
 
-MODES = {"none": 0, "mpc": 1, "mpc+tdc": 2}  # HIL_MODE_*
+MODES = MODE_CODES  # HIL_MODE_*
 MOTOR_SERIES, MOTOR_PM = 0, 1  # HIL_MOTOR_*
 
 

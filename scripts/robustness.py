@@ -25,7 +25,7 @@ import pyarrow.parquet as pq
 
 from hil_bench.config import apply_values, load_run
 from hil_bench.plots import export_heatmaps
-from hil_bench.sweep.engine import Progress, dask_client, run_points, warm_up
+from hil_bench.sweep.engine import Progress, compute
 from hil_bench.sweep.results import ResultStore
 from hil_bench.sweep.spec import Point, point_id
 
@@ -67,15 +67,8 @@ def run(points: list[Point], target: str, out: Path, workers: int) -> list[dict]
     out.mkdir(parents=True, exist_ok=True)
     store = ResultStore(out / "results.parquet")
     todo = [p for p in points if p.point_id not in store.point_ids()]
-    if todo:
-        with dask_client(workers, None) as client:
-            client.run(warm_up)
-            try:
-                run_points(client, todo, target, store, None,
-                           Progress(len(todo), ("controller", "delay", "mismatch.mass", "seed")))
-            finally:
-                store.compact()
-        print(file=sys.stderr)
+    compute(todo, target, store, Progress(len(todo), ("controller", "delay", "mismatch.mass",
+                                                      "seed")), workers=workers)
     ids = {p.point_id for p in points}
     return [r for r in pq.read_table(out / "results.parquet").to_pylist() if r["point_id"] in ids]
 

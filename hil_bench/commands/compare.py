@@ -45,15 +45,13 @@ def differences(a: np.ndarray, b: np.ndarray) -> dict[str, float]:
 
 KINDS = (("sil", "sil", None), ("hil-lockstep", "vmcu", "lockstep"),
          ("hil-realtime", "vmcu", "realtime"))  # (name, target, mode); sub-directory: mode
+SUBDIRS = tuple(mode or target for _, target, mode in KINDS)
 
 
 def is_finished_compare(path: Path) -> bool:
     """A directory hil-bench compare finished: compare.json and its three run directories."""
     names = {p.name for p in path.iterdir()}
     return (path / "compare.json").is_file() and names <= {"compare.json", *SUBDIRS}
-
-
-SUBDIRS = tuple(mode or target for _, target, mode in KINDS)
 
 
 def cmd_compare(args: argparse.Namespace) -> int:

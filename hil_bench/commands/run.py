@@ -20,6 +20,7 @@ from hil_bench.errors import RunError, UserError
 from hil_bench.link.protocol import DEFAULT_BAUD
 from hil_bench.records import write_json
 from hil_bench.rundir import Claimed, check_out_file, claim_run_dir, default_run_dir
+from hil_bench.runner.pacing import MODES
 
 
 def register(sub: Any) -> None:
@@ -31,7 +32,7 @@ def register(sub: Any) -> None:
     target.add_argument("--port", help="serial port of a board running the firmware")
     p.add_argument("--baud", type=int, default=DEFAULT_BAUD,
                    help=f"link speed (default {DEFAULT_BAUD})")
-    p.add_argument("--mode", choices=("realtime", "lockstep"), default="realtime")
+    p.add_argument("--mode", choices=MODES, default="realtime")
     p.add_argument("--faults", default=None,
                    help="inject link faults, e.g. drop=0.01,corrupt=0.001,seed=1 "
                         "(docs/protocol.md)")

@@ -9,6 +9,7 @@ import math
 from hil_bench.errors import RunError, UserError
 from hil_bench.link.protocol import (
     DUTY_FULL_SCALE,
+    MODE_CODES,
     PROTOCOL_VERSION,
     Actuate,
     ErrorCode,
@@ -19,7 +20,6 @@ from hil_bench.link.protocol import (
 
 KNOWN_FLAGS = sum(int(f) for f in Flag)
 F_CPU_RANGE = (1_000_000, 100_000_000)  # [Hz]: any AVR, and then some
-MODES = range(0, 3)  # HIL_MODE_*
 RAM_MAX = 65_536  # [bytes]: more than any AVR has
 
 
@@ -34,8 +34,9 @@ def check_hello(hello: Hello, *, param_hash: int | None = None, mode: int | None
     if not lo <= hello.f_cpu <= hi:
         raise RunError(f"HELLO field f_cpu = {hello.f_cpu}: not a clock rate "
                        f"({lo:,} to {hi:,} Hz)")
-    if hello.mode not in MODES:
-        raise RunError(f"HELLO field mode = {hello.mode}: not a controller mode (0, 1 or 2)")
+    if hello.mode not in MODE_CODES.values():
+        codes = ", ".join(map(str, MODE_CODES.values()))
+        raise RunError(f"HELLO field mode = {hello.mode}: not a controller mode ({codes})")
     if param_hash is not None and hello.param_hash != param_hash:
         raise UserError(
             f"firmware parameter hash 0x{hello.param_hash:08x} differs from the config's"

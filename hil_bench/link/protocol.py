@@ -59,6 +59,10 @@ class Flag(IntEnum):
     FAILSAFE = 0x08
 
 
+# Controller modes by name: hil_params_t.mode and HELLO.mode (HIL_MODE_* of the core).
+MODE_CODES = {"none": 0, "mpc": 1, "mpc+tdc": 2}
+
+
 class ErrorCode(IntEnum):
     """Status.error: the most recent error the firmware saw."""
 

@@ -12,6 +12,7 @@ from __future__ import annotations
 import math
 import time
 
+MODES = ("realtime", "lockstep")  # a HIL run's pacing (the virtual MCU's time modes too)
 SPIN_S = 0.001  # sleep to this long before a deadline, then spin
 START_DELAY_S = 0.05  # from the pacer's start to the first step
 

@@ -22,9 +22,8 @@ from hil_bench.link import FaultConfig, FaultyTransport, Link, open_transport
 from hil_bench.link.protocol import DEFAULT_BAUD
 from hil_bench.link.transport import Transport
 from hil_bench.runner.endpoints import CoreEndpoint, SerialEndpoint
+from hil_bench.runner.pacing import MODES
 from hil_bench.scenario_io import write_resolved
-
-MODES = ("realtime", "lockstep")
 
 
 @dataclass(frozen=True)

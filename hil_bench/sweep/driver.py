@@ -4,7 +4,6 @@ already in its results (resume), run the rest on Dask, write the sweep's summary
 from __future__ import annotations
 
 import os
-import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -14,7 +13,7 @@ from hil_bench.records import write_json
 from hil_bench.rundir import RUNS_DIR, write_text
 from hil_bench.runner import stop
 from hil_bench.runner.stop import StopSignals
-from hil_bench.sweep.engine import Progress, dask_client, run_points, warm_up
+from hil_bench.sweep.engine import Progress, compute
 from hil_bench.sweep.results import JOURNAL_DIR, RESULTS_FILE, ResultStore
 from hil_bench.sweep.spec import Spec, load_spec, points
 
@@ -60,28 +59,16 @@ def run_sweep(spec_path: Path, *, workers: int | None = None, scheduler: str | N
     todo = [p for p in todo_all if p.point_id not in done]
     progress = Progress(len(todo), (*spec.grid, "seed"))
     t_start = time.monotonic()
-    steps, address, wall = 0, scheduler, 0.0
     with StopSignals():
-        if todo:
-            with dask_client(workers, scheduler) as client:
-                address = client.scheduler.address
-                workers = len(client.scheduler_info()["workers"])
-                client.run(warm_up)
-                t0 = progress.t0 = time.monotonic()  # the points' time, not the cluster's
-                try:
-                    steps = run_points(client, todo, spec.target, store,
-                                       d / "points" if record else None, progress)
-                finally:
-                    store.compact()
-                wall = time.monotonic() - t0
-    if todo:
-        print(file=sys.stderr)
+        c = compute(todo, spec.target, store, progress, workers=workers, scheduler=scheduler,
+                    record=d / "points" if record else None)
+    wall = c.wall_s
     summary = {"points": len(todo_all), "computed": progress.done,
                "skipped": len(todo_all) - len(todo), "failed": progress.failed,
-               "wall_s": wall, "total_s": time.monotonic() - t_start, "workers": workers,
-               "engine": "dask", "scheduler": address,
+               "wall_s": wall, "total_s": time.monotonic() - t_start, "workers": c.workers,
+               "engine": "dask", "scheduler": c.scheduler,
                "points_per_s": progress.done / wall if wall > 0 else None,
-               "steps_per_s": steps / wall if wall > 0 else None, "target": spec.target,
+               "steps_per_s": c.steps / wall if wall > 0 else None, "target": spec.target,
                "results": str(d / RESULTS_FILE), "stopped_by": stop.requested()}
     write_json(d / "summary.json", summary)
     return summary

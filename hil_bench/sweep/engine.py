@@ -21,7 +21,7 @@ from hil_bench.sweep.results import ResultStore, row
 from hil_bench.sweep.spec import Point
 
 BATCH_S = 0.5  # seconds of work per task
-SIL_STEPS_PER_S = 30_000  # one worker, for sizing batches
+SIL_STEPS_PER_S = 40_000  # one worker (measured 41,000-48,000), for sizing batches
 VMCU_STEPS_PER_S = 800
 
 
@@ -143,3 +143,31 @@ def run_points(client: Any, todo: list[Point], target: str, store: ResultStore,
         steps += sum(int(r.get("steps") or 0) for r in rows)
     return steps
 
+
+@dataclass
+class Computed:
+    steps: int  # plant steps of the points computed
+    scheduler: str | None  # the scheduler's address
+    workers: int
+    wall_s: float  # the points' time, the cluster's start-up left out
+
+
+def compute(todo: list[Point], target: str, store: ResultStore, progress: Progress, *,
+            workers: int, scheduler: str | None = None, record: Path | None = None
+            ) -> Computed:
+    """``todo`` on a cluster (a LocalCluster of ``workers``, or ``scheduler``'s), every
+    finished batch appended to ``store``, which is compacted at the end however it ends."""
+    if not todo:
+        return Computed(0, scheduler, workers, 0.0)
+    with dask_client(workers, scheduler) as client:
+        address = client.scheduler.address
+        workers = len(client.scheduler_info()["workers"])
+        client.run(warm_up)
+        t0 = progress.t0 = time.monotonic()
+        try:
+            steps = run_points(client, todo, target, store, record, progress)
+        finally:
+            store.compact()
+        wall = time.monotonic() - t0
+    print(file=sys.stderr)
+    return Computed(steps, address, workers, wall)
