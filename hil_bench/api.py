@@ -18,9 +18,11 @@ import numpy as np
 
 from hil_bench.config import RunConfig, load_run
 from hil_bench.errors import RunError, UserError
+from hil_bench.expect import evaluate, failed, line
 from hil_bench.link import FaultConfig
 from hil_bench.link.protocol import DEFAULT_BAUD
 from hil_bench.plant import Plant
+from hil_bench.plant.faults import LINK_BIT
 from hil_bench.records import (
     ARRAYS_FILE,
     ArrayRecorder,
@@ -35,10 +37,11 @@ from hil_bench.rundir import (
     discard_run_files,
     reserve_space,
 )
+from hil_bench.runner import schedule
 from hil_bench.runner.loop import LoopResult, run_loop
 from hil_bench.runner.pacing import make_pacer
 from hil_bench.runner.stop import StopSignals
-from hil_bench.runner.summary import summarize, timing
+from hil_bench.runner.summary import event_figures, summarize, timing
 from hil_bench.runner.targets import Opened, Target, Wrap, check_target, open_endpoint
 from hil_bench.scenario_io import write_resolved
 
@@ -55,15 +58,16 @@ class Result:
 
     def assert_ok(self, *, max_pitch_deg: float | None = None) -> Result:
         """Fail (AssertionError) unless the vehicle stayed up, the run completed with no
-        deadline miss and, if given, max |pitch| stayed below ``max_pitch_deg``; the
-        message carries the summary's figures and the run directory."""
+        deadline miss, every expectation of its scenario held and, if given, max |pitch|
+        stayed below ``max_pitch_deg``; the message carries the FAIL lines, the summary's
+        figures and the run directory."""
         s = self.summary
         problems = [p for p, bad in (
             ("it fell", s["fell"]), ("it did not complete", not s.get("completed", True)),
             (f"{s.get('deadline_misses')} deadline misses", s.get("deadline_misses")),
             (f"max |pitch| {s['max_abs_pitch_deg']:.3f} deg >= {max_pitch_deg}",
              max_pitch_deg is not None and s["max_abs_pitch_deg"] >= max_pitch_deg),
-        ) if bad]
+        ) if bad] + [line(r) for r in failed(s.get("expectations"))]
         if problems:
             raise AssertionError(f"{'; '.join(problems)}: {describe(self)}")
         return self
@@ -96,12 +100,14 @@ def run(
     live_url: str | None = None,
     status_line: bool = False,
     elf: str | Path | None = None,
+    events: list[dict[str, Any]] | None = None,
+    expect: dict[str, Any] | None = None,
 ) -> Result:
     """Run ``scenario`` (a name in config/scenarios/ or a TOML path) against ``target``:
     "sil", "vmcu" or a serial port. Bad values raise UserError before any work; a run that
     cannot complete (MCU gone, link dead) raises RunError after writing what it recorded."""
     cfg = load_run(scenario, controller=controller, delay=delay, duration_s=duration,
-                   seed=seed, predict_delay=predict_delay)
+                   seed=seed, predict_delay=predict_delay, events=events, expect=expect)
     return run_config(cfg, target=target, mode=mode, faults=faults, baud=baud, out=out,
                       force=force, rerun=rerun, live_url=live_url, status_line=status_line,
                       elf=elf)
@@ -131,6 +137,7 @@ def run_config(
         faults = cfg.faults  # the scenario's [faults]: link faults, for runs with a link
     t = check_target(target, mode, baud, faults, elf)
     check_steps(cfg)
+    schedule.check(cfg, t.kind, t.mode)
     run_dir = _claim(out, force)
     with StopSignals():  # for the whole run: a signal during the shutdown only hurries it
         try:
@@ -151,6 +158,7 @@ def _execute(cfg: RunConfig, t: Target, out: Path | None, rerun: bool, live_url:
             discard_run_files(out)
         raise
     plant, loop, opened, extra, firmware = Plant(cfg), LoopResult(), None, {}, {}
+    log: list[dict[str, Any]] = []
     try:
         with contextlib.ExitStack() as stack:
             try:
@@ -161,9 +169,11 @@ def _execute(cfg: RunConfig, t: Target, out: Path | None, rerun: bool, live_url:
                 firmware = {**opened.endpoint.firmware_info(), **opened.firmware_extra}
                 if out is not None:
                     write_json(out / "firmware.json", firmware)
+                actions, log = schedule.build(cfg, plant, opened.endpoint, t.kind)
+                pacer = make_pacer(t.mode, plant.params.period)
                 try:
-                    loop = run_loop(plant, opened.endpoint, make_pacer(t.mode, plant.params.period),
-                                    recording, cfg.steps, status_line=status_line)
+                    loop = run_loop(plant, opened.endpoint, pacer, recording, cfg.steps,
+                                    status_line=status_line, actions=actions)
                 finally:
                     extra, late = opened.endpoint.finish(loop.error is None)
                     loop.error = loop.error or late
@@ -171,7 +181,7 @@ def _execute(cfg: RunConfig, t: Target, out: Path | None, rerun: bool, live_url:
             loop.error = loop.error or recording.error
             if reserve is not None:
                 reserve.unlink()  # room for the summary, should the disk be full
-            summary = _summary(cfg, t, opened, arr, plant, loop, extra, firmware, out)
+            summary = _summary(cfg, t, opened, arr, plant, loop, extra, firmware, out, log)
             _write_summary(out, summary)  # before a dead virtual MCU's error leaves the block
     finally:
         arr = recording.close()
@@ -197,6 +207,13 @@ def check_steps(cfg: RunConfig) -> None:
                         f"({1e3 / rate:g} ms at {rate:g} Hz)")
 
 
+def _misses(arr: np.ndarray, misses: int) -> dict[str, int]:
+    """Deadline misses, but those of samples a link event made the bench lose, which are
+    counted apart: a scenario's link loss is there to cause them."""
+    lost = int(np.count_nonzero(arr["missed"][(arr["active_faults"] & 1 << LINK_BIT) != 0]))
+    return {"deadline_misses": misses - lost, "link_event_misses": lost}
+
+
 def _write_summary(out: Path | None, summary: dict[str, Any]) -> None:
     if out is not None:
         write_json(out / SUMMARY_FILE, summary)
@@ -219,18 +236,25 @@ def _recording(cfg: RunConfig, out: Path | None, rerun: bool, live_url: str | No
 
 def _summary(cfg: RunConfig, t: Target, opened: Opened | None, arr: np.ndarray, plant: Plant,
              loop: LoopResult, extra: dict[str, Any], firmware: dict[str, Any],
-             out: Path | None) -> dict[str, Any]:
+             out: Path | None, log: list[dict[str, Any]]) -> dict[str, Any]:
     s = summarize(arr, cfg, target=t.kind, fall_time=plant.fall_time)
+    link_events = extra.pop("link_events", None)
+    if cfg.scenario.events:
+        s.update(event_figures(arr, cfg.vehicle.sampling.rate_hz, log,
+                               link_events if any(e.link for e in cfg.scenario.events) else None))
     if t.kind != "sil":
         port = opened.endpoint.port if opened is not None else t.port
         s.update({"mode": t.mode, "baud": t.baud, "port": port,
                   "wall_s": loop.wall_s, "cpu_s": loop.cpu_s,
                   "logging_share": loop.log_s / loop.wall_s if loop.wall_s > 0 else None,
-                  "deadline_misses": loop.misses, **extra,
+                  **_misses(arr, loop.misses), **extra,
                   **timing(arr, baud=t.baud, f_cpu=firmware.get("f_cpu")),
                   "firmware": firmware or None})
     s.update({"completed": loop.completed and loop.error is None, "stopped_by": loop.stopped_by,
               "error": None if loop.error is None else str(loop.error)})
     if out is not None:
         s["recording"] = str(out)
+    if cfg.scenario.expect.items():
+        s["expectations"] = evaluate(cfg.scenario.expect, s)
+        s["expectations_failed"] = len(failed(s["expectations"]))
     return s

@@ -1,49 +1,26 @@
 """Loading and validating config/: vehicle parameters, controller settings, scenarios.
 
-Every section is a frozen dataclass; its fields carry their range in metadata, so one
-definition gives the type, the default, the bounds and the check. A bad file stops with one
+Every section is a frozen dataclass checked by hil_bench.schema: a bad file stops with one
 line naming the file, the key and the problem (ConfigError, exit code 2).
 """
 
 from __future__ import annotations
 
 import dataclasses
-import math
 import tomllib
-import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from hil_bench.errors import UserError
+from hil_bench.events import Event, check_order
+from hil_bench.expect import Expect
 from hil_bench.link.faults import FaultConfig
 from hil_bench.link.protocol import MODE_CODES
 from hil_bench.paths import CONFIG_DIR, SCENARIO_DIR
+from hil_bench.schema import ConfigError, build, check_value, p, pos
 
 CONTROLLER_MODES = tuple(MODE_CODES)
 MAX_DELAY = 6  # HIL_MAX_DELAY in firmware/core/hil_core.h
-
-
-class ConfigError(UserError):
-    """A config file is wrong: exit code 2, one line."""
-
-
-def p(
-    default: Any = dataclasses.MISSING,
-    *,
-    lo: float | None = None,
-    hi: float | None = None,
-    lo_open: bool = False,
-    choices: tuple[str, ...] | None = None,
-) -> Any:
-    """A config field: ``lo``/``hi`` are inclusive bounds (``lo_open`` makes lo exclusive)."""
-    meta = {"lo": lo, "hi": hi, "lo_open": lo_open, "choices": choices}
-    return field(default=default, metadata=meta)
-
-
-def pos(default: Any = dataclasses.MISSING, hi: float | None = None) -> Any:
-    """A strictly positive number."""
-    return p(default, lo=0.0, hi=hi, lo_open=True)
 
 
 # --- vehicle.toml -------------------------------------------------------------------------
@@ -225,67 +202,18 @@ class Scenario:
     lean: Lean = field(default_factory=Lean)
     push: Push = field(default_factory=Push)
     mismatch: Mismatch = field(default_factory=Mismatch)
+    events: tuple[Event, ...] = ()  # [[events]]: hil_bench.events
+    expect: Expect = field(default_factory=Expect)  # [expect]: hil_bench.expect
 
-
-# --- generic loader -----------------------------------------------------------------------
-
-_TYPE_NAMES = {float: "a number", int: "an integer", str: "a string", bool: "true or false"}
-
-
-def _check_value(v: Any, typ: type, meta: dict[str, Any], where: str) -> Any:
-    ok = (
-        (typ is float and isinstance(v, int | float) and not isinstance(v, bool))
-        or (typ is int and isinstance(v, int) and not isinstance(v, bool))
-        or (typ is not float and typ is not int and isinstance(v, typ))
-    )
-    if not ok:
-        raise ConfigError(f"{where} must be {_TYPE_NAMES[typ]}, got {v!r}")
-    if typ is float:
-        v = float(v)
-        if not math.isfinite(v):
-            raise ConfigError(f"{where} must be finite, got {v!r}")
-    choices = meta.get("choices")
-    if choices and v not in choices:
-        raise ConfigError(f"{where} = {v!r} is not one of {', '.join(choices)}")
-    lo, hi = meta.get("lo"), meta.get("hi")
-    if lo is not None and (v <= lo if meta.get("lo_open") else v < lo):
-        rel = ">" if meta.get("lo_open") else ">="
-        raise ConfigError(f"{where} = {v!r} is out of range: must be {rel} {lo:g}")
-    if hi is not None and v > hi:
-        raise ConfigError(f"{where} = {v!r} is out of range: must be <= {hi:g}")
-    return v
-
-
-def build(cls: type, data: Any, file: str, prefix: str = "") -> Any:
-    """Turn the TOML table ``data`` into ``cls``, checking every key against its field."""
-    section = prefix.rstrip(".") or "top level"
-    if not isinstance(data, dict):
-        raise ConfigError(f"{file}: '{section}' must be a table, got {data!r}")
-    fields = {f.name: f for f in dataclasses.fields(cls)}
-    for key in data:
-        if key not in fields:
-            raise ConfigError(
-                f"{file}: unknown key '{prefix}{key}' (allowed here: {', '.join(fields)})"
-            )
-    hints = typing.get_type_hints(cls)
-    values: dict[str, Any] = {}
-    for name, f in fields.items():
-        typ = hints[name]
-        where = f"{file}: key '{prefix}{name}'"
-        if name not in data:
-            no_default = (
-                f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING
-            )
-            if no_default and not dataclasses.is_dataclass(typ):
-                raise ConfigError(f"{file}: missing key '{prefix}{name}'")
-            if no_default:
-                raise ConfigError(f"{file}: missing table '[{prefix}{name}]'")
-            continue
-        if dataclasses.is_dataclass(typ):
-            values[name] = build(typ, data[name], file, f"{prefix}{name}.")
-        else:
-            values[name] = _check_value(data[name], typ, dict(f.metadata), where)
-    return cls(**values)
+    def check(self, where: str) -> None:
+        check_order(self.events, where)
+        links = any(e.link is not None for e in self.events)
+        if self.expect.failsafe_within_ms is not None and not links:
+            raise ConfigError(f"{where}: expect.failsafe_within_ms needs a link event "
+                              "([[events]] with link = {...})")
+        if self.expect.recovered_within_s is not None and not self.events:
+            raise ConfigError(f"{where}: expect.recovered_within_s needs an event to recover "
+                              "from ([[events]])")
 
 
 def _read_toml(path: Path) -> dict[str, Any]:
@@ -354,8 +282,12 @@ def load_run(
     duration_s: float | None = None,
     seed: int | None = None,
     predict_delay: int | None = None,
+    events: list[dict[str, Any]] | None = None,
+    expect: dict[str, Any] | None = None,
 ) -> RunConfig:
-    """Load a scenario and what it refers to, then apply command-line overrides."""
+    """Load a scenario and what it refers to, then apply command-line overrides.
+    ``events`` and ``expect`` (as the TOML tables: a list of event tables, the [expect]
+    table) replace the scenario's."""
     path = scenario_path(name_or_path)
     raw = _read_toml(path)
     faults = _faults(raw.pop("faults", None), path)
@@ -364,27 +296,42 @@ def load_run(
     ctl: dict[str, Any] = {}
     where = "command line"
     if controller is not None:
-        ctl["mode"] = _check_value(
+        ctl["mode"] = check_value(
             controller, str, {"choices": CONTROLLER_MODES}, f"{where}: --controller"
         )
     if predict_delay is not None:
         meta = {"lo": 0, "hi": MAX_DELAY}
-        ctl["predict_delay"] = _check_value(predict_delay, int, meta, f"{where}: --predict-delay")
+        ctl["predict_delay"] = check_value(predict_delay, int, meta, f"{where}: --predict-delay")
     if delay is not None:
-        overrides["delay"] = _check_value(
+        overrides["delay"] = check_value(
             delay, int, {"lo": 0, "hi": MAX_DELAY}, f"{where}: --delay"
         )
     if duration_s is not None:
         meta = {"lo": 0.0, "hi": 1e6, "lo_open": True}
-        overrides["duration_s"] = _check_value(duration_s, float, meta, f"{where}: --duration")
+        overrides["duration_s"] = check_value(duration_s, float, meta, f"{where}: --duration")
     if seed is not None:
-        overrides["seed"] = _check_value(seed, int, {"lo": 0, "hi": 2**32 - 1}, f"{where}: --seed")
+        overrides["seed"] = check_value(seed, int, {"lo": 0, "hi": 2**32 - 1}, f"{where}: --seed")
     if ctl:
         overrides["controller"] = dataclasses.replace(sc.controller, **ctl)
+    if events is not None or expect is not None:
+        sc = _replace_tables(sc, events, expect)
     sc = dataclasses.replace(sc, **overrides)
     vehicle = load_file(Vehicle, _relative(path, sc.vehicle))
     settings = load_file(ControllerSettings, _relative(path, sc.controller_settings))
     return RunConfig(sc.name or path.stem, sc, vehicle, settings, path, faults)
+
+
+def _replace_tables(sc: Scenario, events: Any, expect: Any) -> Scenario:
+    """The scenario with the events and expectations given as arguments, checked as in a
+    file (the errors name the argument)."""
+    table = dataclasses.asdict(sc)
+    if events is not None:
+        table["events"] = events
+    if expect is not None:
+        table["expect"] = expect
+    where = "arguments" if events is not None and expect is not None else (
+        "events argument" if events is not None else "expect argument")
+    return build(Scenario, table, where)
 
 
 def _faults(table: Any, path: Path) -> FaultConfig | None:
@@ -436,9 +383,29 @@ def section_of(key: str) -> tuple[str, str]:
                       "vehicle.toml)")
 
 
+def _walk(table: Any, parts: list[str]) -> Any:
+    """The table (or array) at ``parts`` below ``table``; a number indexes an array of
+    tables (``events.0.fault.value_dps``). None when there is none."""
+    for part in parts:
+        if isinstance(table, tuple | list) and part.isdigit() and int(part) < len(table):
+            table = table[int(part)]
+        elif isinstance(table, dict) and isinstance(table.get(part), dict | tuple | list):
+            table = table[part]
+        else:
+            return None
+    return table
+
+
+def _settable(table: Any, last: str) -> bool:
+    if not isinstance(table, dict):
+        return False  # an array's element is a whole table, not a value
+    return last in table and not isinstance(table[last], dict | tuple | list)
+
+
 def apply_values(cfg: RunConfig, values: dict[str, Any], where: str) -> RunConfig:
     """``cfg`` with each dotted key of ``values`` set, checked exactly as in a file (a bad
-    key or value is a ConfigError naming ``where`` and the key)."""
+    key or value is a ConfigError naming ``where`` and the key). An event's value is set by
+    its index: ``events.1.fault.value_dps``."""
     tables = {"scenario": dataclasses.asdict(cfg.scenario),
               "controller_settings": dataclasses.asdict(cfg.controller),
               "vehicle": dataclasses.asdict(cfg.vehicle)}
@@ -447,13 +414,9 @@ def apply_values(cfg: RunConfig, values: dict[str, Any], where: str) -> RunConfi
             section, path = section_of(key)
         except ConfigError as e:
             raise ConfigError(f"{where}: {e}") from None
-        table = tables[section]
         *parents, last = path.split(".")
-        for p in parents:
-            table = table.get(p) if isinstance(table.get(p), dict) else None  # type: ignore[assignment]
-            if table is None:
-                raise ConfigError(f"{where}: unknown key '{key}'")
-        if last not in table or isinstance(table[last], dict):
+        table = _walk(tables[section], parents)
+        if table is None or not _settable(table, last):
             raise ConfigError(f"{where}: unknown key '{key}' (not a value of {section})")
         table[last] = value
     return dataclasses.replace(

@@ -41,6 +41,8 @@ COLUMNS: list[tuple[str, str, str]] = [
     ("motor_torque", "f8", "summed motor torque acting at t_k [N m]"),
     ("lean_torque", "f8", "rider lean torque on the body [N m]"),
     ("push_force", "f8", "push on the body [N]"),
+    ("active_faults", "u2", "bits of the plant faults and link events active at t_k "
+     "(docs/faults.md)"),
     ("gyro", "i2", "raw gyro [LSB]"),
     ("acc_x", "i2", "raw accelerometer x [LSB]"),
     ("acc_z", "i2", "raw accelerometer z [LSB]"),

@@ -21,13 +21,30 @@ def _scalar(v: Any) -> str:
     return f'"{s}"'
 
 
+def _is_tables(v: Any) -> bool:
+    return isinstance(v, list | tuple) and bool(v) and all(isinstance(e, dict) for e in v)
+
+
+def _inline(table: dict[str, Any]) -> str:
+    items = ", ".join(f"{k} = {_scalar(v)}" for k, v in table.items() if v is not None)
+    return "{ " + items + " }"
+
+
 def dumps(data: dict[str, Any], prefix: str = "") -> str:
-    """TOML for nested dicts of scalars (tables after the plain keys, as TOML requires)."""
-    lines = [f"{k} = {_scalar(v)}" for k, v in data.items() if not isinstance(v, dict)]
+    """TOML for nested dicts of scalars and arrays of tables (``[[events]]``, their own
+    tables inline), tables after the plain keys as TOML requires; None values are left out
+    (a key that is absent)."""
+    lines = [f"{k} = {_scalar(v)}" for k, v in data.items()
+             if v is not None and not isinstance(v, dict | list | tuple)]
     for k, v in data.items():
         if isinstance(v, dict):
             lines.append(f"\n[{prefix}{k}]")
             lines.append(dumps(v, f"{prefix}{k}.").lstrip("\n"))
+    for k, v in data.items():
+        for element in v if _is_tables(v) else ():
+            lines.append(f"\n[[{prefix}{k}]]")
+            lines += [f"{ek} = {_inline(ev) if isinstance(ev, dict) else _scalar(ev)}"
+                      for ek, ev in element.items() if ev is not None]
     return "\n".join(line for line in lines if line != "")
 
 

@@ -6,9 +6,12 @@ import argparse
 from pathlib import Path
 from typing import Any
 
+from hil_bench import expect
 from hil_bench.config import CONTROLLER_MODES, RunConfig, load_run
 from hil_bench.rundir import check_out_file
 from hil_bench.runner.stop import exit_code as stop_exit_code
+
+EXPECTATION_FAILED = 3  # the run ran, and its [expect] says it did not do what it should
 
 
 def add_run_options(p: argparse.ArgumentParser) -> None:
@@ -49,9 +52,28 @@ def print_summary(s: dict[str, Any]) -> None:
     )
     if s.get("stopped_by"):
         print(f"stopped by {s['stopped_by']} after {s['steps']} steps")
+    for e in s.get("events", ()):
+        print(_event_line(e))
+    for r in s.get("expectations", ()):
+        print(expect.line(r))
+
+
+def _event_line(e: dict[str, Any]) -> str:
+    head = f"event {e['index']} at {e['t_s']:g} s (sample {e['sample']}): {e['what']}"
+    if e["skipped"]:
+        return f"{head}: skipped, {e['skipped']}"
+    if not e["fired"]:
+        return f"{head}: not reached (the run ended first)"
+    fs = e.get("failsafe_ms", "-")
+    if fs != "-":
+        return f"{head}: MCU failsafe after " + ("-" if fs is None else f"{fs:.1f} ms")
+    return head
 
 
 def exit_code(s: dict[str, Any]) -> int:
-    """0 for a run that ran (a fall is a result), 130 when Ctrl-C ended it, 128 + n for
-    signal n."""
-    return stop_exit_code(s.get("stopped_by"))
+    """0 for a run that ran (a fall is a result), 3 when an expectation of its scenario
+    failed, 130 when Ctrl-C ended it, 128 + n for signal n."""
+    code = stop_exit_code(s.get("stopped_by"))
+    if code == 0 and expect.failed(s.get("expectations")):
+        return EXPECTATION_FAILED
+    return code

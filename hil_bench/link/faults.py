@@ -180,12 +180,24 @@ class _Injector:
 
     cfg: FaultConfig
     rng: random.Random
+    name: str  # "tx" or "rx"
     counts: FaultCounts = field(default_factory=FaultCounts)
     held: list[tuple[float, int, bytes]] = field(default_factory=list)  # heap: release time
     _order: int = 0
+    used: bool = False  # enabled at some time: its counts are reported
+
+    @property
+    def enabled(self) -> bool:
+        return self.cfg.direction in (self.name, "both")
+
+    def configure(self, cfg: FaultConfig) -> None:
+        self.cfg = cfg
+        self.used = self.used or self.enabled
 
     def frame(self, data: bytes, now: float) -> bytes:
         c, cfg, rng = self.counts, self.cfg, self.rng
+        if not self.enabled:
+            return data
         c.frames += 1
         out = b""
         if cfg.garbage and rng.random() < cfg.garbage:
@@ -245,16 +257,22 @@ class FaultyTransport:
         self.config = config
         self._clock = clock
         # One random stream per direction, so tx faults do not depend on rx traffic.
-        d = config.direction
-        self._tx = (
-            _Injector(config, random.Random(f"{config.seed}:tx")) if d in ("tx", "both") else None
-        )
-        self._rx = (
-            _Injector(config, random.Random(f"{config.seed}:rx")) if d in ("rx", "both") else None
-        )
+        self._tx = _Injector(config, random.Random(f"{config.seed}:tx"), "tx")
+        self._rx = _Injector(config, random.Random(f"{config.seed}:rx"), "rx")
+        self.configure(config)
         self._tx_part = bytearray()  # written bytes of an unfinished frame
         self._rx_part = bytearray()  # received bytes of an unfinished frame
         self._rx_out = bytearray()  # faulted bytes ready for the reader
+        # Called with every frame the far end sent, before the faults: the MCU's TX line
+        # as an instrument sees it, whatever the emulated link loses.
+        self.on_rx_frame: Callable[[bytes], None] | None = None
+
+    def configure(self, config: FaultConfig) -> None:
+        """Inject ``config`` from now on (a scenario's link event); the random streams,
+        the counts and the frames held back go on."""
+        self.config = config
+        self._tx.configure(config)
+        self._rx.configure(config)
 
     # -- pyserial-like surface --
 
@@ -274,7 +292,7 @@ class FaultyTransport:
     def write(self, data: bytes, /) -> int:
         now = self._clock()
         self._service(now)
-        if self._tx is None:
+        if not self._tx.enabled and not self._tx_part:
             self.inner.write(data)
             return len(data)
         self._tx_part += data
@@ -297,16 +315,17 @@ class FaultyTransport:
                 return b""
             first = False
             wait = max(0.0, deadline - now)
-            due = [t for t in (self._next_due(self._tx), self._next_due(self._rx)) if t]
+            due = [t for t in (self._tx.next_due(), self._rx.next_due()) if t]
             if due:  # wake up for the next delayed frame
                 wait = max(0.0, min(wait, min(due) - now))
             data = read_available(self.inner, wait)
             if data:
-                if self._rx is None:
+                if not self._rx.enabled and not self._rx_part and self.on_rx_frame is None:
                     self._rx_out += data
                 else:
                     self._rx_part += data
-                    self._rx_out += self._frames(self._rx_part, self._rx, self._clock())
+                    self._rx_out += self._frames(self._rx_part, self._rx, self._clock(),
+                                                 self.on_rx_frame)
 
     def read(self, size: int = 1, /) -> bytes:
         """pyserial semantics: up to size bytes within ``timeout``."""
@@ -336,39 +355,32 @@ class FaultyTransport:
 
     def fault_report(self) -> dict[str, dict[str, int]]:
         """Injected counts per direction, for the run's report next to the link stats."""
-        out: dict[str, dict[str, int]] = {}
-        if self._tx is not None:
-            out["faults_tx"] = asdict(self._tx.counts)
-        if self._rx is not None:
-            out["faults_rx"] = asdict(self._rx.counts)
-        return out
+        return {f"faults_{inj.name}": asdict(inj.counts) for inj in (self._tx, self._rx)
+                if inj.used}
 
     @property
     def tx_counts(self) -> FaultCounts | None:
-        return None if self._tx is None else self._tx.counts
+        return self._tx.counts if self._tx.used else None
 
     @property
     def rx_counts(self) -> FaultCounts | None:
-        return None if self._rx is None else self._rx.counts
+        return self._rx.counts if self._rx.used else None
 
     # -- internals --
 
-    @staticmethod
-    def _next_due(inj: _Injector | None) -> float | None:
-        return None if inj is None else inj.next_due()
-
     def _service(self, now: float) -> None:
         """Release delayed frames that are due."""
-        if self._tx is not None and self._tx.held:
+        if self._tx.held:
             out = self._tx.due(now)
             if out:
                 self.inner.write(out)
-        if self._rx is not None and self._rx.held:
+        if self._rx.held:
             self._rx_out += self._rx.due(now)
 
     @staticmethod
-    def _frames(part: bytearray, inj: _Injector, now: float) -> bytes:
-        """Take the complete frames out of part and pass each through inj."""
+    def _frames(part: bytearray, inj: _Injector, now: float,
+                tap: Callable[[bytes], None] | None = None) -> bytes:
+        """Take the complete frames out of part and pass each through inj (and ``tap``)."""
         out = b""
         while True:
             end = part.find(0)
@@ -381,4 +393,6 @@ class FaultyTransport:
                 return out
             frame = bytes(part[: end + 1])
             del part[: end + 1]
+            if tap is not None:
+                tap(frame)
             out += inj.frame(frame, now)

@@ -8,9 +8,12 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
+from typing import TYPE_CHECKING
 
-from hil_bench.config import Lean, Push
 from hil_bench.plant.jit import jit
+
+if TYPE_CHECKING:  # config imports the plant's fault kinds
+    from hil_bench.config import Lean, Push
 
 LEAN_KINDS = {"none": 0.0, "eq32": 1.0, "step": 2.0}
 Disturbance = tuple[float, float, float, float, float, float, float]
@@ -50,10 +53,14 @@ def push_at(t: float, d: Disturbance) -> float:
 
 
 def lean_torque(lean: Lean, gain_nm: float) -> Callable[[float], float]:
+    from hil_bench.config import Push
+
     d = disturbance_params(lean, gain_nm, Push(force_n=0.0))
     return lambda t: lean_torque_at(t, d)
 
 
 def push_force(push: Push) -> Callable[[float], float]:
+    from hil_bench.config import Lean
+
     d = disturbance_params(Lean(), 0.0, push)
     return lambda t: push_at(t, d)

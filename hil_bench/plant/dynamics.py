@@ -58,37 +58,45 @@ class MotorParams:
 
 
 Constants = tuple[float, float, float, float, float, float, float, float, float, float, float,
-                  float, float, float]
+                  float, float, float, float, float, float]
 
 
-def constants(mech: MechParams, motor: MotorParams) -> Constants:
-    """The model's constants, computed once, as the compiled functions take them."""
+def constants(mech: MechParams, motor: MotorParams,
+              factor: tuple[float, float] = (1.0, 1.0),
+              i_max: tuple[float | None, float | None] = (None, None)) -> Constants:
+    """The model's constants, computed once, as the compiled functions take them.
+    ``factor`` scales each motor's torque constant and back-EMF (a weak or dead motor);
+    ``i_max`` lowers each H-bridge channel's current limit (None: the configured one)."""
     M, l, r, g = mech.M, mech.l, mech.r, mech.g
     m11 = M + 2.0 * mech.m + 2.0 * mech.Iw / (r * r)
     m22 = mech.Ip + M * l * l
+    lim_l = motor.i_max if i_max[0] is None else i_max[0]
+    lim_r = motor.i_max if i_max[1] is None else i_max[1]
     return (m11, m22, M * l, M * g * l, mech.b_m, mech.b_w / (r * r), r, l,
-            1.0 if motor.series else 0.0, motor.K, motor.Ke, motor.R, motor.L, motor.i_max)
+            1.0 if motor.series else 0.0, motor.K, motor.Ke, motor.R, motor.L, lim_l, lim_r,
+            factor[0], factor[1])
 
 
 @jit
 def accel(y: State, vl: float, vr: float, tau_d: float, f: float, c: Constants) -> State:
     """dy/dt at state y with voltages vl, vr, the rider's torque tau_d and a push f."""
-    m11, m22, Ml, Mgl, bm, bw_r2, r, l, series, K, Ke, R, L, i_max = c
+    m11, m22, Ml, Mgl, bm, bw_r2, r, l, series, K, Ke, R, L, lim_l, lim_r, kl, kr = c
     th, xd, thd, il, ir = y[1], y[2], y[3], y[4], y[5]
     sn, cs = math.sin(th), math.cos(th)
     w = xd / r - thd
+    # kl, kr: 1.0 but for a weak or dead motor (x 1.0 is exact: the same bits without one)
     if series != 0.0:
-        tau = K * (il * abs(il) + ir * abs(ir))
-        dil = (vl - R * il - K * abs(il) * w) / L
-        dir_ = (vr - R * ir - K * abs(ir) * w) / L
+        tau = K * (kl * (il * abs(il)) + kr * (ir * abs(ir)))
+        dil = (vl - R * il - kl * K * abs(il) * w) / L
+        dir_ = (vr - R * ir - kr * K * abs(ir) * w) / L
     else:
-        tau = K * (il + ir)
-        dil = (vl - R * il - Ke * w) / L
-        dir_ = (vr - R * ir - Ke * w) / L
+        tau = K * (kl * il + kr * ir)
+        dil = (vl - R * il - kl * Ke * w) / L
+        dir_ = (vr - R * ir - kr * Ke * w) / L
     # The driver's current limit: the current may fall back but not grow past i_max.
-    if (il >= i_max and dil > 0.0) or (il <= -i_max and dil < 0.0):
+    if (il >= lim_l and dil > 0.0) or (il <= -lim_l and dil < 0.0):
         dil = 0.0
-    if (ir >= i_max and dir_ > 0.0) or (ir <= -i_max and dir_ < 0.0):
+    if (ir >= lim_r and dir_ > 0.0) or (ir <= -lim_r and dir_ < 0.0):
         dir_ = 0.0
     q1 = Ml * sn * thd * thd - bm * w / r - bw_r2 * xd + tau / r + f
     q2 = Mgl * sn + bm * w - tau + f * l * cs + tau_d
@@ -155,12 +163,12 @@ def integrate_substeps(y: State, t0: float, h: float, n: int, vl: float, vr: flo
                        ) -> tuple[State, bool, float]:
     """``n`` RK4 substeps of length h from t0: the driver's current limit applied exactly
     after each, ground contact at ``fall_pitch`` ends them. Returns (y, fell, fall time)."""
-    i_max = c[13]
+    lim_l, lim_r = c[13], c[14]
     for j in range(n):
         y = rk4_step(t0 + j * h, y, h, vl, vr, c, d)
         il, ir = y[4], y[5]
-        if abs(il) > i_max or abs(ir) > i_max:  # the driver's limit, exactly
-            il, ir = max(-i_max, min(i_max, il)), max(-i_max, min(i_max, ir))
+        if abs(il) > lim_l or abs(ir) > lim_r:  # the driver's limit, exactly
+            il, ir = max(-lim_l, min(lim_l, il)), max(-lim_r, min(lim_r, ir))
             y = (y[0], y[1], y[2], y[3], il, ir)
         if abs(y[1]) >= fall_pitch:
             # Ground contact: the body lies on the ground, everything stops.

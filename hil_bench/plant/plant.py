@@ -10,8 +10,8 @@ from __future__ import annotations
 import math
 from collections import deque
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
-from hil_bench.config import RunConfig
 from hil_bench.link.protocol import DUTY_FULL_SCALE
 from hil_bench.plant.disturbance import disturbance_params, lean_torque_at, push_at
 from hil_bench.plant.dynamics import (
@@ -22,7 +22,11 @@ from hil_bench.plant.dynamics import (
     deriv_at,
     integrate_substeps,
 )
+from hil_bench.plant.faults import ActiveFaults, FaultSpec
 from hil_bench.plant.sensors import SensorFrame, Sensors
+
+if TYPE_CHECKING:  # config imports the plant's fault kinds
+    from hil_bench.config import RunConfig
 
 
 @dataclass(frozen=True)
@@ -82,6 +86,8 @@ class Plant:
         self._dist = disturbance_params(sc.lean, run.vehicle.rider.lean_torque_nm, sc.push)
         self._c = constants(pp.mech, pp.motor)
         self.sensors = Sensors(run, pp.mech)
+        self.faults = ActiveFaults()
+        self._v_bat = pp.motor.v_bat
         ini = run.scenario.initial
         self.y: State = (
             0.0,
@@ -109,6 +115,26 @@ class Plant:
         deriv_at(0.0, self.y, 0.0, 0.0, self._c, self._dist)
         lean_torque_at(0.0, self._dist), push_at(0.0, self._dist)
 
+    # --- what a scenario's events change (hil_bench.runner.schedule) --------------------
+
+    def start_fault(self, f: FaultSpec) -> None:
+        self.faults.start(f)
+        self._apply_faults()
+
+    def end_fault(self, f: FaultSpec) -> None:
+        self.faults.end(f)
+        self._apply_faults()
+
+    def _apply_faults(self) -> None:
+        s, m, pp = self.faults.sensor, self.faults.motor, self.params
+        self.sensors.effects = s if s.any else None
+        self._c = constants(pp.mech, pp.motor, m.factor, m.i_max)
+        self._v_bat = pp.motor.v_bat if m.v_bat is None else m.v_bat
+
+    def set_push(self, start_s: float, end_s: float, force_n: float) -> None:
+        """The push acting from now on: force_n on the COG over [start_s, end_s)."""
+        self._dist = self._dist[:4] + (float(start_s), float(end_s), float(force_n))
+
     def accelerations(self) -> tuple[float, float]:
         """x'' and theta'' at the current state (they do not depend on the voltage)."""
         d = deriv_at(self.t, self.y, 0.0, 0.0, self._c, self._dist)
@@ -135,7 +161,7 @@ class Plant:
         SIL run calls advance(). Both give the timing rule of the module docstring."""
         self.duty_acting = self._pending.popleft()
         pp = self.params
-        scale = pp.motor.v_bat / DUTY_FULL_SCALE
+        scale = self._v_bat / DUTY_FULL_SCALE
         vl, vr = self.duty_acting[0] * scale, self.duty_acting[1] * scale
         h = pp.period / pp.substeps
         t0 = self.k * pp.period
@@ -156,15 +182,15 @@ class Plant:
         x, pitch, speed, rate, il, ir = self.y
         return {"x": x, "pitch": pitch, "speed": speed, "pitch_rate": rate, "i_l": il,
                 "i_r": ir, "motor_torque": self.motor_torque(), "lean_torque": self.lean_torque(),
-                "push_force": self.push_force()}
+                "push_force": self.push_force(), "active_faults": self.faults.mask}
 
     def motor_torque(self) -> float:
         """Summed torque of both motors at the current state [N m]."""
         _, _, _, _, il, ir = self.y
-        m = self.params.motor
+        m, kl, kr = self.params.motor, self._c[15], self._c[16]
         if m.series:
-            return m.K * (il * abs(il) + ir * abs(ir))
-        return m.K * (il + ir)
+            return m.K * (kl * (il * abs(il)) + kr * (ir * abs(ir)))
+        return m.K * (kl * il + kr * ir)
 
     def lean_torque(self) -> float:
         return lean_torque_at(self.t, self._dist)

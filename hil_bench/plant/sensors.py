@@ -7,18 +7,24 @@
 - Quadrature encoders on the motors: wheel angle relative to the body, floor to counts.
 
 Noise and bias come from one numpy Generator seeded by the scenario, so a seed gives the
-same run every time.
+same run every time. Active faults (hil_bench.plant.faults) act on the values before they
+are rounded; their random draws come from a second Generator of the same seed, so a fault
+leaves the sensor noise of the samples around it as it was.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from hil_bench.config import RunConfig
 from hil_bench.plant.dynamics import MechParams, State
+from hil_bench.plant.faults import SensorEffects
+
+if TYPE_CHECKING:  # config imports the plant's fault kinds
+    from hil_bench.config import RunConfig
 
 STANDARD_G = 9.80665  # what an accelerometer calls 1 g
 INT16_MIN, INT16_MAX = -32768, 32767
@@ -61,6 +67,11 @@ class Sensors:
         self.g = mech.g
         self._noise = np.empty(0)
         self._i = 0
+        self.effects: SensorEffects | None = None  # of the active faults (None: none)
+        self._fault_rng = np.random.default_rng([run.scenario.seed, 0x46415554])
+        self._true_enc = 0  # the encoders' count without lost edges
+        self._lost = [0, 0]  # edges lost so far, per encoder
+        self._last: SensorFrame | None = None
 
     def _normals(self) -> tuple[float, float, float]:
         if self._i + 3 > len(self._noise):
@@ -86,11 +97,45 @@ class Sensors:
         f_zb = fx * sn + fz * cs
         acc_x = (f_xb / STANDARD_G + self.acc_noise * n_ax) * self.acc_lsb
         acc_z = (f_zb / STANDARD_G + self.acc_noise * n_az) * self.acc_lsb
-        enc = to_int32(math.floor((x / self.r - th) * self.counts_per_rad))
-        return SensorFrame(
-            gyro=to_int16(rate_dps * self.gyro_lsb),
-            acc_x=to_int16(acc_x),
-            acc_z=to_int16(acc_z),
-            enc_l=enc,
-            enc_r=enc,
-        )
+        enc = math.floor((x / self.r - th) * self.counts_per_rad)
+        if self.effects is not None:
+            frame = self._faulty(rate_dps, acc_x, acc_z, enc, self.effects)
+        else:
+            frame = SensorFrame(gyro=to_int16(rate_dps * self.gyro_lsb), acc_x=to_int16(acc_x),
+                                acc_z=to_int16(acc_z), enc_l=to_int32(enc - self._lost[0]),
+                                enc_r=to_int32(enc - self._lost[1]))
+        self._true_enc = enc
+        self._last = frame
+        return frame
+
+    def _faulty(self, rate_dps: float, acc_x: float, acc_z: float, enc: int,
+                e: SensorEffects) -> SensorFrame:
+        """The raw values with the active faults' effects (docs/faults.md)."""
+        last = self._last
+        rate_dps += e.gyro_bias_dps
+        if e.gyro_noise_dps:
+            rate_dps += e.gyro_noise_dps * float(self._fault_rng.standard_normal())
+        gyro = _clip(rate_dps * self.gyro_lsb, e.gyro_full_scale_dps * self.gyro_lsb)
+        if e.gyro_stuck and last is not None:
+            gyro = last.gyro
+        fs = e.accel_full_scale_g * self.acc_lsb
+        ax, az = _clip(acc_x, fs), _clip(acc_z, fs)
+        if e.accel_stuck and last is not None:
+            ax, az = last.acc_x, last.acc_z
+        step = enc - self._true_enc  # edges since the last sample
+        for i in (0, 1):
+            loss = e.edge_loss[i]
+            if loss and step:
+                lost = abs(step) if loss >= 1.0 else int(self._fault_rng.binomial(abs(step), loss))
+                self._lost[i] += lost if step > 0 else -lost
+        return SensorFrame(gyro=gyro, acc_x=ax, acc_z=az, enc_l=to_int32(enc - self._lost[0]),
+                           enc_r=to_int32(enc - self._lost[1]))
+
+
+def _clip(v: float, full_scale: float) -> int:
+    """Rounded to LSB and clipped to the part's full scale (and to int16)."""
+    n = to_int16(v)
+    if full_scale < 32767.0:
+        lim = round(full_scale)
+        n = -lim if n < -lim else (lim if n > lim else n)
+    return n

@@ -23,6 +23,8 @@ from hil_bench.core import Core, Params, params_hash
 from hil_bench.errors import RunError
 from hil_bench.link import (
     Actuate,
+    FaultConfig,
+    FaultyTransport,
     Flag,
     Link,
     Sensor,
@@ -32,6 +34,7 @@ from hil_bench.link import (
     check_hello,
     check_status,
 )
+from hil_bench.link.protocol import FrameError, MsgType, decode_frame, wire_len
 from hil_bench.plant.sensors import SensorFrame
 from hil_bench.runner import stop
 
@@ -39,6 +42,7 @@ NAN = math.nan
 LOCKSTEP_TIMEOUT_S = 2.0  # no ACTUATE for this long in lockstep: the MCU is dead
 LOCKSTEP_RESEND_S = 0.1  # lockstep: send the same SENSOR again (same seq) after this long
 DEAD_AFTER_S = 2.0  # real time: no ACTUATE for this long: the link is dead
+_STATUS_WIRE = wire_len(MsgType.STATUS)
 
 
 class CoreEndpoint:
@@ -88,6 +92,7 @@ class _McuEvents:
     failsafe_events: int = 0  # unsolicited STATUS: the MCU's failsafe engaged
     mcu_failsafe: bool = False
     missed_in_a_row: int = 0
+    link_events: list[dict[str, Any]] = dataclasses.field(default_factory=list)
 
     def on_status(self, s: Status) -> None:
         check_status(s)
@@ -101,10 +106,15 @@ class SerialEndpoint:
     is known to be gone (the virtual MCU's process); ``port`` names it in errors."""
 
     def __init__(self, link: Link, port: str, target: str, period: float,
-                 check_alive: Callable[[], None] | None = None) -> None:
+                 check_alive: Callable[[], None] | None = None,
+                 faulty: FaultyTransport | None = None) -> None:
         self.link, self.port, self.target, self.period = link, port, target, period
         self.check_alive = check_alive or (lambda: None)
         self.events = _McuEvents()
+        self.faulty = faulty  # the fault injector under the link, for link events
+        self._base_faults = faulty.config if faulty is not None else None
+        if faulty is not None:
+            faulty.on_rx_frame = self._tap
         self.hello = None
         self._seq = 0
         self._sent = 0.0
@@ -162,6 +172,38 @@ class SerialEndpoint:
             self._last = (0, 0)  # the MCU said it switched its outputs off
         return {**_MISSED, "duty_l": self._last[0], "duty_r": self._last[1]}
 
+    # --- a scenario's link events ------------------------------------------------------
+
+    def start_link_event(self, index: int, faults: FaultConfig) -> None:
+        """The link gets ``faults`` from this sample's SENSOR on."""
+        assert self.faulty is not None, "a run with link events has a fault injector"
+        self.faulty.configure(faults)
+        self.events.link_events.append({"index": index, "start": self.link.clock(),
+                                        "end": None, "failsafe_ms": None})
+
+    def end_link_event(self) -> None:
+        assert self.faulty is not None and self._base_faults is not None
+        self.faulty.configure(self._base_faults)
+        self.events.link_events[-1]["end"] = self.link.clock()
+
+    def _tap(self, frame: bytes) -> None:
+        """Every frame the MCU sent, before the link's faults: when its failsafe STATUS
+        comes during a link event, the failsafe engaged (and its motors went to 0)."""
+        if len(frame) != _STATUS_WIRE:  # frames have fixed lengths: not a STATUS
+            return
+        try:
+            msg = decode_frame(frame).msg
+        except FrameError:
+            return
+        if not (isinstance(msg, Status) and msg.flags & Flag.FAILSAFE):
+            return
+        self.events.mcu_failsafe = True
+        now, ev = self.link.clock(), self.events.link_events
+        # Only during the event (and the wire time after): a STOP's STATUS is no answer.
+        if ev and ev[-1]["failsafe_ms"] is None and (ev[-1]["end"] is None
+                                                     or now <= ev[-1]["end"] + 2 * self.period):
+            ev[-1]["failsafe_ms"] = (now - ev[-1]["start"]) * 1e3
+
     def firmware_info(self) -> dict[str, Any]:
         h = self.hello
         assert h is not None
@@ -187,6 +229,8 @@ class SerialEndpoint:
             "duplicate_frames": stats.duplicates,
             "mcu_status": None if status is None else dataclasses.asdict(status),
             "faults": {k: v for k, v in self.link.report().items() if k != "link"} or None,
+            "link_events": [{"index": e["index"], "failsafe_ms": e["failsafe_ms"]}
+                            for e in self.events.link_events],
         }, error
 
 

@@ -25,6 +25,7 @@ from hil_bench.plant import Plant
 from hil_bench.plant.sensors import SensorFrame
 from hil_bench.records import Recording
 from hil_bench.runner import stop
+from hil_bench.runner.schedule import Actions
 from hil_bench.runner.stop import StopSignals
 
 STATUS_EVERY_S = 0.5
@@ -45,6 +46,7 @@ class Pacer(Protocol):
     def start(self) -> None: ...
     def begin(self, k: int) -> float: ...
     def reply_by(self, k: int, sent: float) -> float | None: ...
+    def answered(self, ok: bool) -> None: ...
 
 
 @dataclass
@@ -62,14 +64,17 @@ class LoopResult:
 
 
 def run_loop(plant: Plant, endpoint: Endpoint, pacer: Pacer, recording: Recording,
-             steps: int, *, status_line: bool = False) -> LoopResult:
-    """Step the run ``steps`` times or until a signal or a RunError ends it."""
+             steps: int, *, status_line: bool = False, actions: Actions | None = None
+             ) -> LoopResult:
+    """Step the run ``steps`` times or until a signal or a RunError ends it; ``actions``
+    (runner.schedule) are called at the start of their sample."""
     res = LoopResult()
     period = plant.params.period
     sense, integrate, queue, columns = plant.sense, plant.integrate, plant.queue, plant.columns
     submit, collect, held = endpoint.submit, endpoint.collect, endpoint.held
-    begin, reply_by, write = pacer.begin, pacer.reply_by, recording.write
+    begin, reply_by, answered, write = pacer.begin, pacer.reply_by, pacer.answered, recording.write
     clock, next_status = time.perf_counter, 0.0
+    actions = actions or {}
     if pacer.name == "realtime":
         gc.collect()  # a clean heap first: 7 ms here, 50 in a busy worker, so only then
     gc.disable()  # no collector pauses inside the loop
@@ -82,12 +87,16 @@ def run_loop(plant: Plant, endpoint: Endpoint, pacer: Pacer, recording: Recordin
                     res.stopped_by = stop.requested()
                     break
                 lateness_us = begin(k)
+                if k in actions:
+                    for act in actions[k]:
+                        act()
                 f = sense()
                 row = columns()
                 sent = submit(k, f)
                 integrate()  # [t_k, t_(k+1)) while the controller computes
                 reply = collect(k, reply_by(k, sent))
                 missed = reply is None
+                answered(not missed)
                 if missed:
                     reply = held()
                     res.misses += 1

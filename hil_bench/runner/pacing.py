@@ -4,7 +4,8 @@
 answered (a SIL run, whose controller answers at once, and HIL lockstep runs). ``Realtime``
 starts step k at t0 + k T on an absolute schedule (sleep to just before, then spin: no
 drift) and gives the controller until t_(k+1): a later answer is a deadline miss. After a
-stall of the bench itself the MCU still gets one full period from its SENSOR.
+stall of the bench itself the MCU still gets one full period from its SENSOR, but not after
+a miss: a run of misses (a link loss) would otherwise make every step later than the last.
 """
 
 from __future__ import annotations
@@ -33,6 +34,9 @@ class Lockstep:
     def reply_by(self, k: int, sent: float) -> float | None:
         return None
 
+    def answered(self, ok: bool) -> None:
+        """Whether the step's answer came in time (here always)."""
+
 
 class Realtime:
     """Steps on wall-clock deadlines t0 + k ``period``."""
@@ -42,6 +46,7 @@ class Realtime:
     def __init__(self, period: float) -> None:
         self.period = period
         self.t0 = 0.0
+        self._missed = False  # the last step's answer missed its deadline
 
     def start(self) -> None:
         """The schedule's origin t0, a moment from now (time for the first step's set-up)."""
@@ -53,8 +58,13 @@ class Realtime:
         return (time.perf_counter() - deadline) * 1e6
 
     def reply_by(self, k: int, sent: float) -> float:
-        """Until t_(k+1), or a full period from the SENSOR if the step itself started late."""
-        return max(self.t0 + (k + 1) * self.period, sent + self.period)
+        """Until t_(k+1), or a full period from the SENSOR if the step itself started late
+        (unless the last step missed: then it started late because it waited for that)."""
+        due = self.t0 + (k + 1) * self.period
+        return due if self._missed else max(due, sent + self.period)
+
+    def answered(self, ok: bool) -> None:
+        self._missed = not ok
 
 
 def make_pacer(mode: str, period: float) -> Lockstep | Realtime:

@@ -70,3 +70,45 @@ def percentiles(v: np.ndarray) -> dict[str, float | None]:
 
 def _max_abs_deg(v: np.ndarray) -> float:
     return float(np.degrees(np.max(np.abs(v), initial=0.0)))
+
+
+RECOVERED_DEG = 1.0  # recovered: within this of the final mean pitch, to the end
+FINAL_WINDOW_S = 1.0  # the final mean pitch: over the run's last second
+
+
+def event_figures(arr: np.ndarray, rate_hz: float, log: list[dict[str, Any]],
+                  link_events: list[dict[str, Any]] | None) -> dict[str, Any]:
+    """The events' log and the figures about them that [expect] may name: the worst time
+    to the MCU's failsafe after a link event (HIL), the recovery after the last event."""
+    out: dict[str, Any] = {"events": log}
+    if link_events is not None:
+        for e in link_events:
+            log[e["index"]]["failsafe_ms"] = e["failsafe_ms"]
+        times = [e["failsafe_ms"] for e in link_events]
+        out["failsafe_within_ms"] = None if None in times or not times else max(times)
+        if not times:
+            out["failsafe_within_ms_why"] = "no link event fired"
+        elif None in times:
+            i = link_events[times.index(None)]["index"]
+            out["failsafe_within_ms_why"] = f"the MCU's failsafe did not engage during events[{i}]"
+    fired = [e for e in log if e["fired"] and not e["skipped"]]
+    if fired:
+        last = fired[-1]
+        end = last["end_sample"] if last["end_sample"] is not None else last["sample"]
+        out["recovered_within_s"], why = _recovery(arr["pitch"], end, rate_hz)
+        if why:
+            out["recovered_within_s_why"] = why
+    return out
+
+
+def _recovery(pitch: np.ndarray, end: int, rate_hz: float) -> tuple[float | None, str | None]:
+    """Seconds from sample ``end`` until pitch stays within RECOVERED_DEG of its final mean."""
+    n = len(pitch)
+    if end >= n:
+        return None, "the last event ends with the run"
+    final = np.degrees(pitch[max(end, n - int(FINAL_WINDOW_S * rate_hz)):])
+    off = np.abs(np.degrees(pitch[end:]) - final.mean()) >= RECOVERED_DEG
+    if off[-1]:
+        return None, f"not back within {RECOVERED_DEG:g} deg of its final mean pitch by the end"
+    last_off = np.flatnonzero(off)
+    return (0.0 if not len(last_off) else (last_off[-1] + 1) / rate_hz), None

@@ -116,10 +116,12 @@ def _serial_endpoint(run: RunConfig, t: Target, port: str, params: Params,
     stack.callback(transport.close)
     if wrap is not None:
         transport = wrap(transport)
-    if t.faults is not None and t.faults.active:
-        transport = FaultyTransport(transport, t.faults)
+    faulty = None
+    link_events = any(e.link is not None for e in run.scenario.events)
+    if (t.faults is not None and t.faults.active) or link_events:
+        transport = faulty = FaultyTransport(transport, t.faults or FaultConfig())
     ep = SerialEndpoint(Link(transport), port, t.kind, 1.0 / run.vehicle.sampling.rate_hz,
-                        check_alive)
+                        check_alive, faulty)
     try:
         ep.handshake(params, strict=t.elf is None)  # a team's own firmware has its own params
     except RunError as e:
