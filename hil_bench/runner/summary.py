@@ -77,7 +77,8 @@ FINAL_WINDOW_S = 1.0  # the final mean pitch: over the run's last second
 
 
 def event_figures(arr: np.ndarray, rate_hz: float, log: list[dict[str, Any]],
-                  link_events: list[dict[str, Any]] | None) -> dict[str, Any]:
+                  link_events: list[dict[str, Any]] | None,
+                  fall_time: float | None) -> dict[str, Any]:
     """The events' log and the figures about them that [expect] may name: the worst time
     to the MCU's failsafe after a link event (HIL), the recovery after the last event."""
     out: dict[str, Any] = {"events": log}
@@ -96,6 +97,8 @@ def event_figures(arr: np.ndarray, rate_hz: float, log: list[dict[str, Any]],
         last = fired[-1]
         end = last["end_sample"] if last["end_sample"] is not None else last["sample"]
         out["recovered_within_s"], why = _recovery(arr["pitch"], end, rate_hz)
+        if fall_time is not None:
+            out["recovered_within_s"], why = None, f"it fell at {fall_time:.2f} s"
         if why:
             out["recovered_within_s_why"] = why
     return out
