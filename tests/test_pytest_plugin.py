@@ -30,8 +30,8 @@ def test_the_example_passes_on_each_target(tmp_path, root, target):
     project = team_project(tmp_path, root)
     res = pytest_in(project, "--hil-target", target, "--junitxml", str(tmp_path / "j.xml"))
     assert res.returncode == 0, res.stdout + res.stderr
-    assert "5 passed, 1 skipped" in res.stdout  # the hardware test needs --hil-port
-    assert 'tests="6"' in (tmp_path / "j.xml").read_text()
+    assert "7 passed, 1 skipped" in res.stdout  # the hardware test needs --hil-port
+    assert 'tests="8"' in (tmp_path / "j.xml").read_text()
 
 
 def test_a_failing_run_reports_its_summary_and_directory(tmp_path, root):
