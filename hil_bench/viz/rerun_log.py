@@ -52,6 +52,7 @@ SERIES: list[tuple[str, str, float, str]] = [
     ("cycles/control_step", "fw_cycles", 1.0, "control step [cycles]"),
     ("disturbance/lean_torque", "lean_torque", 1.0, "rider lean torque [N m]"),
     ("disturbance/push_force", "push_force", 1.0, "push [N]"),
+    ("disturbance/active_faults", "active_faults", 1.0, "active fault bits (docs/faults.md)"),
 ]
 PANELS = list(dict.fromkeys(path.split("/")[0] for path, *_ in SERIES))
 TIMELINE = "plant_time"
