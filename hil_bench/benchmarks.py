@@ -15,15 +15,20 @@ import tempfile
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from hil_bench.config import load_run
+from hil_bench.config import RunConfig, load_run
 from hil_bench.link.protocol import DEFAULT_BAUD
+
+if TYPE_CHECKING:
+    from hil_bench.api import Result
+    from hil_bench.vmcu import StepProfile
 
 BAUDS = (115_200, 250_000, 500_000, 1_000_000)
 RAM_SIZE = 2048  # ATmega328P SRAM
+PROFILE_PREDICT_DELAYS = (0, 2)  # the paper's predictor, and the delay-aware one for d = 2
 
 
 def _median_rate(fn: Callable[[], int], repeats: int) -> float:
@@ -131,28 +136,74 @@ def _sizes(elf: Path) -> tuple[int, int]:
     return sec[".text"] + sec[".data"], sec[".data"] + sec[".bss"] + sec.get(".noinit", 0)
 
 
+def _profiled_run(run: RunConfig) -> tuple[Result, list[StepProfile], Path]:
+    """A lockstep run of ``run`` against its firmware in a virtual MCU with the cycle profile
+    on (the run opens it as a board on a port); the run, the profile's steps and the ELF."""
+    from hil_bench.api import run_config
+    from hil_bench.runner.targets import firmware_for
+    from hil_bench.vmcu import VirtualMCU, read_profile
+
+    elf = firmware_for(run, DEFAULT_BAUD)
+    with tempfile.TemporaryDirectory(prefix="hil-bench-profile-") as tmp:
+        path = Path(tmp) / "profile.txt"
+        with VirtualMCU(elf, mode="lockstep", profile=path) as mcu:
+            res = run_config(run, target=mcu.port, mode="lockstep")
+        return res, read_profile(path), elf
+
+
+def _p50_max(v: np.ndarray) -> dict[str, float]:
+    return {"p50": float(np.median(v)), "max": float(v.max())}
+
+
+def stage_profile(steps: list[StepProfile], actuate: np.ndarray) -> dict[str, Any]:
+    """Cycles per stage (median and max over the steps, by hil_bench.core.STAGES name), of
+    the whole marked step, and what the firmware's Timer1 count in ACTUATE adds to the
+    marked step, step by step: the call, the function's entry and exit, the timer reads,
+    an interrupt landing outside the marks, and Timer1's 8-cycle resolution."""
+    from hil_bench.core import STAGES
+
+    total = np.array([s.total for s in steps])
+    out: dict[str, Any] = {"steps": len(steps), "stages": {}}
+    for name, num in STAGES.items():
+        if num == STAGES["end"]:
+            continue
+        v = np.array([s.stages.get(num, 0) for s in steps])
+        out["stages"][name] = {**_p50_max(v), "share": float(np.median(v) / np.median(total))}
+    out["marked"] = _p50_max(total)
+    out["actuate"] = _p50_max(actuate)
+    # per step, so only when every control step has its line (no reset, no cut-off step)
+    if len(steps) == len(actuate):
+        d = actuate - total
+        out["actuate_minus_marked"] = {"min": float(d.min()), **_p50_max(d)}
+    return out
+
+
 def bench_firmware(duration: float = 10.0) -> dict[str, Any]:
     """Control-step cycles over paper-delay2 closed loop in lockstep, flash, RAM, stack
-    high-water mark, and the virtual MCU's lockstep speed for the 100 Hz loop."""
-    from hil_bench.api import run_config
-
-    res = run_config(load_run("paper-delay2", duration_s=duration), target="vmcu",
-                     mode="lockstep")
-    s = res.summary
-    cycles = res.arrays["fw_cycles"].astype(float)
-    period_cycles = s["firmware"]["f_cpu"] / s["rate_hz"]
-    flash, ram = _sizes(Path(s["firmware"]["elf"]))
-    stack_free = (s["mcu_status"] or {}).get("stack_free")
-    return {
-        "cycles_p50": float(np.median(cycles)),
-        "cycles_max": float(cycles.max()),
-        "cycles_share_of_period_max": float(cycles.max()) / period_cycles,
-        "flash_bytes": flash,
-        "static_ram_bytes": ram,
-        "stack_high_water_bytes": None if stack_free is None else RAM_SIZE - ram - stack_free,
-        "lockstep_x_realtime": s["duration_s"] / s["wall_s"],  # the loop, not start-up
-        "fell": s["fell"],
-    }
+    high-water mark, and the virtual MCU's lockstep speed for the 100 Hz loop; the cycle
+    profile of the step by stage with the paper's predictor (predict_delay 0) and with the
+    delay-aware one (predict_delay 2)."""
+    out: dict[str, Any] = {"profile": {}}
+    for pd in PROFILE_PREDICT_DELAYS:
+        res, steps, elf = _profiled_run(load_run("paper-delay2", duration_s=duration,
+                                                 predict_delay=pd))
+        s = res.summary
+        cycles = res.arrays["fw_cycles"].astype(float)
+        period_cycles = s["firmware"]["f_cpu"] / s["rate_hz"]
+        out["profile"][str(pd)] = stage_profile(steps, cycles)
+        figures = {"cycles_p50": float(np.median(cycles)), "cycles_max": float(cycles.max()),
+                   "cycles_share_of_period_max": float(cycles.max()) / period_cycles,
+                   "fell": s["fell"]}
+        if pd:
+            out[f"predict_delay_{pd}"] = figures
+            continue
+        flash, ram = _sizes(elf)
+        stack_free = (s["mcu_status"] or {}).get("stack_free")
+        out.update(figures, flash_bytes=flash, static_ram_bytes=ram,
+                   stack_high_water_bytes=None if stack_free is None
+                   else RAM_SIZE - ram - stack_free,
+                   lockstep_x_realtime=s["duration_s"] / s["wall_s"])  # the loop, not start-up
+    return out
 
 
 # --- real time ------------------------------------------------------------------------

@@ -22,6 +22,10 @@ from hil_bench.plant.sensors import SensorFrame
 
 MODES = MODE_CODES  # HIL_MODE_*
 MOTOR_SERIES, MOTOR_PM = 0, 1  # HIL_MOTOR_*
+# HIL_STAGE_*: the stages of a control step, in the order it runs them, as the firmware
+# marks them for the cycle profile (docs/firmware.md); 0 ends the step.
+STAGES = {"end": 0, "tdc": 1, "estimator": 2, "predictor": 3, "upper": 4, "motor": 5,
+          "output": 6}
 
 
 class Params(C.Structure):
@@ -115,6 +119,7 @@ CONSTANTS = {
     "HIL_MOTOR_PM": MOTOR_PM,
     "HIL_DUTY_FULL_SCALE": DUTY_FULL_SCALE,
     **{f"HIL_FLAG_{f.name}": int(f) for f in Flag},
+    **{f"HIL_STAGE_{k.upper()}": v for k, v in STAGES.items()},
 }
 
 

@@ -44,6 +44,30 @@ _REPORT_RE = re.compile(
 _READY_RE = re.compile(r"UART0 on (?P<pty>/\S+)")
 _ERROR_PREFIX = "hil-vmcu: error: "
 
+
+@dataclass(frozen=True)
+class StepProfile:
+    """One control step of a --profile file (sim/vmcu_prof.c): the cycle of its first
+    mark, its cycles from there to its end mark, and the cycles of each stage by number
+    (hil_bench.core.STAGES names them)."""
+
+    start_cycle: int
+    total: int
+    stages: dict[int, int]
+
+
+def read_profile(path: str | os.PathLike[str]) -> list[StepProfile]:
+    """The steps of a profile hil-vmcu wrote (``VirtualMCU(profile=path)``), in order."""
+    steps = []
+    for line in Path(path).read_text().splitlines():
+        if not line.strip() or line.startswith("#"):
+            continue
+        start, total, *stages = line.split()
+        pairs = (s.split(":") for s in stages)
+        steps.append(StepProfile(int(start), int(total), {int(k): int(v) for k, v in pairs}))
+    return steps
+
+
 @dataclass(frozen=True)
 class VmcuReport:
     """The exit report of hil-vmcu: emulated cycles and speed relative to real time."""
@@ -111,6 +135,8 @@ class VirtualMCU:
     bootloader (bootloaders time out on the MCU's clock). ``bootloader`` is a board name
     (uno, nano, nano-old) or a HEX path; without ``elf`` the application flash is empty.
     ``link`` is the symlink to the pty (a temporary path if None); ``port`` gives it.
+    ``profile`` is a file for the cycle profile of the firmware's marked stages, written as
+    it runs and complete once it has stopped (``read_profile``; docs/vmcu.md).
 
     Failures become errors: UserError (exit code 2) for what the user can fix (no ELF, an
     ELF for another MCU), RunError (exit code 1) when the virtual MCU dies or the firmware
@@ -133,6 +159,7 @@ class VirtualMCU:
         reset_on_open: bool | None = None,
         flash_out: str | os.PathLike[str] | None = None,
         cycles: int | None = None,
+        profile: str | os.PathLike[str] | None = None,
         verbose: bool = False,
         echo_stderr: bool = False,
         start_timeout: float = 10.0,
@@ -155,6 +182,7 @@ class VirtualMCU:
         self.reset_on_open = reset_on_open
         self.flash_out = Path(flash_out) if flash_out is not None else None
         self.cycles = cycles
+        self.profile = Path(profile) if profile is not None else None
         self.verbose = verbose
         self.echo_stderr = echo_stderr
         self.start_timeout = start_timeout
@@ -215,6 +243,8 @@ class VirtualMCU:
             args += ["--flash-out", str(self.flash_out)]
         if self.cycles is not None:
             args += ["--cycles", str(int(self.cycles))]
+        if self.profile is not None:
+            args += ["--profile", str(self.profile)]
         if self.verbose:
             args.append("--verbose")
         if self.link is not None:

@@ -46,6 +46,7 @@
 #include "vmcu_args.h"
 #include "vmcu_load.h"
 #include "vmcu_pace.h"
+#include "vmcu_prof.h"
 #include "vmcu_pty.h"
 
 #define OP_SLEEP  0x9588u
@@ -194,6 +195,7 @@ static void finish(int code, const char *fmt, ...) __attribute__((noreturn, form
 static void finish(int code, const char *fmt, ...)
 {
 	pump_io(); /* last bytes out */
+	close_profile();
 	report();
 	if (g.flash_out && g.avr && g.avr->flash)
 		write_flash_hex(g.flash_out);
@@ -244,6 +246,7 @@ int main(int argc, char **argv)
 	find_uart();
 	setup_pacing();
 	setup_vcd();
+	setup_profile();
 	if (g.bootloader && g.avr->reset_flags.extrf.reg)
 		avr_regbit_set(g.avr, g.avr->reset_flags.extrf); /* as after a DTR pulse */
 

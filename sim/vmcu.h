@@ -7,6 +7,7 @@
  *   vmcu_pty.c    the pty bridge: UART0 <-> queues <-> pty, the link, the signals
  *   vmcu_pace.c   emulated time against wall time: realtime pacing, lockstep steps
  *   vmcu_load.c   the AVR and its flash: ELF checks, Intel HEX in and out, bootloader
+ *   vmcu_prof.c   the cycle profile of the firmware's marked stages (--profile)
  */
 #ifndef VMCU_H
 #define VMCU_H
@@ -30,7 +31,7 @@ enum { MODE_REALTIME, MODE_LOCKSTEP };
 
 struct vmcu {
 	/* options */
-	const char *elf, *bootloader, *mcu, *link, *vcd_path, *flash_out;
+	const char *elf, *bootloader, *mcu, *link, *vcd_path, *flash_out, *profile_path;
 	uint32_t freq;
 	int mode;
 	int gdb_port;

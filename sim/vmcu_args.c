@@ -33,6 +33,8 @@ static void usage(FILE *f)
 	      "  --vcd FILE          VCD trace: UART0 bytes and ports B, C, D\n"
 	      "  --gdb PORT          GDB server on PORT (starts halted, waiting for gdb)\n"
 	      "  --flash-out FILE    write the flash contents as Intel HEX on exit\n"
+	      "  --profile FILE      cycles of the firmware's control step by stage, from its\n"
+	      "                      marks in GPIOR0, one step a line (docs/vmcu.md)\n"
 	      "  --cycles N          stop after N emulated cycles\n"
 	      "  --exit-with-parent  stop when the process that started this one dies\n"
 	      "  -v, --verbose       show simavr's messages and port events\n"
@@ -55,6 +57,7 @@ void parse_args(int argc, char **argv)
 		O_VCD,
 		O_GDB,
 		O_FLASHOUT,
+		O_PROFILE,
 		O_CYCLES,
 		O_PARENT
 	};
@@ -71,6 +74,7 @@ void parse_args(int argc, char **argv)
 		{"vcd", required_argument, 0, O_VCD},
 		{"gdb", required_argument, 0, O_GDB},
 		{"flash-out", required_argument, 0, O_FLASHOUT},
+		{"profile", required_argument, 0, O_PROFILE},
 		{"cycles", required_argument, 0, O_CYCLES},
 		{"exit-with-parent", no_argument, 0, O_PARENT},
 		{"verbose", no_argument, 0, 'v'},
@@ -116,6 +120,7 @@ void parse_args(int argc, char **argv)
 			break;
 		}
 		case O_FLASHOUT: g.flash_out = optarg; break;
+		case O_PROFILE: g.profile_path = optarg; break;
 		case O_CYCLES:
 			g.cycle_limit = strtoull(optarg, &end, 10);
 			if (*end || !g.cycle_limit)

@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import json
 import re
 import subprocess
+import tempfile
 import time
 from pathlib import Path
 
@@ -12,11 +14,11 @@ import pytest
 
 from hil_bench.api import run_config
 from hil_bench.config import load_run
-from hil_bench.core import params_for_run, params_hash
+from hil_bench.core import STAGES, params_for_run, params_hash
 from hil_bench.link import Actuate, Flag, Link, Sensor, Status, StatusRequest, open_transport
 from hil_bench.link.protocol import PROTOCOL_VERSION, ErrorCode, encode_frame
 from hil_bench.plant import Plant
-from hil_bench.vmcu import VirtualMCU
+from hil_bench.vmcu import VirtualMCU, read_profile
 
 ELF = Path(__file__).resolve().parent.parent / "firmware" / "build" / "avr" / "hil_fw.elf"
 BAUD = 500_000
@@ -83,6 +85,66 @@ def test_closed_loop_lockstep_round_trips_keep_the_vehicle_up(firmware):
     assert 0 < status.stack_free < 2048
     print(f"\ncontrol step cycles: median {np.median(cycles):.0f}, max {max(cycles)}; "
           f"stack never used: {status.stack_free} bytes")
+
+
+# What ACTUATE's Timer1 count adds to the marked step: the call, hil_ctrl_step's entry and
+# exit, the two timer reads (~120 cycles together), Timer1's 8-cycle resolution, and an
+# interrupt (the 1 ms tick: ~60 cycles) that lands outside the marks.
+MARKS_TO_ACTUATE_MAX = 300
+
+
+def test_cycle_profile_times_every_stage_of_the_real_control_step(firmware):
+    """The production firmware's stage marks, timed by the virtual MCU's --profile over 2 s
+    of paper-delay2 closed loop in lockstep: one profiled step per SENSOR, every stage in
+    it with cycles of its own, and the stages add up to what the firmware's Timer1 reports
+    in ACTUATE for the same step, less the call around them."""
+    run = load_run("paper-delay2", duration_s=2.0)
+    plant = Plant(run)
+    cycles = []
+    with tempfile.TemporaryDirectory(prefix="hil-test-profile-") as tmp:
+        path = Path(tmp) / "profile.txt"
+        with VirtualMCU(firmware, mode="lockstep", profile=path) as mcu:
+            link = Link(open_transport(mcu.port, BAUD))
+            try:
+                link.hello()
+                for k in range(run.steps):
+                    link.send(sensor_msg(k, plant.sense()))
+                    a = link.recv_type(Actuate, 2.0).msg
+                    cycles.append(a.cycles)
+                    plant.advance(a.duty_l, a.duty_r)
+            finally:
+                link.close()
+        steps = read_profile(path)
+    assert mcu.returncode == 0 and not mcu.running and not Path(mcu.port).exists()
+    assert not plant.fell and len(steps) == len(cycles) == run.steps
+    stages = {v for k, v in STAGES.items() if k != "end"}
+    for s, c in zip(steps, cycles, strict=True):
+        assert set(s.stages) == stages and min(s.stages.values()) > 0, s
+        assert sum(s.stages.values()) == s.total
+        assert 0 < c - s.total <= MARKS_TO_ACTUATE_MAX, (c, s)
+    diff = [c - s.total for s, c in zip(steps, cycles, strict=True)]
+    med = {k: int(np.median([s.stages[v] for s in steps])) for k, v in STAGES.items() if v}
+    print(f"\nstage medians {med}; ACTUATE - marked step {min(diff)}..{max(diff)} cycles")
+
+
+def test_bench_firmware_prints_the_profile_for_both_predictors(tmp_path, run_cli):
+    """`hil-bench bench --only firmware` profiles the step with predict_delay 0 and 2 and
+    prints the stage table; each further period of prediction is one more RK4 step."""
+    from hil_bench.commands.bench import STAGE_LABELS
+
+    res = run_cli("bench", "--only", "firmware", "--quick", "--out", str(tmp_path / "b"),
+                  timeout=300)
+    assert res.returncode == 0, res.stderr
+    assert all(label in res.stdout for label in STAGE_LABELS.values()), res.stdout
+    prof = json.loads((tmp_path / "b" / "bench.json").read_text())["firmware"]["profile"]
+    assert set(prof) == {"0", "2"}
+    for p in prof.values():
+        assert 0 < p["actuate_minus_marked"]["min"] <= p["actuate_minus_marked"]["max"] \
+            <= MARKS_TO_ACTUATE_MAX
+        assert all(v["p50"] > 0 for v in p["stages"].values())
+    pred = [prof[d]["stages"]["predictor"]["p50"] for d in ("0", "2")]
+    assert 2.5 < pred[1] / pred[0] < 3.2  # 1 + 2 RK4 steps, and the model at the estimate
+    print(f"\n{res.stdout.split('Cycle profile', 1)[1]}")
 
 
 def test_firmware_duties_equal_the_host_build_on_a_recorded_sequence(firmware):

@@ -12,6 +12,7 @@ import socket
 import statistics
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -285,3 +286,30 @@ def test_reset_on_open_like_a_board(fw: Path) -> None:
         with open_port(mcu.port) as ser:
             again = ticks(ser)
     assert first >= 40 and again <= 11, (first, again)
+
+
+def test_profile_gives_each_stage_the_cycles_up_to_the_next_mark(fw: Path) -> None:
+    """--profile: the ticks firmware's 'M' writes stages 1, 2, 1, 0 to GPIOR0 with exact
+    delays of 1000, 3000 and 500 cycles between them, interrupts off (sim/testfw); each stage
+    gets its delays plus its marks (1-2 cycles each), a stage marked twice both of its."""
+    with tempfile.TemporaryDirectory(prefix="hil-test-profile-") as tmp:
+        path = Path(tmp) / "profile.txt"
+        with VirtualMCU(fw / "ticks.elf", profile=path) as mcu, open_port(mcu.port) as ser:
+            for _ in range(3):
+                assert roundtrip(ser, b"M") == b"M"
+        steps = vmcu.read_profile(path)
+        summary = [ln for ln in path.read_text().splitlines() if ln.startswith("# total")]
+    assert mcu.returncode == 0 and not mcu.running
+    assert len(steps) == 3 and steps[0].start_cycle < steps[1].start_cycle < steps[2].start_cycle
+    for s in steps:
+        assert set(s.stages) == {1, 2}, s
+        assert 1502 <= s.stages[1] <= 1506 and 3001 <= s.stages[2] <= 3003, s
+        assert s.total == s.stages[1] + s.stages[2]
+    assert len(summary) == 1 and summary[0].split()[2] == "3"  # "# total STEPS MEAN MIN MAX"
+    print(f"\nprofile of 'M': {steps[0]}")
+
+
+def test_profile_to_an_unwritable_path_is_a_user_error(fw: Path, tmp_path: Path) -> None:
+    with pytest.raises(UserError, match="cannot write the profile") as e:
+        VirtualMCU(fw / "echo.elf", profile=tmp_path / "no-such-dir" / "p.txt").start()
+    assert e.value.code == 2

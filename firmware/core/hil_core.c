@@ -17,6 +17,14 @@
 
 #define HIL_PI 3.14159265f
 
+/* HIL_MARK(stage): the step enters a stage (HIL_STAGE_*, hil_core.h). The AVR build defines
+ * it (avr/hil_mark.h, put in front of every source by the Makefile) as one write to GPIOR0,
+ * which the virtual MCU's --profile times, so the firmware that is profiled is the one that
+ * ships. Elsewhere it is nothing. */
+#ifndef HIL_MARK
+#define HIL_MARK(stage) ((void)0)
+#endif
+
 /* hil_params_hash() hashes the raw bytes: there must be no padding (the uint8 fields
  * come last, after the floats). */
 typedef char hil_params_has_no_padding
@@ -287,6 +295,7 @@ static void estimate(hil_ctrl_t *c, const hil_sensor_t *s, float rate, float xdd
 
 void hil_ctrl_step(hil_ctrl_t *c, const hil_sensor_t *s, hil_output_t *out)
 {
+	HIL_MARK(HIL_STAGE_TDC);
 	const hil_params_t *p = c->p;
 	const hil_model_t *k = &c->k;
 	const float rate = (float)s->gyro * k->gyro_scale;
@@ -309,6 +318,7 @@ void hil_ctrl_step(hil_ctrl_t *c, const hil_sensor_t *s, hil_output_t *out)
 		c->h_hat += p->tdc_alpha * (h_raw - c->h_hat);
 		c->h_hat = clampf(c->h_hat, -p->h_max, p->h_max);
 	}
+	HIL_MARK(HIL_STAGE_ESTIMATOR);
 	/* Axle acceleration over [k-1, k] from the model, with h_hat read as a torque on the body
 	 * (which moves the axle by -m12/m11 of what it does to the pitch). The sine and cosine
 	 * are the previous estimate's, from the last step. */
@@ -322,6 +332,7 @@ void hil_ctrl_step(hil_ctrl_t *c, const hil_sensor_t *s, hil_output_t *out)
 	out->speed = c->speed;
 	const float h = use_tdc ? p->tdc_gain * c->h_hat : 0.0f;
 
+	HIL_MARK(HIL_STAGE_PREDICTOR);
 	/* MPC: predict over the 1 + predict_delay periods until the new command acts. The
 	 * torque acting over period j was issued predict_delay - j samples before k-1. The
 	 * model at the estimated state is kept for the next step (TDC, estimator). */
@@ -343,6 +354,7 @@ void hil_ctrl_step(hil_ctrl_t *c, const hil_sensor_t *s, hil_output_t *out)
 		}
 		rk4(k, &anchor, st, k1, tau_j, h, p->T);
 	}
+	HIL_MARK(HIL_STAGE_UPPER);
 	trig_near(&anchor, st[TH], &sn, &cs);
 	affine(k, st, sn, cs, &fx, &bx, &f, &b);
 	const float accel_des = -(p->k_pitch * st[TH] + p->k_rate * st[THD] + p->k_speed * st[XD]);
@@ -357,6 +369,7 @@ void hil_ctrl_step(hil_ctrl_t *c, const hil_sensor_t *s, hil_output_t *out)
 	out->tau_mpc = tau_mpc;
 	out->h_hat = c->h_hat;
 
+	HIL_MARK(HIL_STAGE_MOTOR);
 	if (p->mode == HIL_MODE_NONE || fabsf(c->pitch) > p->tilt_cutoff) {
 		if (p->mode != HIL_MODE_NONE)
 			flags |= HIL_FLAG_TILT_CUTOFF;
@@ -382,6 +395,7 @@ void hil_ctrl_step(hil_ctrl_t *c, const hil_sensor_t *s, hil_output_t *out)
 			flags |= HIL_FLAG_SATURATED;
 		}
 	}
+	HIL_MARK(HIL_STAGE_OUTPUT);
 	c->i_prev = i_cmd;
 	hist_push(c, tau);
 	c->prev_fx = fx_now;
@@ -398,6 +412,7 @@ void hil_ctrl_step(hil_ctrl_t *c, const hil_sensor_t *s, hil_output_t *out)
 	out->flags = flags;
 	out->duty[0] = (int16_t)lroundf(duty * (float)HIL_DUTY_FULL_SCALE);
 	out->duty[1] = out->duty[0];
+	HIL_MARK(HIL_STAGE_END);
 }
 
 uint32_t hil_params_hash(const hil_params_t *p)

@@ -40,6 +40,17 @@ extern "C" {
 #define HIL_FLAG_TILT_CUTOFF 0x04u /* |pitch estimate| beyond tilt_cutoff: motors off */
 #define HIL_FLAG_FAILSAFE    0x08u /* set by the firmware when frames stop (not by the core) */
 
+/* Stages of hil_ctrl_step, in the order it runs them, for the cycle profile: the AVR build
+ * marks each stage's start by writing its number to GPIOR0 (HIL_MARK in hil_core.c), and
+ * the virtual MCU's --profile counts the cycles between marks (docs/firmware.md). */
+#define HIL_STAGE_END       0u /* the step is over */
+#define HIL_STAGE_TDC       1u /* h_hat: the pitch dynamics the model missed over [k-1, k] */
+#define HIL_STAGE_ESTIMATOR 2u /* pitch, rate and speed from the sensors */
+#define HIL_STAGE_PREDICTOR 3u /* RK4 over the 1 + predict_delay periods until the command acts */
+#define HIL_STAGE_UPPER     4u /* desired pitch acceleration and its torque, TDC's correction */
+#define HIL_STAGE_MOTOR     5u /* torque -> current -> voltage -> duty */
+#define HIL_STAGE_OUTPUT    6u /* history, state for the next step, duty in Q15 */
+
 /* Parameters, all SI units. Filled from config/ (the one source of truth). */
 typedef struct {
 	/* The controller's model of the vehicle (paper Table 1; the plant may differ). */

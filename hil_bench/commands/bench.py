@@ -9,6 +9,7 @@ import math
 import os
 import platform
 import sys
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -57,6 +58,9 @@ def table(r: dict[str, Any]) -> str:
         f = r["firmware"]
         rows += [("control step, median / max [cycles]",
                   f"{_f(f['cycles_p50'])} / {_f(f['cycles_max'])}", "<= 48,000"),
+                 *[(f"control step with predict_delay {k.rsplit('_', 1)[1]}, median / max "
+                    "[cycles]", f"{_f(v['cycles_p50'])} / {_f(v['cycles_max'])}", "")
+                   for k, v in f.items() if k.startswith("predict_delay_")],
                  ("flash [bytes]", _f(f["flash_bytes"]), "<= 16,384"),
                  ("static RAM [bytes]", _f(f["static_ram_bytes"]), "<= 1,024"),
                  ("stack high-water mark [bytes]", _f(f["stack_high_water_bytes"]), ""),
@@ -109,6 +113,44 @@ def table(r: dict[str, Any]) -> str:
     lines = [f"Measured {m['date']} on {m['platform']}, {m['cpus']} CPUs, Python {m['python']}.",
              "", "| figure | measured | target |", "|---|---|---|"]
     lines += [f"| {a} | {b} | {c} |" for a, b, c in rows]
+    if "firmware" in r and r["firmware"].get("profile"):
+        lines += ["", profile_table(r["firmware"]["profile"]).rstrip("\n")]
+    return "\n".join(lines) + "\n"
+
+
+STAGE_LABELS = {
+    "tdc": "TDC estimate h_hat (gyro rate and its difference)",
+    "estimator": "estimator (acceleration compensation, complementary filter, speed)",
+    "predictor": "predictor (model at the estimate, RK4 over 1 + predict_delay periods)",
+    "upper": "upper layer (model at the prediction, desired acceleration, torque, TDC term)",
+    "motor": "motor inversion (current, limit, voltage, duty)",
+    "output": "output (torque history, state for the next step, duty in Q15)",
+}
+
+
+def profile_table(profile: dict[str, Any]) -> str:
+    """The control step's cycles by stage (benchmarks.stage_profile), one pair of columns per
+    predictor setting: median / max, and the stage's share of the median step."""
+    pds = list(profile)
+
+    def pm(v: dict[str, float] | None, keys: tuple[str, ...] = ("p50", "max")) -> str:
+        return "-" if v is None else " / ".join(_f(v[k]) for k in keys)
+
+    def row(label: str, cell: Callable[[dict[str, Any]], tuple[str, str]]) -> str:
+        return f"| {label} | " + " | ".join(" | ".join(cell(profile[d])) for d in pds) + " |"
+
+    lines = ["Cycle profile of the control step (simavr; stage marks in GPIOR0, "
+             "hil-vmcu --profile):", "",
+             "| stage | " + " | ".join(f"predict_delay {d}: median / max | share"
+                                     for d in pds) + " |",
+             "|---" * (1 + 2 * len(pds)) + "|"]
+    for name, label in STAGE_LABELS.items():
+        lines.append(row(label, lambda p, n=name: (pm(p["stages"][n]),
+                                                    f"{100 * p['stages'][n]['share']:.0f} %")))
+    lines += [row("**marked step** (first mark to the last)", lambda p: (pm(p["marked"]), "")),
+              row("ACTUATE cycles (Timer1, the same steps)", lambda p: (pm(p["actuate"]), "")),
+              row("ACTUATE minus marked step, per step: min / median / max",
+                  lambda p: (pm(p.get("actuate_minus_marked"), ("min", "p50", "max")), ""))]
     return "\n".join(lines) + "\n"
 
 

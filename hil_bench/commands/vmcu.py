@@ -47,6 +47,9 @@ def register(sub: Any) -> None:
         help="lockstep: emulated time from one burst of input to the next (default 10)",
     )
     p.add_argument("--flash-out", type=Path, help="save the flash as Intel HEX on exit")
+    p.add_argument("--profile", type=Path,
+                   help="write the control step's cycles by stage (the firmware's marks in "
+                   "GPIOR0), one step a line")
     p.add_argument("-v", "--verbose", action="store_true", help="show simavr's messages")
     p.set_defaults(func=cmd_vmcu)
 
@@ -65,6 +68,7 @@ def cmd_vmcu(args: argparse.Namespace) -> int:
         gdb_port=args.gdb,
         step_ms=args.step_ms,
         flash_out=args.flash_out,
+        profile=args.profile,
         verbose=args.verbose,
         echo_stderr=args.verbose,
     )

@@ -10,6 +10,7 @@
  *                'T' -> 'T' and the tick count (uint32, little-endian)
  *                'B' -> 'B', then busy: the main loop no longer sleeps (spins on work)
  *                'I' -> 'I', then idle again: sleep between interrupts
+ *                'M' -> stage marks in GPIOR0 for --profile (marks() says which), then 'M'
  *              every other byte is echoed.
  *   -DCRASH    sends "X" and then jumps into erased flash (what a smashed stack or a bad
  *              function pointer does on a real board).
@@ -110,6 +111,23 @@ static void timer_init(void)
 	TIMSK2 = _BV(OCIE2A);
 	TCCR2B = _BV(CS22); /* clk/64 */
 }
+
+/* One profiled "step" of known length: stage 1 for 1000 cycles, stage 2 for 3000, stage 1
+ * again for 500, then the end mark. Interrupts are off, so each stage takes its delay plus
+ * its mark: an out, 1 cycle (an ldi more, if the compiler does not keep the number in a
+ * register). */
+static void marks(void)
+{
+	cli();
+	GPIOR0 = 1;
+	__builtin_avr_delay_cycles(1000);
+	GPIOR0 = 2;
+	__builtin_avr_delay_cycles(3000);
+	GPIOR0 = 1;
+	__builtin_avr_delay_cycles(500);
+	GPIOR0 = 0;
+	sei();
+}
 #endif
 
 /* Sleep unless something arrived: the check and the sleep are atomic (sei; sleep). */
@@ -163,6 +181,8 @@ int main(void)
 					put((uint8_t)(t >> (8u * i)));
 				continue;
 			}
+			if (c == 'M')
+				marks();
 			if (c == 'B')
 				busy = 1;
 			else if (c == 'I')
