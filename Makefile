@@ -5,7 +5,7 @@ PY := .venv/bin/python
 RUN_DIR ?= runs/latest
 FUZZ_SECONDS ?= 10
 
-.PHONY: setup run test lint reproduce robustness bench clean
+.PHONY: setup run test lint reproduce robustness faults bench clean
 setup:
 	@bash scripts/bootstrap.sh
 	@$(MAKE) -s -C firmware host
@@ -33,6 +33,13 @@ reproduce: setup
 robustness: setup
 	rm -rf runs/robustness
 	QT_QPA_PLATFORM=offscreen $(PY) scripts/robustness.py
+
+# The fault table: every plant fault kind under the paper's controller, fixed cases and
+# threshold sweeps in 10 s and 30 s runs (a Dask sweep of ~1,800 SIL runs, about a minute
+# on 2 cores), then docs/faults.md and its figure. Results are kept in runs/faults (resumed).
+faults: setup
+	rm -rf runs/faults
+	QT_QPA_PLATFORM=offscreen $(PY) scripts/fault_table.py
 
 bench: setup
 	$(PY) -m hil_bench bench --out runs/bench
