@@ -78,7 +78,8 @@ def test_c_model_agrees_with_the_python_plant():
 
 def test_upper_layer_torque_gives_the_pitch_acceleration_it_asked_for():
     """Inverse dynamics: at the predicted state, the torque the MPC demands produces, in the
-    plant model, the desired pitch acceleration."""
+    plant model, the desired pitch acceleration (within 0.5 %: the core carries its model
+    from the estimate to the prediction by the upright gradient)."""
     run = load_run("paper-nodelay", controller="mpc")
     core, plant = Core(params_for_run(run)), Plant(run)
     plant.y = (0.0, math.radians(3.0), 0.2, 0.1, 0.0, 0.0)
@@ -87,7 +88,7 @@ def test_upper_layer_torque_gives_the_pitch_acceleration_it_asked_for():
         out = core.step(plant.sense())
         pred = (0.0, out.pred_pitch, out.pred_speed, out.pred_rate)
         _, thdd = _plant_accel(plant.params, pred, out.tau_mpc)
-        assert thdd == pytest.approx(out.accel_des, rel=1e-3, abs=1e-3)
+        assert thdd == pytest.approx(out.accel_des, rel=5e-3, abs=1e-3)
         checked += abs(out.accel_des) > 0.1
         plant.advance(out.duty[0], out.duty[1])
     assert checked > 10
@@ -176,3 +177,27 @@ def test_params_hash_agrees_between_python_and_c():
             assert lib.hil_params_hash(ctypes.byref(p)) == params_hash(p)
             hashes.add(params_hash(p))
     assert len(hashes) == 4  # mode and delay change it; the plant-only mismatch does not
+
+
+@pytest.mark.parametrize("deg", [0.0, 3.0, -7.0, 30.0, -44.0, 46.0, 89.0, 120.0, -135.0, 179.0])
+def test_the_cores_own_atan2_gives_the_start_up_pitch(deg):
+    """At power-up the accelerometer alone gives the pitch, by the core's atan2 of basic
+    float operations (the same bits on the AVR): within float precision of the true angle."""
+    core = Core(params_for_run(load_run("paper-nodelay")))
+    th = math.radians(deg)
+    out = core.step(SensorFrame(gyro=0, acc_x=round(-8000 * math.sin(th)),
+                                acc_z=round(8000 * math.cos(th)), enc_l=0, enc_r=0))
+    want = math.atan2(8000 * math.sin(th), 8000 * math.cos(th))
+    assert out.pitch == pytest.approx(want, abs=2e-4)  # the counts' rounding: 1/8000 rad
+
+
+def test_the_cores_sine_and_cosine_hold_far_from_upright():
+    """The model's trig from basic operations (half angles past 0.5 rad) against the
+    plant's, at pitches up to 80 deg."""
+    run = load_run("paper-nodelay")
+    core, pp = Core(params_for_run(run)), Plant(run).params
+    for th in np.radians([-80.0, -45.0, -29.0, 0.3, 35.0, 60.0, 80.0]):
+        fx, bx, f, b = core.model_affine((0.0, float(th), 0.5, -0.4))
+        xdd, thdd = _plant_accel(pp, (0.0, float(th), 0.5, -0.4), 10.0)
+        assert fx + bx * 10.0 == pytest.approx(xdd, rel=1e-5, abs=1e-5)
+        assert f + b * 10.0 == pytest.approx(thdd, rel=1e-5, abs=1e-5)

@@ -129,7 +129,7 @@ def test_cycle_profile_times_every_stage_of_the_real_control_step(firmware):
 
 def test_bench_firmware_prints_the_profile_for_both_predictors(tmp_path, run_cli):
     """`hil-bench bench --only firmware` profiles the step with predict_delay 0 and 2 and
-    prints the stage table; each further period of prediction is one more RK4 step."""
+    prints the stage table; each further period of prediction adds one torque term."""
     from hil_bench.commands.bench import STAGE_LABELS
 
     res = run_cli("bench", "--only", "firmware", "--quick", "--out", str(tmp_path / "b"),
@@ -143,7 +143,7 @@ def test_bench_firmware_prints_the_profile_for_both_predictors(tmp_path, run_cli
             <= MARKS_TO_ACTUATE_MAX
         assert all(v["p50"] > 0 for v in p["stages"].values())
     pred = [prof[d]["stages"]["predictor"]["p50"] for d in ("0", "2")]
-    assert 2.5 < pred[1] / pred[0] < 3.2  # 1 + 2 RK4 steps, and the model at the estimate
+    assert 1.0 < pred[1] / pred[0] < 1.4  # the model at the estimate, and 2 torque terms
     print(f"\n{res.stdout.split('Cycle profile', 1)[1]}")
 
 

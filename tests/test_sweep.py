@@ -181,3 +181,17 @@ def test_a_vmcu_sweep_agrees_with_the_sil_points_it_shares(tmp_path):
         assert hil["deadline_misses"] == 0 and hil["fw_cycles.p50"] > 1000
         for f in figures:
             assert hil[f] == rows["sil"][key][f], (key, f)
+
+
+def test_rows_of_one_batch_with_different_keys_keep_every_column(tmp_path):
+    """A batch whose first row lacks a figure (a point without events has no recovery)
+    keeps that figure of the others."""
+    from hil_bench.sweep.results import ResultStore
+
+    store = ResultStore(tmp_path / "results.parquet")
+    store.append([{"point_id": "a", "fell": False},
+                  {"point_id": "b", "fell": False, "recovered_within_s": 0.4}])
+    store.compact()
+    rows = pq.read_table(tmp_path / "results.parquet").to_pylist()
+    assert rows == [{"point_id": "a", "fell": False, "recovered_within_s": None},
+                    {"point_id": "b", "fell": False, "recovered_within_s": 0.4}]

@@ -6,9 +6,10 @@
  *      the encoders (which measure the wheel relative to the body) plus the gyro;
  *   2. TDC (lower layer): h_hat = measured pitch acceleration over [k-1, k] minus what the
  *      model says the torque that really acted then should have given;
- *   3. MPC (upper layer): RK4-predict the state at the sample where the new command will
- *      act, over the torques already committed, then choose the torque by inverse dynamics
- *      so that the pitch acceleration there follows the desired closed-loop law;
+ *   3. MPC (upper layer): predict the state at the sample where the new command will act,
+ *      over the torques already committed (the nonlinear model's derivative now, carried
+ *      over the horizon by the model discretised at T), then choose the torque by inverse
+ *      dynamics so that the pitch acceleration there follows the desired closed-loop law;
  *   4. motor inversion: torque -> current (eq. 28) -> voltage (eq. 30) -> PWM duty.
  */
 #include "hil_core.h"
@@ -35,13 +36,18 @@ static float clampf(float v, float lo, float hi)
 	return v < lo ? lo : (v > hi ? hi : v);
 }
 
-/* sin and cos together. Below 0.5 rad (the vehicle is upright well inside that: the tilt
- * cutoff is 20 deg) Taylor series to x^7 / x^8, exact to float precision and several times
- * cheaper than sinf + cosf in avr-libc; beyond it the library functions. */
+/* sin and cos together, from basic float operations only: the host and the AVR give the
+ * same bits (their libm sinf / cosf / atan2f differ in the last ones). Below 0.1 rad
+ * (where the vehicle rides) Taylor series to x^5 / x^6, below 0.5 rad to x^7 / x^8, exact
+ * to float precision; beyond, from the half angle (the tilt cutoff is 20 deg: only
+ * start-up and a fallen vehicle get there). */
 static void sincos_(float x, float *sn, float *cs)
 {
-	if (fabsf(x) < 0.5f) {
-		const float x2 = x * x;
+	const float x2 = x * x;
+	if (fabsf(x) < 0.1f) {
+		*sn = x * (1.0f - x2 * (1.0f / 6.0f) * (1.0f - x2 * (1.0f / 20.0f)));
+		*cs = 1.0f - x2 * 0.5f * (1.0f - x2 * (1.0f / 12.0f) * (1.0f - x2 * (1.0f / 30.0f)));
+	} else if (fabsf(x) < 0.5f) {
 		/* multiplications by constant reciprocals: a float division costs 3.5 of them */
 		*sn = x * (1.0f - x2 * (1.0f / 6.0f) *
 		                      (1.0f - x2 * (1.0f / 20.0f) * (1.0f - x2 * (1.0f / 42.0f))));
@@ -49,10 +55,51 @@ static void sincos_(float x, float *sn, float *cs)
 		                 (1.0f - x2 * (1.0f / 12.0f) *
 		                             (1.0f - x2 * (1.0f / 30.0f) * (1.0f - x2 * (1.0f / 56.0f))));
 	} else {
-		*sn = sinf(x);
-		*cs = cosf(x);
+		float s2, c2;
+		sincos_(0.5f * x, &s2, &c2);
+		*sn = 2.0f * s2 * c2;
+		*cs = (c2 - s2) * (c2 + s2);
 	}
 }
+
+/* atan(t) for |t| <= 1, from basic operations: past tan(pi/8) by atan(t) = pi/4 +
+ * atan((t - 1)/(t + 1)), then halved once more (atan r = 2 atan(r / (1 + sqrt(1 + r^2))))
+ * to |r| < 0.2, where the series to r^11 is exact to float precision. */
+static float atan_unit(float t)
+{
+	const float a = fabsf(t);
+	float r = a, base = 0.0f;
+	if (a > 0.41421356f) {
+		r = (a - 1.0f) / (a + 1.0f);
+		base = 0.25f * HIL_PI;
+	}
+	r = r / (1.0f + sqrtf(1.0f + r * r));
+	const float r2 = r * r;
+	const float series =
+		r *
+		(1.0f - r2 * (1.0f / 3.0f -
+	                  r2 * (0.2f - r2 * (1.0f / 7.0f - r2 * (1.0f / 9.0f - r2 * (1.0f / 11.0f))))));
+	const float v = base + 2.0f * series;
+	return t < 0.0f ? -v : v;
+}
+
+/* atan2(y, x) from atan_unit: the same bits on every target. */
+static float atan2_(float y, float x)
+{
+	if (fabsf(y) <= fabsf(x)) {
+		if (x == 0.0f)
+			return 0.0f; /* y = x = 0 */
+		const float v = atan_unit(y / x);
+		return x > 0.0f ? v : (y < 0.0f ? v - HIL_PI : v + HIL_PI);
+	}
+	return (y > 0.0f ? 0.5f * HIL_PI : -0.5f * HIL_PI) - atan_unit(x / y);
+}
+
+/* The predicted state: the axle position does not enter the dynamics, so it is left out. */
+enum { TH = 0, XD = 1, THD = 2, NS = 3 };
+
+static void linear_model(const hil_model_t *k, float a[NS][NS], float b[NS]);
+static void predictor_init(hil_model_t *k, const hil_params_t *p);
 
 static void model_init(hil_model_t *k, const hil_params_t *p)
 {
@@ -66,45 +113,95 @@ static void model_init(hil_model_t *k, const hil_params_t *p)
 	k->b_m = p->b_m;
 	k->b_m_r = p->b_m * k->inv_r;
 	k->b_w_r2 = p->b_w * k->inv_r * k->inv_r;
-	k->inv_K = 1.0f / p->K;
+	k->inv_2K = 0.5f / p->K;
+	k->K2 = 2.0f * p->K;
 	k->inv_v_bat = 1.0f / p->v_bat;
 	k->inv_T = 1.0f / p->T;
 	k->comp_a = p->comp_tau / (p->comp_tau + p->T);
 	k->gyro_scale = (HIL_PI / 180.0f) / p->gyro_lsb_per_dps;
 	k->acc_scale = 9.80665f / p->acc_lsb_per_g;
 	k->enc_scale = 0.5f * (2.0f * HIL_PI / p->enc_cpr) * k->inv_T;
+	k->ml_m11 = k->ml / k->m11;
+	k->comp_b = 1.0f - k->comp_a;
+	k->comp_aT = k->comp_a * p->T;
+	k->L_T = p->L * k->inv_T;
+	predictor_init(k, p);
 }
 
-/* Exact sine and cosine at one angle, from which nearby angles are had cheaply. */
-typedef struct {
-	float th, sn, cs;
-} trig_t;
-
-static void trig_at(trig_t *t, float th)
+/* The model linearised upright at rest, in (theta, x', theta'):
+ * ds/dt = A s + B tau (+ h in theta''). From forces() below: w = x'/r - theta',
+ * q1 = -b_m_r w - b_w_r2 x', q2 = mgl theta + b_m w, m12 = M l. */
+static void linear_model(const hil_model_t *k, float a[NS][NS], float b[NS])
 {
-	t->th = th;
-	sincos_(th, &t->sn, &t->cs);
+	const float inv_det = 1.0f / (k->m11m22 - k->ml * k->ml);
+	const float q1[NS] = {0.0f, -k->b_m_r * k->inv_r - k->b_w_r2, k->b_m_r};
+	const float q2[NS] = {k->mgl, k->b_m * k->inv_r, -k->b_m};
+	int i;
+	for (i = 0; i < NS; i++) {
+		a[TH][i] = i == THD ? 1.0f : 0.0f;
+		a[XD][i] = (k->m22 * q1[i] - k->ml * q2[i]) * inv_det;
+		a[THD][i] = (k->m11 * q2[i] - k->ml * q1[i]) * inv_det;
+	}
+	b[TH] = 0.0f;
+	b[XD] = (k->m22_r + k->ml) * inv_det;
+	b[THD] = -(k->ml * k->inv_r + k->m11) * inv_det;
 }
 
-/* sin and cos of th by the angle-addition rule from the anchor a: within one sample the
- * pitch moves by well under 0.02 rad, where sin d = d - d^3/6 and cos d = 1 - d^2/2 are
- * exact to 7e-9. Five multiplications instead of a series each. */
-static void trig_near(const trig_t *a, float th, float *sn, float *cs)
+/* psi(t) = sum_n A^n t^(n+1) / (n+1)!, so that the linear model gives
+ * s(t) = s0 + psi(t) ds/dt(s0) under a constant torque. The series' terms shrink fast for
+ * the horizons here (|A| t < 1); it stops when they are below float precision. */
+static void psi_of(const float a[NS][NS], float t, float psi[NS][NS])
 {
-	const float d = th - a->th;
-	if (fabsf(d) < 0.02f) {
-		const float d2 = d * d;
-		const float sd = d * (1.0f - d2 * (1.0f / 6.0f));
-		const float cd = 1.0f - d2 * 0.5f;
-		*sn = a->sn * cd + a->cs * sd;
-		*cs = a->cs * cd - a->sn * sd;
-	} else {
-		sincos_(th, sn, cs);
+	float term[NS][NS], next[NS][NS];
+	int n, i, j, m;
+	for (i = 0; i < NS; i++)
+		for (j = 0; j < NS; j++)
+			psi[i][j] = term[i][j] = i == j ? t : 0.0f;
+	for (n = 2; n < 40; n++) {
+		float biggest = 0.0f;
+		for (i = 0; i < NS; i++)
+			for (j = 0; j < NS; j++) {
+				float sum = 0.0f;
+				for (m = 0; m < NS; m++)
+					sum += term[i][m] * a[m][j];
+				next[i][j] = sum * (t / (float)n);
+				if (fabsf(next[i][j]) > biggest)
+					biggest = fabsf(next[i][j]);
+			}
+		for (i = 0; i < NS; i++)
+			for (j = 0; j < NS; j++)
+				psi[i][j] += term[i][j] = next[i][j];
+		if (biggest <= 1e-9f * t)
+			break;
 	}
 }
 
-/* The predicted state: the axle position does not enter the dynamics, so it is left out. */
-enum { TH = 0, XD = 1, THD = 2, NS = 3 };
+/* psi over the horizon of 1 + predict_delay periods, and gam[j-1]: what the torque acting
+ * over period j adds beyond tau_0, (psi((d+1-j) T) - psi((d-j) T)) B. Once, at init. */
+static void predictor_init(hil_model_t *k, const hil_params_t *p)
+{
+	float a[NS][NS], b[NS], hi[NS][NS], lo[NS][NS];
+	const unsigned d = p->predict_delay;
+	unsigned j;
+	int i, m;
+	linear_model(k, a, b);
+	psi_of(a, (float)(d + 1u) * p->T, k->psi);
+	for (i = 0; i < NS; i++)
+		k->df[i] = a[THD][i];
+	for (j = 0; j < HIL_MAX_DELAY; j++)
+		for (i = 0; i < NS; i++)
+			k->gam[j][i] = 0.0f;
+	for (j = 1; j <= d && j <= HIL_MAX_DELAY; j++) {
+		psi_of(a, (float)(d + 1u - j) * p->T, hi);
+		psi_of(a, (float)(d - j) * p->T, lo);
+		for (i = 0; i < NS; i++) {
+			float sum = 0.0f;
+			for (m = 0; m < NS; m++)
+				sum += (hi[i][m] - lo[i][m]) * b[m];
+			k->gam[j - 1u][i] = sum;
+		}
+	}
+}
 
 /* Generalised forces without the motor torque (centripetal, friction, gravity) and the
  * mass matrix's off-diagonal term and inverse determinant at state s.
@@ -141,42 +238,6 @@ void hil_model_affine(const hil_params_t *p, const float s[4], float *fx, float 
 	model_init(&k, p);
 	sincos_(s[1], &sn, &cs);
 	affine(&k, st, sn, cs, fx, bx, f, b);
-}
-
-/* ds/dt under torque tau plus an extra pitch acceleration h (the torque folded into the
- * forces first: fewer multiplications than through the affine form). */
-static void deriv(const hil_model_t *k, const trig_t *a, const float s[NS], float tau, float h,
-                  float ds[NS])
-{
-	float sn, cs, q1, q2, m12, inv_det;
-	trig_near(a, s[TH], &sn, &cs);
-	forces(k, s, sn, cs, &q1, &q2, &m12, &inv_det);
-	q1 += tau * k->inv_r;
-	q2 -= tau;
-	ds[TH] = s[THD];
-	ds[XD] = (k->m22 * q1 - m12 * q2) * inv_det;
-	ds[THD] = (k->m11 * q2 - m12 * q1) * inv_det + h;
-}
-
-/* One classic RK4 step of length dt from s, whose derivative k1 the caller has. */
-static void rk4(const hil_model_t *k, const trig_t *a, float s[NS], const float k1[NS], float tau,
-                float h, float dt)
-{
-	float k2[NS], k3[NS], k4[NS], tmp[NS];
-	int i;
-	const float half = 0.5f * dt;
-	for (i = 0; i < NS; i++)
-		tmp[i] = s[i] + half * k1[i];
-	deriv(k, a, tmp, tau, h, k2);
-	for (i = 0; i < NS; i++)
-		tmp[i] = s[i] + half * k2[i];
-	deriv(k, a, tmp, tau, h, k3);
-	for (i = 0; i < NS; i++)
-		tmp[i] = s[i] + dt * k3[i];
-	deriv(k, a, tmp, tau, h, k4);
-	const float sixth = dt * (1.0f / 6.0f);
-	for (i = 0; i < NS; i++)
-		s[i] += sixth * (k1[i] + 2.0f * (k2[i] + k3[i]) + k4[i]);
 }
 
 /* Torque commanded `age` samples before the newest entry (age 0 = command of sample k-1). */
@@ -221,23 +282,24 @@ void hil_ctrl_reset(hil_ctrl_t *c)
 		c->tau_hist[i] = 0.0f;
 }
 
-/* Torque per wheel -> current demand, clipped to the driver's limit. */
-static float current_for_torque(const hil_ctrl_t *c, float tau_w)
+/* Summed torque of both wheels -> current demand per wheel (the caller clips it). */
+static float current_for_torque(const hil_ctrl_t *c, float tau)
 {
 	float i;
 	if (c->p->motor_type == HIL_MOTOR_SERIES) {
-		i = sqrtf(fabsf(tau_w) * c->k.inv_K); /* eq. 28: tau = K i^2, sign by field reversal */
-		if (tau_w < 0.0f)
+		i = sqrtf(fabsf(tau) * c->k.inv_2K); /* eq. 28: tau_w = K i^2, sign by field reversal */
+		if (tau < 0.0f)
 			i = -i;
 	} else {
-		i = tau_w * c->k.inv_K;
+		i = tau * c->k.inv_2K;
 	}
 	return i;
 }
 
-static float torque_for_current(const hil_params_t *p, float i)
+/* Current per wheel -> summed torque of both wheels. */
+static float torque_for_current(const hil_ctrl_t *c, float i)
 {
-	return p->motor_type == HIL_MOTOR_SERIES ? p->K * i * fabsf(i) : p->K * i;
+	return c->p->motor_type == HIL_MOTOR_SERIES ? c->k.K2 * i * fabsf(i) : c->k.K2 * i;
 }
 
 /* Estimator. The accelerometer reads specific force in body axes,
@@ -247,9 +309,10 @@ static float torque_for_current(const hil_params_t *p, float i)
  * Without that, every wheel acceleration tilts the estimate (x''/g rad) and closes a loop
  * through the controller. */
 /* atan2(y, x) for an angle near th (sine sn, cosine cs): th + atan(tan of the difference),
- * the atan by its series to t^9 while |t| < 0.125 (error < 2e-11); atan2f beyond, which
+ * the atan by its series to t^3 while |t| < 0.125 (error < 7e-6 rad, of which the filter
+ * keeps T / comp_tau = 1 %: below the float precision of the pitch); atan2_ beyond, which
  * only a start-up transient needs. Basic float operations only, so the host and the AVR
- * give the same bits, and cheaper than atan2f on the AVR. */
+ * give the same bits, and cheap. */
 static float angle_near(float y, float x, float th, float sn, float cs)
 {
 	const float num = y * cs - x * sn;
@@ -257,10 +320,9 @@ static float angle_near(float y, float x, float th, float sn, float cs)
 	if (den > 0.0f && fabsf(num) < 0.125f * den) {
 		const float t = num / den;
 		const float t2 = t * t;
-		return th + t * (1.0f - t2 * (1.0f / 3.0f -
-		                              t2 * (0.2f - t2 * (1.0f / 7.0f - t2 * (1.0f / 9.0f)))));
+		return th + t * (1.0f - t2 * (1.0f / 3.0f));
 	}
-	return atan2f(y, x);
+	return atan2_(y, x);
 }
 
 static void estimate(hil_ctrl_t *c, const hil_sensor_t *s, float rate, float xdd, float thdd,
@@ -277,7 +339,7 @@ static void estimate(hil_ctrl_t *c, const hil_sensor_t *s, float rate, float xdd
 		 * After a reset (a gap in the frames) it may be moving, when one uncompensated
 		 * sample can be off by x''/g rad: the estimates carried over are better. */
 		if (!c->have_pitch)
-			c->pitch = atan2f(-fx, fz);
+			c->pitch = atan2_(-fx, fz);
 		c->have_pitch = 1;
 	} else {
 		const float h = p->acc_height;
@@ -287,7 +349,7 @@ static void estimate(hil_ctrl_t *c, const hil_sensor_t *s, float rate, float xdd
 		const int32_t d_sum = (int32_t)(enc_sum - c->prev_enc_sum);
 		/* Encoders see the wheel relative to the body: wheel rate = relative + pitch rate. */
 		const float wheel_rate = (float)d_sum * k->enc_scale + mean_rate;
-		c->pitch = k->comp_a * (c->pitch + mean_rate * p->T) + (1.0f - k->comp_a) * pitch_acc;
+		c->pitch = k->comp_a * c->pitch + k->comp_aT * mean_rate + k->comp_b * pitch_acc;
 		c->speed += p->speed_alpha * (p->r * wheel_rate - c->speed);
 	}
 	c->prev_enc_sum = enc_sum;
@@ -299,10 +361,10 @@ void hil_ctrl_step(hil_ctrl_t *c, const hil_sensor_t *s, hil_output_t *out)
 	const hil_params_t *p = c->p;
 	const hil_model_t *k = &c->k;
 	const float rate = (float)s->gyro * k->gyro_scale;
-	float st[NS], k1[NS], sn, cs, fx_now, bx_now, f_now, b_now, f, b, fx, bx;
-	trig_t anchor;
+	float st[NS], s0[NS], d0[NS], fx_now, bx_now, f_now, b_now, f;
 	float tau, i_cmd, v, duty, w;
 	unsigned j;
+	int i;
 	uint8_t flags = 0;
 	const uint8_t use_tdc = p->mode == HIL_MODE_MPC_TDC;
 	/* Over [k-1, k]: the torque that really acted (issued 1 + tdc_delay samples before k-1)
@@ -323,8 +385,7 @@ void hil_ctrl_step(hil_ctrl_t *c, const hil_sensor_t *s, hil_output_t *out)
 	 * (which moves the axle by -m12/m11 of what it does to the pitch). The sine and cosine
 	 * are the previous estimate's, from the last step. */
 	const float xdd_model =
-		c->started ? c->prev_fx + c->prev_bx * tau_acting - k->ml * c->cs / k->m11 * c->h_hat
-				   : 0.0f;
+		c->started ? c->prev_fx + c->prev_bx * tau_acting - k->ml_m11 * c->cs * c->h_hat : 0.0f;
 
 	estimate(c, s, rate, xdd_model, thdd_meas, c->sn, c->cs);
 	out->pitch = c->pitch;
@@ -333,32 +394,35 @@ void hil_ctrl_step(hil_ctrl_t *c, const hil_sensor_t *s, hil_output_t *out)
 	const float h = use_tdc ? p->tdc_gain * c->h_hat : 0.0f;
 
 	HIL_MARK(HIL_STAGE_PREDICTOR);
-	/* MPC: predict over the 1 + predict_delay periods until the new command acts. The
-	 * torque acting over period j was issued predict_delay - j samples before k-1. The
-	 * model at the estimated state is kept for the next step (TDC, estimator). */
-	st[TH] = c->pitch;
-	st[XD] = c->speed;
-	st[THD] = rate;
-	trig_at(&anchor, c->pitch);
-	c->sn = anchor.sn;
-	c->cs = anchor.cs;
-	affine(k, st, anchor.sn, anchor.cs, &fx_now, &bx_now, &f_now, &b_now);
-	for (j = 0; j <= p->predict_delay; j++) {
-		const float tau_j = hist_at(c, p->predict_delay - j);
-		if (j == 0) {
-			k1[TH] = st[THD];
-			k1[XD] = fx_now + bx_now * tau_j;
-			k1[THD] = f_now + b_now * tau_j + h;
-		} else {
-			deriv(k, &anchor, st, tau_j, h, k1);
-		}
-		rk4(k, &anchor, st, k1, tau_j, h, p->T);
+	/* MPC: the state where the new command acts, 1 + predict_delay periods ahead, under the
+	 * torques issued before (the one acting over period j was issued predict_delay - j
+	 * samples before k-1): the nonlinear model's derivative at the estimate, carried over
+	 * the horizon by the linear model's psi, and each later torque's change by gam. The
+	 * model at the estimate is kept for the next step (TDC, estimator). */
+	st[TH] = s0[TH] = c->pitch;
+	st[XD] = s0[XD] = c->speed;
+	st[THD] = s0[THD] = rate;
+	sincos_(c->pitch, &c->sn, &c->cs);
+	affine(k, s0, c->sn, c->cs, &fx_now, &bx_now, &f_now, &b_now);
+	const float tau_0 = hist_at(c, p->predict_delay);
+	d0[TH] = rate;
+	d0[XD] = fx_now + bx_now * tau_0;
+	d0[THD] = f_now + b_now * tau_0 + h;
+	for (i = 0; i < NS; i++)
+		st[i] += k->psi[i][TH] * d0[TH] + k->psi[i][XD] * d0[XD] + k->psi[i][THD] * d0[THD];
+	for (j = 1; j <= p->predict_delay; j++) {
+		const float dtau = hist_at(c, p->predict_delay - j) - tau_0;
+		for (i = 0; i < NS; i++)
+			st[i] += k->gam[j - 1u][i] * dtau;
 	}
 	HIL_MARK(HIL_STAGE_UPPER);
-	trig_near(&anchor, st[TH], &sn, &cs);
-	affine(k, st, sn, cs, &fx, &bx, &f, &b);
+	/* Inverse dynamics at the predicted state: theta'' = f + b tau there, f carried from
+	 * the estimate by the upright gradient (the state moves little in a horizon), b as at
+	 * the estimate (it changes with cos theta only). */
+	f = f_now + k->df[TH] * (st[TH] - s0[TH]) + k->df[XD] * (st[XD] - s0[XD]) +
+	    k->df[THD] * (st[THD] - s0[THD]);
 	const float accel_des = -(p->k_pitch * st[TH] + p->k_rate * st[THD] + p->k_speed * st[XD]);
-	const float inv_b = 1.0f / b;
+	const float inv_b = 1.0f / b_now;
 	const float tau_mpc = (accel_des - f) * inv_b;
 	tau = tau_mpc - h * inv_b;
 
@@ -380,14 +444,14 @@ void hil_ctrl_step(hil_ctrl_t *c, const hil_sensor_t *s, hil_output_t *out)
 	} else {
 		flags |= HIL_FLAG_BALANCING;
 		/* Lower layer: torque -> current (limit) -> voltage (eq. 30) -> duty. */
-		i_cmd = current_for_torque(c, 0.5f * tau);
+		i_cmd = current_for_torque(c, tau);
 		if (fabsf(i_cmd) > p->i_max) {
 			i_cmd = clampf(i_cmd, -p->i_max, p->i_max);
 			flags |= HIL_FLAG_SATURATED;
 		}
-		tau = 2.0f * torque_for_current(p, i_cmd);
+		tau = torque_for_current(c, i_cmd);
 		w = st[XD] * k->inv_r - st[THD]; /* motor speed relative to the body where tau acts */
-		v = p->L * (i_cmd - c->i_prev) * k->inv_T + p->R * i_cmd;
+		v = k->L_T * (i_cmd - c->i_prev) + p->R * i_cmd;
 		v += p->motor_type == HIL_MOTOR_SERIES ? p->K * fabsf(i_cmd) * w : p->Ke * w;
 		duty = v * k->inv_v_bat;
 		if (fabsf(duty) > 1.0f) {

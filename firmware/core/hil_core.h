@@ -143,8 +143,21 @@ typedef struct {
 	float gyro_scale; /* LSB -> rad/s */
 	float acc_scale;  /* LSB -> m/s^2 */
 	float enc_scale;  /* encoder-sum counts per period -> rad/s of one wheel */
-	float inv_K;      /* 1 / K */
+	float inv_2K;     /* 1 / (2 K): both wheels' torque -> one wheel's current */
+	float K2;         /* 2 K */
 	float inv_v_bat;  /* 1 / v_bat */
+	float ml_m11;     /* M l / m11: an extra pitch acceleration's share of the axle's */
+	float comp_b;     /* 1 - comp_a */
+	float comp_aT;    /* comp_a T */
+	float L_T;        /* L / T */
+	/* The predictor (docs/controller.md): the state (theta, x', theta') where the new
+	 * command acts is s0 + psi ds/dt(s0) + sum_j gam[j-1] (tau_j - tau_0), from the model
+	 * linearised upright and discretised at T over 1 + predict_delay periods; ds/dt(s0) is
+	 * the nonlinear model's. df: d theta''/d(theta, x', theta') upright, which carries the
+	 * model's theta'' from s0 to the predicted state. */
+	float psi[3][3];
+	float gam[HIL_MAX_DELAY][3];
+	float df[3];
 } hil_model_t;
 
 /* Controller state: allocate statically (firmware) or with hil_core_abi() sizes (Python). */

@@ -121,8 +121,8 @@ def table(r: dict[str, Any]) -> str:
 STAGE_LABELS = {
     "tdc": "TDC estimate h_hat (gyro rate and its difference)",
     "estimator": "estimator (acceleration compensation, complementary filter, speed)",
-    "predictor": "predictor (model at the estimate, RK4 over 1 + predict_delay periods)",
-    "upper": "upper layer (model at the prediction, desired acceleration, torque, TDC term)",
+    "predictor": "predictor (sine, cosine and model at the estimate, the horizon's linear carry)",
+    "upper": "upper layer (model carried to the prediction, desired acceleration, torque, TDC term)",
     "motor": "motor inversion (current, limit, voltage, duty)",
     "output": "output (torque history, state for the next step, duty in Q15)",
 }

@@ -70,7 +70,8 @@ class ResultStore:
 
     def append(self, rows: list[dict[str, Any]]) -> None:
         """The rows on disk now (a journal part); folded into the file every COMPACT_S."""
-        new = pa.Table.from_pylist(rows)
+        keys = list(dict.fromkeys(k for r in rows for k in r))  # every row's, not the first's
+        new = pa.Table.from_pylist([{k: r.get(k) for k in keys} for r in rows])
         self._add(new)
         self.journal.mkdir(exist_ok=True)
         part = self.journal / f"part-{time.time_ns()}-{os.getpid()}.parquet"
