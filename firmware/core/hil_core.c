@@ -308,21 +308,17 @@ static float torque_for_current(const hil_ctrl_t *c, float i)
  * th'' from the gyro, x'' from the model and the torque that acted over the last period.
  * Without that, every wheel acceleration tilts the estimate (x''/g rad) and closes a loop
  * through the controller. */
-/* atan2(y, x) for an angle near th (sine sn, cosine cs): th + atan(tan of the difference),
- * the atan by its series to t^3 while |t| < 0.125 (error < 7e-6 rad, of which the filter
- * keeps T / comp_tau = 1 %: below the float precision of the pitch); atan2_ beyond, which
- * only a start-up transient needs. Basic float operations only, so the host and the AVR
- * give the same bits, and cheap. */
-static float angle_near(float y, float x, float th, float sn, float cs)
+/* How far the angle of (x, y) is from th (sine sn, cosine cs): the atan of the tangent of
+ * the difference, which is the tangent itself while |t| < 0.125 (error t^3 / 3, of which
+ * the complementary filter keeps T / comp_tau, 1 %: 6e-6 rad a sample at the bound, 4e-10
+ * for the usual |t| < 0.005); atan2_ beyond, which only a start-up transient needs. */
+static float angle_from(float y, float x, float th, float sn, float cs)
 {
 	const float num = y * cs - x * sn;
 	const float den = x * cs + y * sn;
-	if (den > 0.0f && fabsf(num) < 0.125f * den) {
-		const float t = num / den;
-		const float t2 = t * t;
-		return th + t * (1.0f - t2 * (1.0f / 3.0f));
-	}
-	return atan2_(y, x);
+	if (den > 0.0f && fabsf(num) < 0.125f * den)
+		return num / den;
+	return atan2_(y, x) - th;
 }
 
 static void estimate(hil_ctrl_t *c, const hil_sensor_t *s, float rate, float xdd, float thdd,
@@ -343,13 +339,15 @@ static void estimate(hil_ctrl_t *c, const hil_sensor_t *s, float rate, float xdd
 		c->have_pitch = 1;
 	} else {
 		const float h = p->acc_height;
-		const float pitch_acc =
-			angle_near(xdd * cs + h * thdd - fx, fz - xdd * sn + h * rate * rate, c->pitch, sn, cs);
+		/* the accelerometer's pitch minus the estimate */
+		const float innovation =
+			angle_from(xdd * cs + h * thdd - fx, fz - xdd * sn + h * rate * rate, c->pitch, sn, cs);
 		const float mean_rate = 0.5f * (rate + c->prev_rate);
 		const int32_t d_sum = (int32_t)(enc_sum - c->prev_enc_sum);
 		/* Encoders see the wheel relative to the body: wheel rate = relative + pitch rate. */
 		const float wheel_rate = (float)d_sum * k->enc_scale + mean_rate;
-		c->pitch = k->comp_a * c->pitch + k->comp_aT * mean_rate + k->comp_b * pitch_acc;
+		/* a (pitch + T rate) + (1 - a) (pitch + innovation) */
+		c->pitch += k->comp_aT * mean_rate + k->comp_b * innovation;
 		c->speed += p->speed_alpha * (p->r * wheel_rate - c->speed);
 	}
 	c->prev_enc_sum = enc_sum;
