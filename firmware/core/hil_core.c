@@ -15,6 +15,7 @@
 #include "hil_core.h"
 
 #include <math.h>
+#include <string.h>
 
 #define HIL_PI 3.14159265f
 
@@ -355,6 +356,12 @@ static void estimate(hil_ctrl_t *c, const hil_sensor_t *s, float rate, float xdd
 
 void hil_ctrl_step(hil_ctrl_t *c, const hil_sensor_t *s, hil_output_t *out)
 {
+	if (c->p->mode == HIL_MODE_NONE) {
+		/* No control, and no computing: duty 0 at once. The firmware built so answers as
+		 * fast as the link allows, which is how the bench's own ceiling is measured. */
+		memset(out, 0, sizeof(*out));
+		return;
+	}
 	HIL_MARK(HIL_STAGE_TDC);
 	const hil_params_t *p = c->p;
 	const hil_model_t *k = &c->k;
@@ -432,9 +439,8 @@ void hil_ctrl_step(hil_ctrl_t *c, const hil_sensor_t *s, hil_output_t *out)
 	out->h_hat = c->h_hat;
 
 	HIL_MARK(HIL_STAGE_MOTOR);
-	if (p->mode == HIL_MODE_NONE || fabsf(c->pitch) > p->tilt_cutoff) {
-		if (p->mode != HIL_MODE_NONE)
-			flags |= HIL_FLAG_TILT_CUTOFF;
+	if (fabsf(c->pitch) > p->tilt_cutoff) {
+		flags |= HIL_FLAG_TILT_CUTOFF;
 		tau = 0.0f;
 		i_cmd = 0.0f;
 		v = 0.0f;
