@@ -378,7 +378,7 @@ void hil_ctrl_step(hil_ctrl_t *c, const hil_sensor_t *s, hil_output_t *out)
 	const float thdd_meas = c->started ? (rate - c->prev_rate) * k->inv_T : 0.0f;
 
 	/* TDC estimate of the unknown pitch dynamics: measured pitch acceleration minus the
-	 * model's answer to that torque. Kept in every mode (the estimator uses it); fed back
+	 * model's answer to that torque. Kept in both modes (the estimator uses it); fed back
 	 * into the torque only in mpc+tdc. */
 	if (c->started >= 2u) {
 		const float h_raw = thdd_meas - c->prev_f - c->prev_b * tau_acting;
