@@ -8,6 +8,8 @@ and noisy); timing figures of real-time runs are percentiles over every sample o
 from __future__ import annotations
 
 import dataclasses
+import json
+import math
 import re
 import statistics
 import subprocess
@@ -19,8 +21,9 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from hil_bench.config import RunConfig, load_run
+from hil_bench.config import RunConfig, apply_values, load_run
 from hil_bench.link.protocol import DEFAULT_BAUD
+from hil_bench.rundir import SUMMARY_FILE
 
 if TYPE_CHECKING:
     from hil_bench.api import Result
@@ -49,7 +52,8 @@ def bench_sil(steps: int = 5000, repeats: int = 5) -> dict[str, Any]:
     from hil_bench.core import Core, params_for_run
     from hil_bench.plant import Plant
 
-    run = load_run("paper-delay2", duration_s=steps / 100)
+    rate = load_run("paper-delay2").vehicle.sampling.rate_hz
+    run = load_run("paper-delay2", duration_s=steps / rate)
     duties = run_config(run).arrays[["duty_l", "duty_r"]].tolist()
     frame = Plant(run).sense()
 
@@ -209,49 +213,118 @@ def bench_firmware(duration: float = 10.0) -> dict[str, Any]:
 # --- real time ------------------------------------------------------------------------
 
 
-def _run_at_rate(rate_hz: float, duration: float, baud: int = DEFAULT_BAUD,
-                 rerun: bool = False) -> dict[str, Any]:
-    """A real-time run of paper-delay2 at ``rate_hz`` and ``baud`` (firmware built for both:
-    the configured rate is replaced, as a scenario written for that rate would give it)."""
-    from hil_bench.api import run_config
+def at_rate(run: RunConfig, rate_hz: float) -> RunConfig:
+    """``run`` at ``rate_hz`` as a scenario written for that rate would give it: the plant's
+    substeps scaled so its RK4 step is no longer than the configured one (docs/scenarios.md);
+    the controller's gains stay as configured (only the timing is measured here)."""
+    s = run.vehicle.sampling
+    substeps = max(1, math.ceil(s.substeps * s.rate_hz / rate_hz - 1e-9))
+    return apply_values(run, {"sampling.rate_hz": float(rate_hz), "sampling.substeps": substeps},
+                        f"{rate_hz:g} Hz")
 
-    run = load_run("paper-delay2", duration_s=duration)
-    if rate_hz != run.vehicle.sampling.rate_hz:
-        sampling = dataclasses.replace(run.vehicle.sampling, rate_hz=rate_hz)
-        run = dataclasses.replace(run, vehicle=dataclasses.replace(run.vehicle,
-                                                                   sampling=sampling))
-    with tempfile.TemporaryDirectory() as tmp:
-        return run_config(run, target="vmcu", mode="realtime", baud=baud, out=Path(tmp) / "run",
-                          rerun=rerun).summary
+
+def _realtime_run(run: RunConfig, baud: int, rerun: bool = False,
+                  elf: Path | None = None) -> dict[str, Any]:
+    """A real-time run of ``run`` against its firmware (built for its rate and ``baud``; or
+    ``elf``) in a virtual MCU: its summary, also when the run stopped early (a dead link)."""
+    from hil_bench.api import run_config
+    from hil_bench.errors import RunError
+
+    with tempfile.TemporaryDirectory(prefix="hil-bench-rt-") as tmp:
+        try:
+            return run_config(run, target="vmcu", mode="realtime", baud=baud,
+                              out=Path(tmp) / "run", rerun=rerun, elf=elf).summary
+        except RunError as e:  # its summary says why and holds what it measured till then
+            path = Path(tmp) / "run" / SUMMARY_FILE
+            return json.loads(path.read_text()) if path.exists() else {"error": str(e)}
 
 
 def _timing(s: dict[str, Any]) -> dict[str, Any]:
     keys = ("deadline_misses", "steps", "fell", "rtt_ms", "rtt_limit_ms", "lateness_us",
-            "logging_share", "cpu_s", "wall_s", "fw_cycles")
-    return {**{k: s[k] for k in keys}, "f_cpu": s["firmware"]["f_cpu"]}
+            "logging_share", "cpu_s", "wall_s", "fw_cycles", "completed", "error",
+            "vmcu")  # its exit report: how often it fell behind real time
+    return {**{k: s.get(k) for k in keys}, "f_cpu": (s.get("firmware") or {}).get("f_cpu")}
 
 
-def bench_realtime(duration: float = 60.0, rates: tuple[float, ...] = (200.0, 500.0, 1000.0),
-                   fast_baud: int = 1_000_000, rate_duration: float = 5.0) -> dict[str, Any]:
+def bench_realtime(duration: float = 60.0) -> dict[str, Any]:
     """Lateness, round trip against the computed floor and the loop's share of time spent
-    recording, over ``duration`` s at 100 Hz and 500,000 baud (the main job, rerun on); then
-    the highest of ``rates`` at ``fast_baud`` that ran without a deadline miss. A rate whose
-    period is shorter than the control step cannot keep up: the bench then stops on a dead
-    link, which is recorded as that rate's outcome."""
-    from hil_bench.errors import RunError
+    recording, over ``duration`` s of the main job (paper-delay2, 100 Hz, 500,000 baud,
+    rerun on). Faster rates: ``bench_rates``."""
+    run = load_run("paper-delay2", duration_s=duration)
+    return {"at_100hz": _timing(_realtime_run(run, DEFAULT_BAUD, rerun=True))}
 
-    out: dict[str, Any] = {"at_100hz": _timing(_run_at_rate(100.0, duration, rerun=True)),
-                           "fast_baud": fast_baud, "by_rate": {}}
-    for rate in rates:
-        try:
-            r = _timing(_run_at_rate(rate, rate_duration, baud=fast_baud))
-        except RunError as e:  # e.g. a period shorter than the control step
-            r = {"deadline_misses": None, "error": str(e), "period_ms": 1e3 / rate}
-        out["by_rate"][str(int(rate))] = r
-    zero = [float(r) for r, v in out["by_rate"].items() if v["deadline_misses"] == 0]
-    if out["at_100hz"]["deadline_misses"] == 0:
-        zero.append(100.0)
-    out["highest_zero_miss_rate_hz"] = max(zero) if zero else None
+
+RATES = (100.0, 200.0, 500.0, 1000.0)
+CEILING_RATES = (2000.0,)  # tried while the rate before kept every deadline
+RATE_BAUD = 1_000_000
+# The firmwares of the rate sweep: the paper's controller, and the same firmware built with
+# controller "none" (duty 0), for the bench's own ceiling: whatever the core's step then costs.
+RATE_FIRMWARES = {"mpc+tdc": "the paper's controller (paper-delay2)",
+                  "none": "controller none (paper-delay2, --controller none)"}
+
+
+def cannot_answer(first: dict[str, Any] | None, rate_hz: float) -> str | None:
+    """Why no reply can come in time at ``rate_hz``, by the first rate's run of the same
+    firmware, or None: the round trip's floor (wire time plus the median control step) is
+    not shorter than the period."""
+    if not first or first.get("rtt_limit_ms") is None or not first.get("f_cpu"):
+        return None
+    period_ms, floor_ms = 1e3 / rate_hz, first["rtt_limit_ms"]
+    if floor_ms < period_ms:
+        return None
+    step_ms = 1e3 * first["fw_cycles"]["p50"] / first["f_cpu"]
+    return (f"no reply can be in time: the {period_ms:.2f} ms period is not longer than the "
+            f"round trip's floor {floor_ms:.2f} ms (control step {step_ms:.2f} ms + wire)")
+
+
+def rate_sweep(run: RunConfig, duration: float, rates: tuple[float, ...] = RATES,
+               more: tuple[float, ...] = CEILING_RATES, baud: int = RATE_BAUD,
+               elf: Path | None = None) -> dict[str, Any]:
+    """Real-time runs of ``run`` for ``duration`` s at each of ``rates`` (then ``more``,
+    while the last rate kept every deadline), the firmware built for each rate and ``baud``. A
+    rate whose period is not longer than the floor measured at the first rate is skipped
+    (no reply could come in time). ``ceiling_hz``: the highest rate without a miss."""
+    from hil_bench.runner import stop
+
+    out: dict[str, Any] = {"by_rate": {}}
+    first = None  # the first rate's figures: its floor tells which rates cannot work
+    for rate in (*rates, *more):
+        if stop.requested():
+            break
+        last = list(out["by_rate"].values())[-1:]
+        if rate in more and not (last and last[0].get("deadline_misses") == 0):
+            break  # a faster rate only while the last one kept every deadline
+        why = cannot_answer(first, rate)
+        if why:
+            out["by_rate"][f"{rate:g}"] = {"skipped": why, "period_ms": 1e3 / rate}
+            continue
+        timed = dataclasses.replace(run.scenario, duration_s=duration)
+        r = _timing(_realtime_run(at_rate(dataclasses.replace(run, scenario=timed), rate),
+                                  baud, elf=elf))
+        out["by_rate"][f"{rate:g}"] = {**r, "period_ms": 1e3 / rate}
+        first = first or r
+    ok = [float(k) for k, v in out["by_rate"].items()
+          if v.get("deadline_misses") == 0 and v.get("completed")]
+    out["ceiling_hz"] = max(ok) if ok else None
+    return out
+
+
+def bench_rates(duration: float = 60.0, rates: tuple[float, ...] = RATES,
+                more: tuple[float, ...] = CEILING_RATES, baud: int = RATE_BAUD
+                ) -> dict[str, Any]:
+    """The rate sweep (``rate_sweep``) for each of RATE_FIRMWARES: deadline misses, round
+    trip against its floor, lateness, at each rate; the highest rate without a miss. With
+    controller none the vehicle falls (at about 1.3 s): the plant then lies still and the
+    run goes on to its end, the bench's work per step unchanged (docs/bench.md)."""
+    from hil_bench.runner import stop
+
+    out: dict[str, Any] = {"baud": baud, "duration_s": duration, "firmwares": {}}
+    for mode, label in RATE_FIRMWARES.items():
+        if stop.requested():
+            break
+        sweep = rate_sweep(load_run("paper-delay2", controller=mode), duration, rates, more,
+                           baud)
+        out["firmwares"][mode] = {"label": label, **sweep}
     return out
 
 
@@ -287,7 +360,8 @@ def bench_sweep(duration: float = 10.0, seeds: int = 16, repeats: int = 2) -> di
                                        "steps_per_s": s["steps_per_s"]})
     med = {w: {k: statistics.median(r[k] for r in v) for k in ("points_per_s", "steps_per_s")}
            for w, v in rates.items()}
-    return {"points": 8 * seeds, "steps_per_point": int(duration * 100),
+    rate = load_run("paper-delay2").vehicle.sampling.rate_hz
+    return {"points": 8 * seeds, "steps_per_point": int(round(duration * rate)),
             "one_worker": med[1], "two_workers": med[2],
             "scaling": med[2]["points_per_s"] / med[1]["points_per_s"]}
 

@@ -285,13 +285,29 @@ def load_run(
     events: list[dict[str, Any]] | None = None,
     expect: dict[str, Any] | None = None,
 ) -> RunConfig:
-    """Load a scenario and what it refers to, then apply command-line overrides.
-    ``events`` and ``expect`` (as the TOML tables: a list of event tables, the [expect]
-    table) replace the scenario's."""
+    """Load a scenario and what it refers to, set its [set] values, then apply command-line
+    overrides. ``events`` and ``expect`` (as the TOML tables: a list of event tables, the
+    [expect] table) replace the scenario's."""
     path = scenario_path(name_or_path)
     raw = _read_toml(path)
     faults = _faults(raw.pop("faults", None), path)
+    values = set_values(raw.pop("set", None), path)
     sc: Scenario = build(Scenario, raw, str(path))
+    vehicle = load_file(Vehicle, _relative(path, sc.vehicle))
+    settings = load_file(ControllerSettings, _relative(path, sc.controller_settings))
+    cfg = RunConfig(sc.name or path.stem, sc, vehicle, settings, path, faults)
+    if values:  # before the command line's overrides, which win
+        cfg = apply_values(cfg, values, f"{path} [set]")
+    sc = _overridden(cfg.scenario, controller, delay, duration_s, seed, predict_delay)
+    if events is not None or expect is not None:
+        sc = _replace_tables(sc, events, expect)
+    return dataclasses.replace(cfg, scenario=sc, name=sc.name or path.stem)
+
+
+def _overridden(sc: Scenario, controller: str | None, delay: int | None,
+                duration_s: float | None, seed: int | None,
+                predict_delay: int | None) -> Scenario:
+    """The scenario with the command line's values, each checked and named as its option."""
     overrides: dict[str, Any] = {}
     ctl: dict[str, Any] = {}
     where = "command line"
@@ -313,12 +329,7 @@ def load_run(
         overrides["seed"] = check_value(seed, int, {"lo": 0, "hi": 2**32 - 1}, f"{where}: --seed")
     if ctl:
         overrides["controller"] = dataclasses.replace(sc.controller, **ctl)
-    if events is not None or expect is not None:
-        sc = _replace_tables(sc, events, expect)
-    sc = dataclasses.replace(sc, **overrides)
-    vehicle = load_file(Vehicle, _relative(path, sc.vehicle))
-    settings = load_file(ControllerSettings, _relative(path, sc.controller_settings))
-    return RunConfig(sc.name or path.stem, sc, vehicle, settings, path, faults)
+    return dataclasses.replace(sc, **overrides)
 
 
 def _replace_tables(sc: Scenario, events: Any, expect: Any) -> Scenario:
@@ -344,6 +355,35 @@ def _faults(table: Any, path: Path) -> FaultConfig | None:
         return FaultConfig.from_dict(table)
     except ValueError as e:
         raise ConfigError(f"{path}: {e}") from None
+
+
+FILE_KEYS = ("vehicle", "controller_settings")  # a scenario's file names: not for [set]
+
+
+def set_values(table: Any, path: Path) -> dict[str, Any]:
+    """A scenario's [set] table as dotted keys (``"mpc.k_pitch" = 160.0``, or the same
+    written as nested tables) for ``apply_values``: values of the files it uses, set for
+    this scenario only, so each parameter keeps its one home."""
+    if table is None:
+        return {}
+    if not isinstance(table, dict):
+        raise ConfigError(f"{path}: 'set' must be a table of dotted keys, got {table!r}")
+    values = _flatten(table)
+    for key in values:
+        if key in FILE_KEYS:
+            raise ConfigError(f"{path} [set]: '{key}' names a file: give it at the top "
+                              "level, not in [set]")
+    return values
+
+
+def _flatten(table: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for key, value in table.items():
+        if isinstance(value, dict):
+            out.update(_flatten(value, f"{prefix}{key}."))
+        else:
+            out[f"{prefix}{key}"] = value
+    return out
 
 
 def _relative(scenario_file: Path, ref: str) -> Path:

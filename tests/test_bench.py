@@ -191,3 +191,85 @@ def test_bad_run_options_are_one_line_errors(args, expect, tmp_path, run_cli):
     lines = res.stderr.strip().splitlines()
     assert len(lines) == 1 and expect in lines[0], lines
     assert not (tmp_path / "run").exists()  # nothing that looks like a run
+
+
+# --- hil-bench bench's rate sweep -------------------------------------------------------
+
+
+def fake_run(steps_ms: float, misses_at: float = 1e9, wire_ms: float = 0.55):
+    """A stand-in for benchmarks._realtime_run: a firmware whose step takes ``steps_ms``
+    behind a link of ``wire_ms`` a round, missing deadlines from ``misses_at`` Hz on;
+    records the rates it was run at."""
+    ran: list[float] = []
+
+    def run(cfg, baud, rerun=False, elf=None):
+        rate = cfg.vehicle.sampling.rate_hz
+        ran.append(rate)
+        cycles = steps_ms * 16_000
+        return {"deadline_misses": 3 if rate >= misses_at else 0, "steps": 10,
+                "completed": True, "fell": False, "rtt_ms": {"p50": 1.0, "p99": 1.5},
+                "rtt_limit_ms": wire_ms + steps_ms, "lateness_us": {"p50": 1.0, "p99": 9.0},
+                "fw_cycles": {"p50": cycles, "max": cycles}, "firmware": {"f_cpu": 16_000_000}}
+
+    return run, ran
+
+
+def test_rate_sweep_skips_rates_the_step_cannot_fit_and_stops_at_a_miss(monkeypatch):
+    from hil_bench import benchmarks as b
+    from hil_bench.config import load_run
+
+    run, ran = fake_run(3.5)  # today's paper controller: 3.5 ms
+    monkeypatch.setattr(b, "_realtime_run", run)
+    r = b.rate_sweep(load_run("paper-delay2"), 1.0)
+    assert ran == [100.0, 200.0]  # 500 and 1000 cannot answer in time; 2000 not tried
+    assert "no reply can be in time" in r["by_rate"]["500"]["skipped"]
+    assert "control step 3.50 ms" in r["by_rate"]["1000"]["skipped"]
+    assert r["ceiling_hz"] == 200.0 and "2000" not in r["by_rate"]
+
+    run, ran = fake_run(0.01)  # a free step: 2000 Hz is tried, but 1 Mbaud's 0.55 ms
+    monkeypatch.setattr(b, "_realtime_run", run)  # of wire time is longer than its period
+    r = b.rate_sweep(load_run("paper-delay2"), 1.0)
+    assert r["ceiling_hz"] == 1000.0 and "skipped" in r["by_rate"]["2000"]
+    run, ran = fake_run(0.01, wire_ms=0.3)  # a faster link: 2000 Hz runs
+    monkeypatch.setattr(b, "_realtime_run", run)
+    assert b.rate_sweep(load_run("paper-delay2"), 1.0)["ceiling_hz"] == 2000.0
+    assert ran == [100.0, 200.0, 500.0, 1000.0, 2000.0]
+
+    run, ran = fake_run(0.01, misses_at=1000.0)
+    monkeypatch.setattr(b, "_realtime_run", run)
+    assert b.rate_sweep(load_run("paper-delay2"), 1.0)["ceiling_hz"] == 500.0
+    assert ran[-1] == 1000.0  # it missed: no faster rate
+
+
+def test_at_rate_scales_the_plant_step():
+    from hil_bench.benchmarks import at_rate
+    from hil_bench.config import load_run
+
+    base = load_run("paper-delay2")  # 100 Hz x 4 substeps: 2.5 ms
+    got = {r: at_rate(base, r).vehicle.sampling.substeps for r in (100.0, 200.0, 500.0, 2000.0)}
+    assert got == {100.0: 4, 200.0: 2, 500.0: 1, 2000.0: 1}
+
+
+def test_bench_rates_runs_both_firmwares_and_a_fall_does_not_end_a_run(tmp_path, run_cli):
+    """The bench entry with tiny runs (no timing asserted: speed targets are the
+    benchmarks'): both firmwares at 100 and 200 Hz against the virtual MCU; controller none
+    falls at about 1.3 s and its run still goes on to the end."""
+    res = run_cli("bench", "--only", "rates", "--quick", "--rate-seconds", "1.6", "--out",
+                  str(tmp_path), timeout=600)
+    assert res.returncode == 0, res.stderr
+    data = json.loads((tmp_path / "bench.json").read_text())["rates"]
+    assert set(data["firmwares"]) == {"mpc+tdc", "none"} and data["baud"] == 1_000_000
+    for mode, fw in data["firmwares"].items():
+        for rate, steps in (("100", 160), ("200", 320)):
+            v = fw["by_rate"][rate]
+            assert v["completed"] and v["steps"] == steps, (mode, rate, v)
+            assert isinstance(v["deadline_misses"], int) and v["rtt_limit_ms"] > 0.55
+            assert v["fw_cycles"]["p50"] > 0
+    assert data["firmwares"]["none"]["by_rate"]["100"]["fell"]
+    assert not data["firmwares"]["mpc+tdc"]["by_rate"]["100"]["fell"]
+    table = (tmp_path / "bench.md").read_text()
+    assert "Rate sweep: real time against the virtual MCU at 1,000,000 baud" in table
+    assert "| controller none (paper-delay2, --controller none) | 200 |" in table
+    bad = run_cli("bench", "--only", "rates", "--rate-seconds", "0", "--out",
+                  str(tmp_path / "x"))
+    assert bad.returncode == 2 and "--rate-seconds 0" in bad.stderr

@@ -100,3 +100,79 @@ def test_every_vehicle_value_says_where_it_comes_from():
         assert comment.startswith("Table 1") or comment.startswith("assumption:"), line
         if comment.startswith("assumption:"):
             assert len(comment.split(":", 1)[1].split()) >= 4, f"no reason given: {line}"
+
+
+# --- a scenario's [set]: values of the files it uses, by dotted key ----------------------
+
+SET_SCENARIO = """delay = 2
+[controller]
+mode = "mpc+tdc"
+[set]
+"mpc.k_pitch" = 150.0
+sampling.rate_hz = 200.0        # the nested form is the same key
+"controller.predict_delay" = 1
+"""
+
+
+def test_set_table_sets_values_of_the_files_for_this_scenario_only(tmp_path):
+    run = load_run(str(write(tmp_path, SET_SCENARIO)))
+    assert run.controller.mpc.k_pitch == 150.0 and run.vehicle.sampling.rate_hz == 200.0
+    assert run.scenario.controller.predict_delay == 1
+    plain = load_run("paper-delay2")  # the files themselves are untouched
+    assert plain.controller.mpc.k_pitch == 143.0 and plain.vehicle.sampling.rate_hz == 100.0
+
+
+def test_command_line_overrides_win_over_set(tmp_path):
+    text = SET_SCENARIO + '"delay" = 3\n"controller.mode" = "mpc"\n'
+    run = load_run(str(write(tmp_path, text)), controller="none", delay=1, predict_delay=0)
+    sc = run.scenario
+    assert (sc.controller.mode, sc.delay, sc.controller.predict_delay) == ("none", 1, 0)
+    assert load_run(str(write(tmp_path, text))).scenario.delay == 3  # without them: [set]'s
+
+
+@pytest.mark.parametrize(
+    "table, expect",
+    [
+        ('"mpc.k_pich" = 1.0', "unknown key 'mpc.k_pich'"),
+        ('"sampling.rate_hz" = 5000.0', "key 'sampling.rate_hz' = 5000.0 is out of range"),
+        ('"sampling.substeps" = 1.5', "key 'sampling.substeps' must be an integer"),
+        ('"controller.mode" = "pid"', "key 'controller.mode' = 'pid' is not one of"),
+        ('"events.0.t" = 1.0', "unknown key 'events.0.t'"),  # no events in this scenario
+        ('vehicle = "other.toml"', "'vehicle' names a file"),
+    ],
+)
+def test_a_bad_set_key_is_one_line_naming_file_and_key(tmp_path, table, expect):
+    p = write(tmp_path, f"[set]\n{table}\n")
+    with pytest.raises(ConfigError) as e:
+        load_run(str(p))
+    msg = str(e.value)
+    assert msg.startswith(f"{p} [set]: ") and expect in msg and "\n" not in msg, msg
+
+
+def test_set_must_be_a_table(tmp_path):
+    with pytest.raises(ConfigError, match=r"'set' must be a table of dotted keys"):
+        load_run(str(write(tmp_path, "set = 3\n")))
+
+
+def test_a_bad_set_key_on_the_command_line_is_exit_2(tmp_path, run_cli):
+    p = write(tmp_path, '[set]\n"mpc.k_pich" = 1.0\n')
+    res = run_cli("sim", "--scenario", str(p), "--duration", "1")
+    assert res.returncode == 2
+    lines = res.stderr.strip().splitlines()
+    assert len(lines) == 1 and str(p) in lines[0] and "'mpc.k_pich'" in lines[0], res.stderr
+
+
+def test_resolved_scenario_of_a_set_scenario_repeats_the_run(tmp_path):
+    """The run directory's scenario.toml has no [set]: its vehicle.toml and controller.toml
+    hold the values [set] gave, so it repeats fast-500 to the bit."""
+    import tomllib
+
+    from hil_bench.api import run_config
+
+    first = run_config(load_run("fast-500", duration_s=1.0), out=tmp_path / "run", rerun=False)
+    vehicle = tomllib.loads((tmp_path / "run" / "vehicle.toml").read_text())
+    assert vehicle["sampling"] == {"rate_hz": 500.0, "substeps": 1}
+    again = run_config(load_run(str(tmp_path / "run" / "scenario.toml")))
+    assert "[set]" not in (tmp_path / "run" / "scenario.toml").read_text()
+    assert first.arrays.tobytes() == again.arrays.tobytes()
+    assert again.summary["rate_hz"] == 500.0 and again.summary["steps"] == 500

@@ -15,8 +15,8 @@ from typing import Any
 
 from hil_bench.records import DTYPE, write_json
 
-PARTS = ("sil", "link", "firmware", "realtime", "sweep", "soak")
-DEFAULT_PARTS = ("sil", "link", "firmware", "realtime", "sweep")  # the soak: half an hour
+PARTS = ("sil", "link", "firmware", "realtime", "rates", "sweep", "soak")
+DEFAULT_PARTS = ("sil", "link", "firmware", "realtime", "rates", "sweep")  # soak: half an hour
 
 
 def register(sub: Any) -> None:
@@ -24,6 +24,9 @@ def register(sub: Any) -> None:
                        description=__doc__)
     p.add_argument("--out", type=Path, default=Path("runs/bench"))
     p.add_argument("--soak-minutes", type=float, default=30.0)
+    p.add_argument("--rate-seconds", type=float,
+                   help="the rate sweep's run length at each rate and firmware (default 60; "
+                        "2 with --quick)")
     p.add_argument("--only", default=",".join(DEFAULT_PARTS),
                    help=f"comma-separated subset of {','.join(PARTS)}")
     p.add_argument("--quick", action="store_true", help="shorter runs (a smoke test)")
@@ -80,17 +83,8 @@ def table(r: dict[str, Any]) -> str:
                   f"{_f(a['lateness_us']['max'])}", "p99 <= 200"),
                  ("real time 100 Hz: share of the loop's time spent recording (arrays + rerun)",
                   _f(100 * a["logging_share"], ".2f") + " %", "")]
-        step_ms = 1e3 * a["fw_cycles"]["p50"] / a["f_cpu"]  # the MCU's control step
-        for rate, v in t["by_rate"].items():
-            if v["deadline_misses"] is None:
-                got = (f"no reply for 2 s, the run stopped: its {v['period_ms']:.2f} ms period "
-                       f"is shorter than the {step_ms:.2f} ms control step")
-            else:
-                got = (f"{v['deadline_misses']} misses of {v['steps']:,}, RTT p50 "
-                       f"{_f(v['rtt_ms']['p50'], '.2f')} ms (floor {v['rtt_limit_ms']:.2f})")
-            rows.append((f"real time {rate} Hz at {t['fast_baud']:,} baud", got, ""))
-        rows.append(("highest rate without a deadline miss [Hz]",
-                     _f(t["highest_zero_miss_rate_hz"]), ">= 200"))
+    if "rates" in r:
+        rows += rate_rows(r["rates"])
     if "sweep" in r:
         w = r["sweep"]
         rows += [(f"sweep, 1 worker: points/s / plant steps/s ({w['points']} points of "
@@ -113,8 +107,63 @@ def table(r: dict[str, Any]) -> str:
     lines = [f"Measured {m['date']} on {m['platform']}, {m['cpus']} CPUs, Python {m['python']}.",
              "", "| figure | measured | target |", "|---|---|---|"]
     lines += [f"| {a} | {b} | {c} |" for a, b, c in rows]
+    if "rates" in r:
+        lines += ["", rate_table(r["rates"]).rstrip("\n")]
     if "firmware" in r and r["firmware"].get("profile"):
         lines += ["", profile_table(r["firmware"]["profile"]).rstrip("\n")]
+    return "\n".join(lines) + "\n"
+
+
+CEILING_TARGETS = {"mpc+tdc": ">= 500", "none": ">= 1,000"}
+
+
+def _rate_cell(v: dict[str, Any]) -> str:
+    """One rate's outcome in a few words: its misses and round trip, or why it did not run
+    (or stopped)."""
+    if "skipped" in v:
+        return f"skipped: {v['skipped']}"
+    if v.get("steps") is None:
+        return f"failed: {v.get('error')}"
+    rtt = v["rtt_ms"]
+    got = (f"{v['deadline_misses']} misses of {v['steps']:,}, RTT p50 / p99 "
+           f"{_f(rtt['p50'], '.2f')} / {_f(rtt['p99'], '.2f')} ms (floor "
+           f"{_f(v['rtt_limit_ms'], '.2f')})")
+    return got if v.get("completed") else f"{got}; stopped: {v.get('error')}"
+
+
+def rate_rows(rates: dict[str, Any]) -> list[tuple[str, str, str]]:
+    """The main table's rows of the rate sweep: each firmware's ceiling and its 500 Hz run."""
+    rows = []
+    for mode, fw in rates["firmwares"].items():
+        rows.append((f"highest real-time rate without a deadline miss, {fw['label']}, "
+                     f"{rates['duration_s']:g} s at {rates['baud']:,} baud [Hz]",
+                     _f(fw["ceiling_hz"]), CEILING_TARGETS.get(mode, "")))
+        if "500" in fw["by_rate"]:
+            rows.append((f"real time 500 Hz, {fw['label']}", _rate_cell(fw["by_rate"]["500"]),
+                         ""))
+    return rows
+
+
+def rate_table(rates: dict[str, Any]) -> str:
+    """The rate sweep, one row per firmware and rate: misses, round trip against its floor
+    (wire time plus the median control step), lateness, the control step."""
+    lines = [f"Rate sweep: real time against the virtual MCU at {rates['baud']:,} baud, "
+             f"{rates['duration_s']:g} s a rate:", "",
+             "| firmware | rate [Hz] | deadline misses | RTT p50 / p99 [ms] | RTT floor [ms] "
+             "| lateness p99 [us] | control step [ms] |", "|---|---|---|---|---|---|---|"]
+    for fw in rates["firmwares"].values():
+        for rate, v in fw["by_rate"].items():
+            if v.get("steps") is None:
+                lines.append(f"| {fw['label']} | {rate} | {_rate_cell(v)} | | | | |")
+                continue
+            rtt, late, cyc = v["rtt_ms"], v["lateness_us"], v["fw_cycles"]
+            step = 1e3 * cyc["p50"] / v["f_cpu"] if v.get("f_cpu") else None
+            misses = f"{v['deadline_misses']} of {v['steps']:,}"
+            if not v.get("completed"):
+                misses += f" (stopped: {v.get('error')})"
+            lines.append(f"| {fw['label']} | {rate} | {misses} | {_f(rtt['p50'], '.2f')} / "
+                         f"{_f(rtt['p99'], '.2f')} | {_f(v['rtt_limit_ms'], '.2f')} | "
+                         f"{_f(late['p99'])} | {_f(step, '.2f')} |")
     return "\n".join(lines) + "\n"
 
 
@@ -162,6 +211,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
     from hil_bench.runner.stop import StopSignals
     from hil_bench.runner.stop import exit_code as stop_exit_code
 
+    q = args.quick
     parts = [p.strip() for p in args.only.split(",") if p.strip()]
     bad = [p for p in parts if p not in PARTS]
     if bad:
@@ -169,8 +219,10 @@ def cmd_bench(args: argparse.Namespace) -> int:
     if "soak" in parts and not (math.isfinite(args.soak_minutes) and args.soak_minutes > 0):
         raise UserError(f"--soak-minutes {args.soak_minutes:g}: must be a positive number "
                         "of minutes")
+    rate_s = args.rate_seconds if args.rate_seconds is not None else (2.0 if q else 60.0)
+    if "rates" in parts and not (math.isfinite(rate_s) and rate_s > 0):
+        raise UserError(f"--rate-seconds {rate_s:g}: must be a positive number of seconds")
     check_out_dir(args.out, "--out")
-    q = args.quick
     result: dict[str, Any] = {"machine": machine()}
     runners = {
         "sil": lambda: b.bench_sil(steps=1000 if q else 5000, repeats=3 if q else 5),
@@ -178,9 +230,9 @@ def cmd_bench(args: argparse.Namespace) -> int:
         "firmware": lambda: b.bench_firmware(duration=2.0 if q else 10.0),
         "soak": lambda: b.bench_soak(args.soak_minutes),
         "sweep": lambda: b.bench_sweep(duration=2.0 if q else 10.0, seeds=2 if q else 16),
-        "realtime": lambda: (b.bench_realtime(duration=2.0, rates=(200.0,),
-                                              rate_duration=2.0) if q
-                             else b.bench_realtime()),
+        "realtime": lambda: b.bench_realtime(duration=2.0 if q else 60.0),
+        "rates": lambda: b.bench_rates(duration=rate_s, rates=(100.0, 200.0) if q else b.RATES,
+                                       more=() if q else b.CEILING_RATES),
     }
     with StopSignals():  # a signal ends the part under way; the parts done are written
         for part in parts:

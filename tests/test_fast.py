@@ -1,0 +1,131 @@
+"""The 500 Hz scenario (fast-500): its rate, plant step and gains come from [set]; its
+firmware is built for 2 ms; the plant keeps its accuracy; lockstep HIL equals SIL."""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib.util
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from hil_bench.codegen import target_header
+from hil_bench.config import ConfigError, Lean, Push, load_run
+from hil_bench.link.protocol import ErrorCode
+from hil_bench.plant.disturbance import disturbance_params
+from hil_bench.plant.dynamics import constants, mechanical_energy, rk4_step
+from hil_bench.plant.plant import PlantParams
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def design_gains():
+    """scripts/design_gains.py as a module (scripts/ is not a package)."""
+    spec = importlib.util.spec_from_file_location("design_gains",
+                                                  ROOT / "scripts" / "design_gains.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+@pytest.fixture(scope="module")
+def fast():
+    return load_run("fast-500")
+
+
+def test_fast_500_runs_at_500_hz_with_the_delay_it_says(fast):
+    assert fast.vehicle.sampling.rate_hz == 500.0 and fast.vehicle.sampling.substeps == 1
+    assert fast.scenario.delay == 6 and fast.tdc_delay == 6  # 12 ms
+    assert fast.scenario.lean.kind == "eq32" and fast.scenario.controller.mode == "mpc+tdc"
+    assert fast.steps == 5000
+    assert "#define HIL_PERIOD_CYCLES 32000ul" in target_header(fast, 500_000, "test")
+
+
+def test_fast_500_gains_are_design_gains_for_its_rate(fast):
+    """The [set] values are what scripts/design_gains.py gives for 500 Hz (4 digits), and
+    the filter weights keep controller.toml's time constants."""
+    dg = design_gains()
+    base = load_run("paper-nodelay")
+    k, _, _ = dg.design(np.radians(2.0), 0.2, 0.5, 5.0, period=1.0 / 500.0)
+    want = dg.set_values(500.0, k, base)
+    got = {"sampling.rate_hz": fast.vehicle.sampling.rate_hz,
+           "mpc.k_pitch": fast.controller.mpc.k_pitch, "mpc.k_rate": fast.controller.mpc.k_rate,
+           "mpc.k_speed": fast.controller.mpc.k_speed,
+           "estimator.speed_alpha": fast.controller.estimator.speed_alpha,
+           "tdc.alpha": fast.controller.tdc.alpha}
+    for key, value in want.items():
+        assert got[key] == pytest.approx(value, rel=1e-3), key
+    # (1 - a)^(samples per second) is the same: the same time constant at either rate
+    for key, a100 in (("estimator.speed_alpha", 0.3), ("tdc.alpha", 0.2)):
+        assert (1 - got[key]) ** 500 == pytest.approx((1 - a100) ** 100, rel=1e-2), key
+
+
+def test_design_gains_writes_the_set_table(tmp_path, capsys):
+    dg = design_gains()
+    sc = tmp_path / "sc.toml"
+    sc.write_text('delay = 1\n[set]\n"mpc.k_pitch" = 1.0  # keep me\n[lean]\nkind = "eq32"\n')
+    assert dg.main(["--rate", "200", "--write", str(sc)]) == 0
+    text = sc.read_text()
+    assert '"mpc.k_pitch" = ' in text and "# keep me" in text and text.count("k_pitch") == 1
+    run = load_run(str(sc))
+    assert run.vehicle.sampling.rate_hz == 200.0 and run.controller.mpc.k_pitch > 100.0
+    assert run.scenario.lean.kind == "eq32"
+    assert "200 Hz" in capsys.readouterr().out
+    again = text
+    dg.main(["--rate", "200", "--write", str(sc)])
+    assert sc.read_text() == again  # the same values in place: nothing else changes
+    bare = tmp_path / "bare.toml"
+    bare.write_text("delay = 0\n")
+    dg.main(["--rate", "500", "--write", str(bare)])
+    assert load_run(str(bare)).vehicle.sampling.rate_hz == 500.0
+
+
+def test_design_gains_puts_back_a_file_it_would_break(tmp_path):
+    dg = design_gains()
+    sc = tmp_path / "sc.toml"
+    sc.write_text('[set]\n"mpc.k_pich" = 1.0\n')  # already wrong: it cannot load after
+    with pytest.raises(ConfigError, match="k_pich"):
+        dg.write_scenario(sc, {"mpc.k_pitch": 150.0})
+    assert sc.read_text() == '[set]\n"mpc.k_pich" = 1.0\n'
+
+
+def test_the_plant_keeps_its_accuracy_at_fast_500s_step(fast):
+    """tests/test_dynamics.py's standard (energy drift < 1e-6 of the motion's energy range
+    over 10 s, frictionless, no torque) at fast-500's RK4 step; it is not longer than the
+    100 Hz scenarios' one."""
+    pp = PlantParams.from_run(fast)
+    h = pp.period / pp.substeps
+    base = PlantParams.from_run(load_run("paper-delay2"))
+    assert h <= base.period / base.substeps
+    mech = dataclasses.replace(pp.mech, b_m=0.0, b_w=0.0)
+    c, d = constants(mech, pp.motor), disturbance_params(Lean(), 0.0, Push(force_n=0.0))
+    y = (0.0, 0.3, 0.0, 0.0, 0.0, 0.0)
+    e0, scale, worst = mechanical_energy(mech, y), 2 * mech.M * mech.g * mech.l, 0.0
+    for k in range(int(round(10.0 / h))):
+        y = rk4_step(k * h, y, h, 0.0, 0.0, c, d)
+        worst = max(worst, abs(mechanical_energy(mech, y) - e0))
+    assert worst / scale < 1e-6
+
+
+def test_fast_500_in_lockstep_on_the_virtual_mcu_equals_sil(fast):
+    """2 s of fast-500 against the firmware built for 500 Hz, in lockstep: it stays up and
+    the bits equal a SIL run's. The lockstep bench waits for every answer, so a control
+    step longer than the 2 ms period shows only as the firmware's STEP_OVERRUN in STATUS."""
+    if shutil.which("avr-gcc") is None:
+        pytest.skip("avr-gcc not installed")
+    from hil_bench.api import run_config
+
+    cfg = dataclasses.replace(fast, scenario=dataclasses.replace(fast.scenario, duration_s=2.0))
+    hil = run_config(cfg, target="vmcu", mode="lockstep", rerun=False)
+    sil = run_config(cfg)
+    s = hil.summary
+    assert s["completed"] and not s["fell"] and s["steps"] == 1000
+    assert s["deadline_misses"] == 0 and s["rate_hz"] == 500.0
+    for col in ("pitch", "duty_l", "duty_r", "tau_cmd"):
+        assert np.array_equal(hil.arrays[col], sil.arrays[col]), col
+    overran = s["fw_cycles"]["max"] > 16_000_000 / 500
+    assert (s["mcu_status"]["error"] == ErrorCode.STEP_OVERRUN) == overran, s["mcu_status"]
+    built = Path(s["firmware"]["elf"]).parent / "target_gen.h"  # the ELF that ran
+    assert "#define HIL_PERIOD_CYCLES 32000ul" in built.read_text()
