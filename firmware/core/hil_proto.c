@@ -4,6 +4,9 @@
 #include "hil_proto.h"
 
 #include <string.h>
+#ifdef __AVR__
+#include <util/crc16.h>
+#endif
 
 /* The float fields are sent as IEEE-754 binary32; avr-gcc's float (and double) is that. */
 typedef char hil_proto_float_is_32_bits[(sizeof(float) == 4) ? 1 : -1];
@@ -12,9 +15,14 @@ typedef char hil_proto_float_is_32_bits[(sizeof(float) == 4) ? 1 : -1];
 
 uint16_t hil_proto_crc16(uint16_t crc, const uint8_t *data, size_t len)
 {
-	/* Bitwise, no table: ~100 AVR cycles per byte, 3k cycles per frame, and no flash table.
-	 * Same result as avr-libc's _crc_xmodem_update() started from 0xFFFF. */
 	size_t i;
+#ifdef __AVR__
+	/* avr-libc's CRC-CCITT step (polynomial 0x1021, MSB first: the same CRC as the loop
+	 * below) in hand-written assembly, ~8x faster: a frame's CRC took 0.2 ms at 16 MHz. */
+	for (i = 0; i < len; i++)
+		crc = _crc_xmodem_update(crc, data[i]);
+#else
+	/* Bitwise, no table. */
 	uint8_t bit;
 	for (i = 0; i < len; i++) {
 		crc = (uint16_t)(crc ^ ((uint16_t)data[i] << 8));
@@ -25,6 +33,7 @@ uint16_t hil_proto_crc16(uint16_t crc, const uint8_t *data, size_t len)
 				crc = (uint16_t)(crc << 1);
 		}
 	}
+#endif
 	return crc;
 }
 

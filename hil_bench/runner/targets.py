@@ -104,7 +104,9 @@ def open_endpoint(run: RunConfig, t: Target, stack: contextlib.ExitStack,
     from hil_bench.vmcu import VirtualMCU
 
     elf = t.elf or firmware_for(run, t.baud)
-    mcu = stack.enter_context(VirtualMCU(elf, mode=t.mode))
+    # lockstep: each SENSOR advances the MCU's clock by one period, as the plant's
+    step_ms = 1e3 / run.vehicle.sampling.rate_hz if t.mode == "lockstep" else None
+    mcu = stack.enter_context(VirtualMCU(elf, mode=t.mode, step_ms=step_ms))
     ep = _serial_endpoint(run, t, mcu.port, params, mcu.check, stack, wrap)
     return Opened(ep, {"elf": str(elf)}, mcu)
 
