@@ -171,7 +171,7 @@ STAGE_LABELS = {
     "tdc": "TDC estimate h_hat (gyro rate and its difference)",
     "estimator": "estimator (acceleration compensation, complementary filter, speed)",
     "predictor": "predictor (sine, cosine and model at the estimate, the horizon's linear carry)",
-    "upper": "upper layer (model carried to the prediction, desired acceleration, torque, TDC term)",
+    "upper": "upper layer (model carried to the prediction, desired acceleration, torque + TDC)",
     "motor": "motor inversion (current, limit, voltage, duty)",
     "output": "output (torque history, state for the next step, duty in Q15)",
 }

@@ -17,7 +17,7 @@ from hil_bench.commands.common import (
     print_summary,
 )
 from hil_bench.errors import RunError, UserError
-from hil_bench.link.protocol import DEFAULT_BAUD
+from hil_bench.link.protocol import DEFAULT_BAUD, ErrorCode
 from hil_bench.records import write_json
 from hil_bench.rundir import Claimed, check_out_file, claim_run_dir, default_run_dir
 from hil_bench.runner.pacing import MODES
@@ -94,10 +94,25 @@ def cmd_run(args: argparse.Namespace) -> int:
           f"(floor {s['rtt_limit_ms']:.2f} ms), lateness p99 "
           f"{_us(s['lateness_us']['p99'])}, control step "
           f"{s['fw_cycles']['p50']:,.0f} cycles")
+    _mcu_error(s)
     print(f"recording: {out}  (open it with: hil-bench replay {out})")
     if args.json:
         write_json(args.json, s)
     return exit_code(s)
+
+
+# What the MCU's last STATUS error means (docs/protocol.md); 3 (SENSOR timeout) is the
+# failsafe, which the run's own figures report.
+_MCU_ERRORS = {ErrorCode.RX_OVERRUN: "its UART receive buffer overran",
+               ErrorCode.STEP_OVERRUN: "its control step overran the sample period",
+               ErrorCode.WATCHDOG: "it was reset by its watchdog",
+               ErrorCode.PARAMS: "its parameter check failed"}
+
+
+def _mcu_error(s: dict[str, Any]) -> None:
+    code = (s.get("mcu_status") or {}).get("error")
+    if code in _MCU_ERRORS:
+        print(f"MCU: {_MCU_ERRORS[ErrorCode(code)]} (STATUS error {code})")
 
 
 def _ms(v: float | None) -> str:
