@@ -129,3 +129,17 @@ def test_fast_500_in_lockstep_on_the_virtual_mcu_equals_sil(fast):
     assert (s["mcu_status"]["error"] == ErrorCode.STEP_OVERRUN) == overran, s["mcu_status"]
     built = Path(s["firmware"]["elf"]).parent / "target_gen.h"  # the ELF that ran
     assert "#define HIL_PERIOD_CYCLES 32000ul" in built.read_text()
+
+
+def test_a_step_too_long_for_the_period_in_real_time_says_so(tmp_path, run_cli):
+    """fast-500 in real time: the paper's step (1.5 ms) and the frames do not fit 2 ms, so
+    every answer comes late; after 2 s the run ends (exit 1) saying that, not that the link
+    is dead."""
+    if shutil.which("avr-gcc") is None:
+        pytest.skip("avr-gcc not installed")
+    r = run_cli("run", "--scenario", "fast-500", "--duration", "3", "--quiet",
+                "--out", str(tmp_path / "run"))
+    assert r.returncode == 1, r.stdout + r.stderr
+    assert "every ACTUATE for 2 s came after its deadline" in r.stderr, r.stderr
+    assert "the period is 2 ms" in r.stderr
+    assert (tmp_path / "run" / "summary.json").exists()  # what it recorded is kept

@@ -46,6 +46,7 @@ class Link:
         self.recent_errors: deque[ErrorEvent] = deque(maxlen=32)  # for diagnostics
         self._pending: deque[Frame] = deque()
         self._rtt_of: dict[int, float] = {}  # echo seq -> RTT [s] of Actuates not yet taken
+        self.last_answer: tuple[float, float] | None = None  # (arrival, RTT) of the newest
         self._last_wire = b""
         self._tx_seq = 0
         self._frames_sent = 0
@@ -116,6 +117,7 @@ class Link:
             if isinstance(ev.msg, Actuate):
                 rtt = self.rtt.answered(ev.msg.echo_seq, now)
                 if rtt is not None:
+                    self.last_answer = (now, rtt)
                     if len(self._rtt_of) >= 1024:  # answers nobody waited for: forget them
                         self._rtt_of.clear()
                     self._rtt_of[ev.msg.echo_seq] = rtt

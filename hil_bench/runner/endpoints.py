@@ -166,11 +166,21 @@ class SerialEndpoint:
         ev.missed_in_a_row += 1
         if ev.missed_in_a_row * self.period >= DEAD_AFTER_S:
             self.check_alive()
-            raise RunError(f"{self.port}: no ACTUATE for {DEAD_AFTER_S:g} s: "
-                           "the link is dead or the MCU stopped")
+            raise RunError(self._dead_why())
         if ev.mcu_failsafe:
             self._last = (0, 0)  # the MCU said it switched its outputs off
         return {**_MISSED, "duty_l": self._last[0], "duty_r": self._last[1]}
+
+    def _dead_why(self) -> str:
+        """Why no answer came in time for DEAD_AFTER_S: none at all, or all of them late."""
+        last = self.link.last_answer
+        if last is not None and self.link.clock() - last[0] < 10 * self.period:
+            return (f"{self.port}: every ACTUATE for {DEAD_AFTER_S:g} s came after its "
+                    f"deadline (the last {last[1] * 1e3:.2f} ms after its SENSOR, the period "
+                    f"is {self.period * 1e3:g} ms): the MCU's control step and the frames do "
+                    "not fit the period; run at a lower rate or a faster --baud")
+        return (f"{self.port}: no ACTUATE for {DEAD_AFTER_S:g} s: the link is dead or the MCU "
+                "stopped")
 
     # --- a scenario's link events ------------------------------------------------------
 
