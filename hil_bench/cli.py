@@ -17,6 +17,7 @@ COMMAND_MODULES = [
     "hil_bench.commands.compare",
     "hil_bench.commands.bench",
     "hil_bench.commands.sweep",
+    "hil_bench.commands.push_limit",
     "hil_bench.commands.vmcu",
     "hil_bench.commands.flash",
 ]

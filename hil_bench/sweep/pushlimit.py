@@ -1,0 +1,90 @@
+"""The largest push a controller survives: a 0.1 s horizontal pulse at the body's COG, its
+impulse found by bisection over SIL runs, each impulse's seeds run as points on the sweep
+engine's Dask workers (docs/sweeps.md). An impulse is survived when no seed falls.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import sys
+import tempfile
+from pathlib import Path
+from typing import Any
+
+from hil_bench.config import RunConfig, apply_values
+from hil_bench.errors import UserError
+from hil_bench.sweep.engine import dask_client, run_points, warm_up
+from hil_bench.sweep.results import ResultStore
+from hil_bench.sweep.spec import Point, point_id
+
+PULSE_S = 0.1  # the push's length [s]: impulse = force x PULSE_S
+START_NS = 50.0  # the first impulse tried [N s], doubled until a seed falls
+MAX_NS = 5000.0  # the push table's force limit (1e5 N) times PULSE_S, with margin
+
+
+def points(cfg: RunConfig, impulse_ns: float, seeds: list[int]) -> list[Point]:
+    """One SIL point per seed: the scenario's [push] made a PULSE_S pulse of impulse_ns."""
+    pushed = apply_values(cfg, {"push.force_n": impulse_ns / PULSE_S,
+                                "push.duration_s": PULSE_S}, "push-limit")
+    out = []
+    for seed in seeds:
+        c = dataclasses.replace(pushed, scenario=dataclasses.replace(pushed.scenario, seed=seed))
+        out.append(Point(point_id(c, "sil"), {"impulse_ns": impulse_ns}, seed, c))
+    return out
+
+
+class _Trials:
+    """Runs an impulse's seeds on the client and remembers how many runs it took."""
+
+    def __init__(self, client: Any, cfg: RunConfig, seeds: list[int], store: ResultStore):
+        self.client, self.cfg, self.seeds, self.store = client, cfg, seeds, store
+        self.runs = 0
+
+    def survives(self, impulse_ns: float) -> bool:
+        todo = points(self.cfg, impulse_ns, self.seeds)
+        before = self.store.rows
+        run_points(self.client, todo, "sil", self.store, None, _Quiet())
+        rows = self.store.table.slice(before).to_pylist()  # type: ignore[union-attr]
+        failed = [r["error"] for r in rows if r["error"]]
+        if failed:
+            raise UserError(f"push-limit: a run at {impulse_ns:g} N s failed: {failed[0]}")
+        self.runs += len(rows)
+        up = sum(not r["fell"] for r in rows)
+        print(f"push-limit: {impulse_ns:8.2f} N s: {up} of {len(rows)} seeds stayed up",
+              file=sys.stderr)
+        return up == len(rows)
+
+
+class _Quiet:
+    """run_points' progress: push-limit prints one line per impulse instead."""
+
+    def add(self, rows: list[dict[str, Any]]) -> None:
+        pass
+
+
+def push_limit(cfg: RunConfig, *, seeds: list[int], tol_ns: float, workers: int,
+               scheduler: str | None = None) -> dict[str, Any]:
+    """Bracket the limit by doubling from START_NS, then bisect to ``tol_ns``. Returns the
+    largest impulse survived by every seed and the smallest one found to fell a seed."""
+    if tol_ns <= 0:
+        raise UserError(f"--tol {tol_ns:g}: must be > 0 N s")
+    with tempfile.TemporaryDirectory(prefix="hil-bench-push-limit-") as tmp, \
+            dask_client(workers, scheduler) as client:
+        client.run(warm_up)
+        trials = _Trials(client, cfg, seeds, ResultStore(Path(tmp) / "results.parquet"))
+        if not trials.survives(0.0):
+            raise UserError(f"push-limit: {cfg.scenario.controller.mode} falls without a push")
+        lo, hi = 0.0, START_NS
+        while trials.survives(hi):
+            lo, hi = hi, 2.0 * hi
+            if hi > MAX_NS:
+                raise UserError(f"push-limit: still standing at {lo:g} N s: no limit below "
+                                f"{MAX_NS:g} N s")
+        while hi - lo > tol_ns:
+            mid = 0.5 * (lo + hi)
+            lo, hi = (mid, hi) if trials.survives(mid) else (lo, mid)
+    sc = cfg.scenario
+    return {"controller": sc.controller.mode, "delay": sc.delay,
+            "predict_delay": sc.controller.predict_delay, "impulse_ns": lo,
+            "falls_at_ns": hi, "tol_ns": tol_ns, "runs": trials.runs, "seeds": seeds,
+            "scenario": cfg.name, "duration_s": sc.duration_s, "push_time_s": sc.push.time_s}
