@@ -241,7 +241,7 @@ def _summary(cfg: RunConfig, t: Target, opened: Opened | None, arr: np.ndarray, 
     link_events = extra.pop("link_events", None)
     if cfg.scenario.events:
         s.update(event_figures(arr, cfg.vehicle.sampling.rate_hz, log,
-                               link_events if any(e.link for e in cfg.scenario.events) else None,
+                               link_events if cfg.scenario.link_events else None,
                                plant.fall_time))
     if t.kind != "sil":
         port = opened.endpoint.port if opened is not None else t.port

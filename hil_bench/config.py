@@ -205,10 +205,14 @@ class Scenario:
     events: tuple[Event, ...] = ()  # [[events]]: hil_bench.events
     expect: Expect = field(default_factory=Expect)  # [expect]: hil_bench.expect
 
+    @property
+    def link_events(self) -> bool:
+        """Whether an event is a link event (HIL runs in real time)."""
+        return any(e.link is not None for e in self.events)
+
     def check(self, where: str) -> None:
         check_order(self.events, where)
-        links = any(e.link is not None for e in self.events)
-        if self.expect.failsafe_within_ms is not None and not links:
+        if self.expect.failsafe_within_ms is not None and not self.link_events:
             raise ConfigError(f"{where}: expect.failsafe_within_ms needs a link event "
                               "([[events]] with link = {...})")
         if self.expect.recovered_within_s is not None and not self.events:

@@ -119,8 +119,7 @@ def _serial_endpoint(run: RunConfig, t: Target, port: str, params: Params,
     if wrap is not None:
         transport = wrap(transport)
     faulty = None
-    link_events = any(e.link is not None for e in run.scenario.events)
-    if (t.faults is not None and t.faults.active) or link_events:
+    if (t.faults is not None and t.faults.active) or run.scenario.link_events:
         transport = faulty = FaultyTransport(transport, t.faults or FaultConfig())
     ep = SerialEndpoint(Link(transport), port, t.kind, 1.0 / run.vehicle.sampling.rate_hz,
                         check_alive, faulty)
