@@ -118,13 +118,13 @@ static void model_init(hil_model_t *k, const hil_params_t *p)
 	k->K2 = 2.0f * p->K;
 	k->inv_v_bat = 1.0f / p->v_bat;
 	k->inv_T = 1.0f / p->T;
-	k->comp_a = p->comp_tau / (p->comp_tau + p->T);
 	k->gyro_scale = (HIL_PI / 180.0f) / p->gyro_lsb_per_dps;
 	k->acc_scale = 9.80665f / p->acc_lsb_per_g;
 	k->enc_scale = 0.5f * (2.0f * HIL_PI / p->enc_cpr) * k->inv_T;
 	k->ml_m11 = k->ml / k->m11;
-	k->comp_b = 1.0f - k->comp_a;
-	k->comp_aT = k->comp_a * p->T;
+	const float comp_a = p->comp_tau / (p->comp_tau + p->T); /* weight of the gyro path */
+	k->comp_b = 1.0f - comp_a;
+	k->comp_aT = comp_a * p->T;
 	k->L_T = p->L * k->inv_T;
 	predictor_init(k, p);
 }

@@ -139,7 +139,6 @@ typedef struct {
 	float b_m_r;      /* b_m / r */
 	float b_w_r2;     /* b_w / r^2 */
 	float inv_T;      /* 1 / T */
-	float comp_a;     /* complementary filter weight of the gyro path */
 	float gyro_scale; /* LSB -> rad/s */
 	float acc_scale;  /* LSB -> m/s^2 */
 	float enc_scale;  /* encoder-sum counts per period -> rad/s of one wheel */
@@ -147,8 +146,8 @@ typedef struct {
 	float K2;         /* 2 K */
 	float inv_v_bat;  /* 1 / v_bat */
 	float ml_m11;     /* M l / m11: an extra pitch acceleration's share of the axle's */
-	float comp_b;     /* 1 - comp_a */
-	float comp_aT;    /* comp_a T */
+	float comp_b;     /* complementary filter: 1 - a, a = comp_tau / (comp_tau + T) */
+	float comp_aT;    /* a T, the gyro path's weight times the period */
 	float L_T;        /* L / T */
 	/* The predictor (docs/controller.md): the state (theta, x', theta') where the new
 	 * command acts is s0 + psi ds/dt(s0) + sum_j gam[j-1] (tau_j - tau_0), from the model
