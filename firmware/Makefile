@@ -6,7 +6,7 @@
 #                               paper-delay2: its controller mode and delays), BAUD
 #                               (default: the protocol's, hil_bench.link.protocol); the
 #                               clock and period come from hil_bench.codegen; prints
-#                               avr-size, fails above 16 KiB flash or 1 KiB static RAM;
+#                               avr-size, fails above 24 KiB flash or 1.5 KiB static RAM;
 #                               MARKS=0 without the stage marks of the cycle profile
 #   make -C firmware host       build/host/libhilcore.so (what Python loads for SIL runs)
 #   make -C firmware sanitize   build/sanitize/libhilcore.so with ASan+UBSan (tests)
@@ -41,13 +41,14 @@ BAUD      ?=
 AVR_BUILD ?= build/avr
 PY        ?= $(abspath ../.venv/bin/python)
 MCU       := atmega328p
-FLASH_MAX := 16384
-RAM_MAX   := 1024
+FLASH_MAX := 24576
+RAM_MAX   := 1536
 AVR_SRC   := $(CORE_SRC) $(wildcard avr/*.c)
 AVR_HDR   := $(CORE_HDR) $(wildcard avr/*.h)
 # avr-gcc's double is float, and avr-libc's fabsf is fabs: -Wdouble-promotion is noise here.
 AVR_CFLAGS := -mmcu=$(MCU) -Os -std=gnu99 \
-	-Wall -Wextra -Werror -Wshadow -ffunction-sections -fdata-sections -Icore -I$(AVR_BUILD)
+	-Wall -Wextra -Werror -Wshadow -ffunction-sections -fdata-sections -Icore -I$(AVR_BUILD) \
+	-include avr/hil_fixed.h
 # The core's stage marks for the cycle profile (avr/hil_mark.h; docs/firmware.md). MARKS=0
 # builds without them, to measure what they cost (give it its own AVR_BUILD).
 MARKS ?= 1

@@ -31,7 +31,13 @@ if TYPE_CHECKING:
 
 BAUDS = (115_200, 250_000, 500_000, 1_000_000)
 RAM_SIZE = 2048  # ATmega328P SRAM
-PROFILE_PREDICT_DELAYS = (0, 2)  # the paper's predictor, and the delay-aware one for d = 2
+# The profiled runs: the paper's predictor and the delay-aware one on paper-delay2 (d = 2),
+# and the horizon MPC with TDC on push (d = 2; its predictor assumes d).
+PROFILES: dict[str, tuple[str, dict[str, Any]]] = {
+    "0": ("paper-delay2", {"predict_delay": 0}),
+    "2": ("paper-delay2", {"predict_delay": 2}),
+    "hmpc+tdc": ("push", {"controller": "hmpc+tdc"}),
+}
 
 
 def _median_rate(fn: Callable[[], int], repeats: int) -> float:
@@ -185,21 +191,20 @@ def stage_profile(steps: list[StepProfile], actuate: np.ndarray) -> dict[str, An
 def bench_firmware(duration: float = 10.0) -> dict[str, Any]:
     """Control-step cycles over paper-delay2 closed loop in lockstep, flash, RAM, stack
     high-water mark, and the virtual MCU's lockstep speed for the 100 Hz loop; the cycle
-    profile of the step by stage with the paper's predictor (predict_delay 0) and with the
-    delay-aware one (predict_delay 2)."""
+    profile of the step by stage with the paper's predictor (predict_delay 0), with the
+    delay-aware one (predict_delay 2), and of the horizon MPC (hmpc+tdc on push, d = 2)."""
     out: dict[str, Any] = {"profile": {}}
-    for pd in PROFILE_PREDICT_DELAYS:
-        res, steps, elf = _profiled_run(load_run("paper-delay2", duration_s=duration,
-                                                 predict_delay=pd))
+    for key, (scenario, overrides) in PROFILES.items():
+        res, steps, elf = _profiled_run(load_run(scenario, duration_s=duration, **overrides))
         s = res.summary
         cycles = res.arrays["fw_cycles"].astype(float)
         period_cycles = s["firmware"]["f_cpu"] / s["rate_hz"]
-        out["profile"][str(pd)] = stage_profile(steps, cycles)
+        out["profile"][key] = stage_profile(steps, cycles)
         figures = {"cycles_p50": float(np.median(cycles)), "cycles_max": float(cycles.max()),
                    "cycles_share_of_period_max": float(cycles.max()) / period_cycles,
                    "fell": s["fell"]}
-        if pd:
-            out[f"predict_delay_{pd}"] = figures
+        if key != "0":
+            out[key] = figures
             continue
         flash, ram = _sizes(elf)
         stack_free = (s["mcu_status"] or {}).get("stack_free")

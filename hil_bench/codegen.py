@@ -14,12 +14,27 @@ from __future__ import annotations
 import argparse
 import ctypes
 from pathlib import Path
+from typing import Any
 
 from hil_bench.boards import F_CPU, check_usart_baud
 from hil_bench.config import RunConfig, load_run
 from hil_bench.core import Params, params_for_run, params_hash
 from hil_bench.link.protocol import DEFAULT_BAUD
 from hil_bench.rundir import write_text
+
+
+def c_value(value: Any, ctype: Any) -> str:
+    """A C initializer for a ctypes value: a struct's fields by name, an array's elements,
+    a float with 9 significant digits (float32 round-trips exactly), an integer."""
+    if isinstance(ctype, type) and issubclass(ctype, ctypes.Structure):
+        return "{" + ", ".join(f".{n} = {c_value(getattr(value, n), t)}"
+                               for n, t, *_ in ctype._fields_) + "}"
+    if isinstance(ctype, type) and issubclass(ctype, ctypes.Array):
+        return "{" + ", ".join(c_value(v, ctype._type_) for v in value) + "}"
+    if ctype is ctypes.c_float:
+        text = f"{value:.9g}"
+        return text + (".0f" if not any(c in text for c in ".en") else "f")
+    return f"{int(value)}"
 
 
 def params_header(params: Params, source: str) -> str:
@@ -32,14 +47,7 @@ def params_header(params: Params, source: str) -> str:
         "static const hil_params_t HIL_PARAMS = {",
     ]
     for name, ctype in Params._fields_:
-        value = getattr(params, name)
-        if ctype is ctypes.c_float:
-            text = f"{value:.9g}"  # 9 significant digits: the float32 round-trips exactly
-            if not any(c in text for c in ".en"):
-                text += ".0"
-            lines.append(f"    .{name} = {text}f,")
-        else:
-            lines.append(f"    .{name} = {int(value)}u,")
+        lines.append(f"    .{name} = {c_value(getattr(params, name), ctype)},")
     lines += ["};", "#endif", ""]
     return "\n".join(lines)
 

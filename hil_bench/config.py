@@ -21,6 +21,8 @@ from hil_bench.schema import ConfigError, build, check_value, p, pos
 
 CONTROLLER_MODES = tuple(MODE_CODES)
 MAX_DELAY = 6  # HIL_MAX_DELAY in firmware/core/hil_core.h
+QP_MAX_BLOCKS = 8  # HIL_QP_MAX_BLOCKS
+HORIZON_MODES = ("hmpc", "hmpc+tdc")  # the horizon MPC's modes
 
 
 # --- vehicle.toml -------------------------------------------------------------------------
@@ -142,11 +144,35 @@ class Safety:
 
 
 @dataclass(frozen=True)
+class Hmpc:
+    """The horizon MPC (modes hmpc, hmpc+tdc): its QP is designed from these by
+    hil_bench.hmpc (docs/controller.md)."""
+
+    horizon: int = p(lo=1, hi=200)  # samples
+    blocks: tuple[int, ...] = p(lo=1, hi=200)  # samples per input block
+    iterations: int = p(lo=0, hi=255)  # fast-gradient iterations a step
+    # LQR weights (Bryson's rule: the size accepted for each); the [mpc] gains' design too
+    pitch_deg: float = pos(hi=90.0)
+    rate: float = pos(hi=100.0)  # rad/s
+    speed: float = pos(hi=100.0)  # m/s
+    accel: float = pos(hi=1e4)  # rad/s^2
+
+    def check(self, where: str) -> None:
+        if not 1 <= len(self.blocks) <= QP_MAX_BLOCKS:
+            raise ConfigError(f"{where}: blocks = {list(self.blocks)}: 1 to {QP_MAX_BLOCKS} "
+                              "blocks")
+        if sum(self.blocks) != self.horizon:
+            raise ConfigError(f"{where}: blocks = {list(self.blocks)} sum to "
+                              f"{sum(self.blocks)}, not the horizon {self.horizon}")
+
+
+@dataclass(frozen=True)
 class ControllerSettings:
     estimator: Estimator
     mpc: MpcGains
     tdc: Tdc
     safety: Safety
+    hmpc: Hmpc
 
 
 # --- scenarios/*.toml ---------------------------------------------------------------------
@@ -155,7 +181,8 @@ class ControllerSettings:
 @dataclass(frozen=True)
 class ScenarioController:
     mode: str = p("mpc+tdc", choices=CONTROLLER_MODES)
-    predict_delay: int = p(0, lo=0, hi=MAX_DELAY)  # delay the MPC predictor assumes
+    # delay the predictor assumes; -1: 0 (the paper's) for mpc, the plant's for hmpc
+    predict_delay: int = p(-1, lo=-1, hi=MAX_DELAY)
     tdc_delay: int = p(-1, lo=-1, hi=MAX_DELAY)  # delay TDC aligns to; -1: the plant's
 
 
@@ -256,6 +283,13 @@ class RunConfig:
     def tdc_delay(self) -> int:
         d = self.scenario.controller.tdc_delay
         return self.scenario.delay if d < 0 else d
+
+    @property
+    def predict_delay(self) -> int:
+        d = self.scenario.controller.predict_delay
+        if d >= 0:
+            return d
+        return self.scenario.delay if self.scenario.controller.mode in HORIZON_MODES else 0
 
     @property
     def steps(self) -> int:

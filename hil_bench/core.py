@@ -14,8 +14,9 @@ import itertools
 import math
 from pathlib import Path
 
+from hil_bench import hmpc
 from hil_bench.build import build_host_lib
-from hil_bench.config import MAX_DELAY, RunConfig
+from hil_bench.config import HORIZON_MODES, MAX_DELAY, QP_MAX_BLOCKS, RunConfig
 from hil_bench.link.protocol import DUTY_FULL_SCALE, MODE_CODES, Flag
 from hil_bench.plant.plant import motor_params
 from hil_bench.plant.sensors import SensorFrame
@@ -25,7 +26,26 @@ MOTOR_SERIES, MOTOR_PM = 0, 1  # HIL_MOTOR_*
 # HIL_STAGE_*: the stages of a control step, in the order it runs them, as the firmware
 # marks them for the cycle profile (docs/firmware.md); 0 ends the step.
 STAGES = {"end": 0, "tdc": 1, "estimator": 2, "predictor": 3, "upper": 4, "motor": 5,
-          "output": 6}
+          "output": 6, "qp": 7, "fgm": 8}
+HMPC_STAGES = ("qp", "fgm")  # only the hmpc modes run these
+QP_ONE = 4096  # HIL_QP_ONE: the QP's iterates are Q12
+Q27 = 2**27  # the QP's gradient offset: Q12 iterates times the Q15 matrix
+
+
+class Qp(C.Structure):
+    """hil_qp_t: the horizon MPC's condensed QP (hil_bench.hmpc designs it)."""
+
+    _fields_ = [
+        ("m", (C.c_int16 * QP_MAX_BLOCKS) * QP_MAX_BLOCKS),
+        ("g", (C.c_float * 3) * QP_MAX_BLOCKS),
+        ("g1", C.c_float * QP_MAX_BLOCKS),
+        ("u_scale", C.c_float),
+        ("inv_u_scale", C.c_float),
+        ("beta", C.c_int16),
+        ("blocks", C.c_uint8),
+        ("iterations", C.c_uint8),
+        ("next", C.c_uint8 * QP_MAX_BLOCKS),
+    ]
 
 
 class Params(C.Structure):
@@ -62,7 +82,9 @@ class Params(C.Structure):
             "h_max",
             "tilt_cutoff",
         ]
-    ] + [(name, C.c_uint8) for name in ("mode", "motor_type", "predict_delay", "tdc_delay")]
+    ] + [("qp", Qp)] + [
+        (name, C.c_uint8) for name in ("mode", "motor_type", "predict_delay", "tdc_delay")
+    ]
 
 
 class Sensor(C.Structure):
@@ -111,9 +133,11 @@ class Const(C.Structure):
 
 
 # The structs the core describes (HIL_STRUCT_*) and the constants Python shares with it.
-MIRRORS: dict[int, type[C.Structure]] = {0: Params, 1: Sensor, 2: Output}
+MIRRORS: dict[int, type[C.Structure]] = {0: Params, 1: Sensor, 2: Output, 3: Qp}
 CONSTANTS = {
     "HIL_MAX_DELAY": MAX_DELAY,
+    "HIL_QP_MAX_BLOCKS": QP_MAX_BLOCKS,
+    "HIL_QP_ONE": QP_ONE,
     **{f"HIL_MODE_{k.upper().replace('+', '_')}": v for k, v in MODES.items()},
     "HIL_MOTOR_SERIES": MOTOR_SERIES,
     "HIL_MOTOR_PM": MOTOR_PM,
@@ -158,7 +182,7 @@ def params_for_run(run: RunConfig) -> Params:
     the controller settings and the scenario's controller choices."""
     v, cs, sc = run.vehicle, run.controller, run.scenario
     b, mot = v.body, motor_params(run)
-    return Params(
+    params = Params(
         M=b.M, m=b.m, l=b.l, Ip=b.Ip, Iw=b.Iw, r=b.r, g=b.g,
         b_m=v.friction.b_m, b_w=v.friction.b_w,
         K=mot.K, Ke=mot.Ke, R=mot.R, L=mot.L, v_bat=mot.v_bat, i_max=mot.i_max,
@@ -174,9 +198,28 @@ def params_for_run(run: RunConfig) -> Params:
         tilt_cutoff=math.radians(cs.safety.tilt_cutoff_deg),
         mode=MODES[sc.controller.mode],
         motor_type=MOTOR_SERIES if mot.series else MOTOR_PM,
-        predict_delay=sc.controller.predict_delay,
+        predict_delay=run.predict_delay,
         tdc_delay=run.tdc_delay,
     )  # fmt: skip
+    if sc.controller.mode in HORIZON_MODES:
+        params.qp = qp_struct(hmpc.design(params, run.controller.hmpc))
+    return params
+
+
+def qp_struct(d: hmpc.QpDesign) -> Qp:
+    """The design as the core's hil_qp_t (float32 and fixed point)."""
+    qp, n = Qp(), len(d.blocks)
+    m = d.m_q15
+    for i in range(n):
+        for j in range(n):
+            qp.m[i][j] = int(m[i, j])
+        for j in range(3):
+            qp.g[i][j] = d.f[i, j] / d.lipschitz * Q27
+        qp.g1[i] = d.h[i].sum() / d.lipschitz * Q27
+        qp.next[i] = d.next_block[i]
+    qp.u_scale, qp.inv_u_scale = d.u_scale, 1.0 / d.u_scale
+    qp.beta, qp.blocks, qp.iterations = d.beta_q15, n, d.iterations
+    return qp
 
 
 def params_hash(params: Params) -> int:
@@ -205,6 +248,14 @@ def load_lib(path: Path | None = None) -> C.CDLL:
             C.POINTER(C.c_float)
         ] * 4
         lib.hil_core_abi.argtypes = [C.POINTER(Abi)]
+        lib.hil_model_linear.argtypes = [C.POINTER(Params), C.POINTER(C.c_float * 3 * 3),
+                                         C.POINTER(C.c_float * 3)]
+        lib.hil_qp_box.argtypes = [C.POINTER(Params), C.c_float, C.POINTER(C.c_int16),
+                                   C.POINTER(C.c_int16)]
+        lib.hil_qp_warm_start.argtypes = [C.POINTER(Qp), C.POINTER(C.c_int16 * QP_MAX_BLOCKS)]
+        lib.hil_qp_solve.argtypes = [C.POINTER(Qp), C.POINTER(C.c_float * 3), C.c_float,
+                                     C.c_int16, C.c_int16, C.c_uint8,
+                                     C.POINTER(C.c_int16 * QP_MAX_BLOCKS)]
         lib.hil_params_hash.argtypes = [C.POINTER(Params)]
         lib.hil_params_hash.restype = C.c_uint32
         lib.hil_core_fields.argtypes = [C.c_uint8, C.POINTER(C.c_uint8)]
@@ -247,3 +298,39 @@ class Core:
         outs = [C.c_float() for _ in range(4)]
         self.lib.hil_model_affine(C.byref(self.params), s, *[C.byref(o) for o in outs])
         return tuple(o.value for o in outs)
+
+
+def model_linear(params: Params) -> tuple[list[list[float]], list[float]]:
+    """The core's model linearised upright: A, B of ds/dt = A s + B tau, s = (theta, x',
+    theta')."""
+    a, b = (C.c_float * 3 * 3)(), (C.c_float * 3)()
+    load_lib().hil_model_linear(C.byref(params), C.byref(a), C.byref(b))
+    return [list(row) for row in a], list(b)
+
+
+class QpSolver:
+    """The core's horizon-MPC solver for one design (``params.qp``): the box at a motor
+    speed, the warm start and the fixed-point iterations, as a control step runs them."""
+
+    def __init__(self, params: Params) -> None:
+        self.params, self.lib = params, load_lib()
+        self.plan = (C.c_int16 * QP_MAX_BLOCKS)()
+
+    def box(self, motor_speed: float) -> tuple[int, int]:
+        """lo, hi in Q12 of qp.u_scale."""
+        lo, hi = C.c_int16(), C.c_int16()
+        self.lib.hil_qp_box(C.byref(self.params), motor_speed, C.byref(lo), C.byref(hi))
+        return lo.value, hi.value
+
+    def solve(self, s: tuple[float, float, float], c: float, box: tuple[int, int],
+              iterations: int, warm: bool = True) -> list[int]:
+        """One step: the plan (Q12) after ``iterations`` from the last plan shifted by a
+        sample (``warm``) or from 0."""
+        qp = C.byref(self.params.qp)
+        if warm:
+            self.lib.hil_qp_warm_start(qp, C.byref(self.plan))
+        else:
+            self.plan = (C.c_int16 * QP_MAX_BLOCKS)()
+        self.lib.hil_qp_solve(qp, C.byref((C.c_float * 3)(*s)), c, box[0], box[1],
+                              iterations, C.byref(self.plan))
+        return list(self.plan[:self.params.qp.blocks])

@@ -13,6 +13,8 @@ from hil_bench.rundir import write_text
 
 
 def _scalar(v: Any) -> str:
+    if isinstance(v, list | tuple):  # an array of scalars
+        return "[" + ", ".join(_scalar(e) for e in v) + "]"
     if isinstance(v, bool):
         return "true" if v else "false"
     if isinstance(v, int | float):
@@ -35,7 +37,7 @@ def dumps(data: dict[str, Any], prefix: str = "") -> str:
     tables inline), tables after the plain keys as TOML requires; None values are left out
     (a key that is absent)."""
     lines = [f"{k} = {_scalar(v)}" for k, v in data.items()
-             if v is not None and not isinstance(v, dict | list | tuple)]
+             if v is not None and not isinstance(v, dict) and not _is_tables(v)]
     for k, v in data.items():
         if isinstance(v, dict):
             lines.append(f"\n[{prefix}{k}]")

@@ -127,6 +127,12 @@ def _value(typ: Any, f: dataclasses.Field, v: Any, file: str, key: str) -> Any:
     if dataclasses.is_dataclass(typ):
         from_scalar = getattr(typ, "from_scalar", None)  # a short form: key = value
         return build(typ, v if from_scalar is None else from_scalar(v), file, f"{key}.")
+    if typing.get_args(typ) == (int, Ellipsis):  # tuple[int, ...]: an array of integers
+        if not isinstance(v, list | tuple) or not v:
+            raise ConfigError(f"{file}: key '{key}' must be an array of integers, got {v!r}")
+        meta = dict(f.metadata)
+        return tuple(check_value(e, int, meta, f"{file}: key '{key}[{i}]'")
+                     for i, e in enumerate(v))
     item = _array_of(typ)
     if item is not None:
         if not isinstance(v, list | tuple):

@@ -14,7 +14,7 @@ import pytest
 
 from hil_bench.api import run_config
 from hil_bench.config import load_run
-from hil_bench.core import STAGES, params_for_run, params_hash
+from hil_bench.core import HMPC_STAGES, STAGES, params_for_run, params_hash
 from hil_bench.link import Actuate, Flag, Link, Sensor, Status, StatusRequest, open_transport
 from hil_bench.link.protocol import PROTOCOL_VERSION, ErrorCode, encode_frame
 from hil_bench.plant import Plant
@@ -37,11 +37,12 @@ def test_build_reports_size_against_the_limits(tmp_path, root):
                           f"AVR_BUILD={tmp_path}", "SCENARIO=paper-nodelay"],
                          capture_output=True, text=True)
     assert res.returncode == 0, res.stdout + res.stderr
-    m = re.search(r"flash (\d+) / 16384 bytes, static RAM (\d+) / 1024 bytes", res.stdout)
+    # the horizon MPC's budgets: one image holds every mode
+    m = re.search(r"flash (\d+) / 24576 bytes, static RAM (\d+) / 1536 bytes", res.stdout)
     assert m, res.stdout
     flash, ram = int(m[1]), int(m[2])
     print(f"\nflash {flash} bytes, static RAM {ram} bytes")
-    assert 4000 < flash <= 16384 and 100 < ram <= 1024
+    assert 4000 < flash <= 24576 and 100 < ram <= 1536
     assert (tmp_path / "hil_fw.hex").read_text().startswith(":")
 
 
@@ -117,19 +118,21 @@ def test_cycle_profile_times_every_stage_of_the_real_control_step(firmware):
         steps = read_profile(path)
     assert mcu.returncode == 0 and not mcu.running and not Path(mcu.port).exists()
     assert not plant.fell and len(steps) == len(cycles) == run.steps
-    stages = {v for k, v in STAGES.items() if k != "end"}
+    stages = {v for k, v in STAGES.items() if k not in ("end", *HMPC_STAGES)}
     for s, c in zip(steps, cycles, strict=True):
         assert set(s.stages) == stages and min(s.stages.values()) > 0, s
         assert sum(s.stages.values()) == s.total
         assert 0 < c - s.total <= MARKS_TO_ACTUATE_MAX, (c, s)
     diff = [c - s.total for s, c in zip(steps, cycles, strict=True)]
-    med = {k: int(np.median([s.stages[v] for s in steps])) for k, v in STAGES.items() if v}
+    med = {k: int(np.median([s.stages[v] for s in steps])) for k, v in STAGES.items()
+           if v in stages}
     print(f"\nstage medians {med}; ACTUATE - marked step {min(diff)}..{max(diff)} cycles")
 
 
 def test_bench_firmware_prints_the_profile_for_both_predictors(tmp_path, run_cli):
     """`hil-bench bench --only firmware` profiles the step with predict_delay 0 and 2 and
-    prints the stage table; each further period of prediction adds one torque term."""
+    the horizon MPC, and prints the stage table; each further period of prediction adds one
+    torque term; only the hmpc run has the QP's stages, and its step fits its budget."""
     from hil_bench.commands.bench import STAGE_LABELS
 
     res = run_cli("bench", "--only", "firmware", "--quick", "--out", str(tmp_path / "b"),
@@ -137,11 +140,13 @@ def test_bench_firmware_prints_the_profile_for_both_predictors(tmp_path, run_cli
     assert res.returncode == 0, res.stderr
     assert all(label in res.stdout for label in STAGE_LABELS.values()), res.stdout
     prof = json.loads((tmp_path / "b" / "bench.json").read_text())["firmware"]["profile"]
-    assert set(prof) == {"0", "2"}
-    for p in prof.values():
+    assert set(prof) == {"0", "2", "hmpc+tdc"}
+    for key, p in prof.items():
         assert 0 < p["actuate_minus_marked"]["min"] <= p["actuate_minus_marked"]["max"] \
             <= MARKS_TO_ACTUATE_MAX
-        assert all(v["p50"] > 0 for v in p["stages"].values())
+        assert all((v["p50"] > 0) == (key == "hmpc+tdc" or name not in HMPC_STAGES)
+                   for name, v in p["stages"].items())
+    assert prof["hmpc+tdc"]["actuate"]["max"] <= 96_000
     pred = [prof[d]["stages"]["predictor"]["p50"] for d in ("0", "2")]
     assert 1.0 < pred[1] / pred[0] < 1.4  # the model at the estimate, and 2 torque terms
     print(f"\n{res.stdout.split('Cycle profile', 1)[1]}")

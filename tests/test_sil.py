@@ -95,8 +95,9 @@ def test_reproduce_writes_table_and_figures(tmp_path, run_cli):
     assert res.returncode == 0, res.stderr
     table = (tmp_path / "results.md").read_text()
     assert "Fig. 13-14: MPC+TDC, d = 2" in table and "-44 %" in table
+    assert "horizon MPC+TDC vs MPC+TDC, d = 2" in table
     pngs = sorted(tmp_path.glob("*.png"))
-    assert len(pngs) == 8
+    assert len(pngs) == 9
     for p in pngs:
         assert p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and p.stat().st_size > 5000
     results = json.loads((tmp_path / "results.json").read_text())

@@ -19,14 +19,6 @@
 
 #define HIL_PI 3.14159265f
 
-/* HIL_MARK(stage): the step enters a stage (HIL_STAGE_*, hil_core.h). The AVR build defines
- * it (avr/hil_mark.h, put in front of every source by the Makefile) as one write to GPIOR0,
- * which the virtual MCU's --profile times, so the firmware that is profiled is the one that
- * ships. Elsewhere it is nothing. */
-#ifndef HIL_MARK
-#define HIL_MARK(stage) ((void)0)
-#endif
-
 /* hil_params_hash() hashes the raw bytes: there must be no padding (the uint8 fields
  * come last, after the floats). */
 typedef char hil_params_has_no_padding
@@ -230,6 +222,13 @@ static void affine(const hil_model_t *k, const float s[NS], float sn, float cs, 
 	*b = -(m12 * k->inv_r + k->m11) * inv_det;
 }
 
+void hil_model_linear(const hil_params_t *p, float a[3][3], float b[3])
+{
+	hil_model_t k;
+	model_init(&k, p);
+	linear_model(&k, a, b);
+}
+
 void hil_model_affine(const hil_params_t *p, const float s[4], float *fx, float *bx, float *f,
                       float *b)
 {
@@ -281,6 +280,8 @@ void hil_ctrl_reset(hil_ctrl_t *c)
 	c->i_prev = 0.0f;
 	for (i = 0; i < HIL_HIST_LEN; i++)
 		c->tau_hist[i] = 0.0f;
+	for (i = 0; i < HIL_QP_MAX_BLOCKS; i++)
+		c->plan[i] = 0;
 }
 
 /* Summed torque of both wheels -> current demand per wheel (the caller clips it). */
@@ -301,6 +302,63 @@ static float current_for_torque(const hil_ctrl_t *c, float tau)
 static float torque_for_current(const hil_ctrl_t *c, float i)
 {
 	return c->p->motor_type == HIL_MOTOR_SERIES ? c->k.K2 * i * fabsf(i) : c->k.K2 * i;
+}
+
+/* The summed torque the motors can give at motor speed w (relative to the body), both
+ * signs: the current limit, and the duty limit |V| <= v_bat of the steady voltage equation
+ * (series: V = i (R + K w) for i > 0 and i (R - K w) for i < 0; pm: V = R i + Ke w). The
+ * inductance's L di/dt is left to the lower layer's clip: it is one period's transient. */
+static void torque_box(const hil_ctrl_t *c, float w, float *lo, float *hi)
+{
+	const hil_params_t *p = c->p;
+	float i_lo = -p->i_max, i_hi = p->i_max;
+	if (p->motor_type == HIL_MOTOR_SERIES) {
+		const float up = fabsf(p->R + p->K * w), down = fabsf(p->R - p->K * w);
+		if (up * p->i_max > p->v_bat)
+			i_hi = p->v_bat / up;
+		if (down * p->i_max > p->v_bat)
+			i_lo = -p->v_bat / down;
+	} else {
+		i_hi = clampf((p->v_bat - p->Ke * w) / p->R, -p->i_max, p->i_max);
+		i_lo = clampf((-p->v_bat - p->Ke * w) / p->R, -p->i_max, i_hi);
+	}
+	*lo = torque_for_current(c, i_lo);
+	*hi = torque_for_current(c, i_hi);
+}
+
+/* torque_box in the QP's units (Q12 of qp.u_scale), rounded inwards: the plan never
+ * leaves the box. */
+static void qp_box(const hil_ctrl_t *c, float w, int16_t *lo_q, int16_t *hi_q)
+{
+	const float scale = c->p->qp.inv_u_scale * (float)HIL_QP_ONE;
+	float lo, hi;
+	torque_box(c, w, &lo, &hi);
+	*lo_q = (int16_t)ceilf(lo * scale);
+	*hi_q = (int16_t)floorf(hi * scale);
+}
+
+void hil_qp_box(const hil_params_t *p, float w, int16_t *lo, int16_t *hi)
+{
+	hil_ctrl_t c;
+	c.p = p;
+	model_init(&c.k, p);
+	qp_box(&c, w, lo, hi);
+}
+
+/* The horizon MPC (upper layer of the hmpc modes): the plan of total summed torques (the
+ * upper layer's plus TDC's share tdc [N m]) over the horizon from the predicted state st,
+ * within the motors' limits at the predicted motor speed; the upper layer's torque is the
+ * first block's minus TDC's share. Warm-started from the last plan, shifted by a sample. */
+static float horizon_mpc(hil_ctrl_t *c, const float st[NS], float tdc)
+{
+	const hil_qp_t *qp = &c->p->qp;
+	int16_t lo_q, hi_q;
+	if (qp->blocks == 0u)
+		return 0.0f;
+	qp_box(c, st[XD] * c->k.inv_r - st[THD], &lo_q, &hi_q);
+	hil_qp_warm_start(qp, c->plan);
+	hil_qp_solve(qp, st, tdc * qp->inv_u_scale, lo_q, hi_q, qp->iterations, c->plan);
+	return (float)c->plan[0] * (1.0f / (float)HIL_QP_ONE) * qp->u_scale - tdc;
 }
 
 /* Estimator. The accelerometer reads specific force in body axes,
@@ -371,7 +429,7 @@ void hil_ctrl_step(hil_ctrl_t *c, const hil_sensor_t *s, hil_output_t *out)
 	unsigned j;
 	int i;
 	uint8_t flags = 0;
-	const uint8_t use_tdc = p->mode == HIL_MODE_MPC_TDC;
+	const uint8_t use_tdc = p->mode == HIL_MODE_MPC_TDC || p->mode == HIL_MODE_HMPC_TDC;
 	/* Over [k-1, k]: the torque that really acted (issued 1 + tdc_delay samples before k-1)
 	 * and the pitch acceleration the gyro saw. */
 	const float tau_acting = hist_at(c, 1u + p->tdc_delay);
@@ -421,14 +479,22 @@ void hil_ctrl_step(hil_ctrl_t *c, const hil_sensor_t *s, hil_output_t *out)
 			st[i] += k->gam[j - 1u][i] * dtau;
 	}
 	HIL_MARK(HIL_STAGE_UPPER);
-	/* Inverse dynamics at the predicted state: theta'' = f + b tau there, f carried from
-	 * the estimate by the upright gradient (the state moves little in a horizon), b as at
-	 * the estimate (it changes with cos theta only). */
+	/* theta'' = f + b tau at the predicted state: f carried from the estimate by the upright
+	 * gradient (the state moves little in a horizon), b as at the estimate (it changes with
+	 * cos theta only). */
 	f = f_now + k->df[TH] * (st[TH] - s0[TH]) + k->df[XD] * (st[XD] - s0[XD]) +
 	    k->df[THD] * (st[THD] - s0[THD]);
-	const float accel_des = -(p->k_pitch * st[TH] + p->k_rate * st[THD] + p->k_speed * st[XD]);
 	const float inv_b = 1.0f / b_now;
-	const float tau_mpc = (accel_des - f) * inv_b;
+	float tau_mpc, accel_des;
+	if (p->mode == HIL_MODE_HMPC || p->mode == HIL_MODE_HMPC_TDC) {
+		HIL_MARK(HIL_STAGE_QP);
+		tau_mpc = horizon_mpc(c, st, -h * inv_b);
+		accel_des = f + b_now * tau_mpc;
+	} else {
+		/* inverse dynamics: the torque that gives the desired pitch acceleration there */
+		accel_des = -(p->k_pitch * st[TH] + p->k_rate * st[THD] + p->k_speed * st[XD]);
+		tau_mpc = (accel_des - f) * inv_b;
+	}
 	tau = tau_mpc - h * inv_b;
 
 	out->pred_pitch = st[TH];

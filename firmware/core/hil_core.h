@@ -23,9 +23,17 @@ extern "C" {
 #define HIL_HIST_LEN  (HIL_MAX_DELAY + 2)
 
 /* Controller modes (hil_params_t.mode). */
-#define HIL_MODE_NONE    0u /* duty always 0: the open-loop plant (paper Fig. 9) */
-#define HIL_MODE_MPC     1u /* upper layer only */
-#define HIL_MODE_MPC_TDC 2u /* upper layer + time-delay control */
+#define HIL_MODE_NONE     0u /* duty always 0: the open-loop plant (paper Fig. 9) */
+#define HIL_MODE_MPC      1u /* upper layer only */
+#define HIL_MODE_MPC_TDC  2u /* upper layer + time-delay control */
+#define HIL_MODE_HMPC     3u /* horizon MPC with the motors' limits (upper layer) only */
+#define HIL_MODE_HMPC_TDC 4u /* horizon MPC + time-delay control */
+
+/* The horizon MPC's decision: the summed torque over at most this many input blocks. */
+#define HIL_QP_MAX_BLOCKS 8
+/* Fixed point of the QP's iterates: Q12 of the unit torque (qp.u_scale), so +-1 is +-4096
+ * and the momentum's overshoot (< 3) fits an int16; its matrix and momentum are Q15. */
+#define HIL_QP_ONE 4096
 
 /* Motor types (hil_params_t.motor_type). */
 #define HIL_MOTOR_SERIES 0u /* series-wound: tau = K i|i|, EMF = K |i| w (paper eq. 25-31) */
@@ -50,6 +58,35 @@ extern "C" {
 #define HIL_STAGE_UPPER     4u /* desired pitch acceleration and its torque, TDC's correction */
 #define HIL_STAGE_MOTOR     5u /* torque -> current -> voltage -> duty */
 #define HIL_STAGE_OUTPUT    6u /* history, state for the next step, duty in Q15 */
+#define HIL_STAGE_QP        7u /* hmpc: the QP's box and gradient (in the upper layer) */
+#define HIL_STAGE_FGM       8u /* hmpc: the QP's fast-gradient iterations */
+
+/* HIL_MARK(stage): the step enters a stage. The AVR build defines it (avr/hil_mark.h, put
+ * in front of every source by the Makefile) as one write to GPIOR0, which the virtual
+ * MCU's --profile times, so the firmware that is profiled is the one that ships. Elsewhere
+ * it is nothing. */
+#ifndef HIL_MARK
+#define HIL_MARK(stage) ((void)0)
+#endif
+
+/* The horizon MPC's condensed QP over the blocks' summed torques w (in units of u_scale):
+ *   minimise 1/2 w'Hw + (F s - c H 1)'w  subject to  lo <= w <= hi,
+ * s the predicted state (theta, x', theta'), c TDC's share of the torque. Computed offline
+ * from config/ (hil_bench/hmpc.py: H, F and the Riccati terminal cost; docs/controller.md)
+ * and solved by projected fast-gradient iterations, w+ = clip(M y - g s + c g1), with
+ * L = H's largest eigenvalue. */
+typedef struct {
+	int16_t m[HIL_QP_MAX_BLOCKS][HIL_QP_MAX_BLOCKS]; /* I - H / L, Q15 */
+	float g[HIL_QP_MAX_BLOCKS][3];                   /* F / L */
+	float g1[HIL_QP_MAX_BLOCKS];                     /* H 1 / L */
+	float u_scale;                                   /* summed torque of w = 1 [N m] */
+	float inv_u_scale;                               /* 1 / u_scale */
+	int16_t beta;                                    /* momentum, Q15 */
+	uint8_t blocks;                                  /* decision blocks, <= HIL_QP_MAX_BLOCKS */
+	uint8_t iterations;                              /* fast-gradient iterations a step */
+	uint8_t next[HIL_QP_MAX_BLOCKS]; /* warm start: the block that holds the sample after
+	                                  * this block's first one in the last plan */
+} hil_qp_t;
 
 /* Parameters, all SI units. Filled from config/ (the one source of truth). */
 typedef struct {
@@ -89,6 +126,7 @@ typedef struct {
 	float tdc_alpha;       /* low-pass on h_hat: weight of the newest sample (0, 1] */
 	float h_max;           /* clamp on |h_hat| [rad/s^2] */
 	float tilt_cutoff;     /* motors off beyond this |pitch estimate| [rad] */
+	hil_qp_t qp;           /* the horizon MPC (hmpc modes; blocks = 0 otherwise) */
 	uint8_t mode;          /* HIL_MODE_* */
 	uint8_t motor_type;    /* HIL_MOTOR_* */
 	uint8_t predict_delay; /* motor delay the MPC predictor assumes [samples] (paper: 0) */
@@ -176,8 +214,9 @@ typedef struct {
 	float prev_f;
 	float prev_b;
 	float h_hat;
-	float i_prev;                 /* last current demand per wheel [A] */
-	float tau_hist[HIL_HIST_LEN]; /* commanded torques, newest at hist_head */
+	float i_prev;                    /* last current demand per wheel [A] */
+	float tau_hist[HIL_HIST_LEN];    /* commanded torques, newest at hist_head */
+	int16_t plan[HIL_QP_MAX_BLOCKS]; /* the horizon MPC's last solution (Q12), warm start */
 } hil_ctrl_t;
 
 void hil_ctrl_init(hil_ctrl_t *c, const hil_params_t *p);
@@ -190,6 +229,22 @@ void hil_ctrl_step(hil_ctrl_t *c, const hil_sensor_t *s, hil_output_t *out);
  * s = {x, theta, x', theta'} (x does not enter). */
 void hil_model_affine(const hil_params_t *p, const float s[4], float *fx, float *bx, float *f,
                       float *b);
+
+/* The model linearised upright at rest in (theta, x', theta'): ds/dt = A s + B tau. */
+void hil_model_linear(const hil_params_t *p, float a[3][3], float b[3]);
+
+/* The horizon MPC's box at motor speed w [rad/s, relative to the body]: the summed torque
+ * the motors can give under the current and the duty limit, in Q12 of qp.u_scale. */
+void hil_qp_box(const hil_params_t *p, float w, int16_t *lo, int16_t *hi);
+
+/* The last plan shifted by one sample in place: the horizon MPC's warm start. */
+void hil_qp_warm_start(const hil_qp_t *qp, int16_t w[HIL_QP_MAX_BLOCKS]);
+
+/* The horizon MPC's QP: `iterations` projected fast-gradient steps from the plan w (Q12,
+ * in: the warm start, out: the solution) for the predicted state s and TDC's share c of
+ * the torque (in units of u_scale), lo <= w <= hi (Q12). */
+void hil_qp_solve(const hil_qp_t *qp, const float s[3], float c, int16_t lo, int16_t hi,
+                  uint8_t iterations, int16_t w[HIL_QP_MAX_BLOCKS]);
 
 /* FNV-1a (32 bit) over the bytes of *p. hil_params_t has no padding on the AVR or x86-64
  * and both are little-endian IEEE-754, so host, firmware and Python agree on it. */
@@ -214,6 +269,7 @@ typedef struct {
 #define HIL_STRUCT_PARAMS 0u
 #define HIL_STRUCT_SENSOR 1u
 #define HIL_STRUCT_OUTPUT 2u
+#define HIL_STRUCT_QP     3u
 /* The fields of one public struct in declaration order (NULL for an unknown struct). */
 const hil_field_t *hil_core_fields(uint8_t which, uint8_t *count);
 

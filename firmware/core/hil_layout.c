@@ -45,10 +45,17 @@ static const hil_field_t params_fields[] = {
 	FIELD(hil_params_t, tdc_alpha),
 	FIELD(hil_params_t, h_max),
 	FIELD(hil_params_t, tilt_cutoff),
+	FIELD(hil_params_t, qp),
 	FIELD(hil_params_t, mode),
 	FIELD(hil_params_t, motor_type),
 	FIELD(hil_params_t, predict_delay),
 	FIELD(hil_params_t, tdc_delay),
+};
+
+static const hil_field_t qp_fields[] = {
+	FIELD(hil_qp_t, m),       FIELD(hil_qp_t, g),           FIELD(hil_qp_t, g1),
+	FIELD(hil_qp_t, u_scale), FIELD(hil_qp_t, inv_u_scale), FIELD(hil_qp_t, beta),
+	FIELD(hil_qp_t, blocks),  FIELD(hil_qp_t, iterations),  FIELD(hil_qp_t, next),
 };
 
 static const hil_field_t sensor_fields[] = {
@@ -73,6 +80,7 @@ const hil_field_t *hil_core_fields(uint8_t which, uint8_t *count)
 	case HIL_STRUCT_PARAMS: *count = COUNT(params_fields); return params_fields;
 	case HIL_STRUCT_SENSOR: *count = COUNT(sensor_fields); return sensor_fields;
 	case HIL_STRUCT_OUTPUT: *count = COUNT(output_fields); return output_fields;
+	case HIL_STRUCT_QP: *count = COUNT(qp_fields); return qp_fields;
 	default: *count = 0; return NULL;
 	}
 }
@@ -84,6 +92,8 @@ static const hil_const_t constants[] = {
 	CONST(HIL_FLAG_TILT_CUTOFF), CONST(HIL_FLAG_FAILSAFE),   CONST(HIL_STAGE_END),
 	CONST(HIL_STAGE_TDC),        CONST(HIL_STAGE_ESTIMATOR), CONST(HIL_STAGE_PREDICTOR),
 	CONST(HIL_STAGE_UPPER),      CONST(HIL_STAGE_MOTOR),     CONST(HIL_STAGE_OUTPUT),
+	CONST(HIL_STAGE_QP),         CONST(HIL_MODE_HMPC),       CONST(HIL_MODE_HMPC_TDC),
+	CONST(HIL_QP_MAX_BLOCKS),    CONST(HIL_QP_ONE),          CONST(HIL_STAGE_FGM),
 };
 
 const hil_const_t *hil_core_constants(uint8_t *count)

@@ -61,11 +61,13 @@ def table(r: dict[str, Any]) -> str:
         f = r["firmware"]
         rows += [("control step, median / max [cycles]",
                   f"{_f(f['cycles_p50'])} / {_f(f['cycles_max'])}", "<= 48,000"),
-                 *[(f"control step with predict_delay {k.rsplit('_', 1)[1]}, median / max "
-                    "[cycles]", f"{_f(v['cycles_p50'])} / {_f(v['cycles_max'])}", "")
-                   for k, v in f.items() if k.startswith("predict_delay_")],
-                 ("flash [bytes]", _f(f["flash_bytes"]), "<= 16,384"),
-                 ("static RAM [bytes]", _f(f["static_ram_bytes"]), "<= 1,024"),
+                 ("control step with predict_delay 2, median / max [cycles]",
+                  f"{_f(f['2']['cycles_p50'])} / {_f(f['2']['cycles_max'])}", ""),
+                 ("control step of hmpc+tdc (push), median / max [cycles]",
+                  f"{_f(f['hmpc+tdc']['cycles_p50'])} / {_f(f['hmpc+tdc']['cycles_max'])}",
+                  "<= 96,000"),
+                 ("flash [bytes]", _f(f["flash_bytes"]), "<= 24,576"),
+                 ("static RAM [bytes]", _f(f["static_ram_bytes"]), "<= 1,536"),
                  ("stack high-water mark [bytes]", _f(f["stack_high_water_bytes"]), ""),
                  ("virtual MCU lockstep, 100 Hz loop [x real time]",
                   _f(f["lockstep_x_realtime"], ".1f"), ">= 5")]
@@ -174,12 +176,19 @@ STAGE_LABELS = {
     "upper": "upper layer (model carried to the prediction, desired acceleration, torque + TDC)",
     "motor": "motor inversion (current, limit, voltage, duty)",
     "output": "output (torque history, state for the next step, duty in Q15)",
+    "qp": "hmpc: the QP's torque box and gradient (float), warm start",
+    "fgm": "hmpc: the QP's fast-gradient iterations (fixed point)",
 }
+
+
+def _profile_label(key: str) -> str:
+    return f"predict_delay {key}" if key.isdigit() else f"{key} (push)"
 
 
 def profile_table(profile: dict[str, Any]) -> str:
     """The control step's cycles by stage (benchmarks.stage_profile), one pair of columns per
-    predictor setting: median / max, and the stage's share of the median step."""
+    profiled run: median / max, and the stage's share of the median step ("-" where the
+    run's mode has no such stage)."""
     pds = list(profile)
 
     def pm(v: dict[str, float] | None, keys: tuple[str, ...] = ("p50", "max")) -> str:
@@ -190,12 +199,15 @@ def profile_table(profile: dict[str, Any]) -> str:
 
     lines = ["Cycle profile of the control step (simavr; stage marks in GPIOR0, "
              "hil-vmcu --profile):", "",
-             "| stage | " + " | ".join(f"predict_delay {d}: median / max | share"
+             "| stage | " + " | ".join(f"{_profile_label(d)}: median / max | share"
                                      for d in pds) + " |",
              "|---" * (1 + 2 * len(pds)) + "|"]
+    def stage(p: dict[str, Any], name: str) -> tuple[str, str]:
+        v = p["stages"][name]
+        return ("-", "") if v["max"] == 0 else (pm(v), f"{100 * v['share']:.0f} %")
+
     for name, label in STAGE_LABELS.items():
-        lines.append(row(label, lambda p, n=name: (pm(p["stages"][n]),
-                                                    f"{100 * p['stages'][n]['share']:.0f} %")))
+        lines.append(row(label, lambda p, n=name: stage(p, n)))
     lines += [row("**marked step** (first mark to the last)", lambda p: (pm(p["marked"]), "")),
               row("ACTUATE cycles (Timer1, the same steps)", lambda p: (pm(p["actuate"]), "")),
               row("ACTUATE minus marked step, per step: min / median / max",

@@ -2,7 +2,8 @@
 
 Cases (paper figure numbers): no controller (Fig. 9), MPC with d = 0 (Fig. 10), MPC with
 d = 2 (Fig. 11-12), MPC+TDC with d = 2 (Fig. 13-14), the +20 % mismatch scenario with and
-without TDC, and this project's delay-aware predictor (it assumes the true d = 2).
+without TDC, and this project's own: the delay-aware predictor (it assumes the true d = 2)
+and the horizon MPC with the motors' limits (hmpc, hmpc+tdc; its predictor assumes d).
 """
 
 from __future__ import annotations
@@ -33,7 +34,7 @@ class Case:
     scenario: str
     controller: str
     delay: int
-    predict_delay: int = 0
+    predict_delay: int | None = None  # None: the mode's default (0 for mpc, d for hmpc)
 
 
 CASES = [
@@ -45,7 +46,22 @@ CASES = [
     Case("mismatch-tdc", "mismatch +20 %: MPC+TDC, d = 2", "mismatch", "mpc+tdc", 2),
     Case("aware-mpc", "delay-aware MPC, d = 2 (ours)", "paper-delay2", "mpc", 2, 2),
     Case("aware-tdc", "delay-aware MPC+TDC, d = 2 (ours)", "paper-delay2", "mpc+tdc", 2, 2),
+    Case("hmpc-d0", "horizon MPC, d = 0 (ours)", "paper-nodelay", "hmpc", 0),
+    Case("hmpc-d2", "horizon MPC, d = 2 (ours)", "paper-delay2", "hmpc", 2),
+    Case("hmpc-tdc", "horizon MPC+TDC, d = 2 (ours)", "paper-delay2", "hmpc+tdc", 2),
+    Case("mismatch-hmpc-tdc", "mismatch +20 %: horizon MPC+TDC, d = 2 (ours)", "mismatch",
+         "hmpc+tdc", 2),
 ]
+
+TDC_PAIRS = [("fig11", "fig13", "TDC at d = 2 (paper: Fig. 11 vs 13)"),
+             ("mismatch-mpc", "mismatch-tdc", "TDC with +20 % mismatch, d = 2"),
+             ("aware-mpc", "aware-tdc", "TDC with the delay-aware predictor, d = 2")]
+HMPC_PAIRS = [("fig10", "hmpc-d0", "horizon MPC vs MPC, d = 0"),
+              ("fig11", "hmpc-d2", "horizon MPC vs the paper's MPC, d = 2"),
+              ("aware-mpc", "hmpc-d2", "horizon MPC vs the delay-aware MPC, d = 2"),
+              ("fig13", "hmpc-tdc", "horizon MPC+TDC vs MPC+TDC, d = 2"),
+              ("aware-tdc", "hmpc-tdc", "horizon MPC+TDC vs delay-aware MPC+TDC, d = 2"),
+              ("mismatch-tdc", "mismatch-hmpc-tdc", "horizon MPC+TDC vs MPC+TDC, mismatch")]
 
 
 def register(sub: Any) -> None:
@@ -96,15 +112,13 @@ def _change(new: float, old: float) -> float:
     return 100.0 * (new - old) / old if old else float("nan")
 
 
-def comparisons(res: dict[str, tuple[np.ndarray, dict[str, Any]]]) -> list[dict[str, Any]]:
-    """What TDC changes, case against case, beside the paper's figures."""
+def comparisons(res: dict[str, tuple[np.ndarray, dict[str, Any]]],
+                pairs: list[tuple[str, str, str]] = TDC_PAIRS) -> list[dict[str, Any]]:
+    """What the second case of each pair changes against the first (by default what TDC
+    changes, beside the paper's figures)."""
     rows = []
-    for base, with_tdc, what in [
-        ("fig11", "fig13", "TDC at d = 2 (paper: Fig. 11 vs 13)"),
-        ("mismatch-mpc", "mismatch-tdc", "TDC with +20 % mismatch, d = 2"),
-        ("aware-mpc", "aware-tdc", "TDC with the delay-aware predictor, d = 2"),
-    ]:
-        a, b = res[base][1], res[with_tdc][1]
+    for base, other, what in pairs:
+        a, b = res[base][1], res[other][1]
         rows.append({
             "what": what,
             "max_pitch_change_pct": _change(b["max_abs_pitch_deg"], a["max_abs_pitch_deg"]),
@@ -133,12 +147,17 @@ def table_markdown(res: dict[str, tuple[np.ndarray, dict[str, Any]]]) -> str:
         "|---|---|---|---|",
         f"| paper (Fig. 11-14) | {PAPER_PITCH_CHANGE:+.0f} % | - | {PAPER_TORQUE_CHANGE:+.0f} % |",
     ]
-    for r in comparisons(res):
-        lines.append(
-            f"| {r['what']} | {r['max_pitch_change_pct']:+.1f} % | "
-            f"{r['pitch_dev_change_pct']:+.1f} % | {r['max_torque_change_pct']:+.1f} % |"
-        )
+    lines += _change_rows(comparisons(res))
+    lines += ["", "| what the horizon MPC changes | max \\|pitch\\| | max \\|pitch - mean\\| "
+              "| max \\|torque\\| |", "|---|---|---|---|"]
+    lines += _change_rows(comparisons(res, HMPC_PAIRS))
     return "\n".join(lines) + "\n"
+
+
+def _change_rows(rows: list[dict[str, Any]]) -> list[str]:
+    return [f"| {r['what']} | {r['max_pitch_change_pct']:+.1f} % | "
+            f"{r['pitch_dev_change_pct']:+.1f} % | {r['max_torque_change_pct']:+.1f} % |"
+            for r in rows]
 
 
 def export_figures(res: dict[str, tuple[np.ndarray, dict[str, Any]]], out: Path) -> list[Path]:
@@ -177,6 +196,13 @@ def export_figures(res: dict[str, tuple[np.ndarray, dict[str, Any]]], out: Path)
          [("pitch [deg]", [s("fig11", "pitch", "paper MPC", deg),
                            s("aware-mpc", "pitch", "delay-aware MPC", deg),
                            s("aware-tdc", "pitch", "delay-aware MPC+TDC", deg)])]),
+        ("hmpc.png", "Horizon MPC with the motors' limits vs the one-step MPC, d = 2",
+         [("pitch [deg]", [s("fig11", "pitch", "paper MPC", deg),
+                           s("hmpc-d2", "pitch", "horizon MPC", deg),
+                           s("hmpc-tdc", "pitch", "horizon MPC+TDC", deg)]),
+          ("torque [N m]", [s("fig11", "motor_torque", "paper MPC"),
+                            s("hmpc-d2", "motor_torque", "horizon MPC"),
+                            s("hmpc-tdc", "motor_torque", "horizon MPC+TDC")])]),
     ]  # fmt: skip
     return [export_panels(out / name, title, panels) for name, title, panels in figs]
 
@@ -200,6 +226,7 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
     write_json(args.out / "results.json", {
         "cases": [s for _, s in res.values()],
         "tdc_changes": comparisons(res),
+        "hmpc_changes": comparisons(res, HMPC_PAIRS),
         "paper": {"max_pitch_change_pct": PAPER_PITCH_CHANGE,
                   "max_torque_change_pct": PAPER_TORQUE_CHANGE},
     })  # fmt: skip

@@ -60,7 +60,7 @@ class Flag(IntEnum):
 
 
 # Controller modes by name: hil_params_t.mode and HELLO.mode (HIL_MODE_* of the core).
-MODE_CODES = {"none": 0, "mpc": 1, "mpc+tdc": 2}
+MODE_CODES = {"none": 0, "mpc": 1, "mpc+tdc": 2, "hmpc": 3, "hmpc+tdc": 4}
 
 
 class ErrorCode(IntEnum):

@@ -187,16 +187,22 @@ def mechanical_energy(mech: MechParams, y: State) -> float:
     return kinetic + mech.M * mech.g * mech.l * math.cos(th)
 
 
-def linearise(mech: MechParams) -> tuple[list[list[float]], list[float]]:
-    """A, b of the mechanical model about upright at rest, state [x, theta, x', theta'],
-    input tau (summed motor torque)."""
+def _inverse_mass(mech: MechParams) -> list[list[float]]:
+    """The inverse of the mass matrix upright, in (x, theta)."""
     r, M, l = mech.r, mech.M, mech.l
     m11 = M + 2.0 * mech.m + 2.0 * mech.Iw / r**2
     m12 = M * l
     m22 = mech.Ip + M * l * l
     det = m11 * m22 - m12 * m12
+    return [[m22 / det, -m12 / det], [-m12 / det, m11 / det]]
+
+
+def linearise(mech: MechParams) -> tuple[list[list[float]], list[float]]:
+    """A, b of the mechanical model about upright at rest, state [x, theta, x', theta'],
+    input tau (summed motor torque)."""
+    r, M, l = mech.r, mech.M, mech.l
     # M q'' = -D q' + [0, M g l theta] + B tau, solved with the inverse of the 2x2 M.
-    inv = [[m22 / det, -m12 / det], [-m12 / det, m11 / det]]
+    inv = _inverse_mass(mech)
     d = [[(mech.b_m + mech.b_w) / r**2, -mech.b_m / r], [-mech.b_m / r, mech.b_m]]
     g_col = [0.0, M * mech.g * l]
     bvec = [1.0 / r, -1.0]
@@ -207,3 +213,10 @@ def linearise(mech: MechParams) -> tuple[list[list[float]], list[float]]:
         a.append(row)
     b = [0.0, 0.0] + [inv[i][0] * bvec[0] + inv[i][1] * bvec[1] for i in range(2)]
     return a, b
+
+
+def push_input(mech: MechParams) -> list[float]:
+    """d(state)/dt per newton of a horizontal push at the COG, upright: generalised force
+    [F, F l] in (x, theta), state [x, theta, x', theta']."""
+    inv = _inverse_mass(mech)
+    return [0.0, 0.0] + [inv[i][0] + inv[i][1] * mech.l for i in range(2)]

@@ -85,6 +85,6 @@ def push_limit(cfg: RunConfig, *, seeds: list[int], tol_ns: float, workers: int,
             lo, hi = (mid, hi) if trials.survives(mid) else (lo, mid)
     sc = cfg.scenario
     return {"controller": sc.controller.mode, "delay": sc.delay,
-            "predict_delay": sc.controller.predict_delay, "impulse_ns": lo,
+            "predict_delay": cfg.predict_delay, "impulse_ns": lo,
             "falls_at_ns": hi, "tol_ns": tol_ns, "runs": trials.runs, "seeds": seeds,
             "scenario": cfg.name, "duration_s": sc.duration_s, "push_time_s": sc.push.time_s}

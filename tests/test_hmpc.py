@@ -1,0 +1,180 @@
+"""The horizon MPC (modes hmpc, hmpc+tdc): its offline design, the core's fixed-point QP
+solver against the exact QP, its constraints in closed loop, and SIL == HIL lockstep."""
+
+from __future__ import annotations
+
+import dataclasses
+import shutil
+
+import numpy as np
+import pytest
+
+from hil_bench import hmpc
+from hil_bench import hmpc_check as hc
+from hil_bench.api import run_config
+from hil_bench.config import ConfigError, RunConfig, load_run
+from hil_bench.core import QP_ONE, Core, QpSolver, model_linear, params_for_run
+from hil_bench.plant.plant import Plant
+
+# What the docs state (docs/controller.md, "Horizon MPC"), with room for another machine's
+# float rounding in the ride (the QPs' solutions themselves are exact integer arithmetic).
+WARM_DU_P50_NM, WARM_DU_MAX_NM = 2.0, 40.0  # the config's iterations, warm-started
+FLOOR_DU_MAX_NM = 3.0  # 255 iterations, cold: what the Q12 fixed point leaves
+
+
+def pushed(controller: str, impulse_ns: float, duration: float = 4.0) -> RunConfig:
+    """The push scenario with a 0.1 s push of ``impulse_ns`` at 1 s."""
+    run = load_run("push", controller=controller, duration_s=duration)
+    push = dataclasses.replace(run.scenario.push, force_n=impulse_ns / 0.1)
+    return dataclasses.replace(run, scenario=dataclasses.replace(run.scenario, push=push))
+
+
+def tilted(controller: str, pitch_deg: float, duration: float = 3.0) -> RunConfig:
+    """paper-delay2 without the rider's lean, starting at ``pitch_deg``: a recovery that
+    needs the motors' full torque."""
+    run = load_run("paper-delay2", controller=controller, duration_s=duration)
+    sc = dataclasses.replace(run.scenario, lean=dataclasses.replace(run.scenario.lean,
+                                                                    kind="none"),
+                             initial=dataclasses.replace(run.scenario.initial,
+                                                         pitch_deg=pitch_deg))
+    return dataclasses.replace(run, scenario=sc)
+
+
+@pytest.fixture(scope="module")
+def ride():
+    """The QPs of a ride that the constraints shape: hmpc, d = 2, a 120 N s push."""
+    run = pushed("hmpc", 120.0)
+    params, instances = hc.ride(run)
+    design = hmpc.design(params, run.controller.hmpc)
+    return params, design, instances, hc.exact(design, instances)
+
+
+def test_the_design_uses_the_cores_own_linear_model():
+    params = params_for_run(load_run("paper-delay2", controller="hmpc"))
+    a, b = hmpc.linear_model(params)
+    a_c, b_c = model_linear(params)
+    assert np.allclose(a, a_c, rtol=1e-5, atol=1e-6) and np.allclose(b, b_c, rtol=1e-5)
+
+
+def test_without_active_limits_the_first_torque_is_the_lqrs():
+    """One-sample blocks over the horizon and the Riccati terminal cost: the QP's
+    unconstrained first torque is the infinite-horizon LQR's, to rounding. The config's
+    blocks hold later torques constant over several samples, which moves it by < 0.5 %;
+    and the core's fixed-point solver gets there within 1 N m."""
+    run = load_run("paper-delay2", controller="hmpc")
+    params = params_for_run(run)
+    full = hmpc.design(params, dataclasses.replace(run.controller.hmpc, blocks=(1,) * 20))
+    blocked = hmpc.design(params, run.controller.hmpc)
+    solver = QpSolver(params)
+    for s in ([0.02, 0.0, 0.0], [0.0, 0.3, 0.0], [0.01, -0.2, 0.05], [-0.015, 0.1, -0.1]):
+        s = np.array(s)
+        lqr = -float(blocked.lqr_gain @ s)
+        exact_full = np.linalg.solve(full.h, -full.f @ s)[0] * full.u_scale
+        exact_blocked = np.linalg.solve(blocked.h, -blocked.f @ s)[0] * blocked.u_scale
+        assert exact_full == pytest.approx(lqr, rel=1e-9)
+        assert exact_blocked == pytest.approx(lqr, rel=5e-3)
+        assert abs(lqr) < 0.5 * blocked.u_scale  # the limits are far
+        fixed = solver.solve(tuple(s), 0.0, solver.box(0.0), 255, warm=False)
+        assert fixed[0] / QP_ONE * blocked.u_scale == pytest.approx(exact_blocked, abs=1.0)
+
+
+def test_the_fixed_point_solver_meets_its_stated_suboptimality(ride):
+    """On every QP of a pushed ride: the config's iterations, warm-started as the control
+    step does, against the exact solution (BVLS)."""
+    params, design, instances, best = ride
+    warm = hc.suboptimality(design, instances, hc.replay(params, instances,
+                                                         design.iterations), best)
+    print(f"\n{design.iterations} iterations, warm, along the ride: {warm}")
+    assert warm["du_p50_nm"] <= WARM_DU_P50_NM and warm["du_max_nm"] <= WARM_DU_MAX_NM
+
+
+def test_on_qps_where_the_box_binds_the_solver_converges_to_the_exact_solution():
+    """Random QPs, the box binding in about half of them, from a cold start: the error
+    falls with the iterations to what the Q12 fixed point leaves (docs/controller.md)."""
+    run = load_run("push", controller="hmpc")
+    params = params_for_run(run)
+    design = hmpc.design(params, run.controller.hmpc)
+    instances = hc.random_instances(params, 200)
+    best = hc.exact(design, instances)
+    got = {n: hc.suboptimality(design, instances, hc.replay(params, instances, n, warm=False),
+                               best) for n in (5, 20, 255)}
+    print(f"\n{got}")
+    assert 0.3 < got[255]["active"] < 0.8
+    assert got[5]["du_p50_nm"] > got[20]["du_p50_nm"] and got[5]["gap_p50"] > got[20]["gap_p50"]
+    assert got[255]["du_max_nm"] <= FLOOR_DU_MAX_NM and got[255]["gap_max"] < 0.01
+
+
+def test_the_plan_stays_in_the_box_and_the_motors_never_clip_it():
+    """hmpc recovering from 8 deg, which takes the motors' full torque: every balancing
+    step's torque is within the box at the predicted motor speed, on it for some steps,
+    and reaches the motors unclipped (the lower layer's current limit has nothing to cut);
+    the one-step MPC in the same ride asks for more than the motors give."""
+    def steps(controller: str):
+        run = tilted(controller, 8.0)
+        params = params_for_run(run)
+        core, plant, solver = Core(params), Plant(run), QpSolver(params)
+        for _ in range(run.steps):
+            o = core.step(plant.sense())
+            if o.flags & 1:  # balancing
+                yield params, solver, o
+            plant.advance(o.duty[0], o.duty[1])
+
+    on_box = 0
+    for params, solver, o in steps("hmpc"):
+        lo, hi = solver.box(o.pred_speed / params.r - o.pred_rate)
+        scale = params.qp.u_scale / QP_ONE
+        assert lo * scale - 1e-3 <= o.tau_mpc <= hi * scale + 1e-3
+        assert o.tau_cmd == pytest.approx(o.tau_mpc, rel=1e-5, abs=1e-4)
+        on_box += min(o.tau_mpc - lo * scale, hi * scale - o.tau_mpc) < 1e-3
+    assert on_box >= 3
+    clipped = sum(abs(o.tau_cmd - o.tau_mpc) > 1.0 for _, _, o in steps("mpc+tdc"))
+    assert clipped >= 1
+
+
+@pytest.mark.parametrize("accel, blocks", [(5.0, (1, 1, 1, 1, 2, 2, 4, 8)),
+                                           (1e4, (1, 1, 1, 1, 2, 2, 4, 8)),
+                                           (50.0, (3, 3, 3, 3, 2, 2, 2, 2)),
+                                           (500.0, (1,) * 8)])
+def test_the_fixed_point_sums_stay_below_what_the_core_shifts(accel, blocks):
+    """The core's iterations shift their sums as (2 v) >> 16, which needs |v| < 2^30: the
+    design bounds them (a design past it is refused); from the shipped weights to far
+    heavier and lighter ones they stay below 0.7 of it."""
+    run = load_run("paper-delay2", controller="hmpc")
+    w = dataclasses.replace(run.controller.hmpc, accel=accel, blocks=blocks,
+                            horizon=sum(blocks))
+    assert hmpc.largest_sum(hmpc.design(params_for_run(run), w)) < 0.7 * 2**30
+
+
+@pytest.mark.parametrize("text, key", [
+    ("blocks = [1, 1, 2]", "sum to 4, not the horizon 20"),
+    ("blocks = [1, 1, 1, 1, 1, 1, 1, 1, 12]", "1 to 8 blocks"),
+    ("blocks = [20, 0]", "blocks[1]"),
+    ("blocks = 20", "must be an array of integers"),
+])
+def test_bad_blocks_are_one_line_errors(tmp_path, root, text, key):
+    ctl = (root / "config" / "controller.toml").read_text()
+    ctl = "\n".join(text if line.startswith("blocks =") else line for line in ctl.splitlines())
+    (tmp_path / "controller.toml").write_text(ctl)
+    (tmp_path / "s.toml").write_text('controller_settings = "controller.toml"\n'
+                                     'duration_s = 1.0\n[controller]\nmode = "hmpc"\n')
+    with pytest.raises(ConfigError) as e:
+        load_run(str(tmp_path / "s.toml"))
+    assert key in str(e.value) and "controller.toml" in str(e.value)
+    assert "\n" not in str(e.value)
+
+
+def test_hmpc_tdc_in_lockstep_on_the_virtual_mcu_equals_sil():
+    """hmpc+tdc under a 120 N s push, 3 s against the firmware in lockstep: the same bits
+    as the host build (the AVR's multiply-accumulate in assembly, the host's in C), and the
+    step within its cycle budget."""
+    if shutil.which("avr-gcc") is None:
+        pytest.skip("avr-gcc not installed")
+    run = pushed("hmpc+tdc", 120.0, duration=3.0)
+    hil = run_config(run, target="vmcu", mode="lockstep", rerun=False)
+    sil = run_config(run)
+    s = hil.summary
+    assert s["completed"] and not s["fell"] and s["deadline_misses"] == 0
+    for col in ("pitch", "est_pitch", "duty_l", "duty_r", "tau_cmd", "h_hat"):  # ACTUATE
+        assert np.array_equal(hil.arrays[col], sil.arrays[col]), col
+    print(f"\nhmpc+tdc cycles {s['fw_cycles']}")
+    assert s["fw_cycles"]["max"] <= 96_000
