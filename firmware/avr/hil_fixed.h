@@ -41,4 +41,46 @@
 		        : "r0");                                       \
 	} while (0)
 
+/* acc + sum a[j] b[j] over j < n (n >= 1), int16 x int16 -> int32: the QP's row product
+ * as one loop of the multiply-accumulate above, its pointers in X and Z, ~32 cycles a
+ * product (the C loop around HIL_MAC16 took ~39 and a call). r1 (avr-gcc's zero register)
+ * is used by mul inside the loop and cleared after it: an interrupt handler clears its
+ * own. */
+static inline int32_t hil_dot16(int32_t acc, const int16_t *a, const int16_t *b, uint8_t n)
+{
+	uint8_t zero_;
+	__asm__ __volatile__("clr %[z]\n\t"
+	                     "1:\n\t"
+	                     "ld r18, X+\n\t"
+	                     "ld r19, X+\n\t"
+	                     "ld r20, Z+\n\t"
+	                     "ld r21, Z+\n\t"
+	                     "muls r19, r21\n\t"
+	                     "add %C[s], r0\n\t"
+	                     "adc %D[s], r1\n\t"
+	                     "mul r18, r20\n\t"
+	                     "add %A[s], r0\n\t"
+	                     "adc %B[s], r1\n\t"
+	                     "adc %C[s], %[z]\n\t"
+	                     "adc %D[s], %[z]\n\t"
+	                     "mulsu r19, r20\n\t"
+	                     "sbc %D[s], %[z]\n\t"
+	                     "add %B[s], r0\n\t"
+	                     "adc %C[s], r1\n\t"
+	                     "adc %D[s], %[z]\n\t"
+	                     "mulsu r21, r18\n\t"
+	                     "sbc %D[s], %[z]\n\t"
+	                     "add %B[s], r0\n\t"
+	                     "adc %C[s], r1\n\t"
+	                     "adc %D[s], %[z]\n\t"
+	                     "dec %[n]\n\t"
+	                     "brne 1b\n\t"
+	                     "clr r1"
+	                     : [s] "+r"(acc), [n] "+r"(n), [z] "=&r"(zero_), "+x"(a), "+z"(b)
+	                     :
+	                     : "r0", "r18", "r19", "r20", "r21", "memory");
+	return acc;
+}
+#define HIL_DOT16(acc, a, b, n) hil_dot16((acc), (a), (b), (n))
+
 #endif /* HIL_FIXED_H */

@@ -21,18 +21,17 @@
 #define HIL_MAC16(acc, a, b) ((acc) += (int32_t)(a) * (int32_t)(b))
 #endif
 
-/* acc + sum a[j] b[j]. Not inlined: in a function of its own the loop keeps its pointers
- * and sum in registers on the AVR. */
-#if defined(__GNUC__)
-__attribute__((noinline))
-#endif
-static int32_t
-dot(int32_t acc, const int16_t *a, const int16_t *b, uint8_t n)
+/* acc + sum a[j] b[j] over j < n: the AVR build gives it as one assembly loop
+ * (avr/hil_fixed.h); the C loop is for the host, and a fallback. */
+#ifndef HIL_DOT16
+static int32_t dot_c(int32_t acc, const int16_t *a, const int16_t *b, uint8_t n)
 {
 	while (n--)
 		HIL_MAC16(acc, *a++, *b++);
 	return acc;
 }
+#define HIL_DOT16(acc, a, b, n) dot_c((acc), (a), (b), (n))
+#endif
 
 /* v >> 15 for |v| < 2^30, as (2 v) >> 16: avr-gcc shifts by 15 in a loop of 15 steps, by
  * 16 by moving bytes (hil_bench.hmpc checks that a design keeps its sums below 2^30). */
@@ -91,7 +90,7 @@ void hil_qp_solve(const hil_qp_t *qp, const float s[3], float c, int16_t lo, int
 	HIL_MARK(HIL_STAGE_FGM);
 	for (it = 0; it < iterations; it++) {
 		for (i = 0; i < n; i++) {
-			const int32_t acc = dot((int32_t)rem[i] - q_lo[i], qp->m[i], y, n);
+			const int32_t acc = HIL_DOT16((int32_t)rem[i] - q_lo[i], qp->m[i], y, n);
 			const int32_t v = shr15(acc) - q_hi[i];
 			if (v < lo || v > hi) {
 				next[i] = v < lo ? lo : hi;

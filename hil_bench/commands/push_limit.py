@@ -46,6 +46,11 @@ def cmd_push_limit(args: argparse.Namespace) -> int:
     print(f"push-limit: {r['controller']}, d = {r['delay']}, predict_delay "
           f"{r['predict_delay']}: survives {r['impulse_ns']:.2f} N s with {args.seeds} seeds "
           f"(a seed falls at {r['falls_at_ns']:.2f}); {r['runs']} runs")
+    w = r["at_limit"]
+    print(f"push-limit: at the limit, worst seed: max |pitch| {w['max_abs_pitch_deg']:.2f} deg, "
+          f"estimate off by up to {w['max_abs_est_error_deg']:.2f} deg, max |torque| "
+          f"{w['max_abs_torque_nm']:.0f} N m, {w['saturated_steps']} steps clipped by the "
+          "motors' limits")
     if args.json is not None:
         write_json(args.json, r)
     return 0

@@ -18,6 +18,10 @@ from hil_bench.sweep.results import ResultStore
 from hil_bench.sweep.spec import Point, point_id
 
 PULSE_S = 0.1  # the push's length [s]: impulse = force x PULSE_S
+# What the runs at the limit reached, worst seed: what limited the controller (the plant's
+# pitch, the estimate's error, the torque, the steps the lower layer clipped).
+AT_LIMIT = ("max_abs_pitch_deg", "max_abs_est_error_deg", "max_abs_torque_nm",
+            "saturated_steps")
 START_NS = 50.0  # the first impulse tried [N s], doubled until a seed falls
 MAX_NS = 5000.0  # the push table's force limit (1e5 N) times PULSE_S, with margin
 
@@ -39,6 +43,7 @@ class _Trials:
     def __init__(self, client: Any, cfg: RunConfig, seeds: list[int], store: ResultStore):
         self.client, self.cfg, self.seeds, self.store = client, cfg, seeds, store
         self.runs = 0
+        self.worst: dict[float, dict[str, float]] = {}  # impulse -> AT_LIMIT, worst seed
 
     def survives(self, impulse_ns: float) -> bool:
         todo = points(self.cfg, impulse_ns, self.seeds)
@@ -49,6 +54,7 @@ class _Trials:
         if failed:
             raise UserError(f"push-limit: a run at {impulse_ns:g} N s failed: {failed[0]}")
         self.runs += len(rows)
+        self.worst[impulse_ns] = {k: max(r[k] for r in rows) for k in AT_LIMIT}
         up = sum(not r["fell"] for r in rows)
         print(f"push-limit: {impulse_ns:8.2f} N s: {up} of {len(rows)} seeds stayed up",
               file=sys.stderr)
@@ -65,7 +71,8 @@ class _Quiet:
 def push_limit(cfg: RunConfig, *, seeds: list[int], tol_ns: float, workers: int,
                scheduler: str | None = None) -> dict[str, Any]:
     """Bracket the limit by doubling from START_NS, then bisect to ``tol_ns``. Returns the
-    largest impulse survived by every seed and the smallest one found to fell a seed."""
+    largest impulse survived by every seed and the smallest one found to fell a seed, and
+    what the runs at the limit reached (AT_LIMIT, the worst seed's)."""
     if tol_ns <= 0:
         raise UserError(f"--tol {tol_ns:g}: must be > 0 N s")
     with tempfile.TemporaryDirectory(prefix="hil-bench-push-limit-") as tmp, \
@@ -87,4 +94,5 @@ def push_limit(cfg: RunConfig, *, seeds: list[int], tol_ns: float, workers: int,
     return {"controller": sc.controller.mode, "delay": sc.delay,
             "predict_delay": cfg.predict_delay, "impulse_ns": lo,
             "falls_at_ns": hi, "tol_ns": tol_ns, "runs": trials.runs, "seeds": seeds,
+            "at_limit": trials.worst[lo],
             "scenario": cfg.name, "duration_s": sc.duration_s, "push_time_s": sc.push.time_s}
