@@ -13,13 +13,16 @@ import ctypes as C
 import itertools
 import math
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-from hil_bench import hmpc
 from hil_bench.build import build_host_lib
 from hil_bench.config import HORIZON_MODES, MAX_DELAY, QP_MAX_BLOCKS, RunConfig
 from hil_bench.link.protocol import DUTY_FULL_SCALE, MODE_CODES, Flag
 from hil_bench.plant.plant import motor_params
 from hil_bench.plant.sensors import SensorFrame
+
+if TYPE_CHECKING:  # scipy is imported only when a run needs the horizon MPC's design
+    from hil_bench.hmpc import QpDesign
 
 MODES = MODE_CODES  # HIL_MODE_*
 MOTOR_SERIES, MOTOR_PM = 0, 1  # HIL_MOTOR_*
@@ -202,11 +205,13 @@ def params_for_run(run: RunConfig) -> Params:
         tdc_delay=run.tdc_delay,
     )  # fmt: skip
     if sc.controller.mode in HORIZON_MODES:
-        params.qp = qp_struct(hmpc.design(params, run.controller.hmpc))
+        from hil_bench.hmpc import design
+
+        params.qp = qp_struct(design(params, run.controller.hmpc))
     return params
 
 
-def qp_struct(d: hmpc.QpDesign) -> Qp:
+def qp_struct(d: QpDesign) -> Qp:
     """The design as the core's hil_qp_t (float32 and fixed point)."""
     qp, n = Qp(), len(d.blocks)
     m = d.m_q15

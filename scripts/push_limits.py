@@ -3,7 +3,8 @@
 controller at d = 0 and d = 2 (and, at d = 2, each one-step MPC with the delay-aware
 predictor and the horizon MPC with the paper's, to tell the predictor's share from the
 horizon's), the same seeds and tolerance for all. Writes the JSON of every search and
-prints the markdown table with the ratios to the paper's one-step MPC at the same d.
+prints the markdown table with the ratios to the paper's one-step MPC at the same d, and
+the bound the current limit alone puts on any controller (current_limit_bound).
 
     python scripts/push_limits.py [--seeds 4] [--tol 1] [--json docs/figures/push_limits.json]
 """
@@ -16,7 +17,7 @@ from pathlib import Path
 
 from hil_bench.config import load_run
 from hil_bench.records import write_json
-from hil_bench.sweep.pushlimit import push_limit
+from hil_bench.sweep.pushlimit import current_limit_bound, push_limit
 
 # (controller, d, predict_delay or None for the mode's default)
 SEARCHES = [(c, d, None) for d in (0, 2) for c in ("mpc", "mpc+tdc", "hmpc", "hmpc+tdc")]
@@ -51,9 +52,14 @@ def main() -> int:
         cfg = load_run("push", controller=controller, delay=d, predict_delay=pd)
         results.append(push_limit(cfg, seeds=list(range(1, args.seeds + 1)), tol_ns=args.tol,
                                   workers=os.cpu_count() or 1))
+    bounds = {d: current_limit_bound(load_run("push", delay=d)) for d in (0, 2)}
     if args.json:
-        write_json(args.json, {"seeds": args.seeds, "tol_ns": args.tol, "searches": results})
+        write_json(args.json, {"seeds": args.seeds, "tol_ns": args.tol, "searches": results,
+                               "current_limit_bound_ns": bounds})
     print(table(results))
+    print("under the current limit alone no controller recovers from more than "
+          + ", ".join(f"{v:,.0f} N s at d = {d}" for d, v in bounds.items())
+          + " (linearised plant; the duty limit lowers it)")
     return 0
 
 

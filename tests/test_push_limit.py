@@ -37,3 +37,35 @@ def test_bad_options_are_one_line_errors(run_cli):
         r = run_cli("push-limit", "--duration", "1", "--workers", "1", *args)
         assert r.returncode == 2 and message in r.stderr, r.stderr
         assert len(r.stderr.strip().splitlines()) == 1
+
+
+def test_the_current_limit_bound_is_where_full_torque_stops_saving_the_linear_vehicle():
+    """current_limit_bound against a plain integration of the linearised plant: a push of
+    the bound x (1 -+ 1 %), then the full opposing torque from (1 + d) samples after its
+    start, held: below the bound the torque wins and the body ends up tilted against the
+    push, above it the body falls the push's way whatever the motors do."""
+    import numpy as np
+    from scipy.integrate import solve_ivp
+
+    from hil_bench.plant.dynamics import linearise, push_input
+    from hil_bench.plant.plant import PlantParams
+    from hil_bench.sweep.pushlimit import current_limit_bound
+
+    cfg = load_run("push", delay=2)
+    pp = PlantParams.from_run(cfg)
+    a, b = (np.array(m) for m in linearise(pp.mech))
+    e = np.array(push_input(pp.mech))
+    tau_max, t_react = 2.0 * pp.motor.K * pp.motor.i_max**2, 3 * pp.period
+    bound = current_limit_bound(cfg)
+    assert 5000.0 < bound < 5600.0
+
+    def pitch_at_3s(impulse_ns: float) -> float:
+        def f(t: float, y: np.ndarray) -> np.ndarray:
+            push = impulse_ns / PULSE_S if t < PULSE_S else 0.0
+            tau = tau_max if t >= t_react else 0.0  # tau > 0 pitches the body back
+            return a @ y + b * tau + e * push
+        sol = solve_ivp(f, (0.0, 3.0), np.zeros(4), max_step=1e-3, rtol=1e-10, atol=1e-12)
+        return float(sol.y[1, -1])
+
+    below, above = pitch_at_3s(0.99 * bound), pitch_at_3s(1.01 * bound)
+    assert np.sign(below) != np.sign(above)

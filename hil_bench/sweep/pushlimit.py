@@ -6,13 +6,18 @@ engine's Dask workers (docs/sweeps.md). An impulse is survived when no seed fall
 from __future__ import annotations
 
 import dataclasses
+import math
 import sys
 import tempfile
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from hil_bench.config import RunConfig, apply_values
 from hil_bench.errors import UserError
+from hil_bench.plant.dynamics import linearise, push_input
+from hil_bench.plant.plant import PlantParams
 from hil_bench.sweep.engine import dask_client, run_points, warm_up
 from hil_bench.sweep.results import ResultStore
 from hil_bench.sweep.spec import Point, point_id
@@ -96,3 +101,29 @@ def push_limit(cfg: RunConfig, *, seeds: list[int], tol_ns: float, workers: int,
             "falls_at_ns": hi, "tol_ns": tol_ns, "runs": trials.runs, "seeds": seeds,
             "at_limit": trials.worst[lo],
             "scenario": cfg.name, "duration_s": sc.duration_s, "push_time_s": sc.push.time_s}
+
+
+def current_limit_bound(cfg: RunConfig) -> float:
+    """An upper bound [N s] on the PULSE_S push any controller could recover from under the
+    current limit alone, for the plant linearised upright: its one unstable mode z (rate
+    lam) must stay below beta tau_max / lam, or no torque within the limit brings it back.
+    The best a controller can do is the full opposing torque from (1 + d) samples after
+    the push begins (it sees the push at the next sample, the motors follow d later):
+    z(PULSE_S) = eps F (e^(lam p) - 1) / lam - beta tau_max (e^(lam (p - t_r)) - 1) / lam,
+    with beta, eps the torque's and the push's share of z. The duty limit, which takes
+    torque away as the wheels speed up, only lowers the true figure."""
+    pp = PlantParams.from_run(cfg)
+    a4, b4 = linearise(pp.mech)  # state [x, theta, x', theta']: x does not enter
+    a, b = np.array(a4)[1:, 1:], np.array(b4)[1:]
+    e = np.array(push_input(pp.mech))[1:]
+    lam_all, vecs = np.linalg.eig(a)
+    k = int(np.argmax(lam_all.real))
+    lam, left = float(lam_all[k].real), np.linalg.inv(vecs)[k].real
+    beta, eps = abs(left @ b), abs(left @ e)
+    m = pp.motor
+    tau_max = 2.0 * m.K * (m.i_max**2 if m.series else m.i_max)
+    p, t_r = PULSE_S, (1 + cfg.scenario.delay) * pp.period
+    grow = math.expm1(lam * p) / lam
+    force = beta * tau_max * (1.0 / lam + math.expm1(lam * (p - t_r)) / lam) / (eps * grow)
+    return force * PULSE_S
+
