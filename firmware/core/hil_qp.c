@@ -2,12 +2,13 @@
  * hil_qp.c - the horizon MPC's QP solver: projected fast gradient in fixed point.
  *
  * The QP (hil_qp_t in hil_core.h, docs/controller.md) is condensed offline, so a step only
- * forms the gradient's constant part from the predicted state (float, 3 multiply-adds a
- * block) and then iterates on int16 values with int32 sums: w+ = clip(M y - q), y = w+ +
- * beta (w+ - w). M = I - H/L is Q15 and the iterates Q12, so a product is Q27; |M y| <= |y|
- * (M's eigenvalues are in [0, 1)) keeps every sum of a row below 2^31 for |y| < 3 over 8
- * blocks. The shifts round half up, written out, so the host and the AVR compute the same
- * bits (gcc shifts a negative int32 arithmetically on both).
+ * forms the gradient's constant part from the predicted state (float, 4 multiply-adds a
+ * block, rounded to Q27) and then iterates on int16 values with int32 sums: w+ = clip(M y -
+ * q), y = w+ + beta (w+ - w). M = I - H/L is Q15 and the iterates Q12, so a product is Q27;
+ * hil_bench.hmpc bounds every row's sum below 2^30 for the design it makes (|w| <= 1, |y| <=
+ * 1 + 2 beta). All of it is integer arithmetic, written out with explicit rounding, so the
+ * host and the AVR compute the same bits (gcc shifts a negative int32 arithmetically on
+ * both).
  */
 #include "hil_core.h"
 
