@@ -214,14 +214,14 @@ def params_for_run(run: RunConfig) -> Params:
 def qp_struct(d: QpDesign) -> Qp:
     """The design as the core's hil_qp_t (float32 and fixed point)."""
     qp, n = Qp(), len(d.blocks)
-    m = d.m_q15
+    m, nxt, g1 = d.m_q15, d.next_block, d.h.sum(axis=1) / d.lipschitz * Q27
     for i in range(n):
         for j in range(n):
             qp.m[i][j] = int(m[i, j])
         for j in range(3):
             qp.g[i][j] = d.f[i, j] / d.lipschitz * Q27
-        qp.g1[i] = d.h[i].sum() / d.lipschitz * Q27
-        qp.next[i] = d.next_block[i]
+        qp.g1[i] = g1[i]
+        qp.next[i] = nxt[i]
     qp.u_scale, qp.inv_u_scale = d.u_scale, 1.0 / d.u_scale
     qp.beta, qp.blocks, qp.iterations = d.beta_q15, n, d.iterations
     return qp

@@ -29,10 +29,10 @@ import scipy.linalg as sl
 from scipy.optimize import lsq_linear
 
 from hil_bench.config import ConfigError, Hmpc
-from hil_bench.plant.dynamics import MechParams, linearise
+from hil_bench.core import MOTOR_SERIES, QP_ONE
+from hil_bench.plant.dynamics import MechParams, MotorParams, linearise
 
 Q15 = 32768
-QP_ONE = 4096  # HIL_QP_ONE: the iterates' unit (Q12)
 STATE = (1, 2, 3)  # (theta, x', theta') in the plant's [x, theta, x', theta']
 
 
@@ -67,9 +67,12 @@ class QpDesign:
         owner = np.repeat(np.arange(len(self.blocks)), self.blocks)
         return [int(owner[min(s + 1, len(owner) - 1)]) for s in starts]
 
+    def linear_term(self, s: np.ndarray, c: float = 0.0) -> np.ndarray:
+        """F s - c H 1: the cost's linear part for the state s and TDC's share c."""
+        return self.f @ s - c * self.h.sum(axis=1)
+
     def cost(self, w: np.ndarray, s: np.ndarray, c: float = 0.0) -> float:
-        q = self.f @ s - c * self.h.sum(axis=1)
-        return float(0.5 * w @ self.h @ w + q @ w)
+        return float(0.5 * w @ self.h @ w + self.linear_term(s, c) @ w)
 
 
 def linear_model(params: Any) -> tuple[np.ndarray, np.ndarray]:
@@ -123,10 +126,11 @@ def condense(ad: np.ndarray, bd: np.ndarray, q: np.ndarray, n_: np.ndarray, r: f
 
 
 def current_limit_torque(params: Any) -> float:
-    """The summed torque of both motors at the current limit (the core's motor model)."""
-    series = params.motor_type == 0  # HIL_MOTOR_SERIES
-    i = params.i_max
-    return 2.0 * params.K * (i * i if series else i)
+    """The summed torque of both motors at the current limit, for the controller's motor
+    (``params``: hil_params_t's fields)."""
+    return MotorParams(series=params.motor_type == MOTOR_SERIES, K=params.K, Ke=params.Ke,
+                       R=params.R, L=params.L, v_bat=params.v_bat,
+                       i_max=params.i_max).torque_at_limit
 
 
 def design(params: Any, w: Hmpc) -> QpDesign:
@@ -143,9 +147,10 @@ def design(params: Any, w: Hmpc) -> QpDesign:
     eig = np.linalg.eigvalsh(h)
     d = QpDesign(h=h, f=f, lipschitz=float(eig[-1]), mu=float(eig[0]), u_scale=u,
                  blocks=tuple(w.blocks), iterations=w.iterations, lqr_gain=lqr)
-    if largest_sum(d) >= 2**30:
+    biggest = largest_sum(d)
+    if biggest >= 2**30:
         raise ConfigError(f"controller settings [hmpc]: blocks = {list(w.blocks)}: the QP's "
-                          f"fixed-point sums could reach {largest_sum(d):.3g} >= 2^30 "
+                          f"fixed-point sums could reach {biggest:.3g} >= 2^30 "
                           "(fewer blocks or other weights)")
     return d
 
@@ -161,8 +166,7 @@ def largest_sum(d: QpDesign) -> int:
 def solve_exact(d: QpDesign, s: np.ndarray, c: float, lo: float, hi: float) -> np.ndarray:
     """The QP's exact minimiser over lo <= w <= hi: with H = L L', 1/2 w'Hw + q'w is
     1/2 |L'w + L^-1 q|^2 + const, a bounded least-squares problem (BVLS)."""
-    q = d.f @ s - c * d.h.sum(axis=1)
     chol = np.linalg.cholesky(d.h)
-    rhs = -sl.solve_triangular(chol, q, lower=True)
+    rhs = -sl.solve_triangular(chol, d.linear_term(s, c), lower=True)
     return lsq_linear(chol.T, rhs, bounds=(lo, hi), method="bvls", tol=1e-14).x
 

@@ -18,6 +18,7 @@ import numpy as np
 from hil_bench import hmpc
 from hil_bench.config import RunConfig
 from hil_bench.core import QP_ONE, Core, Params, QpSolver, params_for_run
+from hil_bench.link.protocol import Flag
 from hil_bench.plant.plant import Plant
 
 
@@ -35,7 +36,7 @@ def ride(run: RunConfig) -> tuple[Params, list[Instance]]:
     for k in range(run.steps):
         o = core.step(plant.sense())
         s = (o.pred_pitch, o.pred_speed, o.pred_rate)
-        if o.flags & 1 and k > 0:  # balancing, past the first sample's start-up
+        if o.flags & Flag.BALANCING and k > 0:  # past the first sample's start-up
             out.append(Instance(s, solver.box(s[1] / params.r - s[2])))
         plant.advance(o.duty[0], o.duty[1])
         if plant.fell:

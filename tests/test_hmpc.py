@@ -14,6 +14,7 @@ from hil_bench import hmpc_check as hc
 from hil_bench.api import run_config
 from hil_bench.config import ConfigError, RunConfig, load_run
 from hil_bench.core import QP_ONE, Core, QpSolver, model_linear, params_for_run
+from hil_bench.link.protocol import Flag
 from hil_bench.plant.plant import Plant
 
 # What the docs state (docs/controller.md, "Horizon MPC"), with room for another machine's
@@ -115,7 +116,7 @@ def test_the_plan_stays_in_the_box_and_the_motors_never_clip_it():
         core, plant, solver = Core(params), Plant(run), QpSolver(params)
         for _ in range(run.steps):
             o = core.step(plant.sense())
-            if o.flags & 1:  # balancing
+            if o.flags & Flag.BALANCING:
                 yield params, solver, o
             plant.advance(o.duty[0], o.duty[1])
 

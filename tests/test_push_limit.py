@@ -55,7 +55,7 @@ def test_the_current_limit_bound_is_where_full_torque_stops_saving_the_linear_ve
     pp = PlantParams.from_run(cfg)
     a, b = (np.array(m) for m in linearise(pp.mech))
     e = np.array(push_input(pp.mech))
-    tau_max, t_react = 2.0 * pp.motor.K * pp.motor.i_max**2, 3 * pp.period
+    tau_max, t_react = pp.motor.torque_at_limit, 3 * pp.period
     bound = current_limit_bound(cfg)
     assert 5000.0 < bound < 5600.0
 

@@ -56,6 +56,11 @@ class MotorParams:
     v_bat: float
     i_max: float
 
+    @property
+    def torque_at_limit(self) -> float:
+        """The summed torque of both motors at the current limit [N m]."""
+        return 2.0 * self.K * (self.i_max**2 if self.series else self.i_max)
+
 
 Constants = tuple[float, float, float, float, float, float, float, float, float, float, float,
                   float, float, float, float, float, float]

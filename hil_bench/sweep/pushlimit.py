@@ -120,8 +120,7 @@ def current_limit_bound(cfg: RunConfig) -> float:
     k = int(np.argmax(lam_all.real))
     lam, left = float(lam_all[k].real), np.linalg.inv(vecs)[k].real
     beta, eps = abs(left @ b), abs(left @ e)
-    m = pp.motor
-    tau_max = 2.0 * m.K * (m.i_max**2 if m.series else m.i_max)
+    tau_max = pp.motor.torque_at_limit
     p, t_r = PULSE_S, (1 + cfg.scenario.delay) * pp.period
     grow = math.expm1(lam * p) / lam
     force = beta * tau_max * (1.0 / lam + math.expm1(lam * (p - t_r)) / lam) / (eps * grow)
