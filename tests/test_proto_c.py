@@ -14,70 +14,39 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from strategies import messages, u16
 
+from hil_bench.link import messages as table
 from hil_bench.link import protocol as p
-from hil_bench.link.protocol import field_names
 
 ROOT = Path(__file__).parents[1]
 LIB = ROOT / "firmware" / "build" / "host" / "libhilcore.so"
 VECTORS = ROOT / "tests" / "vectors" / "frames.json"
 
 
-# ctypes mirror of hil_proto.h (checked against hil_proto_abi()).
-class Hello(C.Structure):
-    _fields_ = [
-        ("version", C.c_uint8),
-        ("build_id", C.c_uint32),
-        ("param_hash", C.c_uint32),
-        ("f_cpu", C.c_uint32),
-        ("mode", C.c_uint8),
-    ]
+# ctypes mirror of hil_proto.h (checked against hil_proto_abi()): the message structs from
+# the message table, as hil_proto_msgs_gen.h has them (uint8_t -> c_uint8, float -> c_float).
+def _ctype(wire: str) -> Any:
+    return getattr(C, "c_" + table.WIRE_TYPES[wire].ctype.removesuffix("_t"))
 
 
-class Sensor(C.Structure):
-    _fields_ = [
-        ("t_us", C.c_uint32),
-        ("gyro", C.c_int16),
-        ("acc_x", C.c_int16),
-        ("acc_z", C.c_int16),
-        ("enc_l", C.c_int32),
-        ("enc_r", C.c_int32),
-    ]
+def _structure(name: str, members: tuple[table.Field | table.Group, ...]) -> type[C.Structure]:
+    fields = [
+        (f.member, _structure(f.ctype, f.fields)) if isinstance(f, table.Group)
+        else (f.name, _ctype(f.wire))
+        for f in members
+    ]  # fmt: skip
+    return type(name, (C.Structure,), {"_fields_": fields})
 
 
-class Actuate(C.Structure):
-    _fields_ = [
-        ("echo_seq", C.c_uint16),
-        ("duty_l", C.c_int16),
-        ("duty_r", C.c_int16),
-        ("flags", C.c_uint8),
-        ("cycles", C.c_uint32),
-        ("pitch", C.c_float),
-        ("torque", C.c_float),
-        ("h_hat", C.c_float),
-    ]
-
-
-class Counters(C.Structure):
-    _fields_ = [
-        ("frames_ok", C.c_uint32),
-        ("crc_errors", C.c_uint32),
-        ("framing_errors", C.c_uint32),
-        ("unknown_types", C.c_uint32),
-    ]
-
-
-class Status(C.Structure):
-    _fields_ = [
-        ("flags", C.c_uint8),
-        ("uptime_ms", C.c_uint32),
-        ("rx", Counters),
-        ("error", C.c_uint8),
-        ("stack_free", C.c_uint16),
-    ]
-
-
-class Payload(C.Union):
-    _fields_ = [("hello", Hello), ("sensor", Sensor), ("actuate", Actuate), ("status", Status)]
+Counters = _structure("Counters", table.COUNTERS.fields)
+# The union member of each type with a payload (its name lowercased) and its struct.
+UNION_MEMBER = {p.MsgType[m.name]: m.name.lower() for m in table.MESSAGES if m.fields}
+Payload = type(
+    "Payload",
+    (C.Union,),
+    {"_fields_": [(m.name.lower(), _structure(m.cls, m.fields))
+                  for m in table.MESSAGES if m.fields]},
+)  # fmt: skip
+SPECS = {p.MsgType[m.name]: m for m in table.MESSAGES}
 
 
 class Msg(C.Structure):
@@ -101,13 +70,6 @@ class Abi(C.Structure):
 
 
 RESULT = {0: None, 1: "frame", 2: "crc", 3: "framing", 4: "oversize", 5: "unknown"}
-UNION_MEMBER = {
-    p.MsgType.HELLO: "hello",
-    p.MsgType.SENSOR: "sensor",
-    p.MsgType.ACTUATE: "actuate",
-    p.MsgType.STATUS: "status",
-}
-STATUS_COUNTERS = ("frames_ok", "crc_errors", "framing_errors", "unknown_types")
 
 
 @pytest.fixture(scope="module")
@@ -137,18 +99,25 @@ def vectors() -> dict[str, Any]:
     return json.loads(VECTORS.read_text())
 
 
+def _holders(struct: C.Structure, spec: table.Message) -> list[C.Structure]:
+    """The C struct that holds each wire field of spec (a group's fields: its own)."""
+    out: list[C.Structure] = []
+    for f in spec.fields:
+        if isinstance(f, table.Group):
+            out += [getattr(struct, f.member)] * len(f.fields)
+        else:
+            out.append(struct)
+    return out
+
+
 def to_c(msg: p.Message, seq: int) -> Msg:
     m = Msg(type=int(msg.TYPE), seq=seq)
     member = UNION_MEMBER.get(msg.TYPE)
     if member is None:
         return m
-    target = getattr(m.u, member)
-    for name in field_names(msg):
-        value = getattr(msg, name)
-        if member == "status" and name in STATUS_COUNTERS:
-            setattr(target.rx, name, value)
-        else:
-            setattr(target, name, value)
+    spec = SPECS[msg.TYPE]
+    for f, holder in zip(spec.wire_fields(), _holders(getattr(m.u, member), spec), strict=True):
+        setattr(holder, f.name, getattr(msg, f.name))
     return m
 
 
@@ -157,10 +126,10 @@ def from_c(m: Msg) -> p.Frame:
     member = UNION_MEMBER.get(cls.TYPE)
     values = {}
     if member is not None:
-        src = getattr(m.u, member)
-        for name in field_names(cls):
-            holder = src.rx if member == "status" and name in STATUS_COUNTERS else src
-            values[name] = getattr(holder, name)
+        spec = SPECS[cls.TYPE]
+        holders = _holders(getattr(m.u, member), spec)
+        for f, holder in zip(spec.wire_fields(), holders, strict=True):
+            values[f.name] = getattr(holder, f.name)
     return p.Frame(m.seq, cls(**values))
 
 

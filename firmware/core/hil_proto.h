@@ -19,103 +19,22 @@
 extern "C" {
 #endif
 
-#define HIL_PROTO_VERSION 1u
+/* The protocol version, HIL_PROTO_MAX_PAYLOAD, the type codes (HIL_PROTO_SENSOR, ...),
+ * payload lengths (HIL_PROTO_SENSOR_LEN, ...), STATUS error codes (HIL_PROTO_ERR_*) and the
+ * message structs, hil_proto_msg_t among them: generated from the message table
+ * hil_bench/link/messages.py (docs/protocol.md, section 3). ACTUATE.flags and STATUS.flags
+ * carry the core's HIL_FLAG_* bits (hil_core.h); duties are the core's Q15 values
+ * (HIL_DUTY_FULL_SCALE). */
+#include "hil_proto_msgs_gen.h"
 
 /* Frame sizes (bytes). COBS adds one byte per started 254 bytes, so one for any raw frame
  * we allow; the delimiter adds one more. */
-#define HIL_PROTO_HEADER_LEN  3u /* type, seq */
-#define HIL_PROTO_CRC_LEN     2u
-#define HIL_PROTO_MAX_PAYLOAD 56u
-#define HIL_PROTO_MIN_RAW     (HIL_PROTO_HEADER_LEN + HIL_PROTO_CRC_LEN)  /* 5 */
-#define HIL_PROTO_MAX_RAW     (HIL_PROTO_MIN_RAW + HIL_PROTO_MAX_PAYLOAD) /* 61 */
-#define HIL_PROTO_MAX_ENC     (HIL_PROTO_MAX_RAW + 1u) /* 62: COBS bytes between delimiters */
-#define HIL_PROTO_MAX_WIRE    (HIL_PROTO_MAX_ENC + 1u) /* 63: with the delimiter */
-
-/* Message types. Bit 7 gives the direction: clear bench -> MCU, set MCU -> bench. */
-#define HIL_PROTO_HELLO_REQ  0x01u /* bench asks for HELLO; no payload */
-#define HIL_PROTO_SENSOR     0x02u /* one sample of raw sensor values */
-#define HIL_PROTO_STATUS_REQ 0x03u /* bench asks for STATUS; no payload */
-#define HIL_PROTO_STOP       0x04u /* bench ends the run: duty 0 now; no payload */
-#define HIL_PROTO_HELLO      0x81u /* firmware identity, answers HELLO_REQ */
-#define HIL_PROTO_ACTUATE    0x82u /* the command computed from one SENSOR */
-#define HIL_PROTO_STATUS     0x83u /* counters and error code */
-
-/* Payload lengths (bytes), fixed per type: any other length is a framing error. */
-#define HIL_PROTO_HELLO_REQ_LEN  0u
-#define HIL_PROTO_SENSOR_LEN     18u
-#define HIL_PROTO_STATUS_REQ_LEN 0u
-#define HIL_PROTO_STOP_LEN       0u
-#define HIL_PROTO_HELLO_LEN      14u
-#define HIL_PROTO_ACTUATE_LEN    23u
-#define HIL_PROTO_STATUS_LEN     24u
-
-/* ACTUATE.flags and STATUS.flags carry the core's HIL_FLAG_* bits (hil_core.h); duties
- * are the core's Q15 values (HIL_DUTY_FULL_SCALE). */
-
-/* STATUS.error: the most recent error the firmware saw (0: none). */
-#define HIL_PROTO_ERR_NONE         0u
-#define HIL_PROTO_ERR_RX_OVERRUN   1u /* UART receive ring buffer overflowed */
-#define HIL_PROTO_ERR_STEP_OVERRUN 2u /* control step took longer than the period */
-#define HIL_PROTO_ERR_TIMEOUT      3u /* no SENSOR within the failsafe timeout */
-#define HIL_PROTO_ERR_WATCHDOG     4u /* last reset was by the watchdog */
-#define HIL_PROTO_ERR_PARAMS       5u /* built-in parameters failed their check */
-
-typedef struct {
-	uint8_t version;     /* HIL_PROTO_VERSION the firmware speaks */
-	uint32_t build_id;   /* firmware build identifier (e.g. git hash prefix) */
-	uint32_t param_hash; /* hash of the parameters built into the firmware */
-	uint32_t f_cpu;      /* CPU clock [Hz]: converts ACTUATE.cycles to time */
-	uint8_t mode;        /* controller mode, HIL_MODE_* */
-} hil_proto_hello_t;
-
-/* The sample's sequence number is the frame's header seq. */
-typedef struct {
-	uint32_t t_us; /* plant time of the sample [us], wraps after 71 min */
-	int16_t gyro;  /* raw gyro, pitch rate, +forward [LSB] */
-	int16_t acc_x; /* raw accelerometer, body forward axis [LSB] */
-	int16_t acc_z; /* raw accelerometer, body up axis [LSB] */
-	int32_t enc_l; /* wheel encoder counts, left */
-	int32_t enc_r; /* wheel encoder counts, right */
-} hil_proto_sensor_t;
-
-typedef struct {
-	uint16_t echo_seq; /* header seq of the SENSOR this answers */
-	int16_t duty_l;    /* Q15: +-32767 = +-100 % */
-	int16_t duty_r;
-	uint8_t flags;   /* HIL_FLAG_* */
-	uint32_t cycles; /* control step duration [CPU cycles] */
-	float pitch;     /* estimated pitch [rad] */
-	float torque;    /* total torque demand, both wheels [N m] */
-	float h_hat;     /* TDC estimate of the unknown dynamics [rad/s^2] */
-} hil_proto_actuate_t;
-
-/* Frame counters of one receiver; STATUS carries the MCU's. They wrap. */
-typedef struct {
-	uint32_t frames_ok;
-	uint32_t crc_errors;
-	uint32_t framing_errors; /* bad COBS, bad length, oversize */
-	uint32_t unknown_types;
-} hil_proto_counters_t;
-
-typedef struct {
-	uint8_t flags;      /* HIL_FLAG_* of the last control step */
-	uint32_t uptime_ms; /* since reset */
-	hil_proto_counters_t rx;
-	uint8_t error;       /* HIL_PROTO_ERR_* */
-	uint16_t stack_free; /* RAM never reached by the stack since reset [bytes] */
-} hil_proto_status_t;
-
-/* A decoded (or to-be-encoded) frame. HELLO_REQ and STATUS_REQ have no payload. */
-typedef struct {
-	uint8_t type;
-	uint16_t seq; /* sender's frame counter: +1 per frame sent, wraps */
-	union {
-		hil_proto_hello_t hello;
-		hil_proto_sensor_t sensor;
-		hil_proto_actuate_t actuate;
-		hil_proto_status_t status;
-	} u;
-} hil_proto_msg_t;
+#define HIL_PROTO_HEADER_LEN 3u /* type, seq */
+#define HIL_PROTO_CRC_LEN    2u
+#define HIL_PROTO_MIN_RAW    (HIL_PROTO_HEADER_LEN + HIL_PROTO_CRC_LEN)  /* 5 */
+#define HIL_PROTO_MAX_RAW    (HIL_PROTO_MIN_RAW + HIL_PROTO_MAX_PAYLOAD) /* 61 */
+#define HIL_PROTO_MAX_ENC    (HIL_PROTO_MAX_RAW + 1u) /* 62: COBS bytes between delimiters */
+#define HIL_PROTO_MAX_WIRE   (HIL_PROTO_MAX_ENC + 1u) /* 63: with the delimiter */
 
 /* What one decoder step produced. */
 typedef enum {

@@ -2,20 +2,25 @@
 
 A frame on the wire is ``COBS(raw) + b"\\x00"`` with
 ``raw = type u8 | seq u16 | payload | CRC-16/CCITT-FALSE u16``, all little-endian.
-firmware/core/hil_proto.c implements the same spec; tests/vectors/frames.json holds golden
-frames that both must reproduce.
+The message types and payload layouts come from the message table
+(hil_bench/link/messages.py), as the C side's do (hil_bench/link/protogen.py generates
+them). firmware/core/hil_proto.c implements the same spec; tests/vectors/frames.json holds
+golden frames that both must reproduce.
 """
 
 from __future__ import annotations
 
 import struct
 from binascii import crc_hqx
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, field, fields, make_dataclass
 from enum import IntEnum
 from operator import attrgetter
-from typing import ClassVar
+from typing import Any
 
-PROTOCOL_VERSION = 1
+from hil_bench.link import messages as table
+from hil_bench.link.messages import MAX_PAYLOAD, WIRE_TYPES
+from hil_bench.link.messages import PROTOCOL_VERSION as PROTOCOL_VERSION  # re-exported
+
 DEFAULT_BAUD = 500_000  # exact on a 16 MHz AVR; see docs/protocol.md "Timing"
 DUTY_FULL_SCALE = 32767  # Q15 duty: +-32767 = +-100 % PWM (HIL_DUTY_FULL_SCALE of the core)
 BITS_PER_BYTE = 10  # 8N1: start + 8 data + stop
@@ -24,7 +29,6 @@ HEADER = struct.Struct("<BH")  # type, seq
 CRC = struct.Struct("<H")
 HEADER_LEN = HEADER.size
 CRC_LEN = CRC.size
-MAX_PAYLOAD = 56
 MIN_RAW = HEADER_LEN + CRC_LEN  # 5
 MAX_RAW = MIN_RAW + MAX_PAYLOAD  # 61
 MAX_ENC = MAX_RAW + 1  # 62 COBS bytes between delimiters
@@ -38,16 +42,8 @@ def crc16(data: bytes | bytearray | memoryview, crc: int = CRC_INIT) -> int:
     return crc_hqx(data, crc)
 
 
-class MsgType(IntEnum):
-    """Message types; bit 7 set: MCU -> bench."""
-
-    HELLO_REQ = 0x01
-    SENSOR = 0x02
-    STATUS_REQ = 0x03
-    STOP = 0x04
-    HELLO = 0x81
-    ACTUATE = 0x82
-    STATUS = 0x83
+# Message types (bit 7 set: MCU -> bench), as in the table: MsgType.SENSOR, ...
+MsgType = IntEnum("MsgType", [(m.name, m.code) for m in table.MESSAGES], module=__name__)
 
 
 class Flag(IntEnum):
@@ -63,114 +59,42 @@ class Flag(IntEnum):
 MODE_CODES = {"none": 0, "mpc": 1, "mpc+tdc": 2, "hmpc": 3, "hmpc+tdc": 4}
 
 
-class ErrorCode(IntEnum):
-    """Status.error: the most recent error the firmware saw."""
-
-    NONE = 0
-    RX_OVERRUN = 1
-    STEP_OVERRUN = 2
-    TIMEOUT = 3
-    WATCHDOG = 4
-    PARAMS = 5
+# Status.error: the most recent error the firmware saw (ErrorCode.TIMEOUT, ...).
+ErrorCode = IntEnum("ErrorCode", [(e.name, e.value) for e in table.ERRORS], module=__name__)
 
 
-# Messages: each class names its type and the struct format of its payload; the dataclass
-# fields are the payload fields in wire order. Floats are float32 on the wire.
+def _message_class(spec: table.Message) -> type:
+    """A frozen dataclass for one message of the table: its fields are the payload's in wire
+    order (int, or float for f32); TYPE is its MsgType, FORMAT its payload's struct format."""
+    attrs: list[Any] = []
+    for f in spec.wire_fields():
+        kind = float if WIRE_TYPES[f.wire].is_float else int
+        default = () if f.default is None else (field(default=f.default),)
+        attrs.append((f.name, kind, *default))
+    direction = "MCU -> bench" if spec.to_bench else "Bench -> MCU"
+    namespace = {
+        "TYPE": MsgType[spec.name],
+        "FORMAT": "<" + "".join(WIRE_TYPES[f.wire].code for f in spec.wire_fields()),
+        "__doc__": f"{direction}: {spec.doc}." + (f" {spec.note}" if spec.note else ""),
+    }
+    cls = make_dataclass(spec.cls, attrs, namespace=namespace, frozen=True, slots=True)
+    cls.__module__ = __name__  # for pickling and repr (make_dataclass's own is "types")
+    return cls
 
 
-@dataclass(frozen=True, slots=True)
-class HelloRequest:
-    """Bench -> MCU: please send HELLO."""
-
-    TYPE: ClassVar[MsgType] = MsgType.HELLO_REQ
-    FORMAT: ClassVar[str] = "<"
-
-
-@dataclass(frozen=True, slots=True)
-class StatusRequest:
-    """Bench -> MCU: please send STATUS."""
-
-    TYPE: ClassVar[MsgType] = MsgType.STATUS_REQ
-    FORMAT: ClassVar[str] = "<"
-
-
-@dataclass(frozen=True, slots=True)
-class Sensor:
-    """Bench -> MCU: one sample of raw sensor values. Its seq is the frame's header seq."""
-
-    TYPE: ClassVar[MsgType] = MsgType.SENSOR
-    FORMAT: ClassVar[str] = "<Ihhhii"
-    t_us: int  # plant time [us], u32, wraps
-    gyro: int  # raw gyro, pitch rate +forward [LSB]
-    acc_x: int  # raw accelerometer, body forward axis [LSB]
-    acc_z: int  # raw accelerometer, body up axis [LSB]
-    enc_l: int  # encoder counts, left wheel
-    enc_r: int  # encoder counts, right wheel
-
-
-@dataclass(frozen=True, slots=True)
-class Hello:
-    """MCU -> bench: firmware identity, the answer to HelloRequest."""
-
-    TYPE: ClassVar[MsgType] = MsgType.HELLO
-    FORMAT: ClassVar[str] = "<BIIIB"
-    version: int  # protocol version the firmware speaks
-    build_id: int  # firmware build identifier
-    param_hash: int  # hash of the parameters built into the firmware
-    f_cpu: int  # CPU clock [Hz]
-    mode: int  # controller mode (HIL_MODE_*)
-
-
-@dataclass(frozen=True, slots=True)
-class Actuate:
-    """MCU -> bench: the command computed from the SENSOR frame with seq == echo_seq."""
-
-    TYPE: ClassVar[MsgType] = MsgType.ACTUATE
-    FORMAT: ClassVar[str] = "<HhhBIfff"
-    echo_seq: int
-    duty_l: int  # Q15: +-DUTY_FULL_SCALE = +-100 %
-    duty_r: int
-    flags: int  # Flag bits
-    cycles: int  # control step duration [CPU cycles]
-    pitch: float  # estimated pitch [rad]
-    torque: float  # total torque demand [N m]
-    h_hat: float  # TDC estimate of the unknown dynamics [rad/s^2]
-
-
-@dataclass(frozen=True, slots=True)
-class Status:
-    """MCU -> bench: the firmware's receive counters and last error."""
-
-    TYPE: ClassVar[MsgType] = MsgType.STATUS
-    FORMAT: ClassVar[str] = "<BIIIIIBH"
-    flags: int
-    uptime_ms: int
-    frames_ok: int
-    crc_errors: int
-    framing_errors: int  # bad COBS, bad length and oversize
-    unknown_types: int
-    error: int  # ErrorCode
-    stack_free: int = 0  # RAM never reached by the stack since reset [bytes]
-
-
-@dataclass(frozen=True, slots=True)
-class Stop:
-    """Bench -> MCU: the run ends: duty 0 at once, failsafe state, answer with STATUS."""
-
-    TYPE: ClassVar[MsgType] = MsgType.STOP
-    FORMAT: ClassVar[str] = "<"
-
+# The message classes by the table's names, in its order (the names are for readers: the
+# classes are built from the table, so no field is written down twice).
+_CLASSES = {spec.cls: _message_class(spec) for spec in table.MESSAGES}
+HelloRequest = _CLASSES["HelloRequest"]
+Sensor = _CLASSES["Sensor"]
+StatusRequest = _CLASSES["StatusRequest"]
+Stop = _CLASSES["Stop"]
+Hello = _CLASSES["Hello"]
+Actuate = _CLASSES["Actuate"]
+Status = _CLASSES["Status"]
 
 Message = HelloRequest | StatusRequest | Stop | Sensor | Hello | Actuate | Status
-MESSAGE_CLASSES: tuple[type[Message], ...] = (
-    HelloRequest,
-    Sensor,
-    StatusRequest,
-    Stop,
-    Hello,
-    Actuate,
-    Status,
-)
+MESSAGE_CLASSES: tuple[type[Message], ...] = tuple(_CLASSES.values())
 
 
 def field_names(msg: Message | type[Message]) -> tuple[str, ...]:
