@@ -13,7 +13,7 @@ FUZZ_DIR     := build/fuzz
 FUZZ_SAN     := -fsanitize=address,undefined -fno-sanitize-recover=all
 FUZZ_CFLAGS  := -std=c99 -O1 -g -fno-omit-frame-pointer $(WARN)
 FUZZ_SRC     := fuzz/fuzz_proto.c core/hil_proto.c
-FUZZ_DEPS    := $(FUZZ_SRC) core/hil_proto.h mk/proto.mk
+FUZZ_DEPS    := $(FUZZ_SRC) $(wildcard core/hil_proto*.h) mk/proto.mk
 
 # Probe once, lazily (only when a fuzz target runs).
 FUZZ_HAVE_LIBFUZZER = $(shell printf 'int LLVMFuzzerTestOneInput(const char *d, long n)\

@@ -13,15 +13,18 @@ it like any C file), so generating needs nothing but Python.
 
     python -m hil_bench.link.protogen           write the headers that differ
     python -m hil_bench.link.protogen --check   exit 1 if one differs from the table
+    (--out DIR: another directory than firmware/core)
 """
 
 from __future__ import annotations
 
 import argparse
+import sys
 import textwrap
 from collections.abc import Sequence
 from pathlib import Path
 
+from hil_bench.errors import UserError
 from hil_bench.link.messages import (
     ERRORS,
     MAX_PAYLOAD,
@@ -275,16 +278,19 @@ def pack_header(messages: Sequence[Message] = MESSAGES) -> str:
     return _text(lines)
 
 
-def generated() -> dict[Path, str]:
+def generated(out_dir: Path = CORE_DIR) -> dict[Path, str]:
     """Each generated file and the text the table gives it."""
-    return {CORE_DIR / MSGS_HEADER: msgs_header(), CORE_DIR / PACK_HEADER: pack_header()}
+    return {out_dir / MSGS_HEADER: msgs_header(), out_dir / PACK_HEADER: pack_header()}
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--check", action="store_true", help="write nothing; exit 1 if one differs")
+    ap.add_argument("--out", type=Path, default=CORE_DIR, help=f"default {rel(CORE_DIR)}")
     args = ap.parse_args(argv)
-    stale = {path: text for path, text in generated().items()
+    if not args.out.is_dir():
+        raise UserError(f"--out {args.out}: not a directory")
+    stale = {path: text for path, text in generated(args.out).items()
              if not path.exists() or path.read_text() != text}  # fmt: skip
     for path, text in stale.items():
         if args.check:
@@ -296,4 +302,8 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    try:
+        raise SystemExit(main())
+    except UserError as e:  # a bad --out, a file that cannot be written: one line
+        print(f"protogen: error: {e}", file=sys.stderr)
+        raise SystemExit(e.code) from None
