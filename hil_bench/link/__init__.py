@@ -1,6 +1,7 @@
 """The bench <-> MCU link: wire protocol, streaming decoder, transports, fault injection.
 
 docs/protocol.md is the spec; firmware/core/hil_proto.c is the firmware's implementation.
+Both codecs' message layouts come from one table, messages.py (protogen.py writes the C).
 """
 
 from hil_bench.link.checks import check_actuate, check_hello, check_status

@@ -89,7 +89,8 @@ def _text(lines: list[str]) -> str:
 
 def _comment(text: str) -> list[str]:
     """A block comment, wrapped at the column limit as clang-format reflows it."""
-    return textwrap.wrap(f"/* {text} */", COLUMNS, subsequent_indent=" * ")
+    return textwrap.wrap(f"/* {text} */", COLUMNS, subsequent_indent=" * ",
+                         break_long_words=False, break_on_hyphens=False)  # fmt: skip
 
 
 def _defines(rows: Sequence[tuple[str, str, str]]) -> list[str]:
