@@ -14,6 +14,7 @@
 #include "../core/hil_proto.h"
 
 int LLVMFuzzerTestOneInput(const uint8_t *data, size_t size);
+uint8_t fuzz_known_type(uint32_t pick); /* fuzz_proto.c */
 
 static uint64_t rng_state;
 
@@ -33,11 +34,10 @@ static size_t make_input(uint8_t *buf, size_t cap)
 		if (style == 2 && rnd() % 4u == 0) { /* a valid frame, maybe damaged */
 			uint8_t wire[HIL_PROTO_MAX_WIRE];
 			hil_proto_msg_t m;
-			static const uint8_t types[6] = {0x01, 0x02, 0x03, 0x81, 0x82, 0x83};
 			size_t k, len;
 			for (k = 0; k < sizeof m; k++)
 				((uint8_t *)&m)[k] = (uint8_t)rnd();
-			m.type = types[rnd() % 6u];
+			m.type = fuzz_known_type(rnd());
 			len = hil_proto_encode(&m, wire, sizeof wire);
 			if (rnd() % 2u)
 				wire[rnd() % len] ^= (uint8_t)(1u << (rnd() % 8u));

@@ -18,6 +18,7 @@
 #include "../core/hil_proto.h"
 
 int LLVMFuzzerTestOneInput(const uint8_t *data, size_t size);
+uint8_t fuzz_known_type(uint32_t pick);
 
 static void fail(const char *what)
 {
@@ -60,10 +61,21 @@ static void check_roundtrip(const hil_proto_msg_t *m)
 		fail("payload changed in round trip");
 }
 
-static const uint8_t known_types[6] = {
-	HIL_PROTO_HELLO_REQ, HIL_PROTO_SENSOR,  HIL_PROTO_STATUS_REQ,
-	HIL_PROTO_HELLO,     HIL_PROTO_ACTUATE, HIL_PROTO_STATUS,
-};
+/* One of the known types (pick modulo their number), found through hil_proto_payload_len()
+ * so that no list of them is kept here: a type added to the message table is fuzzed too. */
+uint8_t fuzz_known_type(uint32_t pick)
+{
+	static uint8_t types[256];
+	static unsigned n;
+	unsigned t;
+
+	if (n == 0) {
+		for (t = 0; t < 256u; t++)
+			if (hil_proto_payload_len((uint8_t)t) >= 0)
+				types[n++] = (uint8_t)t;
+	}
+	return types[pick % n];
+}
 
 int LLVMFuzzerTestOneInput(const uint8_t *data, size_t size)
 {
@@ -89,7 +101,7 @@ int LLVMFuzzerTestOneInput(const uint8_t *data, size_t size)
 
 	/* 3: resync. A message with fields taken from the input, any values. */
 	memset(&probe, 0, sizeof probe);
-	probe.type = known_types[(size ? data[0] : 0u) % 6u];
+	probe.type = fuzz_known_type(size ? data[0] : 0u);
 	probe.seq = (uint16_t)(size > 2 ? (data[1] | (data[2] << 8)) : 0);
 	take = size < sizeof probe.u ? size : sizeof probe.u;
 	memcpy(&probe.u, data, take);
