@@ -29,12 +29,14 @@ from hil_bench.boards import BOARDS, F_CPU, MCU
 from hil_bench.build import VMCU_BIN, build_sim
 from hil_bench.errors import RunError, UserError
 from hil_bench.paths import FIRMWARE_DIR, SIM_DIR, rel
+from hil_bench.runner.stop import SIGNALS as STOP_SIGNALS
 
 DEFAULT_ELF = FIRMWARE_DIR / "build" / "avr" / "hil_fw.elf"
 MODES = ("lockstep", "realtime")
 
-# Exit status of hil-vmcu (sim/hil_vmcu.c).
+# Exit status of hil-vmcu (sim/hil_vmcu.c); EXIT_SIGNAL + n: stopped by signal n.
 EXIT_STOPPED, EXIT_RUNTIME, EXIT_USAGE, EXIT_CRASHED, EXIT_HALTED = 0, 1, 2, 3, 4
+EXIT_SIGNAL = 128
 
 
 _REPORT_RE = re.compile(
@@ -42,6 +44,7 @@ _REPORT_RE = re.compile(
     r"(?P<speed>[\d.]+)x real time"
 )
 _READY_RE = re.compile(r"UART0 on (?P<pty>/\S+)")
+_GDB_RE = re.compile(r"GDB server on (?P<address>\S+):")
 _ERROR_PREFIX = "hil-vmcu: error: "
 
 
@@ -135,13 +138,16 @@ class VirtualMCU:
     bootloader (bootloaders time out on the MCU's clock). ``bootloader`` is a board name
     (uno, nano, nano-old) or a HEX path; without ``elf`` the application flash is empty.
     ``link`` is the symlink to the pty (a temporary path if None); ``port`` gives it.
+    ``gdb_port`` starts simavr's GDB server, on 127.0.0.1 unless ``gdb_host`` names another
+    address (it has no authentication).
     ``profile`` is a file for the cycle profile of the firmware's marked stages, written as
     it runs and complete once it has stopped (``read_profile``; docs/vmcu.md).
 
     Failures become errors: UserError (exit code 2) for what the user can fix (no ELF, an
     ELF for another MCU), RunError (exit code 1) when the virtual MCU dies or the firmware
     crashes, with hil-vmcu's one-line message. On leaving the ``with`` block it is stopped
-    (SIGTERM, then kill); ``report`` then holds its exit report.
+    (SIGTERM, then kill); ``report`` then holds its exit report and ``stopped_by`` the
+    signal that stopped it (SIGTERM then; None if it ended by itself).
     """
 
     def __init__(
@@ -153,6 +159,7 @@ class VirtualMCU:
         vcd: str | os.PathLike[str] | None = None,
         gdb_port: int | None = None,
         *,
+        gdb_host: str | None = None,
         mcu: str = MCU,
         freq: int = F_CPU,
         step_ms: float | None = None,
@@ -176,6 +183,7 @@ class VirtualMCU:
         self.mode = mode
         self.vcd = Path(vcd) if vcd is not None else None
         self.gdb_port = gdb_port
+        self.gdb_host = gdb_host
         self.mcu = mcu
         self.freq = freq
         self.step_ms = step_ms
@@ -190,6 +198,7 @@ class VirtualMCU:
         self._tmpdir: str | None = None
         self.link: Path | None = None
         self.pty: str | None = None
+        self.gdb_address: str | None = None  # "host:port" the GDB server listens on
         self.report: VmcuReport | None = None
         self.returncode: int | None = None
         self._proc: subprocess.Popen[str] | None = None
@@ -239,6 +248,8 @@ class VirtualMCU:
             args += ["--vcd", str(self.vcd)]
         if self.gdb_port is not None:
             args += ["--gdb", str(int(self.gdb_port))]
+        if self.gdb_host is not None:
+            args += ["--gdb-host", self.gdb_host]
         if self.flash_out is not None:
             args += ["--flash-out", str(self.flash_out)]
         if self.cycles is not None:
@@ -301,6 +312,16 @@ class VirtualMCU:
         self._cleanup()
         return self.report
 
+    def exited(self, timeout: float) -> bool:
+        """Wait up to ``timeout`` s for it to exit by itself; whether it has."""
+        if self._proc is None:
+            raise RunError("the virtual MCU is not started")
+        try:
+            self._proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            return False
+        return True
+
     def wait(self, timeout: float | None = None) -> VmcuReport | None:
         """Wait until it exits by itself (--cycles, a signal, a crash); raises on failure."""
         if self._proc is None:
@@ -330,10 +351,19 @@ class VirtualMCU:
             raise RunError("the virtual MCU is not running")
         self._proc.send_signal(signal.SIGUSR1)
 
-    def failure(self) -> UserError | None:
-        """The error for how it ended (None if it ended cleanly or still runs)."""
+    @property
+    def stopped_by(self) -> signal.Signals | None:
+        """The signal hil-vmcu was stopped by (it exits 128 + n), None otherwise."""
         code = self.returncode
-        if code is None or code == EXIT_STOPPED:
+        if code is None or code - EXIT_SIGNAL not in STOP_SIGNALS:
+            return None
+        return signal.Signals(code - EXIT_SIGNAL)
+
+    def failure(self) -> UserError | None:
+        """The error for how it ended (None if it was stopped, by --cycles or a signal, or
+        still runs)."""
+        code = self.returncode
+        if code is None or code == EXIT_STOPPED or self.stopped_by is not None:
             return None
         msg = self._error_line()
         if code == EXIT_USAGE:
@@ -373,6 +403,9 @@ class VirtualMCU:
             self._lines.append(line)
             if self.echo_stderr:
                 print(line, file=sys.stderr, flush=True)
+            g = _GDB_RE.search(line)
+            if g and self.gdb_address is None:
+                self.gdb_address = g["address"]
             m = _READY_RE.search(line)
             if m and self.pty is None:
                 self.pty = m["pty"]

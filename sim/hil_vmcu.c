@@ -20,9 +20,10 @@
  *             byte arrives. So the firmware sees the host's frames exactly one step apart
  *             (unless it is still busy), and its timers never run on between frames.
  *
- * Exit status: 0 stopped by SIGINT/SIGTERM/SIGHUP or --cycles; 1 run-time failure (pty);
- * 2 bad usage or the firmware cannot be loaded; 3 the firmware crashed; 4 the firmware
- * halted (sleep with interrupts disabled). The last line on stderr says why; before it, one
+ * Exit status: 0 stopped by --cycles; 128 + n stopped by signal n (130 SIGINT, 143 SIGTERM,
+ * 129 SIGHUP), as a shell reports a process killed by it; 1 run-time failure (pty); 2 bad
+ * usage or the firmware cannot be loaded; 3 the firmware crashed; 4 the firmware halted
+ * (sleep with interrupts disabled). The last line on stderr says why; before it, one
  * line reports the emulated cycles and the speed relative to real time.
  *
  * The parts of the program, and the state they share, are listed in vmcu.h.
@@ -39,11 +40,11 @@
 #include "avr_ioport.h"
 #include "avr_uart.h"
 #include "sim_avr.h"
-#include "sim_gdb.h"
 #include "sim_vcd_file.h"
 
 #include "vmcu.h"
 #include "vmcu_args.h"
+#include "vmcu_gdb.h"
 #include "vmcu_load.h"
 #include "vmcu_pace.h"
 #include "vmcu_prof.h"
@@ -208,7 +209,8 @@ static void finish(int code, const char *fmt, ...)
 		va_start(ap, fmt);
 		vsnprintf(line, sizeof(line), fmt, ap);
 		va_end(ap);
-		fprintf(stderr, "hil-vmcu: %s%s\n", code ? "error: " : "", line);
+		int failed = code != EXIT_STOPPED && code < EXIT_SIGNAL;
+		fprintf(stderr, "hil-vmcu: %s%s\n", failed ? "error: " : "", line);
 	}
 	fflush(stderr);
 	_exit(code);
@@ -253,26 +255,20 @@ int main(int argc, char **argv)
 	setup_signals();
 
 	open_pty();
-	if (g.gdb_port) {
-		g.avr->gdb_port = g.gdb_port;
-		if (avr_gdb_init(g.avr) != 0)
-			die(EXIT_USAGE, "cannot start the GDB server on port %d", g.gdb_port);
-		g.avr->state = cpu_Stopped;
-	}
+	if (g.gdb_port)
+		start_gdb();
 	g.avr->sleep = sleep_cb; /* after avr_gdb_init, which installs its own */
 	make_link();
 	msg("%s at %" PRIu32 " Hz, %s, UART0 on %s%s%s%s", g.mcu, g.freq,
 	    g.mode == MODE_LOCKSTEP ? "lockstep" : "realtime", pty_name(), g.link ? " (link " : "",
 	    g.link ? g.link : "", g.link ? ")" : "");
-	if (g.gdb_port)
-		msg("GDB server on port %d: the AVR is halted until gdb continues it", g.gdb_port);
 
 	wall0_ns = now_ns();
 	reanchor();
 	const uint8_t *flash = g.avr->flash;
 	for (;;) {
 		if (g.stop_signal)
-			finish(EXIT_STOPPED, "stopped by signal %d", (int)g.stop_signal);
+			finish(EXIT_SIGNAL + g.stop_signal, "stopped by signal %d", (int)g.stop_signal);
 		if (g.reset_pending) {
 			g.reset_pending = 0;
 			parked = 0;

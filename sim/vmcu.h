@@ -8,6 +8,7 @@
  *   vmcu_pace.c   emulated time against wall time: realtime pacing, lockstep steps
  *   vmcu_load.c   the AVR and its flash: ELF checks, Intel HEX in and out, bootloader
  *   vmcu_prof.c   the cycle profile of the firmware's marked stages (--profile)
+ *   vmcu_gdb.c    simavr's GDB server, on the address of --gdb-host (--gdb)
  */
 #ifndef VMCU_H
 #define VMCU_H
@@ -25,6 +26,7 @@ enum {
 	EXIT_USAGE = 2,
 	EXIT_CRASHED = 3,
 	EXIT_HALTED = 4,
+	EXIT_SIGNAL = 128, /* + n: stopped by signal n */
 };
 
 enum { MODE_REALTIME, MODE_LOCKSTEP };
@@ -35,7 +37,8 @@ struct vmcu {
 	uint32_t freq;
 	int mode;
 	int gdb_port;
-	int reset_on_open; /* -1: default (on with a bootloader) */
+	const char *gdb_host; /* the GDB server's address: 127.0.0.1 unless --gdb-host */
+	int reset_on_open;    /* -1: default (on with a bootloader) */
 	int verbose;
 	double step_ms;
 	uint64_t cycle_limit;

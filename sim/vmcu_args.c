@@ -32,13 +32,17 @@ static void usage(FILE *f)
 	      "  --no-reset-on-open\n"
 	      "  --vcd FILE          VCD trace: UART0 bytes and ports B, C, D\n"
 	      "  --gdb PORT          GDB server on PORT (starts halted, waiting for gdb)\n"
+	      "  --gdb-host HOST     address the GDB server listens on (default 127.0.0.1; it\n"
+	      "                      has no authentication: anything else opens the AVR to\n"
+	      "                      whoever reaches that address)\n"
 	      "  --flash-out FILE    write the flash contents as Intel HEX on exit\n"
 	      "  --profile FILE      cycles of the firmware's control step by stage, from its\n"
 	      "                      marks in GPIOR0, one step a line (docs/vmcu.md)\n"
 	      "  --cycles N          stop after N emulated cycles\n"
 	      "  --exit-with-parent  stop when the process that started this one dies\n"
 	      "  -v, --verbose       show simavr's messages and port events\n"
-	      "SIGINT/SIGTERM/SIGHUP stop it (status 0); SIGUSR1 gives an external reset.\n",
+	      "SIGINT/SIGTERM/SIGHUP stop it (status 128 + the signal's number: 130, 143, 129);\n"
+	      "SIGUSR1 gives an external reset.\n",
 	      f);
 }
 
@@ -56,6 +60,7 @@ void parse_args(int argc, char **argv)
 		O_NORESET,
 		O_VCD,
 		O_GDB,
+		O_GDBHOST,
 		O_FLASHOUT,
 		O_PROFILE,
 		O_CYCLES,
@@ -73,6 +78,7 @@ void parse_args(int argc, char **argv)
 		{"no-reset-on-open", no_argument, 0, O_NORESET},
 		{"vcd", required_argument, 0, O_VCD},
 		{"gdb", required_argument, 0, O_GDB},
+		{"gdb-host", required_argument, 0, O_GDBHOST},
 		{"flash-out", required_argument, 0, O_FLASHOUT},
 		{"profile", required_argument, 0, O_PROFILE},
 		{"cycles", required_argument, 0, O_CYCLES},
@@ -119,6 +125,7 @@ void parse_args(int argc, char **argv)
 			g.gdb_port = (int)v;
 			break;
 		}
+		case O_GDBHOST: g.gdb_host = optarg; break;
 		case O_FLASHOUT: g.flash_out = optarg; break;
 		case O_PROFILE: g.profile_path = optarg; break;
 		case O_CYCLES:
@@ -131,7 +138,7 @@ void parse_args(int argc, char **argv)
 			pid_t parent = getppid();
 			prctl(PR_SET_PDEATHSIG, SIGTERM);
 			if (getppid() != parent)
-				exit(0);
+				exit(EXIT_SIGNAL + SIGTERM); /* as if it had come */
 			break;
 		}
 		case 'v': g.verbose = 1; break;
@@ -145,6 +152,10 @@ void parse_args(int argc, char **argv)
 		die(EXIT_USAGE, "unexpected argument '%s'", argv[optind]);
 	if (!g.elf && !g.bootloader)
 		die(EXIT_USAGE, "give a firmware ELF (--elf) or a bootloader (--bootloader)");
+	if (g.gdb_host && !g.gdb_port)
+		die(EXIT_USAGE, "--gdb-host needs --gdb PORT");
+	if (!g.gdb_host)
+		g.gdb_host = "127.0.0.1";
 	if (g.reset_on_open < 0)
 		g.reset_on_open = g.bootloader != NULL;
 	/* bootloaders poll with timeouts on the MCU's clock: lockstep would run them out early */

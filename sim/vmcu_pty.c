@@ -92,7 +92,7 @@ static void on_alarm(int sig)
 	cleanup_link();
 	ssize_t r = write(STDERR_FILENO, line, sizeof(line) - 1);
 	(void)r;
-	_exit(EXIT_STOPPED);
+	_exit(EXIT_SIGNAL + g.stop_signal);
 }
 
 static void on_signal(int sig)

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import os
 import random
+import shutil
 import signal
 import socket
 import statistics
@@ -41,7 +42,7 @@ def test_echo_roundtrip(fw: Path, mode: str) -> None:
             t0 = time.perf_counter()
             assert roundtrip(ser, data) == data
             times.append(time.perf_counter() - t0)
-    assert mcu.returncode == 0 and mcu.report is not None
+    assert mcu.stopped_by == signal.SIGTERM and mcu.report is not None
     print(
         f"\n{mode}: 40 echo round trips of 1-32 bytes at 250 kbaud, median "
         f"{statistics.median(times) * 1e3:.2f} ms; {mcu.report.line}"
@@ -182,7 +183,8 @@ def test_sigterm_exits_cleanly_with_the_report(fw: Path) -> None:
         ticks(ser)
     time.sleep(0.2)
     rep = mcu.stop()
-    assert mcu.returncode == 0
+    assert mcu.returncode == 128 + signal.SIGTERM and mcu.stopped_by == signal.SIGTERM
+    assert mcu.failure() is None
     assert rep is not None and rep.cycles > 0.1 * 16e6 and rep.wall_s > 0.1
     assert "stopped by signal 15" in mcu.output
     print(f"\n{rep.line}")
@@ -229,33 +231,141 @@ def test_gdb_server(fw: Path) -> None:
         mcu.check()
 
 
-def test_cli_vmcu_runs_until_ctrl_c(fw: Path, tmp_path: Path, root: Path) -> None:
-    link = tmp_path / "vmcu-tty"
-    code = (
-        "import argparse, sys; from hil_bench.commands import vmcu; "
-        "p = argparse.ArgumentParser(); s = p.add_subparsers(); vmcu.register(s); "
-        "a = p.parse_args(sys.argv[1:]); sys.exit(a.func(a))"
-    )
-    proc = subprocess.Popen(
-        [sys.executable, "-c", code, "vmcu", "--elf", str(fw / "echo.elf"), "--link", str(link)],
+def _start_cli(root: Path, *args: str) -> subprocess.Popen[str]:
+    """``hil-bench vmcu ARGS`` as a user starts it (its output on pipes)."""
+    return subprocess.Popen(
+        [sys.executable, "-m", "hil_bench", "vmcu", *args],
         cwd=root,
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
     )
+
+
+def _child_pid(pid: int) -> int:
+    """The one child process of ``pid`` (hil-bench vmcu's hil-vmcu)."""
+    children = Path(f"/proc/{pid}/task/{pid}/children").read_text().split()
+    assert len(children) == 1, children
+    return int(children[0])
+
+
+@pytest.mark.parametrize(
+    ("sig", "to"),
+    [
+        (signal.SIGINT, "command"),
+        (signal.SIGTERM, "command"),
+        (signal.SIGHUP, "command"),
+        (signal.SIGTERM, "hil-vmcu"),  # from outside, to the virtual MCU itself
+    ],
+)
+def test_cli_vmcu_stopped_by_a_signal_says_so_and_exits_128_plus_n(
+    fw: Path, tmp_path: Path, root: Path, sig: signal.Signals, to: str
+) -> None:
+    """README's exit codes hold for hil-bench vmcu: 130 for SIGINT, 128 + n for signal n,
+    with a last line that names the signal, the report before it and the link removed."""
+    link = tmp_path / "vmcu-tty"
+    proc = _start_cli(root, "--elf", str(fw / "echo.elf"), "--link", str(link))
     try:
         assert proc.stdout is not None
         assert proc.stdout.readline().strip() == str(link)
         with open_port(str(link)) as ser:
             assert roundtrip(ser, b"cli") == b"cli"
-        proc.send_signal(signal.SIGINT)
-        out, err = proc.communicate(timeout=10)
+        os.kill(proc.pid if to == "command" else _child_pid(proc.pid), sig)
+        _, err = proc.communicate(timeout=20)
     finally:
         if proc.poll() is None:
             proc.kill()
-    assert proc.returncode == 0, err
-    assert "ran " in err and "cycles" in err
-    assert not link.exists()
+            proc.wait()
+    lines = err.strip().splitlines()
+    assert proc.returncode == 128 + sig, err
+    assert lines[-1] == f"hil-bench vmcu: stopped by signal {int(sig)} ({sig.name})", err
+    assert "ran " in lines[-2] and "cycles" in lines[-2]
+    assert "Traceback" not in err and not link.exists()
+    print(f"\n{to} {sig.name}: exit {proc.returncode}, {lines[-1]}")
+
+
+def _tcp_listeners(port: int) -> list[str]:
+    """The local addresses of the sockets listening on TCP ``port`` (IPv4 and IPv6), as
+    /proc/net/tcp{,6} gives them (hex, e.g. 0100007F for 127.0.0.1)."""
+    found = []
+    for table in ("/proc/net/tcp", "/proc/net/tcp6"):
+        for row in Path(table).read_text().splitlines()[1:]:
+            local, state = row.split()[1], row.split()[3]
+            addr, hexport = local.split(":")
+            if state == "0A" and int(hexport, 16) == port:  # 0A: LISTEN
+                found.append(addr)
+    return found
+
+
+def _gdb_answers(elf: Path, port: int) -> str:
+    """What a GDB client connected to 127.0.0.1:port gets: avr-gdb's view of the PC if
+    avr-gdb is installed, else the answer to a raw remote-protocol '?' packet."""
+    if shutil.which("avr-gdb"):
+        res = subprocess.run(
+            ["avr-gdb", "-nx", "-batch", "-ex", f"target remote 127.0.0.1:{port}",
+             "-ex", "info registers pc", str(elf)],
+            capture_output=True, text=True, timeout=60,
+        )
+        assert res.returncode == 0, res.stdout + res.stderr
+        return res.stdout
+    with socket.create_connection(("127.0.0.1", port), timeout=10) as gdb:
+        gdb.sendall(b"$?#3f")
+        got = b""
+        while b"#" not in got.lstrip(b"+"):
+            chunk = gdb.recv(256)
+            assert chunk, got
+            got += chunk
+    return got.decode()
+
+
+@pytest.mark.parametrize("host", [None, "127.0.0.2"])
+def test_cli_gdb_server_listens_on_loopback_only(
+    fw: Path, tmp_path: Path, root: Path, host: str | None
+) -> None:
+    """--gdb PORT: an unauthenticated debugger, so 127.0.0.1 only (not 0.0.0.0, as simavr
+    binds it), or the one address --gdb-host gives; a GDB client gets its answer there."""
+    port = _free_port()
+    proc = _start_cli(root, "--elf", str(fw / "echo.elf"), "--link", str(tmp_path / "tty"),
+                      "--gdb", str(port), *(["--gdb-host", host] if host else []))
+    try:
+        assert proc.stdout is not None
+        assert proc.stdout.readline().strip() == str(tmp_path / "tty")  # after the bind
+        listening = _tcp_listeners(port)
+        want = socket.inet_aton(host or "127.0.0.1")[::-1].hex().upper()
+        assert listening == [want], listening
+        if host is None:
+            answer = _gdb_answers(fw / "echo.elf", port)
+            assert "pc" in answer or "$T05" in answer or "$S05" in answer, answer
+            print(f"\nlistening on {listening}; gdb: {answer.strip()}")
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=20)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 130, err
+    assert f"GDB server on {host or '127.0.0.1'}:{port}," in err
+
+
+@pytest.mark.parametrize(
+    ("args", "match"),
+    [
+        (["--gdb-host", "127.0.0.1"], "--gdb-host needs --gdb PORT"),
+        (["--gdb", "PORT", "--gdb-host", "no.such.host.invalid"],
+         "bad --gdb-host 'no.such.host.invalid'"),
+        (["--gdb", "PORT", "--gdb-host", "192.0.2.1"], "cannot start the GDB server on 192.0.2.1"),
+    ],
+)
+def test_cli_bad_gdb_host_is_one_line_exit_2(
+    fw: Path, tmp_path: Path, root: Path, args: list[str], match: str
+) -> None:
+    args = [str(_free_port()) if a == "PORT" else a for a in args]
+    proc = _start_cli(root, "--elf", str(fw / "echo.elf"), "--link", str(tmp_path / "tty"),
+                      *args)
+    out, err = proc.communicate(timeout=60)
+    assert proc.returncode == 2, err
+    assert match in err.strip().splitlines()[-1] and "Traceback" not in err, err
+    assert out == "" and not (tmp_path / "tty").exists()
     print(f"\n{err.strip().splitlines()[-1]}")
 
 
@@ -299,7 +409,7 @@ def test_profile_gives_each_stage_the_cycles_up_to_the_next_mark(fw: Path) -> No
                 assert roundtrip(ser, b"M") == b"M"
         steps = vmcu.read_profile(path)
         summary = [ln for ln in path.read_text().splitlines() if ln.startswith("# total")]
-    assert mcu.returncode == 0 and not mcu.running
+    assert mcu.stopped_by == signal.SIGTERM and not mcu.running
     assert len(steps) == 3 and steps[0].start_cycle < steps[1].start_cycle < steps[2].start_cycle
     for s in steps:
         assert set(s.stages) == {1, 2}, s

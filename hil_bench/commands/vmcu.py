@@ -1,18 +1,21 @@
 """``hil-bench vmcu``: the firmware (or a board's bootloader) in the virtual MCU, standalone,
-its UART0 on a pty behind a fixed symlink, until Ctrl-C (docs/vmcu.md)."""
+its UART0 on a pty behind a fixed symlink, until Ctrl-C (docs/vmcu.md).
+
+Stopped by a signal (SIGINT, SIGTERM, SIGHUP: to this command or to hil-vmcu itself) it
+says so and exits 128 + n, as every command does (README.md's exit codes)."""
 
 from __future__ import annotations
 
 import argparse
-import contextlib
 import signal
 import sys
 from pathlib import Path
-from types import FrameType
 from typing import Any
 
 from hil_bench.boards import BOARDS
+from hil_bench.errors import UserError
 from hil_bench.paths import rel
+from hil_bench.runner import stop
 from hil_bench.vmcu import DEFAULT_ELF, MODES, VirtualMCU
 
 DEFAULT_LINK = Path("/tmp/hil-bench-vmcu")
@@ -41,6 +44,9 @@ def register(sub: Any) -> None:
     )
     p.add_argument("--vcd", type=Path, help="write a VCD trace (UART0 bytes, ports B, C, D)")
     p.add_argument("--gdb", type=int, metavar="PORT", help="GDB server on PORT (starts halted)")
+    p.add_argument("--gdb-host", metavar="HOST",
+                   help="address the GDB server listens on (default 127.0.0.1; it has no "
+                   "authentication)")
     p.add_argument(
         "--step-ms",
         type=float,
@@ -55,10 +61,8 @@ def register(sub: Any) -> None:
 
 
 def cmd_vmcu(args: argparse.Namespace) -> int:
-    def on_term(signum: int, frame: FrameType | None) -> None:
-        raise KeyboardInterrupt
-
-    old = signal.signal(signal.SIGTERM, on_term)
+    if args.gdb_host is not None and args.gdb is None:
+        raise UserError("--gdb-host needs --gdb PORT")
     mcu = VirtualMCU(
         elf=args.elf,
         bootloader=args.bootloader,
@@ -66,31 +70,46 @@ def cmd_vmcu(args: argparse.Namespace) -> int:
         mode=args.mode,
         vcd=args.vcd,
         gdb_port=args.gdb,
+        gdb_host=args.gdb_host,
         step_ms=args.step_ms,
         flash_out=args.flash_out,
         profile=args.profile,
         verbose=args.verbose,
         echo_stderr=args.verbose,
     )
-    try:
-        with mcu:
-            what = (
-                f"bootloader {args.bootloader} ({BOARDS[args.bootloader].baud} baud)"
-                if args.bootloader
-                else str(mcu.elf)
-            )
-            print(mcu.port, flush=True)
-            print(
-                f"hil-bench vmcu: {what} on {mcu.port} -> {mcu.pty}, "
-                f"{args.mode or ('realtime' if args.bootloader else 'lockstep')}; "
-                "Ctrl-C stops it",
-                file=sys.stderr,
-                flush=True,
-            )
-            with contextlib.suppress(KeyboardInterrupt):
-                mcu.wait()
-    finally:
-        signal.signal(signal.SIGTERM, old)
+    # A signal is only noted (stop.StopSignals): the loop below sees it within a poll and
+    # leaving the with block stops hil-vmcu, which writes its report and its files.
+    with stop.StopSignals(), mcu:
+        _announce(args, mcu)
+        while stop.requested() is None and not mcu.exited(timeout=0.1):
+            pass
+        if stop.requested() is None:
+            mcu.wait()  # it ended by itself: raises if it failed
     if mcu.report is not None:
         print(f"hil-bench vmcu: {mcu.report.line}", file=sys.stderr)
-    return 0
+    by = signal.Signals[stopped] if (stopped := stop.requested()) else mcu.stopped_by
+    if by is None:
+        return 0
+    print(f"hil-bench vmcu: stopped by signal {int(by)} ({by.name})", file=sys.stderr)
+    return stop.exit_code(by.name)
+
+
+def _announce(args: argparse.Namespace, mcu: VirtualMCU) -> None:
+    """The port on stdout (for scripts), what runs where on stderr."""
+    what = (
+        f"bootloader {args.bootloader} ({BOARDS[args.bootloader].baud} baud)"
+        if args.bootloader
+        else str(mcu.elf)
+    )
+    print(mcu.port, flush=True)
+    print(
+        f"hil-bench vmcu: {what} on {mcu.port} -> {mcu.pty}, "
+        f"{args.mode or ('realtime' if args.bootloader else 'lockstep')}; "
+        "Ctrl-C stops it",
+        file=sys.stderr,
+        flush=True,
+    )
+    if mcu.gdb_address is not None:
+        print(f"hil-bench vmcu: GDB server on {mcu.gdb_address}, the AVR halted until gdb "
+              f"continues it (avr-gdb ELF -ex 'target remote {mcu.gdb_address}')",
+              file=sys.stderr, flush=True)
