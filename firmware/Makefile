@@ -6,8 +6,10 @@
 #                               paper-delay2: its controller mode and delays), BAUD
 #                               (default: the protocol's, hil_bench.link.protocol); the
 #                               clock and period come from hil_bench.codegen; prints
-#                               avr-size, fails above 24 KiB flash or 1.5 KiB static RAM;
-#                               MARKS=0 without the stage marks of the cycle profile
+#                               avr-size, fails above the flash and static-RAM budgets
+#                               (FLASH_MAX, RAM_MAX: board.mk, hil_bench/boards.py);
+#                               MARKS=0 without the stage marks of the cycle profile;
+#                               needs PY, a Python that imports hil_bench (board.mk)
 #   make -C firmware host       build/host/libhilcore.so (what Python loads for SIL runs)
 #   make -C firmware sanitize   build/sanitize/libhilcore.so with ASan+UBSan (tests)
 #   make -C firmware clean
@@ -39,14 +41,12 @@ build/sanitize/libhilcore.so: $(CORE_SRC) $(CORE_HDR) Makefile
 SCENARIO  ?= paper-delay2
 BAUD      ?=
 AVR_BUILD ?= build/avr
-PY        ?= $(abspath ../.venv/bin/python)
-MCU       := atmega328p
-FLASH_MAX := 24576
-RAM_MAX   := 1536
+# PY, MCU, FLASH_MAX, RAM_MAX: from hil_bench (see board.mk)
+include board.mk
 AVR_SRC   := $(CORE_SRC) $(wildcard avr/*.c)
 AVR_HDR   := $(CORE_HDR) $(wildcard avr/*.h)
 # avr-gcc's double is float, and avr-libc's fabsf is fabs: -Wdouble-promotion is noise here.
-AVR_CFLAGS := -mmcu=$(MCU) -Os -std=gnu99 \
+AVR_CFLAGS = -mmcu=$(MCU) -Os -std=gnu99 \
 	-Wall -Wextra -Werror -Wshadow -ffunction-sections -fdata-sections -Icore -I$(AVR_BUILD) \
 	-include avr/hil_fixed.h
 # The core's stage marks for the cycle profile (avr/hil_mark.h; docs/firmware.md). MARKS=0

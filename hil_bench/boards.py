@@ -3,6 +3,10 @@ virtual MCU's copy of their bootloaders.
 
 Every supported board is an ATmega328P at 16 MHz; the firmware is built for ``MCU`` and
 ``F_CPU`` (hil_bench.codegen writes them into the build), and the virtual MCU runs at it.
+This is the home of the board's constants: the Makefiles get them from here
+(``make_vars``; firmware/board.mk), as do the tests and the benchmarks.
+
+    python -m hil_bench.boards      # MCU:=atmega328p F_CPU:=16000000 ... (for make)
 """
 
 from __future__ import annotations
@@ -16,6 +20,10 @@ from hil_bench.paths import SIM_DIR
 MCU = "atmega328p"
 AVRDUDE_PART = "m328p"
 F_CPU = 16_000_000  # [Hz]
+# The firmware image's budgets on the 328P's 32 KiB flash and 2 KiB RAM: room is left for
+# the 512-byte bootloader and for the stack. The firmware build fails above them.
+FLASH_MAX = 24 * 1024  # [bytes] .text + .data
+RAM_MAX = 1536  # [bytes] static RAM: .data + .bss + .noinit
 ARDUINO_BOOTLOADERS = Path("/usr/share/arduino/hardware/arduino/avr/bootloaders")
 # The Uno's (and the new Nano's) optiboot is built by sim/Makefile from the source in
 # Debian's arduino-core-avr: the package's prebuilt optiboot_atmega328.hex is 532 bytes and
@@ -72,3 +80,13 @@ def check_usart_baud(baud: int, f_cpu: int = F_CPU) -> None:
             f"--baud {baud}: the {MCU}'s USART at {f_cpu / 1e6:g} MHz cannot make it ({got}); "
             f"exact rates: {', '.join(map(str, exact))}; within {100 * USART_TOLERANCE:g} %: "
             f"{', '.join(map(str, near))}")
+
+
+def make_vars() -> dict[str, str]:
+    """The board's constants as the Makefiles name them (firmware/board.mk)."""
+    return {"MCU": MCU, "F_CPU": str(F_CPU), "FLASH_MAX": str(FLASH_MAX),
+            "RAM_MAX": str(RAM_MAX)}
+
+
+if __name__ == "__main__":  # for a make by hand (firmware/board.mk)
+    print(" ".join(f"{k}:={v}" for k, v in make_vars().items()))

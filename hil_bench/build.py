@@ -6,6 +6,10 @@ firmware/build/avr-<param hash>-<baud>/, so runs of different scenarios or link 
 not rebuild each other's firmware. Builds of one thing by several processes at once take
 turns (a file lock); the Makefiles write each product under a temporary name and rename it
 into place, so no process ever loads a half-written library or ELF.
+
+make gets the board's constants from hil_bench.boards (MCU, F_CPU and the image's budgets,
+``board_args``) and the firmware's code generator runs in this interpreter (``PY``): the
+builds work wherever hil_bench is installed, whatever the project's .venv holds.
 """
 
 from __future__ import annotations
@@ -14,10 +18,12 @@ import contextlib
 import fcntl
 import os
 import subprocess
+import sys
 import threading
 from collections.abc import Iterator
 from pathlib import Path
 
+from hil_bench.boards import make_vars
 from hil_bench.errors import UserError
 from hil_bench.paths import FIRMWARE_DIR, SIM_DIR
 
@@ -50,6 +56,11 @@ def build_lock(name: str) -> Iterator[None]:
             fcntl.flock(fh, fcntl.LOCK_UN)
 
 
+def board_args() -> list[str]:
+    """make's variables for the board (firmware/board.mk): its home is hil_bench.boards."""
+    return [f"{k}={v}" for k, v in make_vars().items()]
+
+
 def make(directory: Path, *targets: str, what: str, lock: str) -> None:
     """``make -s -C directory targets`` under ``build_lock(lock)``; UserError naming
     ``what`` and the cause on failure."""
@@ -80,7 +91,8 @@ def build_firmware(param_hash: int, scenario_file: Path, baud: int) -> Path:
     ``param_hash``), its USART at ``baud``; returns the ELF's path."""
     build = f"build/avr-{param_hash:08x}-{baud}"
     make(FIRMWARE_DIR, "avr", f"SCENARIO={scenario_file.resolve()}", f"AVR_BUILD={build}",
-         f"BAUD={baud}", what="the firmware", lock=build.removeprefix("build/"))
+         f"BAUD={baud}", f"PY={sys.executable}", *board_args(), what="the firmware",
+         lock=build.removeprefix("build/"))
     return FIRMWARE_DIR / build / "hil_fw.elf"
 
 
@@ -93,6 +105,7 @@ def build_sim(*targets: str) -> Path:
     global _sim_built
     with _sim_lock:
         if not _sim_built or targets:
-            make(SIM_DIR, *targets, what="the virtual MCU (make -C sim)", lock="sim")
+            make(SIM_DIR, *targets, *board_args(), what="the virtual MCU (make -C sim)",
+                 lock="sim")
             _sim_built = _sim_built or not targets
     return VMCU_BIN

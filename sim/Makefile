@@ -15,10 +15,11 @@ LDLIBS  := -lsimavr -lelf -lutil -lpthread
 
 AVR_CC     ?= avr-gcc
 AVR_OBJCOPY ?= avr-objcopy
-# the clock of the test firmware and of optiboot (the Uno's 16 MHz)
-F_CPU      := 16000000
-AVR_CFLAGS := -mmcu=atmega328p -DF_CPU=$(F_CPU)UL -Os -std=gnu99 -Wall -Wextra -Werror
-MMCU       := -DWITH_MMCU $(SIMAVR_ISYSTEM) -DMMCU_NAME='"atmega328p"'
+# The test firmware and optiboot are for the board's MCU and clock (MCU, F_CPU): hil_bench
+# passes them, a make by hand asks PY (../firmware/board.mk). hil-vmcu needs neither.
+include ../firmware/board.mk
+AVR_CFLAGS = -mmcu=$(MCU) -DF_CPU=$(F_CPU)UL -Os -std=gnu99 -Wall -Wextra -Werror
+MMCU       = -DWITH_MMCU $(SIMAVR_ISYSTEM) -DMMCU_NAME='"$(MCU)"'
 
 B  := build
 OPTIBOOT_SRC ?= /usr/share/arduino/hardware/arduino/avr/bootloaders/optiboot
@@ -34,9 +35,9 @@ all: $(B)/hil-vmcu $(if $(wildcard $(OPTIBOOT_SRC)/optiboot.c),boot)
 # built with a newer avr-gcc it is 532 bytes, runs past the end of the 32 KiB flash
 # (watchdogConfig and appStart sit at 0x7ff8-0x8013) and its version record overwrites an
 # instruction at 0x7ffe. The size flags below bring the same source down to 502 bytes.
-OPTIBOOT_CFLAGS := -g -Wall -Os -fno-inline-small-functions -fno-split-wide-types -mshort-calls \
+OPTIBOOT_CFLAGS = -g -Wall -Os -fno-inline-small-functions -fno-split-wide-types -mshort-calls \
     -mstrict-X -fno-tree-scev-cprop -fno-jump-tables -mrelax -fno-move-loop-invariants \
-    -mmcu=atmega328p -DF_CPU=$(F_CPU)L -DLED_START_FLASHES=3 -DBAUD_RATE=115200
+    -mmcu=$(MCU) -DF_CPU=$(F_CPU)L -DLED_START_FLASHES=3 -DBAUD_RATE=115200
 OPTIBOOT_LDFLAGS := -Wl,--section-start=.text=0x7e00 -Wl,--section-start=.version=0x7ffe \
     -Wl,--relax -Wl,--gc-sections -nostartfiles -nostdlib
 boot: $(B)/boot/optiboot_atmega328.hex

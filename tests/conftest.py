@@ -9,6 +9,8 @@ from pathlib import Path
 
 import pytest
 
+from hil_bench.build import board_args
+
 _ROOT = Path(__file__).resolve().parent.parent
 
 
@@ -48,7 +50,7 @@ def testfw() -> Path:
         if shutil.which(tool) is None:
             pytest.skip(f"{tool} not installed")
     r = subprocess.run(
-        ["make", "-C", str(_ROOT / "sim"), "-s", "all", "testfw"],
+        ["make", "-C", str(_ROOT / "sim"), "-s", "all", "testfw", *board_args()],
         capture_output=True,
         text=True,
         timeout=300,

@@ -4,7 +4,10 @@ from __future__ import annotations
 
 import json
 import re
+import shutil
+import signal
 import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -13,6 +16,7 @@ import numpy as np
 import pytest
 
 from hil_bench.api import run_config
+from hil_bench.boards import FLASH_MAX, RAM_MAX
 from hil_bench.config import load_run
 from hil_bench.core import HMPC_STAGES, STAGES, params_for_run, params_hash
 from hil_bench.link import Actuate, Flag, Link, Sensor, Status, StatusRequest, open_transport
@@ -33,17 +37,52 @@ def firmware(root) -> str:
 
 
 def test_build_reports_size_against_the_limits(tmp_path, root):
+    """By hand (make -C firmware, no variables given): the budgets come from
+    hil_bench.boards all the same."""
     res = subprocess.run(["make", "-s", "-C", str(root / "firmware"), "avr",
                           f"AVR_BUILD={tmp_path}", "SCENARIO=paper-nodelay"],
-                         capture_output=True, text=True)
+                         capture_output=True, text=True, timeout=300)
     assert res.returncode == 0, res.stdout + res.stderr
     # the horizon MPC's budgets: one image holds every mode
-    m = re.search(r"flash (\d+) / 24576 bytes, static RAM (\d+) / 1536 bytes", res.stdout)
+    m = re.search(rf"flash (\d+) / {FLASH_MAX} bytes, static RAM (\d+) / {RAM_MAX} bytes",
+                  res.stdout)
     assert m, res.stdout
     flash, ram = int(m[1]), int(m[2])
     print(f"\nflash {flash} bytes, static RAM {ram} bytes")
-    assert 4000 < flash <= 24576 and 100 < ram <= 1536
+    assert 4000 < flash <= FLASH_MAX and 100 < ram <= RAM_MAX
     assert (tmp_path / "hil_fw.hex").read_text().startswith(":")
+
+
+@pytest.mark.parametrize("doc", ["docs/firmware.md", "docs/controller.md", "README.md"])
+def test_the_budgets_the_docs_give_are_the_boards(root, doc):
+    """The docs' tables give the budgets of hil_bench.boards (their home), not others."""
+    text = (root / doc).read_text()
+    assert f"{FLASH_MAX:,}" in text and f"{RAM_MAX:,}" in text
+
+
+def test_build_through_hil_bench_needs_no_project_venv(tmp_path, root):
+    """hil_bench.build runs make with PY = its own interpreter: a copy of the project
+    without a .venv builds its firmware (firmware/Makefile used to run ../.venv/bin/python
+    whoever called it: Error 127 wherever hil-bench was installed otherwise)."""
+    copy = tmp_path / "project"
+    for part in ("hil_bench", "config", "firmware"):
+        shutil.copytree(root / part, copy / part,
+                        ignore=shutil.ignore_patterns("build", "__pycache__"))
+    assert not (copy / ".venv").exists()
+    code = (
+        "from pathlib import Path\n"
+        "from hil_bench import paths\n"
+        "from hil_bench.config import load_run\n"
+        "from hil_bench.runner.targets import firmware_for\n"
+        "assert paths.ROOT == Path.cwd(), paths.ROOT  # the copy's hil_bench\n"
+        "print(firmware_for(load_run('paper-nodelay'), 500000))\n"
+    )
+    res = subprocess.run([sys.executable, "-c", code], cwd=copy, capture_output=True,
+                         text=True, timeout=600)
+    assert res.returncode == 0, res.stdout + res.stderr
+    elf = Path(res.stdout.strip().splitlines()[-1])
+    assert elf.is_relative_to(copy / "firmware" / "build") and elf.stat().st_size > 0
+    print(f"\nbuilt {elf.relative_to(copy)} with PY={sys.executable}")
 
 
 def sensor_msg(k: int, f) -> Sensor:
@@ -116,7 +155,7 @@ def test_cycle_profile_times_every_stage_of_the_real_control_step(firmware):
             finally:
                 link.close()
         steps = read_profile(path)
-    assert mcu.returncode == 0 and not mcu.running and not Path(mcu.port).exists()
+    assert mcu.stopped_by == signal.SIGTERM and not mcu.running and not Path(mcu.port).exists()
     assert not plant.fell and len(steps) == len(cycles) == run.steps
     stages = {v for k, v in STAGES.items() if k not in ("end", *HMPC_STAGES)}
     for s, c in zip(steps, cycles, strict=True):

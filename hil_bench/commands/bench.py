@@ -13,6 +13,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from hil_bench.boards import FLASH_MAX, RAM_MAX
 from hil_bench.records import DTYPE, write_json
 
 PARTS = ("sil", "link", "firmware", "realtime", "rates", "sweep", "soak")
@@ -66,8 +67,8 @@ def table(r: dict[str, Any]) -> str:
                  ("control step of hmpc+tdc (push), median / max [cycles]",
                   f"{_f(f['hmpc+tdc']['cycles_p50'])} / {_f(f['hmpc+tdc']['cycles_max'])}",
                   "<= 96,000"),
-                 ("flash [bytes]", _f(f["flash_bytes"]), "<= 24,576"),
-                 ("static RAM [bytes]", _f(f["static_ram_bytes"]), "<= 1,536"),
+                 ("flash [bytes]", _f(f["flash_bytes"]), f"<= {FLASH_MAX:,}"),
+                 ("static RAM [bytes]", _f(f["static_ram_bytes"]), f"<= {RAM_MAX:,}"),
                  ("stack high-water mark [bytes]", _f(f["stack_high_water_bytes"]), ""),
                  ("virtual MCU lockstep, 100 Hz loop [x real time]",
                   _f(f["lockstep_x_realtime"], ".1f"), ">= 5")]
