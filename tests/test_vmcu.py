@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import os
 import random
+import re
 import shutil
 import signal
 import socket
@@ -214,18 +215,25 @@ def _free_port() -> int:
         return int(s.getsockname()[1])
 
 
+def _rsp(gdb: socket.socket, body: str, reply: bool = True) -> str:
+    """Send one GDB remote-protocol packet; what comes back: the '+' ack, then (``reply``)
+    the whole answer packet, up to its checksum."""
+    gdb.sendall(f"${body}#{sum(body.encode()) & 0xFF:02x}".encode())
+    got = b""
+    while not got.startswith(b"+") or (reply and not re.search(rb"#[0-9a-f]{2}$", got)):
+        chunk = gdb.recv(256)
+        assert chunk, f"the GDB server closed the connection after {got!r}"
+        got += chunk
+    return got.decode()
+
+
 def test_gdb_server(fw: Path) -> None:
     port = _free_port()
     with VirtualMCU(fw / "echo.elf", gdb_port=port) as mcu:
-        with socket.create_connection(("127.0.0.1", port), timeout=5) as gdb:
-
-            def packet(p: str) -> bytes:
-                gdb.sendall(f"${p}#{sum(p.encode()) & 0xFF:02x}".encode())
-                time.sleep(0.1)
-                return gdb.recv(4096)
-
-            assert b"$T05" in packet("?") or b"$S05" in packet("?")
-            packet("c")  # halted until gdb says continue
+        assert mcu.gdb_address == f"127.0.0.1:{port}"
+        with socket.create_connection(("127.0.0.1", port), timeout=10) as gdb:
+            assert re.search(r"\$[TS]05", _rsp(gdb, "?"))
+            _rsp(gdb, "c", reply=False)  # halted until gdb says continue
             with open_port(mcu.port) as ser:
                 assert roundtrip(ser, b"gdb") == b"gdb"
         mcu.check()
@@ -309,13 +317,7 @@ def _gdb_answers(elf: Path, port: int) -> str:
         assert res.returncode == 0, res.stdout + res.stderr
         return res.stdout
     with socket.create_connection(("127.0.0.1", port), timeout=10) as gdb:
-        gdb.sendall(b"$?#3f")
-        got = b""
-        while b"#" not in got.lstrip(b"+"):
-            chunk = gdb.recv(256)
-            assert chunk, got
-            got += chunk
-    return got.decode()
+        return _rsp(gdb, "?")  # $?#3f
 
 
 @pytest.mark.parametrize("host", [None, "127.0.0.2"])
