@@ -3,6 +3,8 @@ cluster), checked against single runs at the limit found and just past it."""
 
 import json
 
+import pytest
+
 from hil_bench.api import run_config
 from hil_bench.config import apply_values, load_run
 from hil_bench.sweep.pushlimit import PULSE_S
@@ -69,3 +71,29 @@ def test_the_current_limit_bound_is_where_full_torque_stops_saving_the_linear_ve
 
     below, above = pitch_at_3s(0.99 * bound), pitch_at_3s(1.01 * bound)
     assert np.sign(below) != np.sign(above)
+
+
+@pytest.mark.parametrize(("args", "message"), [
+    (["--tol", "nan"], "--tol nan: must be > 0 N s and finite"),
+    (["--tol", "inf"], "--tol inf: must be > 0 N s and finite"),
+    (["--tol", "1e999"], "--tol inf: must be > 0 N s and finite"),
+    (["--tol", "-1"], "--tol -1: must be > 0 N s and finite"),
+    (["--duration", "nan"], "--duration must be finite, got nan"),
+    (["--duration", "inf"], "--duration must be finite, got inf"),
+    (["--duration", "0"], "--duration = 0.0 is out of range: must be > 0"),
+    (["--duration", "-2"], "--duration = -2.0 is out of range: must be > 0"),
+    (["--delay", "-1"], "--delay = -1 is out of range: must be >= 0"),
+    (["--predict-delay", "-1"], "--predict-delay = -1 is out of range: must be >= 0"),
+    (["--seeds", "-3"], "--seeds -3: must be at least 1"),
+    (["--workers", "0"], "--workers 0: must be at least 1"),
+    # the push at 1 s (scenario push) can never happen in a 0.5 s run, nor end in 1.05 s
+    (["--duration", "0.5"], "--duration 0.5: the run ends before the push does"),
+    (["--duration", "1.05"], "--duration 1.05: the run ends before the push does"),
+])
+def test_every_numeric_option_out_of_range_is_refused_before_any_work(run_cli, args, message):
+    """Defect 13 and the --duration drift: one line naming the option and its value, exit
+    2, and no impulse tried (each tried impulse prints a line) nor cluster started."""
+    r = run_cli("push-limit", "--workers", "1", *args, timeout=120)
+    assert r.returncode == 2 and message in r.stderr, r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1
+    assert "N s:" not in r.stderr and r.stdout == ""

@@ -73,13 +73,26 @@ class _Quiet:
         pass
 
 
+def check(cfg: RunConfig, tol_ns: float) -> None:
+    """What makes a search meaningless, refused before any work: a tolerance that is not a
+    positive number (nan and inf never bisect), a push that does not end within the run."""
+    if not (math.isfinite(tol_ns) and tol_ns > 0):
+        raise UserError(f"--tol {tol_ns:g}: must be > 0 N s and finite")
+    sc = cfg.scenario
+    end = sc.push.time_s + PULSE_S
+    if end > sc.duration_s:
+        raise UserError(f"--duration {sc.duration_s:g}: the run ends before the push does "
+                        f"(scenario {cfg.name}: the push at {sc.push.time_s:g} s, {PULSE_S:g} s "
+                        "long): "
+                        f"give at least {end:g} s")
+
+
 def push_limit(cfg: RunConfig, *, seeds: list[int], tol_ns: float, workers: int,
                scheduler: str | None = None) -> dict[str, Any]:
     """Bracket the limit by doubling from START_NS, then bisect to ``tol_ns``. Returns the
     largest impulse survived by every seed and the smallest one found to fell a seed, and
     what the runs at the limit reached (AT_LIMIT, the worst seed's)."""
-    if tol_ns <= 0:
-        raise UserError(f"--tol {tol_ns:g}: must be > 0 N s")
+    check(cfg, tol_ns)
     with tempfile.TemporaryDirectory(prefix="hil-bench-push-limit-") as tmp, \
             dask_client(workers, scheduler) as client:
         client.run(warm_up)
