@@ -9,6 +9,7 @@ CONFIG_DIR = ROOT / "config"
 SCENARIO_DIR = CONFIG_DIR / "scenarios"
 FIRMWARE_DIR = ROOT / "firmware"
 SIM_DIR = ROOT / "sim"
+DOCS_DIR = ROOT / "docs"
 
 
 def rel(path: Path) -> str:

@@ -11,17 +11,20 @@ figures the sweep's rows do not hold (a run's last seconds).
     .venv/bin/python scripts/fault_table.py --seeds 1 --long 0 --no-docs   # a quick look
 
 Results are kept in OUT/results.parquet (a second run resumes); the figure goes to
-docs/figures/faults-traces.png and the text to docs/faults.md unless --no-docs.
+docs/figures/faults-traces.png unless --no-docs. docs/faults.md is the page's prose as
+written, with each generated part between markers, ``<!-- fault_table: NAME -->`` and
+``<!-- /fault_table -->``: the script replaces only what lies between them (BLOCKS) and
+leaves the rest as it is (--no-docs: prints the page instead).
 """
 
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import datetime as dt
 import functools
 import math
 import os
+import re
 import statistics
 import sys
 import tempfile
@@ -32,22 +35,23 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import pyarrow.parquet as pq
 
 import hil_bench
 from hil_bench.api import run_config
 from hil_bench.commands.common import exit_code
-from hil_bench.config import RunConfig, load_run
+from hil_bench.config import RunConfig, Vehicle, load_run
+from hil_bench.errors import UserError
 from hil_bench.expect import line
-from hil_bench.plant.faults import KINDS, LINK_BIT
+from hil_bench.paths import DOCS_DIR, ROOT
+from hil_bench.plant.faults import KINDS
+from hil_bench.plant.sensors import INT16_MAX
 from hil_bench.plots import Series, export_panels
-from hil_bench.records import ARRAYS_FILE, load_arrays
-from hil_bench.runner.summary import RECOVERED_DEG
-from hil_bench.sweep.engine import Progress, compute
-from hil_bench.sweep.results import ResultStore
-from hil_bench.sweep.spec import Point, point_id
+from hil_bench.records import load_arrays
+from hil_bench.rundir import write_text
+from hil_bench.sweep.resume import resumed
+from hil_bench.sweep.spec import Point, seeded
 
-ROOT = Path(__file__).resolve().parent.parent
+DOC = DOCS_DIR / "faults.md"
 BASE = "paper-delay2"
 FAULT_T = 2.0  # every fault starts here: the controller has settled on the rider's lean
 BURSTS = (0.1, 0.5, 2.0)
@@ -61,31 +65,36 @@ UNITS = {"value_dps": "deg/s", "std_dps": "deg/s rms", "full_scale_dps": "deg/s"
          "full_scale_g": "g", "loss": "probability", "factor": "x nominal", "v_bat": "V",
          "i_max": "A"}
 
-# What each kind does to the raw sensors or the motors (the doc's first table).
-EFFECT = {
-    "gyro_stuck": "the raw gyro repeats the last sample's reading (bias and noise included)",
-    "gyro_bias": "adds value_dps to the gyro's rate, on top of the seed's turn-on bias",
-    "gyro_noise": "adds white noise of std_dps rms per sample to the gyro's rate (a random "
-                  "stream of its own: the sensor's usual noise stays as it was)",
-    "gyro_saturation": "clips the raw gyro at +-full_scale_dps (the part's own range: "
-                       "+-500 deg/s, 65.5 LSB per deg/s)",
-    "accel_stuck": "both accelerometer axes repeat the last sample's readings",
-    "accel_saturation": "clips both accelerometer axes at +-full_scale_g (the part's own "
-                        "range: +-4 g); upright, z reads about 1 g, so below 1 g it clips "
-                        "at every sample",
-    "encoder_dropout": "the encoder's count stops: every edge is lost; lost edges stay lost "
-                       "when the fault ends (the count keeps the offset)",
-    "encoder_miscount": "each edge of the encoder is lost with probability loss; lost edges "
-                        "stay lost",
-    "motor_weak": "the motor's torque constant and back-EMF x factor (0: no torque, the "
-                  "current still flows)",
-    "motor_dead": "the winding is open: no current, no torque, no back-EMF",
-    "battery_sag": "the H-bridge's supply drops to v_bat; the controller still divides its "
-                   "voltage demand by the configured 48 V, so a motor gets v_bat/48 of the "
-                   "voltage asked for",
-    "current_limit": "the H-bridge channel's current limit drops to i_max (configured: "
-                     "80 A); the controller still plans with 80 A",
-}
+
+def effects(v: Vehicle) -> dict[str, str]:
+    """What each kind does to the raw sensors or the motors (the doc's first table), with
+    the vehicle's own ranges and ratings."""
+    gyro, acc = v.sensors.gyro.lsb_per_dps, v.sensors.accel.lsb_per_g
+    volts, amps = f"{v.driver.v_bat:g}", f"{v.driver.i_max:g}"
+    return {
+        "gyro_stuck": "the raw gyro repeats the last sample's reading (bias and noise included)",
+        "gyro_bias": "adds value_dps to the gyro's rate, on top of the seed's turn-on bias",
+        "gyro_noise": "adds white noise of std_dps rms per sample to the gyro's rate (a random "
+                      "stream of its own: the sensor's usual noise stays as it was)",
+        "gyro_saturation": "clips the raw gyro at +-full_scale_dps (the part's own range: "
+                           f"+-{INT16_MAX / gyro:.0f} deg/s, {gyro:g} LSB per deg/s)",
+        "accel_stuck": "both accelerometer axes repeat the last sample's readings",
+        "accel_saturation": "clips both accelerometer axes at +-full_scale_g (the part's own "
+                            f"range: +-{INT16_MAX / acc:.0f} g); upright, z reads about 1 g, "
+                            "so below 1 g it clips at every sample",
+        "encoder_dropout": "the encoder's count stops: every edge is lost; lost edges stay lost "
+                           "when the fault ends (the count keeps the offset)",
+        "encoder_miscount": "each edge of the encoder is lost with probability loss; lost edges "
+                            "stay lost",
+        "motor_weak": "the motor's torque constant and back-EMF x factor (0: no torque, the "
+                      "current still flows)",
+        "motor_dead": "the winding is open: no current, no torque, no back-EMF",
+        "battery_sag": "the H-bridge's supply drops to v_bat; the controller still divides its "
+                       f"voltage demand by the configured {volts} V, so a motor gets "
+                       f"v_bat/{volts} of the voltage asked for",
+        "current_limit": "the H-bridge channel's current limit drops to i_max (configured: "
+                         f"{amps} A); the controller still plans with {amps} A",
+    }
 
 
 @dataclass(frozen=True)
@@ -202,30 +211,15 @@ def config(case: Case, duration: float) -> RunConfig:
 
 
 def points_of(cases: Iterable[Case], duration: float, seeds: int) -> dict[Case, list[Point]]:
-    out = {}
-    for case in cases:
-        cfg = config(case, duration)
-        pts = []
-        for seed in range(1, seeds + 1):
-            c = dataclasses.replace(cfg, scenario=dataclasses.replace(cfg.scenario, seed=seed))
-            pts.append(Point(point_id(c, "sil"), {"case": case.label(), "run_s": duration},
-                             seed, c))
-        out[case] = pts
-    return out
+    return {case: seeded(config(case, duration), {"case": case.label(), "run_s": duration},
+                         range(1, seeds + 1), "sil") for case in cases}
 
 
 def run(points: list[Point], out: Path, workers: int, record: Path | None = None
         ) -> dict[str, dict[str, Any]]:
     """Every point's row by its id; the points not yet in OUT/results.parquet computed (and,
     with ``record``, those whose run directory under it is missing)."""
-    out.mkdir(parents=True, exist_ok=True)
-    store = ResultStore(out / "results.parquet")
-    done = store.point_ids()
-    todo = list({p.point_id: p for p in points if p.point_id not in done or (
-        record is not None and not (record / p.point_id / ARRAYS_FILE).exists())}.values())
-    compute(todo, "sil", store, Progress(len(todo), ("case", "run_s", "seed")),
-            workers=workers, record=record)
-    rows = {r["point_id"]: r for r in pq.read_table(out / "results.parquet").to_pylist()}
+    rows = resumed(points, "sil", out, workers=workers, record=record)
     failed = [rows[p.point_id]["error"] for p in points if rows[p.point_id]["error"]]
     if failed:  # a table with holes would read as a result: stop
         raise SystemExit(f"fault_table: {len(failed)} points failed, the first: {failed[0]}")
@@ -467,11 +461,12 @@ def detail_tables(m: Measured, durations: list[float]) -> list[str]:
 
 
 def kinds_table() -> list[str]:
+    effect = effects(load_run(BASE).vehicle)
     lines = ["| kind | parameter [unit] | side | bit | what it does |", "|---" * 5 + "|"]
     for name, k in KINDS.items():
         param = f"`{k.param}` [{UNITS[k.param]}]" if k.param else "-"
         side = "left / right / both (default)" if k.sided else "-"
-        lines.append(f"| `{name}` | {param} | {side} | {k.bit} | {EFFECT[name]} |")
+        lines.append(f"| `{name}` | {param} | {side} | {k.bit} | {effect[name]} |")
     return lines
 
 
@@ -672,16 +667,6 @@ def _lower(sw: Sweep, m: Measured, d: float, long: float) -> bool:
     return sw.key(b.ok) < sw.key(a.ok)
 
 
-def thresholds_intro(long: float) -> str:
-    text = ("Each graded fault over a grid, mild to harsh, refined between the harshest value "
-            "every seed survived and the first value some seed fell at. *survives*: that "
-            "harshest value (every milder one was survived too); *first fall*: the next "
-            "value and how many seeds stayed up there; a value beyond it that every seed "
-            "survives again is named.")
-    return text + (f" The {long:g} s columns: the same sweeps in {long:g} s runs." if long
-                   else "")
-
-
 def facts(m: Measured, args: argparse.Namespace, tr: Traces) -> Facts:
     base = load_run(BASE)
     rate = base.vehicle.sampling.rate_hz
@@ -692,137 +677,82 @@ def facts(m: Measured, args: argparse.Namespace, tr: Traces) -> Facts:
                  final(tr.mpc, rate))
 
 
-def report(m: Measured, args: argparse.Namespace, tr: Traces, ci: list[CiRun],
-           wall: float) -> str:
+def blocks(m: Measured, args: argparse.Namespace, tr: Traces, ci: list[CiRun],
+           wall: float) -> dict[str, list[str]]:
+    """The page's generated parts, by the name of their markers in docs/faults.md."""
     durations = [args.duration] + ([args.long] if args.long else [])
-    lines = INTRO + kinds_table() + WRITING + [
-        "",
-        "## What the paper's controller does under each fault (measured)",
-        "",
-        f"Generated by `make faults` (`scripts/fault_table.py`) on {dt.date.today()}: "
-        f"{m.runs:,} SIL runs on a local Dask cluster of {m.workers} workers, {wall:.0f} s "
-        f"in all (cluster start-ups and the figure included). Base: `{BASE}` (mpc+tdc, "
-        f"motor delay d = 2, the rider's eq. 32 lean), {args.duration:g} s runs, seeds 1.."
-        f"{args.seeds} (the sensors' noise and the gyro's turn-on bias differ). Every fault "
-        f"starts at t = {FAULT_T:g} s and lasts to the end of the run unless it is a burst.",
-        "",
-        "Columns: *up*: seeds that stayed up to the end, of N. *max |pitch|*, *est. error* "
-        "(max |estimated - true pitch|) and *recovered*: medians over the seeds that stayed "
-        f"up. *recovered* is `recovered_within_s`: seconds from the fault's end (a burst) or "
-        f"its start (a fault to the end of the run) until the pitch stays within "
-        f"{RECOVERED_DEG:g} deg of its mean over the run's last second: settled, not "
-        "necessarily as before (see the gyro bias below); `-`: none stayed up, or the median "
-        "seed never settled. *falls at*: the median fall time of the seeds that fell "
-        f"(run time; the fault starts at {FAULT_T:g} s). *no fault* is the same run with a "
-        "zero gyro bias at 2 s, so that its recovery is measured too.",
-        "",
-        "### Fixed cases",
-        "",
-        *fixed_table(m),
-        "",
-        "### Thresholds",
-        "",
-        thresholds_intro(args.long),
-        "",
-        *threshold_table(m, durations),
-        "",
-        "## Findings",
-        "",
-        *[f"- {s}" for s in findings(facts(m, args, tr))],
-        "",
-        f"![true and estimated pitch under faults](figures/{FIGURE})",
-        "",
-        f"`docs/figures/{FIGURE}`: seed 1's true and estimated pitch under "
-        + "; ".join(c.label() for c in TRACES) + f"; the speeds under {TRACES[0].label()}; "
-        f"the summed motor torque under {RING.label()}, with and without TDC.",
-        "",
-        *reproduce(ci),
-        "",
-        "## Sweeps in detail",
-        "",
-        f"Every value run, mild to harsh: the columns of the fixed cases for the "
-        f"{args.duration:g} s runs" + (f", then the {args.long:g} s runs' seeds up and fall "
-                                       "time" if args.long else "")
-        + "; `(not run)`: a value refined in the other run length only.",
-        *detail_tables(m, durations),
-        "",
-    ]
-    return "\n".join(lines)
+    runs: list[str] = []
+    for i, r in enumerate(ci):
+        runs += (["", f"# with {r.kind}:"] if i else []) + r.lines + [f"exit code {r.code}"]
+    return {
+        "kinds": kinds_table(),
+        "method": [
+            f"Generated by `make faults` (`scripts/fault_table.py`) on {dt.date.today()}: "
+            f"{m.runs:,} SIL runs on a local Dask cluster of {m.workers} workers, {wall:.0f} "
+            f"s in all (cluster start-ups and the figure included). Base: `{BASE}` (mpc+tdc, "
+            f"motor delay d = 2, the rider's eq. 32 lean), {args.duration:g} s runs, seeds "
+            f"1..{args.seeds} (the sensors' noise and the gyro's turn-on bias differ). Every "
+            f"fault starts at t = {FAULT_T:g} s and lasts to the end of the run unless it is "
+            "a burst."],
+        "fixed": fixed_table(m),
+        "thresholds": ([f"The {args.long:g} s columns: the same sweeps in {args.long:g} s "
+                        "runs.", ""] if args.long else []) + threshold_table(m, durations),
+        "findings": [f"- {s}" for s in findings(facts(m, args, tr))],
+        "figure": [
+            f"![true and estimated pitch under faults](figures/{FIGURE})", "",
+            f"`docs/figures/{FIGURE}`: seed 1's true and estimated pitch under "
+            + "; ".join(c.label() for c in TRACES) + f"; the speeds under "
+            f"{TRACES[0].label()}; the summed motor torque under {RING.label()}, with and "
+            "without TDC."],
+        "ci-scenario": ["```toml", *CI_TOML.rstrip().splitlines(), "```"],
+        "ci-lines": ["```", *runs, "```"],
+        "ci-torque": [
+            f"The frozen gyro stays up and within 5 deg, but leaves the loop ringing "
+            f"(Findings; the torque's rms over the last {LATE_S:g} s: {ci[0].late_rms:.0f} "
+            f"N m, {ci[1].late_rms:.0f} with `{ci[1].kind}`), which the torque check "
+            "catches."],
+        "detail": [
+            f"Every value run, mild to harsh: the columns of the fixed cases for the "
+            f"{args.duration:g} s runs" + (f", then the {args.long:g} s runs' seeds up and "
+                                           "fall time" if args.long else "")
+            + "; `(not run)`: a value refined in the other run length only.",
+            *detail_tables(m, durations)],
+    }
 
 
-INTRO = [
-    "# Sensor and actuator faults",
-    "",
-    "The plant can break: a scenario's `[[events]]` start and end faults of the sensors and "
-    "the motors (`hil_bench/plant/faults.py`), in SIL and HIL runs alike, since the plant "
-    "runs on the host in both. The firmware sees only what a real part would send: the "
-    "faults act on the raw readings before they are rounded to LSB, and on the motors "
-    "behind the H-bridge. (Faults of the serial link are link events, below, and "
-    "`--faults`, docs/protocol.md.)",
-    "",
-    "## The fault kinds",
-    "",
-    "Each kind takes at most one parameter, named with its unit; the parts there are two "
-    "of (encoders, motors, H-bridge channels) take a `side`.",
-    "",
-]
+# A generated part of the page: its name, then its lines, which fill() replaces.
+BLOCK = re.compile(r"^<!-- fault_table: ([\w-]+) -->\n.*?^<!-- /fault_table -->$",
+                   re.S | re.M)
+OPEN, CLOSE = "<!-- fault_table:", "<!-- /fault_table -->"
 
-WRITING = [
-    "",
-    "The plant is planar (docs/model.md): one axle, no yaw. A one-sided motor fault lowers "
-    "the summed torque and turns nothing; a one-sided encoder fault changes that side's "
-    "count only, and the controller takes the mean of both sides.",
-    "",
-    "### Writing one",
-    "",
-    "```toml",
-    "[[events]]",
-    "t = 2.0",
-    'fault = { kind = "gyro_bias", value_dps = 2.0 }                 # to the end of the run',
-    "",
-    "[[events]]",
-    "t = 4.0",
-    'fault = { kind = "gyro_stuck", duration_s = 0.5 }               # a burst',
-    "",
-    "[[events]]",
-    "t = 0.0",
-    'fault = { kind = "motor_weak", factor = 0.7, side = "left" }   # the whole run',
-    "```",
-    "",
-    "Events are listed in time order. A fault acts from the first sample at or after `t` "
-    "(at 100 Hz: sample ceil(100 t)): a sensor fault on that sample's reading, a motor "
-    "fault from that sample's period on. `duration_s` is rounded to whole samples (at "
-    "least one); without it the fault lasts to the end of the run, and a whole-run fault "
-    "is an event at `t = 0`. From Python: `hil_bench.run(..., events=[{\"t\": 2.0, "
-    "\"fault\": {\"kind\": \"gyro_bias\", \"value_dps\": 2.0}}])`; in a sweep an event's "
-    "value is a dotted key by index, `\"events.0.fault.value_dps\" = [1.0, 2.0]`. The random "
-    "draws of a fault (gyro noise, edge loss) come from a stream of their own, so a fault "
-    "leaves the sensors' usual noise as it was.",
-    "",
-    "### Several at once",
-    "",
-    "Active faults combine: gyro biases add, noises add in power (rms), full scales, "
-    "current limits and battery voltages take the smallest, torque factors multiply (a dead "
-    "motor is factor 0 and limit 0 A), edge-loss probabilities combine as independent "
-    "losses (a dropout is loss 1), and a freeze holds while any of its events is active.",
-    "",
-    "### The `active_faults` column",
-    "",
-    "Each row of a run's `arrays.npy` (docs/bench.md) has `active_faults`: bit "
-    "`KINDS[kind].bit` (the table's *bit*) for each kind active at that sample, two events "
-    f"of one kind setting one bit, and bit `LINK_BIT` = {LINK_BIT} while a link event is "
-    "active (HIL runs; a SIL run skips link events). `summary.json`'s `events` lists each "
-    "event with its first sample and, for a burst, the sample it ends at.",
-    "",
-    "```python",
-    "from hil_bench.plant.faults import KINDS, LINK_BIT",
-    "from hil_bench.records import load_arrays",
-    "",
-    'mask = int(load_arrays("runs/latest")["active_faults"][500])',
-    "active = [name for name, k in KINDS.items() if mask >> k.bit & 1]",
-    "link = bool(mask >> LINK_BIT & 1)",
-    "```",
-]
+
+def check_markers(doc: str, names: Iterable[str], where: Path) -> None:
+    """``doc`` has one pair of markers for each of ``names`` and no others (checked before
+    any work, so that a page the script cannot fill is said at once)."""
+    found = [m.group(1) for m in BLOCK.finditer(doc)]
+    if doc.count(OPEN) != len(found) or doc.count(CLOSE) != len(found):
+        raise UserError(f"{where}: a '{OPEN} NAME -->' marker without its '{CLOSE}' (each "
+                        "on a line of its own)")
+    for name in found:
+        if found.count(name) > 1:
+            raise UserError(f"{where}: the block '{name}' is marked twice")
+    missing, unknown = set(names) - set(found), set(found) - set(names)
+    if missing or unknown:
+        what = (f"no markers for {', '.join(sorted(missing))}" if missing
+                else f"unknown block {', '.join(sorted(unknown))}")
+        raise UserError(f"{where}: {what} (the blocks: {', '.join(names)})")
+
+
+def fill(doc: str, parts: dict[str, list[str]], where: Path) -> str:
+    """``doc`` with what lies between each pair of markers replaced by its part, and every
+    line outside the markers as it was."""
+    check_markers(doc, parts, where)
+
+    def body(m: re.Match[str]) -> str:
+        text = "\n".join(parts[m.group(1)]).strip("\n")
+        return f"{OPEN} {m.group(1)} -->\n\n{text}\n\n{CLOSE}"
+
+    return BLOCK.sub(body, doc)
 
 
 CI_TOML = """\
@@ -871,54 +801,11 @@ def ci_runs() -> list[CiRun]:
     return out
 
 
-def reproduce(ci: list[CiRun]) -> list[str]:
-    runs: list[str] = []
-    for i, r in enumerate(ci):
-        runs += (["", f"# with {r.kind}:"] if i else []) + r.lines + [f"exit code {r.code}"]
-    return [
-        "## Reproduce",
-        "",
-        "```sh",
-        "make faults                                     # this page and its figure",
-        ".venv/bin/python scripts/fault_table.py --seeds 1 --long 0 --no-docs   # a quick "
-        "look",
-        "```",
-        "",
-        "`--seeds N` (default 4), `--duration S` (10), `--long S` (the second run length, 0: "
-        "none), `--workers N`, `--out DIR` (default `runs/faults`; results are kept in "
-        "`DIR/results.parquet` and a second run resumes, `make faults` starts afresh), "
-        "`--no-docs` (print the page instead of writing it).",
-        "",
-        "## A fault check in CI",
-        "",
-        "A scenario of your own with the fault as an event and the figures it must keep in "
-        "`[expect]`:",
-        "",
-        "```toml",
-        *CI_TOML.rstrip().splitlines(),
-        "```",
-        "",
-        "`hil-bench sim --scenario ci/gyro-glitch.toml` (or `hil-bench run` against the "
-        "firmware) prints a PASS or FAIL line per expectation and exits with code 3 when one "
-        "fails; from pytest, `hil_run(\"ci/gyro-glitch.toml\").assert_ok()` fails with the "
-        "FAIL lines (docs/testing.md). Its lines here (SIL, the file's seed 0), and with "
-        f"`{ci[1].kind}` in place of `{ci[0].kind}`:",
-        "",
-        "```",
-        *runs,
-        "```",
-        "",
-        f"The frozen gyro stays up and within 5 deg, but leaves the loop ringing (Findings; "
-        f"the torque's rms over the last {LATE_S:g} s: {ci[0].late_rms:.0f} N m, "
-        f"{ci[1].late_rms:.0f} with `{ci[1].kind}`), which the torque check catches. Keep "
-        "`fell = false` beside `recovered_within_s`: a vehicle that fell "
-        "lies still at its fall pitch, and `recovered_within_s` (which only asks that the "
-        "pitch stays near its final-second mean) then reports the time to the fall as a "
-        "recovery.",
-    ]
-
-
 # --- main ------------------------------------------------------------------------------
+
+
+BLOCKS = ("kinds", "method", "fixed", "thresholds", "findings", "figure", "ci-scenario",
+          "ci-lines", "ci-torque", "detail")
 
 
 def main() -> int:
@@ -932,14 +819,20 @@ def main() -> int:
     ap.add_argument("--no-docs", action="store_true")
     args = ap.parse_args()
     t0 = time.monotonic()
-    m = measure(args)
-    tr, ci = traces(args.duration), ci_runs()
-    if args.no_docs:
-        print(report(m, args, tr, ci, time.monotonic() - t0))
-        return 0
-    print(f"figure: {figure(ROOT / 'docs' / 'figures' / FIGURE, tr)}")
-    (ROOT / "docs" / "faults.md").write_text(report(m, args, tr, ci, time.monotonic() - t0))
-    print("written: docs/faults.md")
+    try:
+        check_markers(DOC.read_text(), BLOCKS, DOC)
+        m = measure(args)
+        tr, ci = traces(args.duration), ci_runs()
+        if not args.no_docs:
+            print(f"figure: {figure(DOCS_DIR / 'figures' / FIGURE, tr)}")
+        page = fill(DOC.read_text(), blocks(m, args, tr, ci, time.monotonic() - t0), DOC)
+        if args.no_docs:
+            print(page, end="")
+            return 0
+        write_text(DOC, page)
+    except UserError as e:
+        sys.exit(f"fault_table: {e}")
+    print(f"written: {DOC}")
     return 0
 
 

@@ -13,7 +13,6 @@ docs/figures/ and the text to docs/robustness.md unless --no-docs.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import datetime as dt
 import os
 import statistics
@@ -21,18 +20,16 @@ import sys
 from pathlib import Path
 
 import numpy as np
-import pyarrow.parquet as pq
 
 from hil_bench.config import apply_values, load_run
+from hil_bench.paths import ROOT
 from hil_bench.plots import export_heatmaps
-from hil_bench.sweep.engine import Progress, compute
-from hil_bench.sweep.results import ResultStore
-from hil_bench.sweep.spec import Point, point_id
+from hil_bench.sweep.resume import resumed
+from hil_bench.sweep.spec import Point, seeded
 
-ROOT = Path(__file__).resolve().parent.parent
 DELAYS = list(range(7))
 MISMATCH = [0.6, 0.8, 1.0, 1.2, 1.4, 1.6]  # mass, pitch inertia and COG height together
-LEAN = {"0.5x": 65.0, "1x": 130.0, "1.5x": 195.0}  # rider.lean_torque_nm (vehicle: 130)
+LEAN = {"0.5x": 0.5, "1x": 1.0, "1.5x": 1.5}  # x the vehicle's rider.lean_torque_nm
 FAMILIES = ("mpc", "mpc+tdc", "delay-aware mpc+tdc")
 PAPER = {"pitch_change_pct": -44.0, "torque_change_pct": -7.0}  # TDC at d = 2, paper section 3
 
@@ -46,35 +43,22 @@ def family_values(family: str, d: int) -> dict[str, object]:
 def make_points(seeds: int, duration: float) -> list[tuple[tuple, Point]]:
     """((family, lean, d, m), point) for the whole map."""
     base = load_run("paper-delay2", duration_s=duration)
+    lean_nm = base.vehicle.rider.lean_torque_nm
     out = []
     for family in FAMILIES:
-        for lean, torque in LEAN.items():
+        for lean, factor in LEAN.items():
             for d in DELAYS:
                 for m in MISMATCH:
                     values = {**family_values(family, d), "delay": d, "mismatch.mass": m,
                               "mismatch.pitch_inertia": m, "mismatch.cog_height": m,
-                              "rider.lean_torque_nm": torque}
+                              "rider.lean_torque_nm": factor * lean_nm}
                     cfg = apply_values(base, values, "robustness map")
-                    for seed in range(1, seeds + 1):
-                        c = dataclasses.replace(cfg, scenario=dataclasses.replace(
-                            cfg.scenario, seed=seed))
-                        out.append(((family, lean, d, m),
-                                    Point(point_id(c, "sil"), values, seed, c)))
+                    out += [((family, lean, d, m), p)
+                            for p in seeded(cfg, values, range(1, seeds + 1), "sil")]
     return out
 
 
-def run(points: list[Point], target: str, out: Path, workers: int) -> list[dict]:
-    out.mkdir(parents=True, exist_ok=True)
-    store = ResultStore(out / "results.parquet")
-    todo = [p for p in points if p.point_id not in store.point_ids()]
-    compute(todo, target, store, Progress(len(todo), ("controller", "delay", "mismatch.mass",
-                                                      "seed")), workers=workers)
-    ids = {p.point_id for p in points}
-    return [r for r in pq.read_table(out / "results.parquet").to_pylist() if r["point_id"] in ids]
-
-
-def aggregate(keyed: list[tuple[tuple, Point]], rows: list[dict]) -> dict[tuple, dict]:
-    by_id = {r["point_id"]: r for r in rows}
+def aggregate(keyed: list[tuple[tuple, Point]], by_id: dict[str, dict]) -> dict[tuple, dict]:
     cells: dict[tuple, list[dict]] = {}
     for key, p in keyed:
         cells.setdefault(key, []).append(by_id[p.point_id])
@@ -132,12 +116,10 @@ def vmcu_check(out: Path, duration: float, workers: int) -> tuple[int, int]:
             values = {**family_values(family, d), "delay": d, "mismatch.mass": 1.2,
                       "mismatch.pitch_inertia": 1.2, "mismatch.cog_height": 1.2}
             cfg = apply_values(base, values, "robustness vmcu check")
-            pairs.append((Point(point_id(cfg, "sil"), values, cfg.scenario.seed, cfg),
-                          Point(point_id(cfg, "vmcu"), values, cfg.scenario.seed, cfg)))
-    sil = {r["point_id"]: r for r in run([a for a, _ in pairs], "sil", out / "check-sil",
-                                          workers)}
-    hil = {r["point_id"]: r for r in run([b for _, b in pairs], "vmcu", out / "check-vmcu",
-                                          workers)}
+            seed = [cfg.scenario.seed]
+            pairs.append((*seeded(cfg, values, seed, "sil"), *seeded(cfg, values, seed, "vmcu")))
+    sil = resumed([a for a, _ in pairs], "sil", out / "check-sil", workers=workers)
+    hil = resumed([b for _, b in pairs], "vmcu", out / "check-vmcu", workers=workers)
     keys = ("fell", "max_abs_pitch_deg", "rms_pitch_deg", "max_abs_torque_nm",
             "max_abs_duty", "max_abs_est_error_deg")
     same = sum(all(sil[a.point_id][k] == hil[b.point_id][k] for k in keys) for a, b in pairs)
@@ -155,7 +137,7 @@ def main() -> int:
     args = ap.parse_args()
     keyed = make_points(args.seeds, args.duration)
     t0 = dt.datetime.now()
-    rows = run([p for _, p in keyed], "sil", args.out, args.workers)
+    rows = resumed([p for _, p in keyed], "sil", args.out, workers=args.workers)
     wall = (dt.datetime.now() - t0).total_seconds()  # with the cluster's start; resumed: less
     agg = aggregate(keyed, rows)
     same, compared = vmcu_check(args.out, 3.0, args.workers)
@@ -201,6 +183,7 @@ def report(agg: dict[tuple, dict], n: int, args: argparse.Namespace, wall: float
                     for m in MISMATCH) for f in FAMILIES}
     p2, t2 = change(agg, 2, 1.0, "pitch"), change(agg, 2, 1.0, "torque")
     p6 = change(agg, 6, 1.0, "pitch")
+    lean_nm = load_run("paper-delay2").vehicle.rider.lean_torque_nm
     lines = [
         "# Robustness map: delay x model mismatch x rider lean",
         "",
@@ -211,7 +194,7 @@ def report(agg: dict[tuple, dict], n: int, args: argparse.Namespace, wall: float
         "d = 0..6 samples; model mismatch (the plant's mass, pitch inertia and COG height "
         "together, against the controller's nominal model) 0.6x .. 1.6x; the rider's lean "
         "strength 0.5x, 1x and 1.5x of "
-        "vehicle.toml's 130 N m; three controllers: the paper's MPC, MPC+TDC, and MPC+TDC "
+        f"vehicle.toml's {lean_nm:g} N m; three controllers: the paper's MPC, MPC+TDC, and MPC+TDC "
         f"with the delay-aware predictor (predict_delay = d); {args.seeds} seeds a point "
         "(sensor noise and gyro bias).",
         "",

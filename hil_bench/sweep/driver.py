@@ -15,6 +15,7 @@ from hil_bench.runner import stop
 from hil_bench.runner.stop import StopSignals
 from hil_bench.sweep.engine import Progress, compute
 from hil_bench.sweep.results import JOURNAL_DIR, RESULTS_FILE, ResultStore
+from hil_bench.sweep.resume import pending
 from hil_bench.sweep.spec import Spec, load_spec, points
 
 SWEEP_FILES = {RESULTS_FILE, "summary.json", "spec.toml", "points", JOURNAL_DIR}
@@ -55,8 +56,7 @@ def run_sweep(spec_path: Path, *, workers: int | None = None, scheduler: str | N
     store = ResultStore(d / RESULTS_FILE)
     if not resume:
         store.clear()
-    done = store.point_ids()
-    todo = [p for p in todo_all if p.point_id not in done]
+    todo = pending(todo_all, store.point_ids())
     progress = Progress(len(todo), (*spec.grid, "seed"))
     t_start = time.monotonic()
     with StopSignals():

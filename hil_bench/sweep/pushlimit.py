@@ -5,7 +5,6 @@ engine's Dask workers (docs/sweeps.md). An impulse is survived when no seed fall
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import sys
 import tempfile
@@ -20,7 +19,7 @@ from hil_bench.plant.dynamics import linearise, push_input
 from hil_bench.plant.plant import PlantParams
 from hil_bench.sweep.engine import dask_client, run_points, warm_up
 from hil_bench.sweep.results import ResultStore
-from hil_bench.sweep.spec import Point, point_id
+from hil_bench.sweep.spec import Point, seeded
 
 PULSE_S = 0.1  # the push's length [s]: impulse = force x PULSE_S
 # What the runs at the limit reached, worst seed: what limited the controller (the plant's
@@ -35,11 +34,7 @@ def points(cfg: RunConfig, impulse_ns: float, seeds: list[int]) -> list[Point]:
     """One SIL point per seed: the scenario's [push] made a PULSE_S pulse of impulse_ns."""
     pushed = apply_values(cfg, {"push.force_n": impulse_ns / PULSE_S,
                                 "push.duration_s": PULSE_S}, "push-limit")
-    out = []
-    for seed in seeds:
-        c = dataclasses.replace(pushed, scenario=dataclasses.replace(pushed.scenario, seed=seed))
-        out.append(Point(point_id(c, "sil"), {"impulse_ns": impulse_ns}, seed, c))
-    return out
+    return seeded(pushed, {"impulse_ns": impulse_ns}, seeds, "sil")
 
 
 class _Trials:

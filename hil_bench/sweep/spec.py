@@ -9,6 +9,7 @@ import itertools
 import json
 import math
 import tomllib
+from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -131,9 +132,18 @@ def points(spec: Spec) -> list[Point]:
         values = dict(zip(keys, combo, strict=True))
         cfg = apply_values(base, values, f"{spec.path} [grid]")
         _check_runnable(cfg, spec, values)
-        for seed in spec.seeds:
-            c = dataclasses.replace(cfg, scenario=dataclasses.replace(cfg.scenario, seed=seed))
-            out.append(Point(point_id(c, spec.target), values, seed, c))
+        out += seeded(cfg, values, spec.seeds, spec.target)
+    return out
+
+
+def seeded(cfg: RunConfig, values: dict[str, Any], seeds: Iterable[int], target: str
+           ) -> list[Point]:
+    """``cfg`` once per seed, each a point with its id: every sweep's points are built here
+    (a spec's grid, push-limit's impulses, the scripts' cases)."""
+    out = []
+    for seed in seeds:
+        c = dataclasses.replace(cfg, scenario=dataclasses.replace(cfg.scenario, seed=seed))
+        out.append(Point(point_id(c, target), values, seed, c))
     return out
 
 
