@@ -724,13 +724,14 @@ def blocks(m: Measured, args: argparse.Namespace, tr: Traces, ci: list[CiRun],
 BLOCK = re.compile(r"^<!-- fault_table: ([\w-]+) -->\n.*?^<!-- /fault_table -->$",
                    re.S | re.M)
 OPEN, CLOSE = "<!-- fault_table:", "<!-- /fault_table -->"
+MARKER = re.compile(r"^<!-- /?fault_table", re.M)  # a marker starts its line; prose may cite one
 
 
 def check_markers(doc: str, names: Iterable[str], where: Path) -> None:
     """``doc`` has one pair of markers for each of ``names`` and no others (checked before
     any work, so that a page the script cannot fill is said at once)."""
     found = [m.group(1) for m in BLOCK.finditer(doc)]
-    if doc.count(OPEN) != len(found) or doc.count(CLOSE) != len(found):
+    if len(MARKER.findall(doc)) != 2 * len(found):
         raise UserError(f"{where}: a '{OPEN} NAME -->' marker without its '{CLOSE}' (each "
                         "on a line of its own)")
     for name in found:

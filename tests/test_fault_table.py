@@ -30,7 +30,7 @@ Prose before, with a table of its own that is not generated:
 
 <!-- /fault_table -->
 
-Prose between, hand-written.
+Prose between, hand-written, that cites a marker, `<!-- fault_table: NAME -->`.
 <!-- fault_table: findings -->
 - an old finding
 <!-- /fault_table -->
@@ -73,7 +73,7 @@ def test_fill_replaces_the_blocks_and_keeps_the_prose(tmp_path, fault_table):
     assert outside(page) == outside(PAGE)
     assert "| `gyro_stuck` | 0 |" in page and "- another" in page
     assert "| 9 | 9 |" not in page and "an old finding" not in page
-    assert page.count("<!-- fault_table:") == 2 and page.count("<!-- /fault_table -->") == 2
+    assert page.count("\n<!-- fault_table:") == 2 and page.count("\n<!-- /fault_table -->") == 2
     assert fault_table.fill(page, parts, doc) == page  # a second run changes nothing
 
 

@@ -195,3 +195,30 @@ def test_rows_of_one_batch_with_different_keys_keep_every_column(tmp_path):
     rows = pq.read_table(tmp_path / "results.parquet").to_pylist()
     assert rows == [{"point_id": "a", "fell": False, "recovered_within_s": None},
                     {"point_id": "b", "fell": False, "recovered_within_s": 0.4}]
+
+
+def test_resumed_computes_only_the_points_its_store_lacks(tmp_path):
+    """The one resume loop (hil-bench sweep and the scripts): a second call with one new
+    point and one repeated computes the new one alone; a point whose recorded run lost its
+    arrays is computed again, and its run directory is whole again."""
+    from hil_bench.config import load_run
+    from hil_bench.records import ARRAYS_FILE
+    from hil_bench.sweep.resume import pending, resumed
+    from hil_bench.sweep.spec import seeded
+
+    cfg = load_run("paper-delay2", duration_s=1.0)
+    first = seeded(cfg, {"case": "a"}, [1, 2], "sil")
+    assert len({p.point_id for p in first}) == 2 and [p.seed for p in first] == [1, 2]
+    out, record = tmp_path / "out", tmp_path / "points"
+    rows = resumed(first, "sil", out, workers=1, record=record)
+    assert set(rows) == {p.point_id for p in first}
+    third = seeded(cfg, {"case": "a"}, [3], "sil")
+    assert pending(first + third + first[:1], set(rows)) == third
+    rows = resumed(first + third + first[:1], "sil", out, workers=1)
+    table = pq.read_table(out / "results.parquet")
+    assert table.num_rows == 3 and set(rows) == {p.point_id for p in first + third}
+    (record / first[0].point_id / ARRAYS_FILE).unlink()
+    assert pending(first, set(rows), record) == first[:1]
+    resumed(first, "sil", out, workers=1, record=record)
+    assert (record / first[0].point_id / ARRAYS_FILE).exists()
+    assert pq.read_table(out / "results.parquet").num_rows == 4  # that one point, again
