@@ -77,9 +77,8 @@ def check(cfg: RunConfig, tol_ns: float) -> None:
     end = sc.push.time_s + PULSE_S
     if end > sc.duration_s:
         raise UserError(f"--duration {sc.duration_s:g}: the run ends before the push does "
-                        f"(scenario {cfg.name}: the push at {sc.push.time_s:g} s, {PULSE_S:g} s "
-                        "long): "
-                        f"give at least {end:g} s")
+                        f"(scenario {cfg.name}: the push at {sc.push.time_s:g} s, "
+                        f"{PULSE_S:g} s long): give at least {end:g} s")
 
 
 def push_limit(cfg: RunConfig, *, seeds: list[int], tol_ns: float, workers: int,
