@@ -5,7 +5,6 @@ engine's Dask workers (docs/sweeps.md). An impulse is survived when no seed fall
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import sys
 import tempfile
@@ -20,7 +19,7 @@ from hil_bench.plant.dynamics import linearise, push_input
 from hil_bench.plant.plant import PlantParams
 from hil_bench.sweep.engine import dask_client, run_points, warm_up
 from hil_bench.sweep.results import ResultStore
-from hil_bench.sweep.spec import Point, point_id
+from hil_bench.sweep.spec import Point, seeded
 
 PULSE_S = 0.1  # the push's length [s]: impulse = force x PULSE_S
 # What the runs at the limit reached, worst seed: what limited the controller (the plant's
@@ -35,11 +34,7 @@ def points(cfg: RunConfig, impulse_ns: float, seeds: list[int]) -> list[Point]:
     """One SIL point per seed: the scenario's [push] made a PULSE_S pulse of impulse_ns."""
     pushed = apply_values(cfg, {"push.force_n": impulse_ns / PULSE_S,
                                 "push.duration_s": PULSE_S}, "push-limit")
-    out = []
-    for seed in seeds:
-        c = dataclasses.replace(pushed, scenario=dataclasses.replace(pushed.scenario, seed=seed))
-        out.append(Point(point_id(c, "sil"), {"impulse_ns": impulse_ns}, seed, c))
-    return out
+    return seeded(pushed, {"impulse_ns": impulse_ns}, seeds, "sil")
 
 
 class _Trials:
@@ -73,13 +68,25 @@ class _Quiet:
         pass
 
 
+def check(cfg: RunConfig, tol_ns: float) -> None:
+    """What makes a search meaningless, refused before any work: a tolerance that is not a
+    positive number (nan and inf never bisect), a push that does not end within the run."""
+    if not (math.isfinite(tol_ns) and tol_ns > 0):
+        raise UserError(f"--tol {tol_ns:g}: must be > 0 N s and finite")
+    sc = cfg.scenario
+    end = sc.push.time_s + PULSE_S
+    if end > sc.duration_s:
+        raise UserError(f"--duration {sc.duration_s:g}: the run ends before the push does "
+                        f"(scenario {cfg.name}: the push at {sc.push.time_s:g} s, "
+                        f"{PULSE_S:g} s long): give at least {end:g} s")
+
+
 def push_limit(cfg: RunConfig, *, seeds: list[int], tol_ns: float, workers: int,
                scheduler: str | None = None) -> dict[str, Any]:
     """Bracket the limit by doubling from START_NS, then bisect to ``tol_ns``. Returns the
     largest impulse survived by every seed and the smallest one found to fell a seed, and
     what the runs at the limit reached (AT_LIMIT, the worst seed's)."""
-    if tol_ns <= 0:
-        raise UserError(f"--tol {tol_ns:g}: must be > 0 N s")
+    check(cfg, tol_ns)
     with tempfile.TemporaryDirectory(prefix="hil-bench-push-limit-") as tmp, \
             dask_client(workers, scheduler) as client:
         client.run(warm_up)
