@@ -55,7 +55,8 @@ def _median_rate(fn: Callable[[], int], repeats: int) -> float:
 def bench_sil(steps: int = 5000, repeats: int = 5) -> dict[str, Any]:
     """SIL steps/s (plant + C core + recording), the plant alone, the core alone."""
     from hil_bench.api import run_config
-    from hil_bench.core import Core, params_for_run
+    from hil_bench.core import Core
+    from hil_bench.params import params_for_run
     from hil_bench.plant import Plant
 
     rate = load_run("paper-delay2").vehicle.sampling.rate_hz

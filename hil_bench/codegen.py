@@ -18,8 +18,9 @@ from typing import Any
 
 from hil_bench.boards import F_CPU, check_usart_baud
 from hil_bench.config import RunConfig, load_run
-from hil_bench.core import Params, params_for_run, params_hash
+from hil_bench.core import Params
 from hil_bench.link.protocol import DEFAULT_BAUD
+from hil_bench.params import params_for_run, params_hash
 from hil_bench.rundir import write_text
 
 

@@ -4,25 +4,19 @@ There is no Python copy of the controller: SIL runs call the same C code the fir
 The ctypes structs mirror firmware/core/hil_core.h; loading the library compares every
 field's name, offset and size and every shared constant with the compiled core's own
 (hil_layout.c), so a layout drift fails loudly instead of feeding the controller wrong
-values.
+values. A run's parameters are assembled from config/ by hil_bench.params.
 """
 
 from __future__ import annotations
 
 import ctypes as C
 import itertools
-import math
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 from hil_bench.build import build_host_lib
-from hil_bench.config import HORIZON_MODES, MAX_DELAY, QP_MAX_BLOCKS, RunConfig
+from hil_bench.config import MAX_DELAY, QP_MAX_BLOCKS
 from hil_bench.link.protocol import DUTY_FULL_SCALE, MODE_CODES, Flag
-from hil_bench.plant.plant import motor_params
 from hil_bench.plant.sensors import SensorFrame
-
-if TYPE_CHECKING:  # scipy is imported only when a run needs the horizon MPC's design
-    from hil_bench.hmpc import QpDesign
 
 MODES = MODE_CODES  # HIL_MODE_*
 MOTOR_SERIES, MOTOR_PM = 0, 1  # HIL_MOTOR_*
@@ -32,11 +26,11 @@ STAGES = {"end": 0, "tdc": 1, "estimator": 2, "predictor": 3, "upper": 4, "motor
           "output": 6, "qp": 7, "fgm": 8}
 HMPC_STAGES = ("qp", "fgm")  # only the hmpc modes run these
 QP_ONE = 4096  # HIL_QP_ONE: the QP's iterates are Q12
-Q27 = 2**27  # the QP's gradient offset: Q12 iterates times the Q15 matrix
 
 
 class Qp(C.Structure):
-    """hil_qp_t: the horizon MPC's condensed QP (hil_bench.hmpc designs it)."""
+    """hil_qp_t: the horizon MPC's condensed QP (hil_bench.hmpc designs it,
+    hil_bench.params fills it in)."""
 
     _fields_ = [
         ("m", (C.c_int16 * QP_MAX_BLOCKS) * QP_MAX_BLOCKS),
@@ -178,61 +172,6 @@ def check_layout(lib: C.CDLL, path: Path | str,
     if theirs_c != constants:
         bad = sorted(set(theirs_c.items()) ^ set(constants.items()))
         raise RuntimeError(f"{path}: constants differ from the core's: {bad[0]}")
-
-
-def params_for_run(run: RunConfig) -> Params:
-    """The controller's parameters: the vehicle's nominal values (no scenario mismatch),
-    the controller settings and the scenario's controller choices."""
-    v, cs, sc = run.vehicle, run.controller, run.scenario
-    b, mot = v.body, motor_params(run)
-    params = Params(
-        M=b.M, m=b.m, l=b.l, Ip=b.Ip, Iw=b.Iw, r=b.r, g=b.g,
-        b_m=v.friction.b_m, b_w=v.friction.b_w,
-        K=mot.K, Ke=mot.Ke, R=mot.R, L=mot.L, v_bat=mot.v_bat, i_max=mot.i_max,
-        T=1.0 / v.sampling.rate_hz,
-        gyro_lsb_per_dps=v.sensors.gyro.lsb_per_dps,
-        acc_lsb_per_g=v.sensors.accel.lsb_per_g,
-        acc_height=v.sensors.accel.height_m,
-        enc_cpr=float(v.sensors.encoder.cpr),
-        comp_tau=cs.estimator.comp_tau_s,
-        speed_alpha=cs.estimator.speed_alpha,
-        k_pitch=cs.mpc.k_pitch, k_rate=cs.mpc.k_rate, k_speed=cs.mpc.k_speed,
-        tdc_gain=cs.tdc.gain, tdc_alpha=cs.tdc.alpha, h_max=cs.tdc.h_max,
-        tilt_cutoff=math.radians(cs.safety.tilt_cutoff_deg),
-        mode=MODES[sc.controller.mode],
-        motor_type=MOTOR_SERIES if mot.series else MOTOR_PM,
-        predict_delay=run.predict_delay,
-        tdc_delay=run.tdc_delay,
-    )  # fmt: skip
-    if sc.controller.mode in HORIZON_MODES:
-        from hil_bench.hmpc import design
-
-        params.qp = qp_struct(design(params, run.controller.hmpc))
-    return params
-
-
-def qp_struct(d: QpDesign) -> Qp:
-    """The design as the core's hil_qp_t (float32 and fixed point)."""
-    qp, n = Qp(), len(d.blocks)
-    m, nxt, g1 = d.m_q15, d.next_block, d.h.sum(axis=1) / d.lipschitz * Q27
-    for i in range(n):
-        for j in range(n):
-            qp.m[i][j] = int(m[i, j])
-        for j in range(3):
-            qp.g[i][j] = d.f[i, j] / d.lipschitz * Q27
-        qp.g1[i] = g1[i]
-        qp.next[i] = nxt[i]
-    qp.u_scale, qp.inv_u_scale = d.u_scale, 1.0 / d.u_scale
-    qp.beta, qp.blocks, qp.iterations = d.beta_q15, n, d.iterations
-    return qp
-
-
-def params_hash(params: Params) -> int:
-    """FNV-1a 32 over the struct's bytes, as hil_params_hash() in the core computes it."""
-    h = 2166136261
-    for byte in bytes(params):
-        h = ((h ^ byte) * 16777619) & 0xFFFFFFFF
-    return h
 
 
 _lib_cache: dict[Path | None, C.CDLL] = {}

@@ -1,8 +1,9 @@
 """The horizon MPC's fixed-point solver against the exact QP, on the QPs of a real ride.
 
-A ride is a closed-loop SIL run of the host core and the plant (no recorder): every step
-gives one QP instance, the predicted state where the new command acts and the torque box
-at its motor speed. Random instances spread the states wider, so that the box binds.
+A ride is a closed-loop SIL run (the one loop, hil_bench.runner.loop, in lockstep with
+the host core, recorded in memory): every balancing step gives one QP instance, the
+predicted state where the new command acts and the torque box at its motor speed. Random
+instances spread the states wider, so that the box binds.
 ``replay`` solves the instances again with the core's own solver (hil_bench.core.QpSolver:
 the same warm start and fixed-point iterations as a control step), with any iteration
 count; ``suboptimality`` compares each solution with the exact one
@@ -12,14 +13,22 @@ count; ``suboptimality`` compares each solution with the exact one
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
 from hil_bench import hmpc
 from hil_bench.config import RunConfig
-from hil_bench.core import QP_ONE, Core, Params, QpSolver, params_for_run
+from hil_bench.core import QP_ONE, Params, QpSolver
+from hil_bench.errors import RunError
 from hil_bench.link.protocol import Flag
+from hil_bench.params import params_for_run
 from hil_bench.plant.plant import Plant
+from hil_bench.records import MemoryRecorder, Recording
+from hil_bench.runner import schedule
+from hil_bench.runner.endpoints import CoreEndpoint
+from hil_bench.runner.loop import run_loop
+from hil_bench.runner.pacing import Lockstep
 
 
 @dataclass(frozen=True)
@@ -28,20 +37,38 @@ class Instance:
     box: tuple[int, int]  # lo, hi in Q12 of u_scale
 
 
+class _QpTap(CoreEndpoint):
+    """The SIL endpoint, keeping the QP of every balancing step until the vehicle falls
+    (the core's output of the step holds the predicted state)."""
+
+    def __init__(self, params: Params, plant: Plant) -> None:
+        super().__init__(params)
+        self.plant, self.solver = plant, QpSolver(params)
+        self.instances: list[Instance] = []
+        self._fell = False
+
+    def collect(self, k: int, reply_by: float | None) -> dict[str, Any]:
+        reply = super().collect(k, reply_by)
+        o = self.core.out
+        if o.flags & Flag.BALANCING and k > 0 and not self._fell:  # past the start-up
+            s = (o.pred_pitch, o.pred_speed, o.pred_rate)
+            self.instances.append(Instance(s, self.solver.box(s[1] / self.params.r - s[2])))
+        self._fell = self.plant.fell  # the loop has integrated sample k's period by now
+        return reply
+
+
 def ride(run: RunConfig) -> tuple[Params, list[Instance]]:
     """The QP of every balancing step of ``run`` (an hmpc mode) in closed loop."""
-    params = params_for_run(run)
-    core, plant, solver = Core(params), Plant(run), QpSolver(params)
-    out: list[Instance] = []
-    for k in range(run.steps):
-        o = core.step(plant.sense())
-        s = (o.pred_pitch, o.pred_speed, o.pred_rate)
-        if o.flags & Flag.BALANCING and k > 0:  # past the first sample's start-up
-            out.append(Instance(s, solver.box(s[1] / params.r - s[2])))
-        plant.advance(o.duty[0], o.duty[1])
-        if plant.fell:
-            break
-    return params, out
+    params, plant = params_for_run(run), Plant(run)
+    tap = _QpTap(params, plant)
+    actions, _ = schedule.build(run, plant, tap, "sil")
+    res = run_loop(plant, tap, Lockstep(), Recording(MemoryRecorder(run.steps)), run.steps,
+                   actions=actions)
+    if res.error is not None:
+        raise res.error
+    if res.stopped_by is not None:  # a part of a ride would give other figures: none
+        raise RunError(f"the ride was stopped by {res.stopped_by} at sample {res.steps}")
+    return params, tap.instances
 
 
 # The spread of the random QPs: pitch, axle speed, pitch rate, motor speed (wide enough

@@ -7,7 +7,6 @@ import threading
 from dataclasses import dataclass, field
 
 from hil_bench.config import load_run
-from hil_bench.core import params_for_run, params_hash
 from hil_bench.link import PtyPair
 from hil_bench.link.protocol import (
     PROTOCOL_VERSION,
@@ -21,6 +20,7 @@ from hil_bench.link.protocol import (
     StreamDecoder,
     encode_frame,
 )
+from hil_bench.params import params_for_run, params_hash
 
 
 def hello_for(scenario: str = "paper-delay2", **changes: int) -> Hello:

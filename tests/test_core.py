@@ -10,8 +10,9 @@ import numpy as np
 import pytest
 
 from hil_bench.config import load_run
-from hil_bench.core import Abi, Core, load_lib, params_for_run
+from hil_bench.core import Abi, Core, load_lib
 from hil_bench.link.protocol import Flag
+from hil_bench.params import params_for_run
 from hil_bench.plant import Plant
 from hil_bench.plant.dynamics import make_deriv
 from hil_bench.plant.sensors import SensorFrame
@@ -167,7 +168,7 @@ def test_sanitizer_build_runs_every_scenario_clean(root):
 
 
 def test_params_hash_agrees_between_python_and_c():
-    from hil_bench.core import params_hash
+    from hil_bench.params import params_hash
 
     lib = load_lib()
     hashes = set()

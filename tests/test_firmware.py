@@ -14,9 +14,10 @@ import pytest
 
 from hil_bench.api import run_config
 from hil_bench.config import load_run
-from hil_bench.core import HMPC_STAGES, STAGES, params_for_run, params_hash
+from hil_bench.core import HMPC_STAGES, STAGES
 from hil_bench.link import Actuate, Flag, Link, Sensor, Status, StatusRequest, open_transport
 from hil_bench.link.protocol import PROTOCOL_VERSION, ErrorCode, encode_frame
+from hil_bench.params import params_for_run, params_hash
 from hil_bench.plant import Plant
 from hil_bench.vmcu import VirtualMCU, read_profile
 

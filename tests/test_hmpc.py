@@ -13,14 +13,47 @@ from hil_bench import hmpc
 from hil_bench import hmpc_check as hc
 from hil_bench.api import run_config
 from hil_bench.config import ConfigError, RunConfig, load_run
-from hil_bench.core import QP_ONE, Core, QpSolver, model_linear, params_for_run
+from hil_bench.core import QP_ONE, Core, QpSolver, model_linear
 from hil_bench.link.protocol import Flag
+from hil_bench.params import params_for_run
 from hil_bench.plant.plant import Plant
 
 # What the docs state (docs/controller.md, "Horizon MPC"), with room for another machine's
 # float rounding in the ride (the QPs' solutions themselves are exact integer arithmetic).
 WARM_DU_P50_NM, WARM_DU_MAX_NM = 2.0, 40.0  # the config's iterations, warm-started
 FLOOR_DU_MAX_NM = 3.0  # 255 iterations, cold: what the Q12 fixed point leaves
+
+
+def test_a_virtual_mcu_run_designs_its_qp_once(monkeypatch):
+    """The firmware's parameter hash and the handshake's check share one assembly of the
+    parameters: the QP is designed once per run (it was twice)."""
+    if shutil.which("avr-gcc") is None:
+        pytest.skip("avr-gcc not installed")
+    designs, real = [], hmpc.design
+
+    def counted(params, w):
+        designs.append(w)
+        return real(params, w)
+
+    monkeypatch.setattr(hmpc, "design", counted)
+    res = run_config(load_run("paper-delay2", controller="hmpc", duration_s=0.3),
+                     target="vmcu", mode="lockstep", rerun=False)
+    assert res.summary["completed"] and res.summary["steps"] == 30
+    assert len(designs) == 1
+
+
+@pytest.mark.parametrize("impulse_ns", [120.0, 400.0])  # it stays up; it falls
+def test_a_ride_has_the_qp_of_every_balancing_step_of_the_sil_run(impulse_ns):
+    """A ride is the SIL run (the one loop): one QP per balancing step after the first, up
+    to the period the vehicle fell in."""
+    run = pushed("hmpc", impulse_ns, duration=3.0)
+    _, instances = hc.ride(run)
+    sil = run_config(run)
+    k, balancing = sil.arrays["k"], (sil.arrays["flags"] & Flag.BALANCING) != 0
+    fell = sil.summary["fall_time_s"]
+    assert sil.summary["fell"] == (impulse_ns > 200)
+    last = run.steps if fell is None else int(fell * run.vehicle.sampling.rate_hz)
+    assert len(instances) == np.count_nonzero(balancing & (k > 0) & (k <= last)) > 50
 
 
 def pushed(controller: str, impulse_ns: float, duration: float = 4.0) -> RunConfig:

@@ -242,7 +242,7 @@ def test_the_arrays_file_grows_with_the_run_not_before_it(tmp_path):
 def test_concurrent_first_builds_of_one_parameter_set_all_succeed(tmp_path, root):
     """20 tries, each three processes building the same never-built firmware at once."""
     from hil_bench.config import load_run
-    from hil_bench.core import params_for_run, params_hash
+    from hil_bench.params import params_for_run, params_hash
 
     code = ("import sys; from hil_bench.config import load_run; "
             "from hil_bench.runner.targets import firmware_for; "

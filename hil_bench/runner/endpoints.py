@@ -19,7 +19,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from hil_bench.core import Core, Params, params_hash
+from hil_bench.core import Core, Params
 from hil_bench.errors import RunError
 from hil_bench.link import (
     Actuate,
@@ -35,6 +35,7 @@ from hil_bench.link import (
     check_status,
 )
 from hil_bench.link.protocol import FrameError, MsgType, decode_frame, wire_len
+from hil_bench.params import params_hash
 from hil_bench.plant.sensors import SensorFrame
 from hil_bench.runner import stop
 

@@ -16,11 +16,12 @@ from typing import Any
 from hil_bench.boards import check_usart_baud
 from hil_bench.build import build_firmware
 from hil_bench.config import RunConfig
-from hil_bench.core import Params, params_for_run, params_hash
+from hil_bench.core import Params
 from hil_bench.errors import RunError, UserError
 from hil_bench.link import FaultConfig, FaultyTransport, Link, open_transport
 from hil_bench.link.protocol import DEFAULT_BAUD
 from hil_bench.link.transport import Transport
+from hil_bench.params import params_for_run, params_hash
 from hil_bench.runner.endpoints import CoreEndpoint, SerialEndpoint
 from hil_bench.runner.pacing import MODES
 from hil_bench.scenario_io import write_resolved
@@ -68,14 +69,15 @@ def check_target(target: str, mode: str | None, baud: int,
                   elf)
 
 
-def firmware_for(run: RunConfig, baud: int) -> Path:
-    """The firmware ELF for ``run``'s parameters with its USART at ``baud`` (built if
-    needed; the virtual MCU's UART is paced by the firmware's own baud setting). Built from
-    a scratch copy of the scenario: a failed build leaves no half run directory."""
+def firmware_for(run: RunConfig, baud: int, params: Params | None = None) -> Path:
+    """The firmware ELF for ``run``'s parameters (``params``, when the caller has them
+    already) with its USART at ``baud`` (built if needed; the virtual MCU's UART is paced
+    by the firmware's own baud setting). Built from a scratch copy of the scenario: a
+    failed build leaves no half run directory."""
+    param_hash = params_hash(params if params is not None else params_for_run(run))
     with tempfile.TemporaryDirectory(prefix="hil-bench-build-") as tmp:
         write_resolved(run, Path(tmp) / "scenario.toml")
-        return build_firmware(params_hash(params_for_run(run)), Path(tmp) / "scenario.toml",
-                              baud)
+        return build_firmware(param_hash, Path(tmp) / "scenario.toml", baud)
 
 
 @dataclass
@@ -96,14 +98,14 @@ def open_endpoint(run: RunConfig, t: Target, stack: contextlib.ExitStack,
     """The endpoint for target ``t``, handshake done. Everything started for it is closed
     by ``stack``. ``wrap`` may put a transport of its own around the port's (a test's
     link fault, say), inside the fault injection of ``t.faults``."""
-    params = params_for_run(run)
+    params = params_for_run(run)  # once per run: the firmware's hash and the handshake's
     if t.kind == "sil":
         return Opened(CoreEndpoint(params), {})
     if t.kind == "serial":
         return Opened(_serial_endpoint(run, t, t.port, params, None, stack, wrap), {})
     from hil_bench.vmcu import VirtualMCU
 
-    elf = t.elf or firmware_for(run, t.baud)
+    elf = t.elf or firmware_for(run, t.baud, params)
     # lockstep: each SENSOR advances the MCU's clock by one period, as the plant's
     step_ms = 1e3 / run.vehicle.sampling.rate_hz if t.mode == "lockstep" else None
     mcu = stack.enter_context(VirtualMCU(elf, mode=t.mode, step_ms=step_ms))

@@ -1,0 +1,80 @@
+"""The controller's parameters for a run: config/ -> the core's hil_params_t.
+
+One assembly for every place that needs them: the SIL core (hil_bench.core), the firmware's
+``params_gen.h`` (hil_bench.codegen) and the handshake's parameter check all take the
+struct ``params_for_run`` gives, so the host build and the firmware carry the same bits and
+``params_hash`` (the core's hil_params_hash()) tells them apart. A run assembles it once
+(hil_bench.runner.targets) and passes it along: for the horizon modes it holds the QP
+designed by hil_bench.hmpc.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import TYPE_CHECKING
+
+from hil_bench.config import HORIZON_MODES, RunConfig
+from hil_bench.core import MODES, MOTOR_PM, MOTOR_SERIES, Params, Qp
+from hil_bench.plant.plant import motor_params
+
+if TYPE_CHECKING:
+    from hil_bench.hmpc import QpDesign
+
+Q27 = 2**27  # the QP's gradient offset: Q12 iterates times the Q15 matrix
+
+
+def params_for_run(run: RunConfig) -> Params:
+    """The controller's parameters: the vehicle's nominal values (no scenario mismatch),
+    the controller settings and the scenario's controller choices."""
+    v, cs, sc = run.vehicle, run.controller, run.scenario
+    b, mot = v.body, motor_params(run)
+    params = Params(
+        M=b.M, m=b.m, l=b.l, Ip=b.Ip, Iw=b.Iw, r=b.r, g=b.g,
+        b_m=v.friction.b_m, b_w=v.friction.b_w,
+        K=mot.K, Ke=mot.Ke, R=mot.R, L=mot.L, v_bat=mot.v_bat, i_max=mot.i_max,
+        T=1.0 / v.sampling.rate_hz,
+        gyro_lsb_per_dps=v.sensors.gyro.lsb_per_dps,
+        acc_lsb_per_g=v.sensors.accel.lsb_per_g,
+        acc_height=v.sensors.accel.height_m,
+        enc_cpr=float(v.sensors.encoder.cpr),
+        comp_tau=cs.estimator.comp_tau_s,
+        speed_alpha=cs.estimator.speed_alpha,
+        k_pitch=cs.mpc.k_pitch, k_rate=cs.mpc.k_rate, k_speed=cs.mpc.k_speed,
+        tdc_gain=cs.tdc.gain, tdc_alpha=cs.tdc.alpha, h_max=cs.tdc.h_max,
+        tilt_cutoff=math.radians(cs.safety.tilt_cutoff_deg),
+        mode=MODES[sc.controller.mode],
+        motor_type=MOTOR_SERIES if mot.series else MOTOR_PM,
+        predict_delay=run.predict_delay,
+        tdc_delay=run.tdc_delay,
+    )  # fmt: skip
+    if sc.controller.mode in HORIZON_MODES:
+        # Here, not at the top: hmpc imports scipy (a quarter of a second), which only a
+        # run of a horizon mode needs (hmpc imports nothing of this module).
+        from hil_bench import hmpc
+
+        params.qp = qp_struct(hmpc.design(params, run.controller.hmpc))
+    return params
+
+
+def qp_struct(d: QpDesign) -> Qp:
+    """The design as the core's hil_qp_t (float32 and fixed point)."""
+    qp, n = Qp(), len(d.blocks)
+    m, nxt, g1 = d.m_q15, d.next_block, d.h.sum(axis=1) / d.lipschitz * Q27
+    for i in range(n):
+        for j in range(n):
+            qp.m[i][j] = int(m[i, j])
+        for j in range(3):
+            qp.g[i][j] = d.f[i, j] / d.lipschitz * Q27
+        qp.g1[i] = g1[i]
+        qp.next[i] = nxt[i]
+    qp.u_scale, qp.inv_u_scale = d.u_scale, 1.0 / d.u_scale
+    qp.beta, qp.blocks, qp.iterations = d.beta_q15, n, d.iterations
+    return qp
+
+
+def params_hash(params: Params) -> int:
+    """FNV-1a 32 over the struct's bytes, as hil_params_hash() in the core computes it."""
+    h = 2166136261
+    for byte in bytes(params):
+        h = ((h ^ byte) * 16777619) & 0xFFFFFFFF
+    return h
