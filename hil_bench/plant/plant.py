@@ -78,7 +78,8 @@ def motor_params(run: RunConfig) -> MotorParams:
 
 
 class Plant:
-    """Step with ``sense()`` at t_k, then ``advance(duty_l, duty_r)`` to t_(k+1)."""
+    """Step with ``sense()`` at t_k, then ``integrate()`` to t_(k+1) and ``queue(duty_l,
+    duty_r)`` (the loop's order), or ``advance`` for both."""
 
     def __init__(self, run: RunConfig) -> None:
         self.params = pp = PlantParams.from_run(run)
@@ -157,8 +158,10 @@ class Plant:
     def integrate(self) -> None:
         """Integrate over [t_k, t_(k+1)) with the duty due now (issued 1 + d samples ago).
 
-        A HIL run calls this while the MCU computes, then queue() when the reply comes; a
-        SIL run calls advance(). Both give the timing rule of the module docstring."""
+        The loop (hil_bench.runner.loop) calls this while the controller computes, then
+        queue() when the reply comes; advance() does both, for a plant stepped without the
+        loop (the plant's benchmark, tests). Both give the timing rule of the module
+        docstring."""
         self.duty_acting = self._pending.popleft()
         pp = self.params
         scale = self._v_bat / DUTY_FULL_SCALE
