@@ -48,8 +48,9 @@ def params_for_run(run: RunConfig) -> Params:
         tdc_delay=run.tdc_delay,
     )  # fmt: skip
     if sc.controller.mode in HORIZON_MODES:
-        # Here, not at the top: hmpc imports scipy (a quarter of a second), which only a
-        # run of a horizon mode needs (hmpc imports nothing of this module).
+        # Here, not at the top: hmpc imports scipy.linalg and scipy.optimize (a quarter of
+        # a second), which only a run of a horizon mode needs. No circle: hmpc imports
+        # nothing of this module.
         from hil_bench import hmpc
 
         params.qp = qp_struct(hmpc.design(params, run.controller.hmpc))
