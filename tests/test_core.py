@@ -1,10 +1,12 @@
 """The C controller core through its host build: layout, model, inverse dynamics, sanitizers."""
 
+import ast
 import ctypes
 import math
 import os
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -53,6 +55,23 @@ def test_every_field_offset_and_constant_is_checked_against_the_core():
         check_layout(lib, "core", {**MIRRORS, 0: swapped})
     with pytest.raises(RuntimeError, match="HIL_DUTY_FULL_SCALE"):
         check_layout(lib, "core", constants={**CONSTANTS, "HIL_DUTY_FULL_SCALE": 32768})
+
+
+def test_the_binding_imports_nothing_that_assembles_parameters():
+    """core.py is the ctypes binding, a leaf: no import (at the top or in a function) of
+    the QP's design or of the parameters' assembly, which import it (no circle), and of
+    config only the constants its layout check compares."""
+    import hil_bench.core
+
+    tree = ast.parse(Path(hil_bench.core.__file__).read_text())
+    froms = [n for n in ast.walk(tree) if isinstance(n, ast.ImportFrom)]
+    modules = {n.module for n in froms} | {a.name for n in ast.walk(tree)
+                                           if isinstance(n, ast.Import) for a in n.names}
+    assert not modules & {"hil_bench.hmpc", "hil_bench.params"}
+    assert not any(n.module == "hil_bench" and any(a.name in ("hmpc", "params")
+                                                   for a in n.names) for n in froms)
+    from_config = {a.name for n in froms if n.module == "hil_bench.config" for a in n.names}
+    assert from_config <= {"MAX_DELAY", "QP_MAX_BLOCKS"}
 
 
 def _plant_accel(pp, state, tau):
