@@ -86,7 +86,7 @@ def run(
     scenario: str = "paper-delay2",
     *,
     target: str = "sil",
-    mode: str | None = None,
+    pacing: str | None = None,
     controller: str | None = None,
     delay: int | None = None,
     predict_delay: int | None = None,
@@ -108,7 +108,7 @@ def run(
     cannot complete (MCU gone, link dead) raises RunError after writing what it recorded."""
     cfg = load_run(scenario, controller=controller, delay=delay, duration_s=duration,
                    seed=seed, predict_delay=predict_delay, events=events, expect=expect)
-    return run_config(cfg, target=target, mode=mode, faults=faults, baud=baud, out=out,
+    return run_config(cfg, target=target, pacing=pacing, faults=faults, baud=baud, out=out,
                       force=force, rerun=rerun, live_url=live_url, status_line=status_line,
                       elf=elf)
 
@@ -117,7 +117,7 @@ def run_config(
     cfg: RunConfig,
     *,
     target: str = "sil",
-    mode: str | None = None,
+    pacing: str | None = None,
     faults: str | FaultConfig | None = None,
     baud: int = DEFAULT_BAUD,
     out: str | Path | Claimed | None = None,
@@ -135,9 +135,9 @@ def run_config(
     virtual MCU instead of ours (its HELLO is checked for the protocol only)."""
     if faults is None and target != "sil":
         faults = cfg.faults  # the scenario's [faults]: link faults, for runs with a link
-    t = check_target(target, mode, baud, faults, elf)
+    t = check_target(target, pacing, baud, faults, elf)
     check_steps(cfg)
-    schedule.check(cfg, t.kind, t.mode)
+    schedule.check(cfg, t.kind, t.pacing)
     run_dir = _claim(out, force)
     with StopSignals():  # for the whole run: a signal during the shutdown only hurries it
         try:
@@ -170,7 +170,7 @@ def _execute(cfg: RunConfig, t: Target, out: Path | None, rerun: bool, live_url:
                 if out is not None:
                     write_json(out / "firmware.json", firmware)
                 actions, log = schedule.build(cfg, plant, opened.endpoint, t.kind)
-                pacer = make_pacer(t.mode, plant.params.period)
+                pacer = make_pacer(t.pacing, plant.params.period)
                 try:
                     loop = run_loop(plant, opened.endpoint, pacer, recording, cfg.steps,
                                     status_line=status_line, actions=actions)
@@ -245,7 +245,7 @@ def _summary(cfg: RunConfig, t: Target, opened: Opened | None, arr: np.ndarray, 
                                plant.fall_time))
     if t.kind != "sil":
         port = opened.endpoint.port if opened is not None else t.port
-        s.update({"mode": t.mode, "baud": t.baud, "port": port,
+        s.update({"pacing": t.pacing, "baud": t.baud, "port": port,
                   "wall_s": loop.wall_s, "cpu_s": loop.cpu_s,
                   "logging_share": loop.log_s / loop.wall_s if loop.wall_s > 0 else None,
                   **_misses(arr, loop.misses), **extra,

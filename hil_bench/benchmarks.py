@@ -157,7 +157,7 @@ def _profiled_run(run: RunConfig) -> tuple[Result, list[StepProfile], Path]:
     with tempfile.TemporaryDirectory(prefix="hil-bench-profile-") as tmp:
         path = Path(tmp) / "profile.txt"
         with VirtualMCU(elf, mode="lockstep", profile=path) as mcu:
-            res = run_config(run, target=mcu.port, mode="lockstep")
+            res = run_config(run, target=mcu.port, pacing="lockstep")
         return res, read_profile(path), elf
 
 
@@ -237,7 +237,7 @@ def _realtime_run(run: RunConfig, baud: int, rerun: bool = False,
 
     with tempfile.TemporaryDirectory(prefix="hil-bench-rt-") as tmp:
         try:
-            return run_config(run, target="vmcu", mode="realtime", baud=baud,
+            return run_config(run, target="vmcu", pacing="realtime", baud=baud,
                               out=Path(tmp) / "run", rerun=rerun, elf=elf).summary
         except RunError as e:  # its summary says why and holds what it measured till then
             path = Path(tmp) / "run" / SUMMARY_FILE
@@ -408,7 +408,7 @@ def bench_soak(minutes: float = 30.0) -> dict[str, Any]:
     with tempfile.TemporaryDirectory() as tmp:
         th.start()
         try:
-            res = run_config(run, target="vmcu", mode="realtime", out=Path(tmp) / "run")
+            res = run_config(run, target="vmcu", pacing="realtime", out=Path(tmp) / "run")
         finally:
             done.set()
         s = res.summary

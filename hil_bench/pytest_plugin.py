@@ -77,7 +77,7 @@ def hil_firmware(request: pytest.FixtureRequest) -> Path | None:
 def hil_run(request: pytest.FixtureRequest, tmp_path: Path, hil_firmware: Path | None,
             hil_scenario_mark: Any) -> Callable[..., Any]:
     """``hil_run(scenario=None, **overrides) -> hil_bench.Result``: one run on the chosen
-    target (--hil-target; vmcu in lockstep unless mode= says otherwise), into a run
+    target (--hil-target; vmcu in lockstep unless pacing= says otherwise), into a run
     directory of its own under the test's tmp_path. Without a scenario it runs the test's
     hil_scenario marker."""
     from hil_bench.api import run
@@ -93,7 +93,7 @@ def hil_run(request: pytest.FixtureRequest, tmp_path: Path, hil_firmware: Path |
             kw.update(hil_scenario_mark.kwargs)
         kw.update(overrides)
         if target != "sil":
-            kw.setdefault("mode", "lockstep")
+            kw.setdefault("pacing", "lockstep")
             kw.setdefault("elf", hil_firmware)
         kw.setdefault("baud", opts.hil_baud)
         out = tmp_path / f"run{len(runs) + 1}"

@@ -37,7 +37,7 @@ def test_out_writes_the_run_directory_the_cli_writes(tmp_path):
     ({"target": "sil", "faults": "drop=0.1"}, "--faults: link faults need a link"),
     ({"target": "vmcu", "faults": "drop=2"}, "faults: drop"),
     ({"target": "/dev/no-such-port"}, "serial port /dev/no-such-port does not exist"),
-    ({"mode": "fast"}, "--mode 'fast'"),
+    ({"pacing": "fast"}, "--mode 'fast': the pacing must be one of"),
     ({"baud": 0}, "--baud 0"),
     ({"delay": 99}, "--delay"),
     ({"controller": "pid"}, "--controller"),
@@ -53,7 +53,7 @@ def test_sil_and_hil_lockstep_over_a_lossy_link_give_the_same_bits():
     """One loop for both: the firmware in the virtual MCU, 1 % of the frames dropped each
     way (lockstep sends a lost SENSOR again), equals the host build of the core."""
     sil = hil_bench.run("push", target="sil", duration=2.0)
-    hil = hil_bench.run("push", target="vmcu", mode="lockstep", duration=2.0,
+    hil = hil_bench.run("push", target="vmcu", pacing="lockstep", duration=2.0,
                         faults="drop=0.01,seed=4")
     s = hil.summary
     print(f"\nresent {s['resent_frames']}, dropped {s['faults']}, cycles {s['fw_cycles']}")

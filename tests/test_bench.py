@@ -36,7 +36,7 @@ def lockstep_runs(tmp_path_factory, run_cli):
 
 def test_lockstep_run_stays_up_and_writes_a_complete_run_directory(lockstep_runs):
     run_dir, s, stdout = lockstep_runs[0]
-    assert s["target"] == "vmcu" and s["mode"] == "lockstep" and not s["fell"]
+    assert s["target"] == "vmcu" and s["pacing"] == "lockstep" and not s["fell"]
     assert s["steps"] == 500 and s["completed"] and s["deadline_misses"] == 0
     for key in ("rtt_ms", "lateness_us", "fw_cycles", "rtt_limit_ms", "crc_errors",
                 "dropped_frames", "baud", "rate_hz", "recording"):
@@ -100,7 +100,7 @@ def test_realtime_run_completes_and_reports_its_timing(tmp_path, run_cli):
                   "--json", str(tmp_path / "s.json"), timeout=120)
     assert res.returncode == 0, res.stderr
     s = json.loads((tmp_path / "s.json").read_text())
-    assert s["mode"] == "realtime" and s["steps"] == 300 and s["completed"]
+    assert s["pacing"] == "realtime" and s["steps"] == 300 and s["completed"]
     assert s["rtt_ms"]["p50"] is not None and s["rtt_ms"]["p50"] > 0.5 * s["rtt_limit_ms"]
     assert s["lateness_us"]["p50"] is not None
     print(f"\nreal time, 3 s: {s['deadline_misses']} misses, RTT p50 {s['rtt_ms']['p50']:.2f} "

@@ -195,7 +195,7 @@ def test_link_events_are_skipped_in_sil_and_refused_in_lockstep(tmp_path, run_cl
 
 def test_a_link_loss_in_real_time_engages_the_mcus_failsafe_in_time(tmp_path):
     path = scenario(tmp_path, LINK, name="link.toml")
-    res = hil_bench.run(str(path), target="vmcu", mode="realtime", out=tmp_path / "run",
+    res = hil_bench.run(str(path), target="vmcu", pacing="realtime", out=tmp_path / "run",
                         rerun=False)
     s, a = res.summary, res.arrays
     lost = np.flatnonzero(a["active_faults"] & 1 << LINK_BIT)

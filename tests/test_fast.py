@@ -118,7 +118,7 @@ def test_fast_500_in_lockstep_on_the_virtual_mcu_equals_sil(fast):
     from hil_bench.api import run_config
 
     cfg = dataclasses.replace(fast, scenario=dataclasses.replace(fast.scenario, duration_s=2.0))
-    hil = run_config(cfg, target="vmcu", mode="lockstep", rerun=False)
+    hil = run_config(cfg, target="vmcu", pacing="lockstep", rerun=False)
     sil = run_config(cfg)
     s = hil.summary
     assert s["completed"] and not s["fell"] and s["steps"] == 1000

@@ -43,7 +43,7 @@ def test_it_rides_through_a_gyro_bias_step_and_a_weak_motor(hil_run):
 def test_a_200_ms_link_loss_engages_the_failsafe_in_time(hil_run):
     # scripted.toml: a push, a gyro bias step, a weak motor, a 200 ms link loss at 5 s.
     # A link loss needs real time; a SIL run skips it and its failsafe expectation.
-    res = hil_run("scripted", mode="realtime", duration=6.0,
+    res = hil_run("scripted", pacing="realtime", duration=6.0,
                   expect={"fell": False, "failsafe_within_ms": {"le": 60.0},
                           "recovered_within_s": {"le": 1.5}})
     assert not [r for r in res.summary["expectations"] if r["result"] == "FAIL"], res.summary

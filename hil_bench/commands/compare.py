@@ -44,8 +44,8 @@ def differences(a: np.ndarray, b: np.ndarray) -> dict[str, float]:
 
 
 KINDS = (("sil", "sil", None), ("hil-lockstep", "vmcu", "lockstep"),
-         ("hil-realtime", "vmcu", "realtime"))  # (name, target, mode); sub-directory: mode
-SUBDIRS = tuple(mode or target for _, target, mode in KINDS)
+         ("hil-realtime", "vmcu", "realtime"))  # (name, target, pacing); sub-directory: pacing
+SUBDIRS = tuple(pacing or target for _, target, pacing in KINDS)
 
 
 def is_finished_compare(path: Path) -> bool:
@@ -65,12 +65,12 @@ def cmd_compare(args: argparse.Namespace) -> int:
     arrays: dict[str, np.ndarray] = {}
     runs: dict[str, dict[str, Any]] = {}
     with StopSignals():  # a signal ends the run under way and the comparison
-        for (name, target, mode), sub in zip(KINDS, SUBDIRS, strict=True):
-            res = run_config(run, target=target, mode=mode, out=out / sub)
+        for (name, target, pacing), sub in zip(KINDS, SUBDIRS, strict=True):
+            res = run_config(run, target=target, pacing=pacing, out=out / sub)
             s = res.summary
             arrays[name] = res.arrays
             runs[name] = {"deadline_misses": s.get("deadline_misses", 0), "fell": s["fell"],
-                          "lateness_us_p99": s["lateness_us"]["p99"] if mode else None,
+                          "lateness_us_p99": s["lateness_us"]["p99"] if pacing else None,
                           "recording": str(res.dir), "stopped_by": s["stopped_by"]}
             if s["stopped_by"]:
                 break

@@ -20,7 +20,7 @@ from hil_bench.errors import RunError, UserError
 from hil_bench.link.protocol import DEFAULT_BAUD, ErrorCode
 from hil_bench.records import write_json
 from hil_bench.rundir import Claimed, check_out_file, claim_run_dir, default_run_dir
-from hil_bench.runner.pacing import MODES
+from hil_bench.runner.pacing import PACINGS
 
 
 def register(sub: Any) -> None:
@@ -32,7 +32,8 @@ def register(sub: Any) -> None:
     target.add_argument("--port", help="serial port of a board running the firmware")
     p.add_argument("--baud", type=int, default=DEFAULT_BAUD,
                    help=f"link speed (default {DEFAULT_BAUD})")
-    p.add_argument("--mode", choices=MODES, default="realtime")
+    p.add_argument("--mode", dest="pacing", choices=PACINGS, default="realtime",
+                   help="the pacing: realtime (the default) or lockstep")
     p.add_argument("--faults", default=None,
                    help="inject link faults, e.g. drop=0.01,corrupt=0.001,seed=1 "
                         "(docs/protocol.md)")
@@ -62,7 +63,7 @@ def cmd_run(args: argparse.Namespace) -> int:
 
     cfg = load(args)
     target = args.port or "vmcu"
-    t = check_target(target, args.mode, args.baud, args.faults or cfg.faults)  # before work
+    t = check_target(target, args.pacing, args.baud, args.faults or cfg.faults)  # before work
     check_steps(cfg)
     check_outputs(args)
     out = claim_run_dir(args.out, args.force) if args.out else default_run_dir(cfg.name, t.kind)
@@ -77,7 +78,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     if args.dashboard:
         dashboard = subprocess.Popen([sys.executable, "-m", "hil_bench.viz.dashboard", str(out)])
     try:
-        res = run_config(cfg, target=target, mode=t.mode, baud=t.baud, faults=t.faults,
+        res = run_config(cfg, target=target, pacing=t.pacing, baud=t.baud, faults=t.faults,
                          out=Claimed(out), live_url=viewer.url if viewer else None,
                          status_line=not args.quiet)
     finally:

@@ -13,7 +13,7 @@ from __future__ import annotations
 import math
 import time
 
-MODES = ("realtime", "lockstep")  # a HIL run's pacing (the virtual MCU's time modes too)
+PACINGS = ("realtime", "lockstep")  # a run's pacing (the virtual MCU's time modes too)
 SPIN_S = 0.001  # sleep to this long before a deadline, then spin
 START_DELAY_S = 0.05  # from the pacer's start to the first step
 
@@ -67,8 +67,8 @@ class Realtime:
         self._missed = not ok
 
 
-def make_pacer(mode: str, period: float) -> Lockstep | Realtime:
-    return Realtime(period) if mode == "realtime" else Lockstep()
+def make_pacer(pacing: str, period: float) -> Lockstep | Realtime:
+    return Realtime(period) if pacing == "realtime" else Lockstep()
 
 
 def wait_until(deadline: float) -> None:

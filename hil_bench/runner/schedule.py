@@ -27,11 +27,11 @@ class _Push:
     what: str  # for errors: "[push]" or "events[i]"
 
 
-def check(cfg: RunConfig, target_kind: str, mode: str) -> None:
+def check(cfg: RunConfig, target_kind: str, pacing: str) -> None:
     """Problems of the events for this run, before any work (UserError: exit 2)."""
     sc = cfg.scenario
     for i, e in enumerate(sc.events):
-        if e.link is not None and target_kind != "sil" and mode == "lockstep":
+        if e.link is not None and target_kind != "sil" and pacing == "lockstep":
             raise UserError(f"{cfg.source}: events[{i}] (link at t = {e.t:g} s) needs real "
                             "time (--mode realtime): in lockstep the bench waits for every "
                             "answer, so a link loss never ends")

@@ -22,7 +22,7 @@ from hil_bench.link import FaultConfig, FaultyTransport, Link, open_transport
 from hil_bench.link.protocol import DEFAULT_BAUD
 from hil_bench.link.transport import Transport
 from hil_bench.runner.endpoints import CoreEndpoint, SerialEndpoint
-from hil_bench.runner.pacing import MODES
+from hil_bench.runner.pacing import PACINGS
 from hil_bench.scenario_io import write_resolved
 
 
@@ -31,19 +31,19 @@ class Target:
     """A checked target: ``kind`` "sil", "vmcu" or "serial" (a board at ``port``)."""
 
     kind: str
-    mode: str  # the pacer: "lockstep" or "realtime"
+    pacing: str  # the pacer: "lockstep" or "realtime"
     port: str = ""
     baud: int = DEFAULT_BAUD
     faults: FaultConfig | None = None
     elf: Path | None = None  # "vmcu": this firmware instead of ours built for the run
 
 
-def check_target(target: str, mode: str | None, baud: int,
+def check_target(target: str, pacing: str | None, baud: int,
                  faults: str | FaultConfig | None, elf: str | Path | None = None) -> Target:
     """The run's target and link options, checked before any work (UserError: exit 2)."""
     kind = target if target in ("sil", "vmcu") else "serial"
-    if mode is not None and mode not in MODES:
-        raise UserError(f"--mode {mode!r}: must be one of {', '.join(MODES)}")
+    if pacing is not None and pacing not in PACINGS:
+        raise UserError(f"--mode {pacing!r}: the pacing must be one of {', '.join(PACINGS)}")
     if isinstance(baud, bool) or not isinstance(baud, int) or baud <= 0:
         raise UserError(f"--baud {baud}: must be a positive number of bits per second")
     if isinstance(faults, str):
@@ -63,8 +63,8 @@ def check_target(target: str, mode: str | None, baud: int,
             raise UserError(f"ELF not found: {elf}")
     elif kind == "vmcu":
         check_usart_baud(baud)  # our firmware is built for it
-    default_mode = "lockstep" if kind == "sil" else "realtime"
-    return Target(kind, mode or default_mode, target if kind == "serial" else "", baud, faults,
+    default = "lockstep" if kind == "sil" else "realtime"
+    return Target(kind, pacing or default, target if kind == "serial" else "", baud, faults,
                   elf)
 
 
@@ -105,8 +105,8 @@ def open_endpoint(run: RunConfig, t: Target, stack: contextlib.ExitStack,
 
     elf = t.elf or firmware_for(run, t.baud)
     # lockstep: each SENSOR advances the MCU's clock by one period, as the plant's
-    step_ms = 1e3 / run.vehicle.sampling.rate_hz if t.mode == "lockstep" else None
-    mcu = stack.enter_context(VirtualMCU(elf, mode=t.mode, step_ms=step_ms))
+    step_ms = 1e3 / run.vehicle.sampling.rate_hz if t.pacing == "lockstep" else None
+    mcu = stack.enter_context(VirtualMCU(elf, mode=t.pacing, step_ms=step_ms))
     ep = _serial_endpoint(run, t, mcu.port, params, mcu.check, stack, wrap)
     return Opened(ep, {"elf": str(elf)}, mcu)
 
