@@ -1,12 +1,18 @@
 """The Python API: hil_bench.run, the function every run command wraps."""
 
+import inspect
 import json
 
 import numpy as np
 import pytest
+import serial
 
 import hil_bench
+from hil_bench.config import load_run
+from hil_bench.core import params_for_run
+from hil_bench.link import Link
 from hil_bench.records import COLUMNS, load_arrays
+from hil_bench.runner.endpoints import CoreEndpoint, Endpoint, SerialEndpoint
 
 TRAJECTORY = ["pitch", "speed", "x", "duty_l", "duty_r", "duty_act_l", "tau_cmd", "est_pitch",
               "h_hat", "gyro", "acc_x", "enc_l"]
@@ -60,3 +66,24 @@ def test_sil_and_hil_lockstep_over_a_lossy_link_give_the_same_bits():
     assert s["resent_frames"] > 0 and s["deadline_misses"] == 0
     for col in TRAJECTORY:
         assert np.array_equal(sil.arrays[col], hil.arrays[col]), col
+
+
+def test_both_endpoints_implement_every_member_of_the_endpoint_protocol():
+    """The loop, the events' schedule and the API call an endpoint only through Endpoint
+    (finish, firmware_info and the link events included): both kinds have each member,
+    each method with the protocol's parameters."""
+    core = CoreEndpoint(params_for_run(load_run("push")))
+    port = serial.serial_for_url("loop://", timeout=0)
+    try:
+        mcu = SerialEndpoint(Link(port), "loop://", "serial", 0.01)
+        methods = [n for n, v in vars(Endpoint).items() if callable(v) and n[0] != "_"]
+        assert {"finish", "firmware_info", "start_link_event", "end_link_event",
+                "check_alive"} <= set(methods)
+        for ep in (core, mcu):
+            assert isinstance(ep, Endpoint), type(ep)
+            for name in methods:
+                want = list(inspect.signature(getattr(Endpoint, name)).parameters)
+                got = list(inspect.signature(getattr(type(ep), name)).parameters)
+                assert got == want, (type(ep).__name__, name)
+    finally:
+        port.close()

@@ -7,6 +7,7 @@ dict by records.COLUMNS name), or None when no answer came by ``reply_by`` (None
 long as the controller needs). After a miss,
 ``held()`` gives what acts instead. ``CoreEndpoint`` is the host build of the C core,
 in-process; ``SerialEndpoint`` is an MCU over a serial link (the virtual MCU or a board).
+``Endpoint`` is that shape, as the loop, the events' schedule and the API use it.
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ import time
 import zlib
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol, runtime_checkable
 
 from hil_bench.core import Core, Params, params_hash
 from hil_bench.errors import RunError
@@ -45,10 +46,32 @@ DEAD_AFTER_S = 2.0  # real time: no ACTUATE for this long: the link is dead
 _STATUS_WIRE = wire_len(MsgType.STATUS)
 
 
+@runtime_checkable
+class Endpoint(Protocol):
+    """What answers the plant: the loop, the events' schedule and the API see only this."""
+
+    target: str  # "sil", "vmcu" or "serial"
+    port: str  # names the MCU in errors ("" for the in-process core)
+
+    def submit(self, k: int, frame: SensorFrame) -> float: ...
+    def collect(self, k: int, reply_by: float | None) -> dict[str, Any] | None: ...
+    def held(self) -> dict[str, Any]: ...
+    def check_alive(self) -> None: ...  # raises RunError when the MCU is known to be gone
+    def firmware_info(self) -> dict[str, Any]: ...  # firmware.json
+    def start_link_event(self, index: int, faults: FaultConfig) -> None: ...
+    def end_link_event(self) -> None: ...
+
+    def finish(self, ok: bool) -> tuple[dict[str, Any], RunError | None]:
+        """At the end of the run (``ok``: the link still works): the endpoint's figures
+        for the summary, and an error found on the way out."""
+        ...
+
+
 class CoreEndpoint:
     """The controller core's host build: it answers every sample at once."""
 
     target = "sil"
+    port = ""  # in-process: no port
 
     def __init__(self, params: Params) -> None:
         self.core = Core(params)
@@ -73,6 +96,16 @@ class CoreEndpoint:
 
     def held(self) -> dict[str, Any]:
         raise AssertionError("the core always answers")
+
+    def check_alive(self) -> None:
+        """In-process: alive while the bench is."""
+
+    # A SIL run has no link: schedule.build skips its link events.
+    def start_link_event(self, index: int, faults: FaultConfig) -> None:
+        raise AssertionError("a SIL run has no link")
+
+    def end_link_event(self) -> None:
+        raise AssertionError("a SIL run has no link")
 
     def firmware_info(self) -> dict[str, Any]:
         """What ran as the "firmware" of a SIL run: the host build of the controller core."""
@@ -109,7 +142,7 @@ class SerialEndpoint:
                  check_alive: Callable[[], None] | None = None,
                  faulty: FaultyTransport | None = None) -> None:
         self.link, self.port, self.target, self.period = link, port, target, period
-        self.check_alive = check_alive or (lambda: None)
+        self._check_alive = check_alive
         self.events = _McuEvents()
         self.faulty = faulty  # the fault injector under the link, for link events
         self._base_faults = faulty.config if faulty is not None else None
@@ -119,6 +152,11 @@ class SerialEndpoint:
         self._seq = 0
         self._sent = 0.0
         self._last = (0, 0)
+
+    def check_alive(self) -> None:
+        """Raise the MCU's own death (RunError) if it is known to be gone."""
+        if self._check_alive is not None:
+            self._check_alive()
 
     def handshake(self, params: Params, strict: bool = True) -> None:
         """HELLO, checked against the run's parameters (``strict``; else the protocol and

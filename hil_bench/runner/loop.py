@@ -22,21 +22,13 @@ import serial
 from hil_bench.errors import RunError
 from hil_bench.link.protocol import DUTY_FULL_SCALE
 from hil_bench.plant import Plant
-from hil_bench.plant.sensors import SensorFrame
 from hil_bench.records import Recording
 from hil_bench.runner import stop
+from hil_bench.runner.endpoints import Endpoint
 from hil_bench.runner.schedule import Actions
 from hil_bench.runner.stop import StopSignals
 
 STATUS_EVERY_S = 0.5
-
-
-class Endpoint(Protocol):
-    target: str
-
-    def submit(self, k: int, frame: SensorFrame) -> float: ...
-    def collect(self, k: int, reply_by: float | None) -> dict[str, Any] | None: ...
-    def held(self) -> dict[str, Any]: ...
 
 
 class Pacer(Protocol):
@@ -130,14 +122,12 @@ def run_loop(plant: Plant, endpoint: Endpoint, pacer: Pacer, recording: Recordin
 
 def failure(endpoint: Endpoint, e: Exception) -> RunError:
     """The error for an OSError under the loop; the MCU's own death says more, if known."""
-    port = getattr(endpoint, "port", None)
+    port = endpoint.port
     error = RunError(f"{port}: the link failed: {e}" if port else f"the run failed: {e}")
-    check_alive = getattr(endpoint, "check_alive", None)
-    if check_alive is not None:
-        try:
-            check_alive()
-        except RunError as dead:
-            error = dead
+    try:
+        endpoint.check_alive()
+    except RunError as dead:
+        error = dead
     return error
 
 

@@ -15,6 +15,7 @@ from hil_bench.config import RunConfig
 from hil_bench.errors import UserError
 from hil_bench.events import Event, sample_of, samples_of
 from hil_bench.plant import Plant
+from hil_bench.runner.endpoints import Endpoint
 
 Actions = dict[int, list[Callable[[], None]]]
 
@@ -64,7 +65,7 @@ def _period_start(t: float, rate: float) -> float:
     return int(t * rate + 1e-6) / rate
 
 
-def build(cfg: RunConfig, plant: Plant, endpoint: Any, target_kind: str
+def build(cfg: RunConfig, plant: Plant, endpoint: Endpoint, target_kind: str
           ) -> tuple[Actions, list[dict[str, Any]]]:
     """The loop's calls by sample, and one log entry per event."""
     rate, steps = cfg.vehicle.sampling.rate_hz, cfg.steps
@@ -97,7 +98,7 @@ def build(cfg: RunConfig, plant: Plant, endpoint: Any, target_kind: str
     return actions, log
 
 
-def _link(e: Event, i: int, k: int, end: int | None, plant: Plant, endpoint: Any,
+def _link(e: Event, i: int, k: int, end: int | None, plant: Plant, endpoint: Endpoint,
           at: Callable[[int, Callable[[], None]], None]) -> None:
     assert e.link is not None
     cfg = e.link.config

@@ -21,7 +21,7 @@ from hil_bench.errors import RunError, UserError
 from hil_bench.link import FaultConfig, FaultyTransport, Link, open_transport
 from hil_bench.link.protocol import DEFAULT_BAUD
 from hil_bench.link.transport import Transport
-from hil_bench.runner.endpoints import CoreEndpoint, SerialEndpoint
+from hil_bench.runner.endpoints import CoreEndpoint, Endpoint, SerialEndpoint
 from hil_bench.runner.pacing import PACINGS
 from hil_bench.scenario_io import write_resolved
 
@@ -83,7 +83,7 @@ class Opened:
     """A target made ready: its endpoint, what firmware.json adds for it, and the virtual
     MCU if one was started (its exit report is known once ``stack`` has closed)."""
 
-    endpoint: CoreEndpoint | SerialEndpoint
+    endpoint: Endpoint
     firmware_extra: dict[str, Any]
     vmcu: Any = None
 
