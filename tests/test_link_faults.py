@@ -75,6 +75,11 @@ def test_bad_table_values() -> None:
         FaultConfig.from_dict({"delay": "0.1:3", "delay_ms": 4})
     with pytest.raises(ValueError, match="unknown key 'faults'"):
         FaultConfig.from_dict({"faults": 1})
+    # an integer key is an integer: a TOML float is refused, not truncated
+    with pytest.raises(ValueError, match=r"seed=1\.5: seed must be an integer"):
+        FaultConfig.from_dict({"seed": 1.5})
+    with pytest.raises(ValueError, match=r"garbage_max=16\.5: garbage_max must be an integer"):
+        FaultConfig.from_dict({"garbage": 0.1, "garbage_max": 16.5})
 
 
 # ---- behaviour -------------------------------------------------------------------------

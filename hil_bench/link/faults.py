@@ -23,31 +23,40 @@ As a string: comma-separated key=value, e.g.
 
 from __future__ import annotations
 
+import dataclasses
 import heapq
 import random
 import time
+import typing
 from collections.abc import Callable, Mapping
 from dataclasses import asdict, dataclass, field
+from typing import Any
 
 from hil_bench.link.protocol import MAX_WIRE
 from hil_bench.link.transport import Transport, read_available
+from hil_bench.schema import ConfigError, check_value, p
 
 DIRECTIONS = ("tx", "rx", "both")
-_KEYS = ("drop", "corrupt", "dup", "delay", "delay_ms", "garbage", "garbage_max", "seed", "dir")
 _MAX_GARBAGE = 1024
+
+
+def _probability() -> Any:
+    return p(0.0, lo=0.0, hi=1.0)
 
 
 @dataclass(frozen=True, slots=True)
 class FaultConfig:
-    drop: float = 0.0
-    corrupt: float = 0.0  # per byte
-    dup: float = 0.0
-    delay: float = 0.0
-    delay_ms: float = 10.0
-    garbage: float = 0.0
-    garbage_max: int = 16
-    seed: int = 0
-    direction: str = "both"
+    """The faults to inject; each field's type and range checked by hil_bench.schema."""
+
+    drop: float = _probability()
+    corrupt: float = _probability()  # per byte
+    dup: float = _probability()
+    delay: float = _probability()
+    delay_ms: float = p(10.0, lo=0.0, hi=60_000.0)
+    garbage: float = _probability()
+    garbage_max: int = p(16, lo=1, hi=_MAX_GARBAGE)
+    seed: int = p(0)
+    direction: str = p("both", choices=DIRECTIONS)  # the key "dir"
 
     @property
     def active(self) -> bool:
@@ -76,30 +85,8 @@ class FaultConfig:
         unknown = [k for k in table if k not in _KEYS]
         if unknown:
             raise ValueError(f"faults: unknown key {unknown[0]!r} (known: {', '.join(_KEYS)})")
-        kw: dict[str, object] = {}
-        for key in ("drop", "corrupt", "dup"):
-            if key in table:
-                kw[key] = _probability(key, table[key])
-        for key, extra, conv in (("delay", "delay_ms", _ms), ("garbage", "garbage_max", _burst)):
-            if key in table:
-                value = table[key]
-                if isinstance(value, str) and ":" in value:
-                    p, _, x = value.partition(":")
-                    kw[key] = _probability(key, p, shown=value)
-                    kw[extra] = conv(key, x, shown=value)
-                else:
-                    kw[key] = _probability(key, value)
-            if extra in table:
-                if extra in kw:
-                    raise ValueError(f"faults: {extra} given twice ({key}={table[key]!r})")
-                kw[extra] = conv(extra, table[extra])
-        if "seed" in table:
-            kw["seed"] = _integer("seed", table["seed"])
-        if "dir" in table:
-            d = table["dir"]
-            if d not in DIRECTIONS:
-                raise ValueError(f"faults: dir={d!r}: expected tx, rx or both")
-            kw["direction"] = d
+        kw = {_FIELD_OF.get(key, key): _checked(key, value, written)
+              for key, value, written in _split_pairs(table)}
         return cls(**kw)  # type: ignore[arg-type]
 
     def as_table(self) -> dict[str, object]:
@@ -117,47 +104,48 @@ class FaultConfig:
         )
 
 
-def _number(key: str, value: object, shown: object) -> float:
-    if isinstance(value, bool):
-        raise ValueError(f"faults: {key}={shown!r}: expected a number")
+_FIELD_OF = {"dir": "direction"}  # a table key whose field has another name
+_FIELDS = {f.name: f for f in dataclasses.fields(FaultConfig)}
+_TYPES = typing.get_type_hints(FaultConfig)
+_KEYS = tuple({v: k for k, v in _FIELD_OF.items()}.get(n, n) for n in _FIELDS)
+_PAIRS = {"delay": "delay_ms", "garbage": "garbage_max"}  # "P:N" sets both
+
+
+def _split_pairs(table: Mapping[str, object]) -> list[tuple[str, object, str]]:
+    """(key, value, what the user wrote: "delay='0.1:3'") for every key, a "P:N" value of
+    delay or garbage split into its two keys."""
+    out: list[tuple[str, object, str]] = []
+    for key, value in table.items():
+        extra = _PAIRS.get(key)
+        if extra is not None and isinstance(value, str) and ":" in value:
+            if extra in table:
+                raise ValueError(f"faults: {extra} given twice ({key}={value!r})")
+            prob, _, n = value.partition(":")
+            out += [(key, prob, f"{key}={value!r}"), (extra, n, f"{key}={value!r}")]
+        else:
+            out.append((key, value, f"{key}={value!r}"))
+    return out
+
+
+def _checked(key: str, value: object, written: str) -> object:
+    """``value`` of table key ``key`` checked against its field (hil_bench.schema); the
+    error starts with what the user wrote: "faults: drop='2': drop = 2.0 is out of ..."."""
+    name = _FIELD_OF.get(key, key)
+    typ = _TYPES[name]
+    if isinstance(value, str) and typ is not str:
+        value = _from_text(value, typ)
     try:
-        return float(value)  # type: ignore[arg-type]
-    except (TypeError, ValueError):
-        raise ValueError(f"faults: {key}={shown!r}: expected a number") from None
+        return check_value(value, typ, dict(_FIELDS[name].metadata), key)
+    except ConfigError as e:
+        raise ValueError(f"faults: {written}: {e}") from None
 
 
-def _probability(key: str, value: object, shown: object = None) -> float:
-    shown = value if shown is None else shown
-    p = _number(key, value, shown)
-    if not 0.0 <= p <= 1.0:
-        raise ValueError(f"faults: {key}={shown!r}: expected a probability in [0, 1]")
-    return p
-
-
-def _ms(key: str, value: object, shown: object = None) -> float:
-    shown = value if shown is None else shown
-    ms = _number(key, value, shown)
-    if not 0.0 <= ms <= 60_000.0:
-        raise ValueError(f"faults: {key}={shown!r}: delay must be 0..60000 ms")
-    return ms
-
-
-def _integer(key: str, value: object, shown: object = None) -> int:
-    shown = value if shown is None else shown
-    if isinstance(value, bool):
-        raise ValueError(f"faults: {key}={shown!r}: expected an integer")
+def _from_text(text: str, typ: type) -> object:
+    """The CLI's text as a number of ``typ``; unchanged if it is none (the check says so)."""
     try:
-        return int(value)  # type: ignore[call-overload]
-    except (TypeError, ValueError):
-        raise ValueError(f"faults: {key}={shown!r}: expected an integer") from None
-
-
-def _burst(key: str, value: object, shown: object = None) -> int:
-    shown = value if shown is None else shown
-    n = _integer(key, value, shown)
-    if not 1 <= n <= _MAX_GARBAGE:
-        raise ValueError(f"faults: {key}={shown!r}: burst length must be 1..{_MAX_GARBAGE}")
-    return n
+        return typ(text)
+    except ValueError:
+        return text
 
 
 @dataclass(slots=True)
