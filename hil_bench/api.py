@@ -1,4 +1,4 @@
-"""The Python API: one function runs one experiment; the CLI commands are thin wrappers.
+"""The Python API: one function runs one experiment; the run commands are thin wrappers.
 
     import hil_bench
     res = hil_bench.run("paper-delay2", target="sil", duration=2.0, seed=1)
