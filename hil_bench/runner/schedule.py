@@ -15,6 +15,7 @@ from hil_bench.config import RunConfig
 from hil_bench.errors import UserError
 from hil_bench.events import Event, sample_of, samples_of
 from hil_bench.plant import Plant
+from hil_bench.runner.endpoints import Endpoint
 
 Actions = dict[int, list[Callable[[], None]]]
 
@@ -27,11 +28,11 @@ class _Push:
     what: str  # for errors: "[push]" or "events[i]"
 
 
-def check(cfg: RunConfig, target_kind: str, mode: str) -> None:
+def check(cfg: RunConfig, target_kind: str, pacing: str) -> None:
     """Problems of the events for this run, before any work (UserError: exit 2)."""
     sc = cfg.scenario
     for i, e in enumerate(sc.events):
-        if e.link is not None and target_kind != "sil" and mode == "lockstep":
+        if e.link is not None and target_kind != "sil" and pacing == "lockstep":
             raise UserError(f"{cfg.source}: events[{i}] (link at t = {e.t:g} s) needs real "
                             "time (--mode realtime): in lockstep the bench waits for every "
                             "answer, so a link loss never ends")
@@ -64,7 +65,7 @@ def _period_start(t: float, rate: float) -> float:
     return int(t * rate + 1e-6) / rate
 
 
-def build(cfg: RunConfig, plant: Plant, endpoint: Any, target_kind: str
+def build(cfg: RunConfig, plant: Plant, endpoint: Endpoint, target_kind: str
           ) -> tuple[Actions, list[dict[str, Any]]]:
     """The loop's calls by sample, and one log entry per event."""
     rate, steps = cfg.vehicle.sampling.rate_hz, cfg.steps
@@ -97,7 +98,7 @@ def build(cfg: RunConfig, plant: Plant, endpoint: Any, target_kind: str
     return actions, log
 
 
-def _link(e: Event, i: int, k: int, end: int | None, plant: Plant, endpoint: Any,
+def _link(e: Event, i: int, k: int, end: int | None, plant: Plant, endpoint: Endpoint,
           at: Callable[[int, Callable[[], None]], None]) -> None:
     assert e.link is not None
     cfg = e.link.config
