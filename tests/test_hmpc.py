@@ -37,7 +37,7 @@ def test_a_virtual_mcu_run_designs_its_qp_once(monkeypatch):
 
     monkeypatch.setattr(hmpc, "design", counted)
     res = run_config(load_run("paper-delay2", controller="hmpc", duration_s=0.3),
-                     target="vmcu", mode="lockstep", rerun=False)
+                     target="vmcu", pacing="lockstep", rerun=False)
     assert res.summary["completed"] and res.summary["steps"] == 30
     assert len(designs) == 1
 
@@ -204,7 +204,7 @@ def test_hmpc_tdc_in_lockstep_on_the_virtual_mcu_equals_sil():
     if shutil.which("avr-gcc") is None:
         pytest.skip("avr-gcc not installed")
     run = pushed("hmpc+tdc", 120.0, duration=3.0)
-    hil = run_config(run, target="vmcu", mode="lockstep", rerun=False)
+    hil = run_config(run, target="vmcu", pacing="lockstep", rerun=False)
     sil = run_config(run)
     s = hil.summary
     assert s["completed"] and not s["fell"] and s["deadline_misses"] == 0
