@@ -1,10 +1,19 @@
-"""``hil-bench sweep``'s work: check the spec and the output directory, skip the points
-already in its results (resume), run the rest on Dask, write the sweep's summary."""
+"""``hil-bench sweep``'s work: check the spec, the workers or the scheduler's address and
+the output directory, own the directory (a lock), skip the points already in its results
+(resume), run the rest on Dask, write the sweep's summary.
+
+Nothing is written before the cluster is up: a sweep that ends with a user error (exit 2)
+takes back the directory and lock file it created, and a stop signal at any point writes
+what there is (the results so far, the summary with stopped_by)."""
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import os
 import time
+from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -13,32 +22,118 @@ from hil_bench.records import write_json
 from hil_bench.rundir import RUNS_DIR, write_text
 from hil_bench.runner import stop
 from hil_bench.runner.stop import StopSignals
-from hil_bench.sweep.engine import Progress, compute
+from hil_bench.sweep.cluster import Stopped, check_address, check_workers, dask_client
+from hil_bench.sweep.engine import Computed, Progress, compute_on
 from hil_bench.sweep.results import JOURNAL_DIR, RESULTS_FILE, ResultStore
-from hil_bench.sweep.spec import Spec, load_spec, points
+from hil_bench.sweep.spec import Point, Spec, load_spec, points
 
-SWEEP_FILES = {RESULTS_FILE, "summary.json", "spec.toml", "points", JOURNAL_DIR}
+LOCK_FILE = ".lock"  # held (flock) by the sweep that owns the directory; never deleted
+SWEEP_FILES = {RESULTS_FILE, "summary.json", "spec.toml", "points", JOURNAL_DIR, LOCK_FILE}
+# Files written whole go to ".<name>.<...>.tmp" first (rundir.write_text, ResultStore): a
+# killed sweep can leave one, which the directory's next owner deletes.
+TMP_OF = tuple(f".{name}." for name in ("results.parquet", "summary.json", "spec.toml"))
 
 
-def sweep_dir(spec: Spec, out: Path | None, resume: bool) -> Path:
-    """DIR (default runs/sweep-<spec name>): new, or a sweep directory of the same spec."""
+def sweep_dir(spec: Spec, out: Path | None) -> Path:
+    """DIR (default runs/sweep-<spec name>), not yet created."""
     d = out if out is not None else RUNS_DIR / f"sweep-{spec.path.stem}"
     if d.exists() and not d.is_dir():
         raise UserError(f"--out {d}: exists and is not a directory")
-    if d.is_dir():
-        extra = {p.name for p in d.iterdir()} - SWEEP_FILES
-        if extra:
-            raise UserError(f"--out {d}: holds files that are not a sweep's "
-                            f"({sorted(extra)[0]}, ...): give another directory")
-        old = d / "spec.toml"
-        if resume and old.exists() and old.read_text() != spec.path.read_text():
-            raise UserError(f"--out {d}: holds the results of another spec: give another "
-                            "directory, or --no-resume to replace them")
+    return d
+
+
+@dataclass
+class Claim:
+    """A sweep directory this sweep owns, and what it created to own it."""
+
+    path: Path
+    created: Path | None  # the outermost directory created (``path`` or a parent)
+    lock: Path | None  # the lock file, when this sweep created it
+
+    def take_back(self) -> None:
+        """Remove the lock file and the directories this sweep created (when empty)."""
+        if self.lock is not None:
+            self.lock.unlink(missing_ok=True)
+        if self.created is None:
+            return
+        for p in (self.path, *self.path.parents):
+            with contextlib.suppress(OSError):
+                p.rmdir()
+            if p == self.created:
+                break
+
+
+@contextlib.contextmanager
+def owned(d: Path, spec: Spec, resume: bool) -> Iterator[Claim]:
+    """``d`` created if missing and locked for this sweep alone (a second sweep into it is
+    refused at once); on a user error (exit 2) what this created is taken back."""
+    created = _first_missing(d)
     try:
         d.mkdir(parents=True, exist_ok=True)
     except OSError as e:
         raise UserError(f"--out {d}: cannot create it: {e.strerror}") from None
-    return d
+    lock = d / LOCK_FILE
+    claim = Claim(d, created, None if lock.exists() else lock)
+    try:
+        with _locked(lock, d):
+            _check_contents(d, spec, resume)
+            yield claim
+    except UserError as e:
+        if e.code == 2:
+            claim.take_back()
+        raise
+
+
+def _first_missing(d: Path) -> Path | None:
+    """The outermost directory of ``d`` (itself or a parent) that does not exist yet."""
+    missing = None
+    for p in (d, *d.parents):
+        if p.exists():
+            break
+        missing = p
+    return missing
+
+
+@contextlib.contextmanager
+def _locked(lock: Path, d: Path) -> Iterator[None]:
+    """An exclusive flock on ``lock``, not waited for: another sweep holds it or we do."""
+    try:
+        fh = open(lock, "a+")  # noqa: SIM115 - closed below, after the lock's whole life
+    except OSError as e:
+        raise UserError(f"--out {d}: cannot write there: {e.strerror}") from None
+    try:
+        try:
+            fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            fh.seek(0)
+            pid = fh.read().strip() or "?"
+            raise UserError(f"--out {d}: another sweep (pid {pid}) is writing there: wait "
+                            "for it, or give another --out") from None
+        fh.truncate(0)
+        fh.write(f"{os.getpid()}\n")
+        fh.flush()
+        yield
+    finally:
+        fh.close()  # releases the lock
+
+
+def _check_contents(d: Path, spec: Spec, resume: bool) -> None:
+    """A sweep directory of this spec (or, with --no-resume, of any): nothing else's.
+    Temporary files a killed sweep left are deleted (the lock says no one writes them)."""
+    names = set()
+    for p in d.iterdir():
+        if p.name.startswith(TMP_OF) and p.name.endswith(".tmp"):
+            p.unlink(missing_ok=True)
+        else:
+            names.add(p.name)
+    extra = names - SWEEP_FILES
+    if extra:
+        raise UserError(f"--out {d}: holds files that are not a sweep's "
+                        f"({sorted(extra)[0]}, ...): give another directory")
+    old = d / "spec.toml"
+    if resume and old.exists() and old.read_text() != spec.path.read_text():
+        raise UserError(f"--out {d}: holds the results of another spec: give another "
+                        "directory, or --no-resume to replace them")
 
 
 def run_sweep(spec_path: Path, *, workers: int | None = None, scheduler: str | None = None,
@@ -47,28 +142,50 @@ def run_sweep(spec_path: Path, *, workers: int | None = None, scheduler: str | N
     """The sweep of the spec at ``spec_path``; returns its summary (also DIR/summary.json)."""
     spec = load_spec(spec_path)
     todo_all = points(spec)  # every point's configuration checked before any work
-    if workers is not None and workers < 1:
-        raise UserError(f"--workers {workers}: must be at least 1")
-    workers = workers or os.cpu_count() or 1
-    d = sweep_dir(spec, out, resume)
-    write_text(d / "spec.toml", spec.path.read_text())
-    store = ResultStore(d / RESULTS_FILE)
-    if not resume:
-        store.clear()
-    done = store.point_ids()
-    todo = [p for p in todo_all if p.point_id not in done]
-    progress = Progress(len(todo), (*spec.grid, "seed"))
+    if scheduler is None:
+        workers = check_workers(workers)
+    else:
+        check_address(scheduler)
+    d = sweep_dir(spec, out)
     t_start = time.monotonic()
-    with StopSignals():
-        c = compute(todo, spec.target, store, progress, workers=workers, scheduler=scheduler,
-                    record=d / "points" if record else None)
-    wall = c.wall_s
-    summary = {"points": len(todo_all), "computed": progress.done,
-               "skipped": len(todo_all) - len(todo), "failed": progress.failed,
-               "wall_s": wall, "total_s": time.monotonic() - t_start, "workers": c.workers,
-               "engine": "dask", "scheduler": c.scheduler,
-               "points_per_s": progress.done / wall if wall > 0 else None,
-               "steps_per_s": c.steps / wall if wall > 0 else None, "target": spec.target,
-               "results": str(d / RESULTS_FILE), "stopped_by": stop.requested()}
-    write_json(d / "summary.json", summary)
+    with StopSignals(), owned(d, spec, resume) as claim:
+        store = ResultStore(d / RESULTS_FILE) if resume else None  # damaged: refused
+        done = store.point_ids() if store is not None else set()
+        todo = [p for p in todo_all if p.point_id not in done]
+        progress = Progress(len(todo), (*spec.grid, "seed"))
+        c = Computed(0, scheduler, workers or 0, 0.0)
+        started = False
+        try:
+            if todo:
+                with dask_client(workers, scheduler) as client:
+                    store, started = _start(d, spec, store), True
+                    c = compute_on(client, todo, spec.target, store, progress,
+                                   d / "points" if record else None)
+            else:
+                store, started = _start(d, spec, store), True
+        except Stopped:  # a signal while the cluster started: nothing written if not begun
+            if not started:
+                claim.take_back()
+        summary = _summary(todo_all, todo, progress, c, t_start, spec, d)
+        if started:
+            write_json(d / "summary.json", summary)
     return summary
+
+
+def _start(d: Path, spec: Spec, store: ResultStore | None) -> ResultStore:
+    """The sweep's first writes, once its cluster is up: its spec, and with --no-resume
+    (``store`` None) the old results deleted."""
+    write_text(d / "spec.toml", spec.path.read_text())
+    return store if store is not None else ResultStore(d / RESULTS_FILE, load=False)
+
+
+def _summary(todo_all: list[Point], todo: list[Point], progress: Progress, c: Computed,
+             t_start: float, spec: Spec, d: Path) -> dict[str, Any]:
+    wall = c.wall_s
+    return {"points": len(todo_all), "computed": progress.done,
+            "skipped": len(todo_all) - len(todo), "failed": progress.failed,
+            "wall_s": wall, "total_s": time.monotonic() - t_start, "workers": c.workers,
+            "engine": "dask", "scheduler": c.scheduler,
+            "points_per_s": progress.done / wall if wall > 0 else None,
+            "steps_per_s": c.steps / wall if wall > 0 else None, "target": spec.target,
+            "results": str(d / RESULTS_FILE), "stopped_by": stop.requested()}

@@ -1,22 +1,22 @@
-"""Running a sweep's points on Dask: a LocalCluster of worker processes on 127.0.0.1 (the
-default), or an existing scheduler by its address. Points go to the workers in batches of
-about BATCH_S of work each (a task per point would be overhead-bound), and each finished
-batch is appended to the results at once."""
+"""Running a sweep's points on Dask (the cluster: hil_bench.sweep.cluster). Points go to
+the workers in batches of about BATCH_S of work each (a task per point would be
+overhead-bound), and each finished batch is appended to the results at once. Waiting for
+batches wakes up every POLL_S: a stop signal cancels what has not started, and a cluster
+left without workers says so and gives up after NO_WORKER_S."""
 
 from __future__ import annotations
 
-import contextlib
-import logging
 import math
+import queue
 import sys
 import time
-from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from hil_bench.errors import UserError
+from hil_bench.errors import RunError
 from hil_bench.runner import stop
+from hil_bench.sweep.cluster import NO_WORKER_S, POLL_S, Stopped, dask_client
 from hil_bench.sweep.results import ResultStore, row
 from hil_bench.sweep.spec import Point
 
@@ -59,35 +59,6 @@ def batches(points: list[Point], target: str, workers: int) -> list[list[Point]]
     return [points[i : i + per] for i in range(0, len(points), per)]
 
 
-@contextlib.contextmanager
-def dask_client(workers: int, scheduler: str | None) -> Iterator[Any]:
-    """A client of ``scheduler``, or of a LocalCluster of ``workers`` processes it starts
-    and stops (no dashboard, 127.0.0.1 only)."""
-    import dask
-    from distributed import Client, LocalCluster
-
-    if scheduler is not None:
-        try:
-            client = Client(scheduler, timeout=10)
-        except (OSError, TimeoutError) as e:
-            raise UserError(f"--scheduler {scheduler}: cannot connect: {e}") from None
-        with client:
-            try:
-                client.wait_for_workers(1, timeout=60)
-            except TimeoutError:
-                raise UserError(f"--scheduler {scheduler}: no worker joined within 60 s"
-                                ) from None
-            yield client
-        return
-    # Dask's statistical profiler samples the worker's stacks every 10 ms; with the GIL held
-    # by a point's loop it halves the worker's speed here, and nobody looks at its profile.
-    with dask.config.set({"distributed.worker.profile.enabled": False}), LocalCluster(
-            n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
-            dashboard_address=None, silence_logs=logging.ERROR) as cluster, Client(
-            cluster) as client:
-        yield client
-
-
 @dataclass
 class Progress:
     """Points done / failed, the rate and the time left, on one line of stderr."""
@@ -119,18 +90,70 @@ class Progress:
                   flush=True)
 
 
+class _Finished:
+    """Futures as they finish, waited for POLL_S at a time so that a stop signal is seen
+    within POLL_S, and a cluster left without workers is seen too (one line when it
+    happens, a RunError after NO_WORKER_S)."""
+
+    def __init__(self, client: Any, futures: list[Any]) -> None:
+        self.client = client
+        self.queue: queue.SimpleQueue[Any] = queue.SimpleQueue()
+        for f in futures:
+            f.add_done_callback(self.queue.put)  # called from Dask's callback thread
+        self.alone_since: float | None = None
+
+    def next(self) -> Any | None:
+        """The next future to finish; None when a stop signal came."""
+        while not stop.requested():
+            try:
+                return self.queue.get(timeout=POLL_S)
+            except queue.Empty:
+                self._check_workers()
+        return None
+
+    def _check_workers(self) -> None:
+        try:
+            n = self.client.scheduler_info(n_workers=0)["n_workers"]
+        except Exception:  # noqa: BLE001 - a scheduler that does not answer has no worker
+            n = 0
+        now = time.monotonic()
+        if n:
+            self.alone_since = None
+        elif self.alone_since is None:
+            self.alone_since = now
+            print(f"\nsweep: no worker is left; waiting up to {NO_WORKER_S:g} s for one to "
+                  "join (Ctrl-C stops)", file=sys.stderr, flush=True)
+        elif now - self.alone_since >= NO_WORKER_S:
+            raise RunError(f"sweep: no worker for {NO_WORKER_S:g} s: stopped with what is "
+                           "finished (run the sweep again to compute the rest)")
+
+
+def warm_up_workers(client: Any) -> None:
+    """warm_up on every worker, waited for as _Finished waits; Stopped on a stop signal."""
+    workers = list(client.scheduler_info()["workers"])
+    futures = [client.submit(warm_up, workers=[w], allow_other_workers=True, pure=False)
+               for w in workers]
+    finished = _Finished(client, futures)
+    for _ in futures:
+        fut = finished.next()
+        if fut is None:
+            client.cancel(futures)
+            raise Stopped(stop.requested())
+        fut.result()  # a worker that cannot load the core: its error, one line
+
+
 def run_points(client: Any, todo: list[Point], target: str, store: ResultStore,
                record: Path | None, progress: Progress) -> int:
     """Run ``todo`` on ``client``'s workers, appending rows as batches finish; returns the
     plant steps computed. A stop signal cancels what has not started."""
-    from distributed import as_completed
-
-    workers = max(1, len(client.scheduler_info().get("workers", {})))
+    workers = max(1, client.scheduler_info(n_workers=0)["n_workers"])
     futures = {client.submit(run_batch, b, target, None if record is None else str(record),
                              pure=False): b for b in batches(todo, target, workers)}
+    finished = _Finished(client, list(futures))
     steps = 0
-    for fut in as_completed(futures):
-        if stop.requested():
+    for _ in range(len(futures)):
+        fut = finished.next()
+        if fut is None:
             client.cancel(list(futures))
             break
         try:
@@ -153,21 +176,26 @@ class Computed:
 
 
 def compute(todo: list[Point], target: str, store: ResultStore, progress: Progress, *,
-            workers: int, scheduler: str | None = None, record: Path | None = None
+            workers: int | None, scheduler: str | None = None, record: Path | None = None
             ) -> Computed:
     """``todo`` on a cluster (a LocalCluster of ``workers``, or ``scheduler``'s), every
     finished batch appended to ``store``, which is compacted at the end however it ends."""
     if not todo:
-        return Computed(0, scheduler, workers, 0.0)
+        return Computed(0, scheduler, workers or 0, 0.0)
     with dask_client(workers, scheduler) as client:
-        address = client.scheduler.address
-        workers = len(client.scheduler_info()["workers"])
-        client.run(warm_up)
-        t0 = progress.t0 = time.monotonic()
-        try:
-            steps = run_points(client, todo, target, store, record, progress)
-        finally:
-            store.compact()
-        wall = time.monotonic() - t0
+        return compute_on(client, todo, target, store, progress, record)
+
+
+def compute_on(client: Any, todo: list[Point], target: str, store: ResultStore,
+               progress: Progress, record: Path | None = None) -> Computed:
+    """``todo`` on ``client``'s cluster, as compute() does."""
+    address = client.scheduler.address
+    workers = client.scheduler_info(n_workers=0)["n_workers"]
+    warm_up_workers(client)
+    t0 = progress.t0 = time.monotonic()
+    try:
+        steps = run_points(client, todo, target, store, record, progress)
+    finally:
+        store.compact()
     print(file=sys.stderr)
-    return Computed(steps, address, workers, wall)
+    return Computed(steps, address, workers, time.monotonic() - t0)

@@ -44,16 +44,36 @@ def row(p: Point, summary: dict[str, Any] | None, error: str = "") -> dict[str, 
             for k, v in out.items()}
 
 
+def read_part(path: Path) -> pa.Table:
+    """results.parquet or a journal part; a damaged one (cut short, overwritten) is refused
+    whole, naming it: nothing is dropped or rewritten until the user has looked at it."""
+    try:
+        return pq.read_table(path)
+    except (pa.ArrowException, OSError) as e:
+        raise StorageError(f"{path}: damaged ({e}): move it out of the sweep's directory "
+                           "(its points are then computed again), or give --no-resume"
+                           ) from None
+
+
 class ResultStore:
-    def __init__(self, path: Path) -> None:
+    def __init__(self, path: Path, load: bool = True) -> None:
+        """The results at ``path`` and its journal; with ``load`` False, an empty store
+        (what was there is deleted)."""
         self.path = path
         self.journal = path.parent / JOURNAL_DIR
-        self.table: pa.Table | None = pq.read_table(path) if path.exists() else None
-        self._parts: list[Path] = sorted(self.journal.glob("part-*.parquet"))
-        for part in self._parts:  # a killed sweep's batches
-            self._add(pq.read_table(part))
+        self.table: pa.Table | None = None
+        self._parts: list[Path] = []
         self._last = -COMPACT_S  # the first batch goes straight into the file
-        if self._parts:
+        if not load:
+            self.clear()
+            return
+        if path.exists():
+            self.table = read_part(path)
+        parts = sorted(self.journal.glob("part-*.parquet"))
+        for part in parts:  # a killed sweep's batches
+            self._add(read_part(part))
+        self._parts = parts
+        if parts:
             self.compact()
 
     def point_ids(self) -> set[str]:

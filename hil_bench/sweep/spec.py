@@ -13,7 +13,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from hil_bench.config import ConfigError, RunConfig, apply_values, load_run
+from hil_bench.config import ConfigError, RunConfig, apply_values, load_run, section_of
 from hil_bench.errors import UserError
 
 TARGETS = ("sil", "vmcu")
@@ -115,7 +115,40 @@ def _grid(path: Path, grid: dict[str, Any]) -> dict[str, list[Any]]:
             raise UserError(f"{path}: key 'grid.{key}' must be a non-empty list of values")
         if any(isinstance(v, dict | list) for v in values):
             raise UserError(f"{path}: key 'grid.{key}': values must be scalars")
+        _check_distinct(path, key, values)
+    _check_targets(path, grid)
     return dict(grid)
+
+
+def _check_distinct(path: Path, key: str, values: list[Any]) -> None:
+    """A value given twice would be two rows of one point (the same point_id)."""
+    for i, v in enumerate(values):
+        if any(_kind(v) == _kind(w) and v == w for w in values[:i]):
+            raise UserError(f"{path}: key 'grid.{key}' repeats the value {v!r}: give each "
+                            "value once")
+
+
+def _kind(v: Any) -> type | str:
+    """1 and 1.0 are one number; True is not 1."""
+    return "number" if isinstance(v, int | float) and not isinstance(v, bool) else type(v)
+
+
+def _check_targets(path: Path, grid: dict[str, Any]) -> None:
+    """Two keys naming one value (``controller`` and ``controller.mode``, ``body.M`` and
+    ``vehicle.body.M``, ``events.1.x`` and ``events.01.x``) would set it twice, the last
+    one winning while the row shows both: refused."""
+    seen: dict[tuple[str, str], str] = {}
+    for key in grid:
+        try:
+            section, dotted = section_of(key)
+        except ConfigError as e:
+            raise UserError(f"{path} [grid]: {e}") from None
+        target = (section, ".".join(str(int(p)) if p.isdigit() else p
+                                    for p in dotted.split(".")))
+        if target in seen:
+            raise UserError(f"{path}: keys 'grid.{seen[target]}' and 'grid.{key}' set the "
+                            f"same value ({section} {target[1]}): give one of them")
+        seen[target] = key
 
 
 def points(spec: Spec) -> list[Point]:
