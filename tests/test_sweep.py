@@ -3,13 +3,21 @@ sweep completes every point once, failures are rows, an existing scheduler, bad 
 
 from __future__ import annotations
 
+import contextlib
+import http.server
 import json
+import os
+import shutil
 import signal
+import socket
 import subprocess
 import sys
+import threading
 import time
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
+import psutil
 import pyarrow.parquet as pq
 import pytest
 
@@ -38,6 +46,90 @@ def write_spec(tmp_path: Path, duration: float = 2.0, name: str = "small") -> Pa
 def sweep(*args: str, cwd: Path, timeout: float = 300) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "hil_bench", "sweep", *args], cwd=cwd,
                           capture_output=True, text=True, timeout=timeout)
+
+
+def wait_until(what: str, ok: Callable[[], object], timeout: float = 120.0) -> None:
+    """Poll ``ok`` until it holds (evidence of a state), failing with ``what`` after
+    ``timeout`` (generous: the machine may be loaded)."""
+    deadline = time.monotonic() + timeout
+    while not ok():
+        assert time.monotonic() < deadline, f"timed out waiting for {what}"
+        time.sleep(0.05)
+
+
+def rows_in(d: Path) -> int:
+    """Rows in DIR/results.parquet and DIR/.journal/ (0 while there is none)."""
+    files = [d / "results.parquet", *sorted((d / ".journal").glob("part-*.parquet"))]
+    n = 0
+    for f in files:
+        with contextlib.suppress(OSError, ValueError):  # not there yet, or renamed away
+            n += pq.read_table(f).num_rows
+    return n
+
+
+class Running:
+    """``hil-bench sweep ARGS`` started in its own process group, stderr read as it comes."""
+
+    def __init__(self, *args: str, cwd: Path) -> None:
+        self.proc = subprocess.Popen([sys.executable, "-m", "hil_bench", "sweep", *args],
+                                     cwd=cwd, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                     text=True, start_new_session=True)
+        self.err: list[str] = []
+        self._reader = threading.Thread(target=self._read, daemon=True)
+        self._reader.start()
+
+    def _read(self) -> None:
+        for line in self.proc.stderr:  # type: ignore[union-attr]
+            self.err.append(line)
+
+    def stderr(self) -> str:
+        return "".join(self.err)
+
+    def finish(self, timeout: float) -> tuple[int, str, str]:
+        """The exit code, stdout and stderr once it ends within ``timeout``."""
+        out, _ = self.proc.communicate(timeout=timeout)
+        self._reader.join(10)
+        return self.proc.returncode, out, self.stderr()
+
+    def kill(self) -> None:
+        """What is left of it and its workers (a test that failed midway)."""
+        if self.proc.poll() is None:
+            os.killpg(self.proc.pid, signal.SIGKILL)
+            self.proc.communicate(timeout=30)
+
+
+def stop_all(procs: list[subprocess.Popen]) -> None:
+    for p in reversed(procs):
+        if p.poll() is None:
+            p.terminate()
+            try:
+                p.wait(20)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
+
+
+@pytest.fixture
+def scheduler(tmp_path: Path) -> Iterator[str]:
+    """A real ``dask scheduler`` on 127.0.0.1 (no dashboard, no worker): its address."""
+    sched_file = tmp_path / "scheduler.json"
+    proc = subprocess.Popen([sys.executable, "-m", "distributed.cli.dask_scheduler",
+                             "--host", "127.0.0.1", "--port", "0", "--no-dashboard",
+                             "--scheduler-file", str(sched_file)], cwd=tmp_path,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        wait_until("the scheduler's file", sched_file.exists, 60)
+        wait_until("the scheduler's address", lambda: sched_file.read_text().strip(), 10)
+        yield json.loads(sched_file.read_text())["address"]
+    finally:
+        stop_all([proc])
+
+
+def start_worker(address: str, cwd: Path) -> subprocess.Popen:
+    """A real ``dask worker`` (its nanny in this process, the worker a child of it)."""
+    return subprocess.Popen([sys.executable, "-m", "distributed.cli.dask_worker", address,
+                             "--nworkers", "1", "--nthreads", "1", "--no-dashboard"],
+                            cwd=cwd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
 
 
 def test_a_sweep_on_two_workers_equals_the_single_runs_and_resumes(tmp_path):
@@ -109,35 +201,17 @@ def test_a_failing_point_is_a_row_with_its_error_and_the_sweep_goes_on(tmp_path)
     assert len(list((out / "points").iterdir())) == 16  # 15 run directories and the file
 
 
-def test_an_existing_scheduler_runs_the_sweep_and_the_json_names_it(tmp_path):
-    sched_file = tmp_path / "scheduler.json"
-    procs = [subprocess.Popen([sys.executable, "-m", "distributed.cli.dask_scheduler",
-                               "--host", "127.0.0.1", "--port", "0", "--no-dashboard",
-                               "--scheduler-file", str(sched_file)], cwd=tmp_path,
-                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)]
+def test_an_existing_scheduler_runs_the_sweep_and_the_json_names_it(tmp_path, scheduler):
+    worker = start_worker(scheduler, tmp_path)
     try:
-        deadline = time.time() + 30
-        while time.time() < deadline and not sched_file.exists():
-            time.sleep(0.1)
-        address = json.loads(sched_file.read_text())["address"]
-        procs.append(subprocess.Popen([sys.executable, "-m", "distributed.cli.dask_worker",
-                                       address, "--nworkers", "1", "--nthreads", "1",
-                                       "--no-dashboard"], cwd=tmp_path,
-                                      stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
         spec = write_spec(tmp_path)
-        res = sweep(str(spec), "--scheduler", address, "--out", str(tmp_path / "out"),
+        res = sweep(str(spec), "--scheduler", scheduler, "--out", str(tmp_path / "out"),
                     "--json", str(tmp_path / "s.json"), cwd=tmp_path)
         assert res.returncode == 0, res.stderr
         s = json.loads((tmp_path / "s.json").read_text())
-        assert s["scheduler"] == address and s["computed"] == 16 and s["workers"] == 1
+        assert s["scheduler"] == scheduler and s["computed"] == 16 and s["workers"] == 1
     finally:
-        for p in reversed(procs):
-            p.terminate()
-            try:
-                p.wait(20)
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait()
+        stop_all([worker])
 
 
 @pytest.mark.parametrize("text, expect", [
@@ -149,6 +223,16 @@ def test_an_existing_scheduler_runs_the_sweep_and_the_json_names_it(tmp_path):
     ("[sweep]\nseeds = 0\n[grid]\ndelay = [0]\n", "key 'sweep.seeds' = 0"),
     ("[sweep]\ntarget = 'board'\n[grid]\ndelay = [0]\n", "key 'sweep.target' = 'board'"),
     ("[sweep]\nduration_s = 0.001\n[grid]\ndelay = [0]\n", "shorter than one sample"),
+    # defect 7: a repeated value would be two rows of one point
+    ("[grid]\ndelay = [1, 1]\n", "key 'grid.delay' repeats the value 1:"),
+    ("[grid]\n'mismatch.mass' = [1, 1.0]\n", "key 'grid.mismatch.mass' repeats the value 1.0"),
+    # defect 8: two keys for one value, whatever the spelling
+    ("[grid]\ncontroller = ['mpc']\n'controller.mode' = ['hmpc']\n",
+     "keys 'grid.controller' and 'grid.controller.mode' set the same value"),
+    ("[grid]\n'body.M' = [100.0]\n'vehicle.body.M' = [90.0]\n",
+     "keys 'grid.body.M' and 'grid.vehicle.body.M' set the same value"),
+    ("[grid]\n'mpc.k_pitch' = [1.0]\n'controller_settings.mpc.k_pitch' = [2.0]\n",
+     "set the same value"),
 ])
 def test_a_bad_spec_is_one_line_before_any_work(tmp_path, text, expect):
     spec = tmp_path / "bad.toml"
@@ -195,3 +279,303 @@ def test_rows_of_one_batch_with_different_keys_keep_every_column(tmp_path):
     rows = pq.read_table(tmp_path / "results.parquet").to_pylist()
     assert rows == [{"point_id": "a", "fell": False, "recovered_within_s": None},
                     {"point_id": "b", "fell": False, "recovered_within_s": 0.4}]
+
+
+# --- issue 19: a scheduler that is not one, signals, workers, damage, grids, two owners ---
+
+QUICK = """[sweep]
+scenario = "paper-delay2"
+duration_s = 1.0
+seeds = 1
+
+[grid]
+delay = [0, 2]
+"""
+
+
+class _Junk(threading.Thread):
+    """A server that takes any connection and sends junk (as a port of another program may)."""
+
+    def __init__(self) -> None:
+        super().__init__(daemon=True)
+        self.sock = socket.create_server(("127.0.0.1", 0))
+        self.port = self.sock.getsockname()[1]
+
+    def run(self) -> None:
+        with contextlib.suppress(OSError):
+            while True:
+                conn, _ = self.sock.accept()
+                conn.sendall(b"\xff" * 64 + b"junk" * 1000)
+
+
+@pytest.fixture
+def not_dask() -> Iterator[dict[str, str]]:
+    """Two real servers that are not Dask schedulers: an HTTP server (takes the connection,
+    waits for a request) and a junk server; their addresses."""
+    web = http.server.ThreadingHTTPServer(("127.0.0.1", 0), http.server.BaseHTTPRequestHandler)
+    threading.Thread(target=web.serve_forever, daemon=True).start()
+    junk = _Junk()
+    junk.start()
+    yield {"http": f"tcp://127.0.0.1:{web.server_address[1]}",
+           "junk": f"tcp://127.0.0.1:{junk.port}"}
+    web.shutdown()
+    web.server_close()
+    junk.sock.close()
+
+
+@pytest.mark.parametrize("address, expect", [
+    ("nonsense", "not a scheduler address (missing port number"),
+    ("", "not a scheduler address (missing port number"),
+    ("http://127.0.0.1:8787", "not a scheduler address (unknown address scheme 'http'"),
+    ("http", "no Dask scheduler answered within"),
+    ("junk", "not a Dask scheduler"),
+])
+def test_a_scheduler_that_is_not_one_is_one_line_soon_and_writes_nothing(
+        tmp_path, not_dask, address, expect):
+    """Defects 2 and 3: a bounded connect and handshake, exit 2, and no --out left."""
+    spec = tmp_path / "quick.toml"
+    spec.write_text(QUICK)
+    t0 = time.monotonic()
+    res = sweep(str(spec), "--scheduler", not_dask.get(address, address), "--out",
+                str(tmp_path / "new" / "out"), cwd=tmp_path, timeout=120)
+    took = time.monotonic() - t0
+    lines = res.stderr.strip().splitlines()
+    assert res.returncode == 2 and len(lines) == 1 and expect in lines[0], res.stderr
+    assert not (tmp_path / "new").exists()
+    assert took < 60, took  # the connect's bound is 6 s; the rest is start-up under load
+    print(f"\n{address or '(empty)'}: exit 2 after {took:.1f} s: {lines[0]}")
+
+
+def test_an_existing_directory_is_left_as_it_was_when_the_scheduler_fails(tmp_path,
+                                                                         not_dask):
+    spec = tmp_path / "quick.toml"
+    spec.write_text(QUICK)
+    out = tmp_path / "out"
+    out.mkdir()
+    res = sweep(str(spec), "--scheduler", not_dask["junk"], "--out", str(out), cwd=tmp_path,
+                timeout=120)
+    assert res.returncode == 2, res.stderr
+    assert list(out.iterdir()) == []
+
+
+@pytest.mark.parametrize("signals", [[signal.SIGINT], [signal.SIGTERM],
+                                     [signal.SIGINT, signal.SIGINT]])
+def test_a_sweep_whose_workers_died_says_so_and_stops_on_a_signal(tmp_path, scheduler,
+                                                                 signals):
+    """Defect 4: the worker and its nanny killed under an external scheduler; the sweep
+    says that no worker is left, and a signal stops it within seconds with its results
+    compacted and its summary written."""
+    spec = tmp_path / "long.toml"
+    spec.write_text(SPEC.format(duration=200.0).replace("seeds = 2", "seeds = 4"))
+    out = tmp_path / "out"
+    worker = start_worker(scheduler, tmp_path)
+    run = Running(str(spec), "--scheduler", scheduler, "--out", str(out), cwd=tmp_path)
+    try:
+        wait_until("the first rows", lambda: rows_in(out) > 0)
+        tree = psutil.Process(worker.pid)
+        for p in [*tree.children(recursive=True), tree]:
+            p.kill()
+        worker.wait(30)
+        wait_until("the no-worker line", lambda: "no worker is left" in run.stderr(), 60)
+        t0 = time.monotonic()
+        for sig in signals:
+            run.proc.send_signal(sig)
+        code, stdout, stderr = run.finish(timeout=60)
+        took = time.monotonic() - t0
+    finally:
+        run.kill()
+        stop_all([worker])
+    assert code == 128 + signals[0], stderr
+    assert took < 20, took  # a stop is seen within POLL_S; the rest is the client's close
+    s = json.loads((out / "summary.json").read_text())
+    assert s["stopped_by"] == signals[0].name and 0 < s["computed"] < 32
+    assert pq.read_table(out / "results.parquet").num_rows == s["computed"]
+    assert not list((out / ".journal").glob("part-*.parquet"))  # compacted
+    assert f"stopped by {signals[0].name}" in stdout
+    print(f"\n{[sig.name for sig in signals]}: exit {code} {took:.1f} s after the signal, "
+          f"{s['computed']} of 32 points written")
+
+
+def test_no_worker_for_a_bounded_time_is_one_line(tmp_path, scheduler, monkeypatch, capsys):
+    """A scheduler without workers: the wait says so at once and gives up after
+    NO_WORKER_S (here 2 s) with a RunError, the points not started cancelled."""
+    from distributed import Client
+
+    from hil_bench.errors import RunError
+    from hil_bench.runner.stop import StopSignals
+    from hil_bench.sweep import engine
+    from hil_bench.sweep.results import ResultStore
+
+    monkeypatch.setattr(engine, "NO_WORKER_S", 2.0)
+    spec = tmp_path / "quick.toml"
+    spec.write_text(QUICK)
+    todo = points(load_spec(spec))
+    store = ResultStore(tmp_path / "results.parquet")
+    with StopSignals(), Client(scheduler, timeout=30) as client:
+        t0 = time.monotonic()
+        with pytest.raises(RunError, match="no worker for 2 s"):
+            engine.run_points(client, todo, "sil", store, None, engine.Progress(len(todo)))
+        took = time.monotonic() - t0
+        assert client.processing() == {} and not client.who_has()
+    assert "no worker is left" in capsys.readouterr().err
+    assert 2.0 <= took < 30, took
+
+
+def test_workers_beyond_a_multiple_of_the_cpus_are_refused_before_any_work(tmp_path):
+    """Defect 5: --workers 1000 on this machine is one line with the bound, exit 2."""
+    spec = tmp_path / "quick.toml"
+    spec.write_text(QUICK)
+    from hil_bench.sweep.cluster import WORKERS_PER_CPU
+
+    limit = WORKERS_PER_CPU * (os.cpu_count() or 1)
+    res = sweep(str(spec), "--workers", "1000", "--out", str(tmp_path / "out"), cwd=tmp_path,
+                timeout=60)
+    lines = res.stderr.strip().splitlines()
+    assert res.returncode == 2 and len(lines) == 1, res.stderr
+    assert f"--workers 1000: more than {limit}" in lines[0]
+    assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize("when", [1, "half"])
+def test_sigterm_during_the_local_clusters_start_stops_it_and_writes_nothing(tmp_path, when):
+    """Defect 5: SIGTERM while the most workers allowed are starting (when the first worker
+    process exists, or half of them): exit 143 within seconds, every process gone, and (no
+    point begun) nothing written."""
+    from hil_bench.sweep.cluster import WORKERS_PER_CPU
+
+    n = WORKERS_PER_CPU * (os.cpu_count() or 1)
+    spec = tmp_path / "quick.toml"
+    spec.write_text(QUICK)
+    out = tmp_path / "out"
+    run = Running(str(spec), "--workers", str(n), "--out", str(out), cwd=tmp_path)
+    want = 1 if when == 1 else n // 2
+    seen: list[psutil.Process] = []
+
+    def workers_started() -> bool:
+        seen[:] = [p for p in psutil.Process(run.proc.pid).children(recursive=True)
+                   if "spawn_main" in " ".join(p.cmdline())]
+        return len(seen) >= want
+
+    try:
+        wait_until(f"{want} worker processes", workers_started)
+        t0 = time.monotonic()
+        run.proc.send_signal(signal.SIGTERM)
+        code, stdout, stderr = run.finish(timeout=60)
+        took = time.monotonic() - t0
+    finally:
+        run.kill()
+    assert code == 143, stderr
+    assert took < 30, took
+    wait_until("its workers' exit", lambda: not any(p.is_running() and p.status() !=
+                                                    psutil.STATUS_ZOMBIE for p in seen), 30)
+    assert not out.exists()
+    assert "stopped by SIGTERM" in stdout
+    print(f"\nSIGTERM with {len(seen)} of {n} worker processes started: exit 143 after "
+          f"{took:.1f} s")
+
+
+@pytest.fixture(scope="module")
+def finished(tmp_path_factory) -> tuple[Path, Path]:
+    """A finished two-point sweep (its spec, its directory), to be copied and damaged."""
+    base = tmp_path_factory.mktemp("finished")
+    spec = base / "quick.toml"
+    spec.write_text(QUICK)
+    res = sweep(str(spec), "--workers", "1", "--out", str(base / "out"), cwd=base)
+    assert res.returncode == 0, res.stderr
+    return spec, base / "out"
+
+
+def damage_journal(d: Path) -> Path:
+    """A garbage journal part beside the results (as a crash of the machine could leave)."""
+    (d / ".journal").mkdir(exist_ok=True)
+    part = d / ".journal" / "part-1-1.parquet"
+    part.write_bytes(b"\x00garbage\x00" * 10)
+    return part
+
+
+def truncate_results(d: Path) -> Path:
+    path = d / "results.parquet"
+    path.write_bytes(path.read_bytes()[:100])
+    return path
+
+
+@pytest.mark.parametrize("damage", [damage_journal, truncate_results])
+def test_a_damaged_sweep_directory_is_refused_by_name_and_nothing_is_lost(tmp_path, finished,
+                                                                         damage):
+    """Defect 6: the damaged file named in one line, exit 1, every file as it was; once it
+    is moved away, the resume computes its points again."""
+    spec, done = finished
+    d = tmp_path / "out"
+    shutil.copytree(done, d)
+    bad = damage(d)
+    before = {p: p.read_bytes() for p in d.rglob("*") if p.is_file()}
+    res = sweep(str(spec), "--workers", "1", "--out", str(d), cwd=tmp_path, timeout=120)
+    lines = res.stderr.strip().splitlines()
+    assert res.returncode == 1 and len(lines) == 1, res.stderr
+    assert f"{bad}: damaged" in lines[0] and "move it out" in lines[0]
+    assert {p: p.read_bytes() for p in d.rglob("*") if p.is_file()} == before
+    bad.rename(tmp_path / "moved-away.parquet")
+    res = sweep(str(spec), "--workers", "1", "--out", str(d), cwd=tmp_path)
+    assert res.returncode == 0, res.stderr
+    ids = pq.read_table(d / "results.parquet").column("point_id").to_pylist()
+    assert sorted(ids) == sorted(p.point_id for p in points(load_spec(spec)))
+
+
+def test_a_temporary_file_a_killed_sweep_left_does_not_block_its_resume(tmp_path, finished):
+    spec, done = finished
+    d = tmp_path / "out"
+    shutil.copytree(done, d)
+    (d / ".results.parquet.999.tmp").write_bytes(b"half a file")
+    res = sweep(str(spec), "--out", str(d), cwd=tmp_path, timeout=120)
+    assert res.returncode == 0, res.stderr
+    assert "0 computed (0 failed), 2 already done" in res.stdout
+    assert not (d / ".results.parquet.999.tmp").exists()
+
+
+def test_a_second_sweep_into_the_same_directory_is_refused_at_once(tmp_path):
+    """Defect 9: one owner per sweep directory; the second is one line (exit 2), and no
+    raw Dask warning reaches either's terminal."""
+    spec = write_spec(tmp_path, duration=200.0, name="long")
+    out = tmp_path / "out"
+    first = Running(str(spec), "--workers", "2", "--out", str(out), cwd=tmp_path)
+    try:
+        wait_until("the first sweep's rows", lambda: rows_in(out) > 0)
+        res = sweep(str(spec), "--workers", "2", "--out", str(out), cwd=tmp_path, timeout=120)
+        first.proc.send_signal(signal.SIGTERM)
+        code, _, first_err = first.finish(timeout=60)
+    finally:
+        first.kill()
+    lines = res.stderr.strip().splitlines()
+    assert res.returncode == 2 and len(lines) == 1, res.stderr
+    assert f"another sweep (pid {first.proc.pid}) is writing there" in lines[0]
+    assert code == 143, first_err
+    assert all(ln.startswith("sweep: ") for ln in first_err.splitlines() if ln.strip()), \
+        first_err
+    ids = pq.read_table(out / "results.parquet").column("point_id").to_pylist()
+    assert len(ids) == len(set(ids))
+
+
+def test_the_local_cluster_listens_on_its_dask_ports_only(tmp_path):
+    """Drift: no web server (Dask's scheduler serves one on 8787 even without a dashboard,
+    each worker one on a free port): what listens, in this process and its workers, is
+    the scheduler's, the nannies' and the workers' Dask ports on 127.0.0.1, nothing else."""
+    from hil_bench.sweep.cluster import dask_client
+
+    me = psutil.Process()
+
+    def listening() -> set[tuple[str, int]]:
+        out = set()
+        for p in [me, *me.children(recursive=True)]:
+            with contextlib.suppress(psutil.Error):
+                out |= {(c.laddr.ip, c.laddr.port) for c in p.net_connections("tcp")
+                        if c.status == psutil.CONN_LISTEN}
+        return out
+
+    before = listening()
+    with dask_client(2, None) as client:
+        info = client.scheduler_info()
+        dask_ports = {info["address"], *info["workers"],
+                      *(w["nanny"] for w in info["workers"].values())}
+        expected = {("127.0.0.1", int(a.rsplit(":", 1)[1])) for a in dask_ports}
+        now = listening() - before
+    assert len(expected) == 5 and now == expected, now - expected

@@ -40,6 +40,8 @@ def cmd_sweep(args: argparse.Namespace) -> int:
           f"{s['skipped']} already done; {s['wall_s']:.1f} s on {s['workers']} workers "
           f"({s['scheduler'] or 'none started'}), {rate} plant steps/s")
     print(f"results: {s['results']}")
+    if s["stopped_by"]:
+        print(f"stopped by {s['stopped_by']}: the same command computes the rest")
     if args.json is not None:
         write_json(args.json, s)
     return exit_code(s["stopped_by"])

@@ -159,16 +159,19 @@ class QuietWorker(_NoHttp, Worker):
 @contextlib.contextmanager
 def _local_client(workers: int) -> Iterator[Any]:
     """A cluster of ``workers`` processes (one thread each) on 127.0.0.1. The workers are
-    added after the scheduler is up (scale), so the wait for them can look at the stop
-    flag; leaving the block stops them, also those still starting."""
+    added after the scheduler is up, a CPU count at a time, so the wait for them can look at
+    the stop flag, and a stop waits for no more than one CPU count of them to finish
+    starting (Dask closes a cluster only once the workers it is starting are up)."""
     quiet = {"host": "127.0.0.1", "dashboard": False, "dashboard_address": None}
     scheduler = {"cls": QuietScheduler, "options": {**quiet, "port": 0}}
     worker = {"cls": Nanny, "options": {**quiet, "nthreads": 1, "worker_class": QuietWorker,
                                         "silence_logs": logging.ERROR}}
     with SpecCluster(scheduler=scheduler, worker=worker, workers={},
                      silence_logs=logging.ERROR) as cluster, Client(cluster) as client:
-        cluster.scale(workers)
-        if not wait_for_workers(client, workers, START_S):
-            raise RunError(f"sweep: the local cluster's {workers} workers did not start "
-                           f"within {START_S:g} s")
+        step = os.cpu_count() or 1
+        for n in range(step, workers + step, step):
+            cluster.scale(min(n, workers))
+            if not wait_for_workers(client, min(n, workers), START_S):
+                raise RunError(f"sweep: the local cluster's workers did not start within "
+                               f"{START_S:g} s")
         yield client
