@@ -508,12 +508,15 @@ def test_a_damaged_sweep_directory_is_refused_by_name_and_nothing_is_lost(tmp_pa
     d = tmp_path / "out"
     shutil.copytree(done, d)
     bad = damage(d)
-    before = {p: p.read_bytes() for p in d.rglob("*") if p.is_file()}
+    def files() -> dict[Path, bytes]:  # but the lock file, which holds its owner's pid
+        return {p: p.read_bytes() for p in d.rglob("*") if p.is_file() and p.name != ".lock"}
+
+    before = files()
     res = sweep(str(spec), "--workers", "1", "--out", str(d), cwd=tmp_path, timeout=120)
     lines = res.stderr.strip().splitlines()
     assert res.returncode == 1 and len(lines) == 1, res.stderr
     assert f"{bad}: damaged" in lines[0] and "move it out" in lines[0]
-    assert {p: p.read_bytes() for p in d.rglob("*") if p.is_file()} == before
+    assert files() == before
     bad.rename(tmp_path / "moved-away.parquet")
     res = sweep(str(spec), "--workers", "1", "--out", str(d), cwd=tmp_path)
     assert res.returncode == 0, res.stderr

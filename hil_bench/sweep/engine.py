@@ -145,25 +145,27 @@ def warm_up_workers(client: Any) -> None:
 def run_points(client: Any, todo: list[Point], target: str, store: ResultStore,
                record: Path | None, progress: Progress) -> int:
     """Run ``todo`` on ``client``'s workers, appending rows as batches finish; returns the
-    plant steps computed. A stop signal cancels what has not started."""
+    plant steps computed. A stop signal cancels what has not finished."""
     workers = max(1, client.scheduler_info(n_workers=0)["n_workers"])
     futures = {client.submit(run_batch, b, target, None if record is None else str(record),
                              pure=False): b for b in batches(todo, target, workers)}
     finished = _Finished(client, list(futures))
     steps = 0
-    for _ in range(len(futures)):
-        fut = finished.next()
-        if fut is None:
-            client.cancel(list(futures))
-            break
-        try:
-            rows = fut.result()
-        except Exception as e:  # noqa: BLE001 - the worker died under the batch
-            rows = [row(p, None, f"worker failed: {type(e).__name__}: {e}")
-                    for p in futures[fut]]
-        store.append(rows)
-        progress.add(rows)
-        steps += sum(int(r.get("steps") or 0) for r in rows)
+    try:
+        for _ in range(len(futures)):
+            fut = finished.next()
+            if fut is None:
+                break
+            try:
+                rows = fut.result()
+            except Exception as e:  # noqa: BLE001 - the worker died under the batch
+                rows = [row(p, None, f"worker failed: {type(e).__name__}: {e}")
+                        for p in futures[fut]]
+            store.append(rows)
+            progress.add(rows)
+            steps += sum(int(r.get("steps") or 0) for r in rows)
+    finally:  # stopped, or no worker: what has not run is taken off the scheduler
+        client.cancel([f for f in futures if not f.done()])
     return steps
 
 
