@@ -359,7 +359,8 @@ def test_an_existing_directory_is_left_as_it_was_when_the_scheduler_fails(tmp_pa
 
 
 @pytest.mark.parametrize("signals", [[signal.SIGINT], [signal.SIGTERM],
-                                     [signal.SIGINT, signal.SIGINT]])
+                                     [signal.SIGINT, signal.SIGINT]],
+                         ids=["SIGINT", "SIGTERM", "SIGINT-twice"])
 def test_a_sweep_whose_workers_died_says_so_and_stops_on_a_signal(tmp_path, scheduler,
                                                                  signals):
     """Defect 4: the worker and its nanny killed under an external scheduler; the sweep
@@ -392,6 +393,7 @@ def test_a_sweep_whose_workers_died_says_so_and_stops_on_a_signal(tmp_path, sche
     assert pq.read_table(out / "results.parquet").num_rows == s["computed"]
     assert not list((out / ".journal").glob("part-*.parquet"))  # compacted
     assert f"stopped by {signals[0].name}" in stdout
+    assert all(ln.startswith("sweep: ") for ln in stderr.splitlines() if ln.strip()), stderr
     print(f"\n{[sig.name for sig in signals]}: exit {code} {took:.1f} s after the signal, "
           f"{s['computed']} of 32 points written")
 
