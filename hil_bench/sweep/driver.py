@@ -2,9 +2,10 @@
 the output directory, own the directory (a lock), skip the points already in its results
 (resume), run the rest on Dask, write the sweep's summary.
 
-Nothing is written before the cluster is up: a sweep that ends with a user error (exit 2)
-takes back the directory and lock file it created, and a stop signal at any point writes
-what there is (the results so far, the summary with stopped_by)."""
+Nothing is written before the cluster is up: a sweep that ends before (a user error, a
+scheduler that fails, a stop signal during the cluster's start) takes back the directory
+and lock file it created; a stop signal later writes what there is (the results so far,
+the summary with stopped_by)."""
 
 from __future__ import annotations
 
@@ -49,6 +50,7 @@ class Claim:
     path: Path
     created: Path | None  # the outermost directory created (``path`` or a parent)
     lock: Path | None  # the lock file, when this sweep created it
+    started: bool = False  # the sweep has written into it (its spec)
 
     def take_back(self) -> None:
         """Remove the lock file and the directories this sweep created (when empty)."""
@@ -66,7 +68,8 @@ class Claim:
 @contextlib.contextmanager
 def owned(d: Path, spec: Spec, resume: bool) -> Iterator[Claim]:
     """``d`` created if missing and locked for this sweep alone (a second sweep into it is
-    refused at once); on a user error (exit 2) what this created is taken back."""
+    refused at once). A sweep that ends before it has started (a user error, a scheduler
+    that fails, a stop signal during the cluster's start) takes back what it created."""
     created = _first_missing(d)
     try:
         d.mkdir(parents=True, exist_ok=True)
@@ -74,14 +77,13 @@ def owned(d: Path, spec: Spec, resume: bool) -> Iterator[Claim]:
         raise UserError(f"--out {d}: cannot create it: {e.strerror}") from None
     lock = d / LOCK_FILE
     claim = Claim(d, created, None if lock.exists() else lock)
-    try:
-        with _locked(lock, d):
+    with _locked(lock, d):
+        try:
             _check_contents(d, spec, resume)
             yield claim
-    except UserError as e:
-        if e.code == 2:
-            claim.take_back()
-        raise
+        finally:
+            if not claim.started:
+                claim.take_back()  # still locked: the lock file goes before the lock
 
 
 def _first_missing(d: Path) -> Path | None:
@@ -96,7 +98,9 @@ def _first_missing(d: Path) -> Path | None:
 
 @contextlib.contextmanager
 def _locked(lock: Path, d: Path) -> Iterator[None]:
-    """An exclusive flock on ``lock``, not waited for: another sweep holds it or we do."""
+    """An exclusive flock on the file ``lock``, not waited for: another sweep holds it, or
+    this one does. The file that was locked must still be ``lock`` (a sweep that took its
+    directory back may have deleted it meanwhile)."""
     try:
         fh = open(lock, "a+")  # noqa: SIM115 - closed below, after the lock's whole life
     except OSError as e:
@@ -104,7 +108,9 @@ def _locked(lock: Path, d: Path) -> Iterator[None]:
     try:
         try:
             fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
+            if os.fstat(fh.fileno()).st_ino != os.stat(lock).st_ino:
+                raise FileNotFoundError
+        except (BlockingIOError, FileNotFoundError):
             fh.seek(0)
             pid = fh.read().strip() or "?"
             raise UserError(f"--out {d}: another sweep (pid {pid}) is writing there: wait "
@@ -154,29 +160,28 @@ def run_sweep(spec_path: Path, *, workers: int | None = None, scheduler: str | N
         todo = [p for p in todo_all if p.point_id not in done]
         progress = Progress(len(todo), (*spec.grid, "seed"))
         c = Computed(0, scheduler, workers or 0, 0.0)
-        started = False
         try:
             if todo:
                 with dask_client(workers, scheduler) as client:
-                    store, started = _start(d, spec, store), True
+                    store = _start(claim, spec, store)
                     c = compute_on(client, todo, spec.target, store, progress,
                                    d / "points" if record else None)
             else:
-                store, started = _start(d, spec, store), True
+                store = _start(claim, spec, store)
         except Stopped:  # a signal while the cluster started: nothing written if not begun
-            if not started:
-                claim.take_back()
+            pass
         summary = _summary(todo_all, todo, progress, c, t_start, spec, d)
-        if started:
+        if claim.started:
             write_json(d / "summary.json", summary)
     return summary
 
 
-def _start(d: Path, spec: Spec, store: ResultStore | None) -> ResultStore:
+def _start(claim: Claim, spec: Spec, store: ResultStore | None) -> ResultStore:
     """The sweep's first writes, once its cluster is up: its spec, and with --no-resume
     (``store`` None) the old results deleted."""
-    write_text(d / "spec.toml", spec.path.read_text())
-    return store if store is not None else ResultStore(d / RESULTS_FILE, load=False)
+    claim.started = True
+    write_text(claim.path / "spec.toml", spec.path.read_text())
+    return store if store is not None else ResultStore(claim.path / RESULTS_FILE, load=False)
 
 
 def _summary(todo_all: list[Point], todo: list[Point], progress: Progress, c: Computed,
