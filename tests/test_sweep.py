@@ -175,8 +175,10 @@ def test_a_killed_sweep_resumes_and_completes_every_point_once(tmp_path):
     proc.communicate(timeout=30)
     partial = pq.read_table(results).num_rows  # readable after the kill
     assert 0 < partial < 16
+    kept = rows_in(out)  # results.parquet and the journal, which can hold the last 5 s
     res = sweep(str(spec), "--workers", "2", "--out", str(out), cwd=tmp_path)
     assert res.returncode == 0, res.stderr
+    assert f"{16 - kept} computed (0 failed), {kept} already done" in res.stdout
     ids = pq.read_table(results).column("point_id").to_pylist()
     assert len(ids) == 16 == len(set(ids))
     print(f"\nkilled with {partial} of 16 points written; the resume computed the other "

@@ -10,6 +10,7 @@ import asyncio
 import contextlib
 import logging
 import os
+import sys
 from collections.abc import Iterator
 from typing import Any
 
@@ -90,9 +91,12 @@ def _scheduler_client(address: str) -> Iterator[Any]:
     except (OSError, TimeoutError, ValueError) as e:
         raise UserError(f"--scheduler {address}: cannot connect: {e}") from None
     with client:
-        if not wait_for_workers(client, 1, NO_WORKER_S):
-            raise UserError(f"--scheduler {address}: no worker joined within "
-                            f"{NO_WORKER_S:g} s")
+        if not wait_for_workers(client, 1, POLL_S):
+            print(f"sweep: no worker under {address} yet; waiting up to {NO_WORKER_S:g} s "
+                  "for one to join", file=sys.stderr, flush=True)
+            if not wait_for_workers(client, 1, NO_WORKER_S):
+                raise UserError(f"--scheduler {address}: no worker joined within "
+                                f"{NO_WORKER_S:g} s")
         yield client
 
 
@@ -172,6 +176,6 @@ def _local_client(workers: int) -> Iterator[Any]:
         for n in range(step, workers + step, step):
             cluster.scale(min(n, workers))
             if not wait_for_workers(client, min(n, workers), START_S):
-                raise RunError(f"sweep: the local cluster's workers did not start within "
+                raise RunError(f"the local cluster's workers did not start within "
                                f"{START_S:g} s")
         yield client

@@ -124,7 +124,7 @@ class _Finished:
             print(f"\nsweep: no worker is left; waiting up to {NO_WORKER_S:g} s for one to "
                   "join (Ctrl-C stops)", file=sys.stderr, flush=True)
         elif now - self.alone_since >= NO_WORKER_S:
-            raise RunError(f"sweep: no worker for {NO_WORKER_S:g} s: stopped with what is "
+            raise RunError(f"no worker for {NO_WORKER_S:g} s: the sweep stopped with what is "
                            "finished (run the sweep again to compute the rest)")
 
 
