@@ -12,6 +12,7 @@ import logging
 import os
 import sys
 from collections.abc import Iterator
+from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
 import dask
@@ -112,8 +113,9 @@ def _probe(address: str) -> None:
             return await r.identity(n_workers=0)
 
     limit = CONNECT_S + 1.0
-    try:
-        info = asyncio.run(asyncio.wait_for(identity(), limit))
+    try:  # an event loop of its own, in a thread (the caller may be running one: Jupyter)
+        with ThreadPoolExecutor(1) as pool:
+            info = pool.submit(asyncio.run, asyncio.wait_for(identity(), limit)).result()
     except TimeoutError:
         raise UserError(f"--scheduler {address}: no Dask scheduler answered within "
                         f"{limit:g} s") from None
