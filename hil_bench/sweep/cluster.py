@@ -11,6 +11,7 @@ import contextlib
 import logging
 import os
 import sys
+import time
 from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any
@@ -131,15 +132,14 @@ def _probe(address: str) -> None:
 
 def wait_for_workers(client: Any, n: int, limit_s: float) -> bool:
     """Whether ``n`` workers are there within ``limit_s``; Stopped on a stop signal."""
-    waited = 0.0
+    deadline = time.monotonic() + limit_s
     while True:
         check_stop()
         try:
             client.wait_for_workers(n, timeout=POLL_S)
             return True
         except TimeoutError:
-            waited += POLL_S
-            if waited >= limit_s:
+            if time.monotonic() >= deadline:
                 return False
 
 

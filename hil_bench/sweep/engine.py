@@ -1,7 +1,7 @@
 """Running a sweep's points on Dask (the cluster: hil_bench.sweep.cluster). Points go to
 the workers in batches of about BATCH_S of work each (a task per point would be
 overhead-bound), and each finished batch is appended to the results at once. Waiting for
-batches wakes up every POLL_S: a stop signal cancels what has not started, and a cluster
+batches wakes up every POLL_S: a stop signal cancels what has not finished, and a cluster
 left without workers says so and gives up after NO_WORKER_S."""
 
 from __future__ import annotations

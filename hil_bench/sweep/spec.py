@@ -122,10 +122,12 @@ def _grid(path: Path, grid: dict[str, Any]) -> dict[str, list[Any]]:
 
 def _check_distinct(path: Path, key: str, values: list[Any]) -> None:
     """A value given twice would be two rows of one point (the same point_id)."""
-    for i, v in enumerate(values):
-        if any(_kind(v) == _kind(w) and v == w for w in values[:i]):
+    seen: set[tuple[type | str, Any]] = set()
+    for v in values:
+        if (_kind(v), v) in seen:
             raise UserError(f"{path}: key 'grid.{key}' repeats the value {v!r}: give each "
                             "value once")
+        seen.add((_kind(v), v))
 
 
 def _kind(v: Any) -> type | str:
