@@ -113,10 +113,11 @@ class ExpectLink:
     def send(self, msg: Any) -> int:
         return self._link.send(msg)
 
-    def expect(self, kind: Any, timeout: float = 1.0, **fields: Any) -> Any:
+    def expect(self, kind: Any, timeout: float = 10.0, **fields: Any) -> Any:
         """The next message of ``kind`` (a MsgType or a message class) whose ``fields``
         have the given values (floats compared to 1e-6); fails the test naming what came
-        instead."""
+        instead. It returns as soon as the message comes: the timeout is for a firmware that
+        never answers, generous for a loaded CI machine."""
         from hil_bench.link.protocol import MESSAGE_CLASSES
 
         cls = kind if isinstance(kind, type) else next(

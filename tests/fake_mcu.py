@@ -34,7 +34,7 @@ def hello_for(scenario: str = "paper-delay2", **changes: int) -> Hello:
 @dataclass
 class FakeMcu:
     """Answers HELLO_REQ with ``hello``, SENSOR with ACTUATE(``duty``), STATUS_REQ with a
-    STATUS; STOP too unless ``ignore_stop``."""
+    STATUS; STOP too unless ``ignore_stop``. ``stops`` counts the STOPs received."""
 
     hello: Hello = field(default_factory=hello_for)
     duty: int = 0
@@ -45,6 +45,7 @@ class FakeMcu:
         self.device = self.pair.device
         self._stop = threading.Event()
         self._seq = 0
+        self.stops = 0
         self._thread = threading.Thread(target=self._serve, daemon=True)
         self._thread.start()
         return self
@@ -69,6 +70,7 @@ class FakeMcu:
                 self._answer(getattr(ev, "msg", None), getattr(ev, "seq", 0))
 
     def _answer(self, m: object, seq: int) -> None:
+        self.stops += isinstance(m, Stop)
         if isinstance(m, HelloRequest):
             self._send(self.hello)
         elif isinstance(m, Sensor):

@@ -6,10 +6,10 @@ import json
 import signal
 import subprocess
 import sys
-import time
 
 import numpy as np
 import pytest
+from waits import wait_for_rows
 
 from hil_bench.link.protocol import Flag
 from hil_bench.records import load_arrays
@@ -113,10 +113,7 @@ def test_sigint_leaves_a_valid_run_directory(tmp_path, root):
     proc = subprocess.Popen(
         [sys.executable, "-m", "hil_bench", "run", "--duration", "60", "--quiet",
          "--out", str(out)], cwd=root, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    deadline = time.time() + 60
-    while time.time() < deadline and not (out / "firmware.json").exists():  # handshake done
-        time.sleep(0.1)
-    time.sleep(1.5)
+    wait_for_rows(out, 51, proc)  # past the handshake, the loop runs
     proc.send_signal(signal.SIGINT)
     stdout, stderr = proc.communicate(timeout=60)
     assert proc.returncode == 130, stderr

@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from waits import wait_for
 
 from hil_bench.api import run_config
 from hil_bench.config import load_run
@@ -276,8 +277,11 @@ def test_a_duplicated_sensor_frame_is_answered_again_without_a_second_step(firmw
             seq = link.send(msg)
             a = link.recv_type(Actuate, 2.0).msg
             if i % 7 == 3:  # the same frame once more, as a duplicating link would
+                dups = link.stats().duplicates
                 port.write(encode_frame(msg, seq))
-                time.sleep(0.05)  # its answer is the same frame again: the link drops it
+                # its answer is the same frame again: the link drops it
+                wait_for(lambda d=dups: link.recv(0.05) is None and link.stats().duplicates > d,
+                         "the answer to the repeated SENSOR")
             assert a.echo_seq == seq and a.duty_l == int(r["duty_l"]), i
         stats = link.stats()
     assert stats.duplicates >= 8  # the repeated answers, recognised by their seq

@@ -135,7 +135,7 @@ def test_pty_is_raw_both_ways(pty_pair: PtyPair) -> None:
 
 def _read_exactly(t: Transport, n: int) -> bytes:
     out = b""
-    deadline = time.monotonic() + 2
+    deadline = time.monotonic() + 30  # returns as soon as all came: a bound for a hang
     while len(out) < n and time.monotonic() < deadline:
         out += t.read(n - len(out))
     return out

@@ -15,6 +15,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from waits import wait_for, wait_for_rows
 
 from hil_bench.api import run_config
 from hil_bench.config import load_run
@@ -134,17 +135,11 @@ def test_a_killed_virtual_mcu_stops_the_run_with_exit_1_and_a_complete_directory
     proc = subprocess.Popen([sys.executable, "-m", "hil_bench", "run", "--duration", "30",
                              "--quiet", "--out", str(out)], cwd=root, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
-    deadline = time.time() + 60
-    vmcu_pid = None
-    while time.time() < deadline and vmcu_pid is None:
-        time.sleep(0.2)
-        res = subprocess.run(["pgrep", "-P", str(proc.pid), "hil-vmcu"], capture_output=True,
-                             text=True)
-        if res.stdout.strip() and (out / "firmware.json").exists():  # the handshake is done
-            vmcu_pid = int(res.stdout.split()[0])
-    assert vmcu_pid is not None, "no virtual MCU found"
-    time.sleep(1.5)
-    os.kill(vmcu_pid, signal.SIGKILL)
+    wait_for_rows(out, 51, proc)  # past the handshake, the loop runs
+    res = subprocess.run(["pgrep", "-P", str(proc.pid), "hil-vmcu"], capture_output=True,
+                         text=True)
+    assert res.stdout.strip(), "no virtual MCU found"
+    os.kill(int(res.stdout.split()[0]), signal.SIGKILL)
     _, stderr = proc.communicate(timeout=60)
     assert proc.returncode == 1, stderr
     lines = stderr.strip().splitlines()
@@ -259,19 +254,13 @@ def test_serve_listens_on_loopback_only(tmp_path, root):
                              str(tmp_path / "run")], cwd=root, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
     try:
-        seen: set[str] = set()
-        deadline = time.time() + 30
-        while time.time() < deadline and not seen:
-            time.sleep(0.3)
-            seen = _listening(LiveViewer.GRPC_PORT) | _listening(LiveViewer.WEB_PORT)
+        seen = wait_for(lambda: _listening(LiveViewer.GRPC_PORT)
+                        | _listening(LiveViewer.WEB_PORT), "the rerun servers to listen",
+                        proc=proc)
     finally:
         proc.send_signal(signal.SIGINT)
         proc.communicate(timeout=60)
-    assert seen, "the rerun servers never listened"
     assert seen == {"0100007F"}, seen  # 127.0.0.1, nothing on 0.0.0.0 or other interfaces
     assert proc.returncode == 130
-    deadline = time.time() + 10  # the web server the run started is gone with it
-    while time.time() < deadline and (_listening(LiveViewer.GRPC_PORT)
-                                      or _listening(LiveViewer.WEB_PORT)):
-        time.sleep(0.2)
-    assert not _listening(LiveViewer.GRPC_PORT) and not _listening(LiveViewer.WEB_PORT)
+    wait_for(lambda: not (_listening(LiveViewer.GRPC_PORT) or _listening(LiveViewer.WEB_PORT)),
+             "the web server the run started to be gone with it")

@@ -13,12 +13,12 @@ import shutil
 import signal
 import subprocess
 import sys
-import time
 from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
 from fake_mcu import FakeMcu, hello_for
+from waits import wait_for
 
 from hil_bench.records import load_arrays
 from hil_bench.viz.rerun_log import count_rows
@@ -73,9 +73,7 @@ def test_a_second_run_into_the_same_directory_is_refused_and_the_first_completes
     first = subprocess.Popen([sys.executable, "-m", "hil_bench", "sim", "--duration", "1000",
                               "--out", str(out)], cwd=tmp_path, stdout=subprocess.PIPE,
                              stderr=subprocess.PIPE, text=True)
-    while not (out / "scenario.toml").exists():
-        assert first.poll() is None, first.communicate()
-        time.sleep(0.02)
+    wait_for((out / "scenario.toml").exists, "the first run's directory", proc=first)
     second = cli("sim", "--duration", "1", "--out", str(out), cwd=tmp_path)
     one_line(second, 2, f"--out {out}: exists")
     assert first.poll() is None  # still running: the refusal came first
@@ -141,7 +139,7 @@ def test_output_paths_are_checked_before_any_work(tmp_path, args, expect):
     (tmp_path / "DIR").mkdir()
     args = [str(tmp_path / a) if a in ("FILE", "FILE/run", "DIR") else a for a in args]
     for command in (["sim"], ["run", "--mode", "lockstep"]):
-        res = cli(*command, "--duration", "30", *args, cwd=tmp_path, timeout=20)
+        res = cli(*command, "--duration", "30", *args, cwd=tmp_path)
         one_line(res, 2, expect)
     assert (tmp_path / "FILE").read_text() == "mine\n"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["DIR", "FILE"]  # no runs/

@@ -4,6 +4,7 @@ or twice, for sim, run, compare, reproduce and bench; exit 130 for SIGINT, 128 +
 from __future__ import annotations
 
 import json
+import os
 import signal
 import subprocess
 import sys
@@ -11,21 +12,19 @@ import time
 from pathlib import Path
 
 import pytest
+import waits
 from fake_mcu import FakeMcu
 from test_run_storage import complete
+from waits import wait_for_line, wait_for_rows
 
 
-def start(*args: str, cwd: Path) -> subprocess.Popen:
+def start(*args: str, cwd: Path, **popen) -> subprocess.Popen:
     return subprocess.Popen([sys.executable, "-m", "hil_bench", *args], cwd=cwd,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **popen)
 
 
-def wait_for(path: Path, proc: subprocess.Popen, timeout: float = 60.0) -> None:
-    deadline = time.time() + timeout
-    while not path.exists():
-        assert proc.poll() is None, proc.communicate()
-        assert time.time() < deadline, f"{path} never appeared"
-        time.sleep(0.05)
+def wait_for(path: Path, proc: subprocess.Popen, timeout: float = waits.TIMEOUT) -> None:
+    waits.wait_for(path.exists, str(path), timeout, proc)
 
 
 def stop(proc: subprocess.Popen, *sigs: signal.Signals, gap: float = 0.1) -> tuple[str, float]:
@@ -43,8 +42,7 @@ def stop(proc: subprocess.Popen, *sigs: signal.Signals, gap: float = 0.1) -> tup
 def test_sim_stopped_by_a_signal_writes_its_summary(tmp_path, sig):
     out = tmp_path / "r"
     proc = start("sim", "--duration", "1e5", "--out", str(out), cwd=tmp_path)
-    wait_for(out / "scenario.toml", proc)
-    time.sleep(2.0)  # rerun's import, then the loop
+    wait_for_rows(out, 101, proc)  # the loop runs
     err, _ = stop(proc, sig)
     assert proc.returncode == 128 + sig and "Traceback" not in err, err
     s = complete(out)
@@ -55,8 +53,7 @@ def test_sighup_on_a_hil_run_leaves_a_complete_directory(tmp_path):
     """The terminal or the ssh session closes under a run against the virtual MCU."""
     out = tmp_path / "r"
     proc = start("run", "--duration", "60", "--quiet", "--out", str(out), cwd=tmp_path)
-    wait_for(out / "firmware.json", proc)
-    time.sleep(1.0)
+    wait_for_rows(out, 51, proc)
     err, _ = stop(proc, signal.SIGHUP)
     assert proc.returncode == 129 and "Traceback" not in err, err
     s = complete(out)
@@ -70,13 +67,13 @@ def test_a_second_ctrl_c_while_a_board_ignores_stop_still_writes_the_summary(tmp
     with FakeMcu(ignore_stop=True) as mcu:
         proc = start("run", "--port", mcu.device, "--duration", "60", "--quiet", "--out",
                      str(out), cwd=tmp_path)
-        wait_for(out / "firmware.json", proc)
-        time.sleep(0.5)
+        wait_for_rows(out, 1, proc)
         err, took = stop(proc, signal.SIGINT, signal.SIGINT, gap=0.2)
     assert proc.returncode == 130 and "Traceback" not in err, err
     s = complete(out)
     assert s["stopped_by"] == "SIGINT" and s["mcu_status"] is None
-    assert took < 1.5  # the second Ctrl-C cut the wait for STOP's answer short
+    # the second Ctrl-C cut the wait for STOP's answer short: without it, three tries
+    assert mcu.stops < 3, mcu.stops
     print(f"\ndouble Ctrl-C, board ignoring STOP: exit 130 in {took:.2f} s, summary written")
 
 
@@ -84,7 +81,7 @@ def test_reproduce_and_compare_stop_with_what_they_have(tmp_path):
     out = tmp_path / "rep"
     proc = start("reproduce", "--no-figures", "--out", str(out), "--duration", "600",
                  cwd=tmp_path)
-    time.sleep(3.0)
+    wait_for_line(proc, "reproduce: case 2/")  # the first case is done
     err, _ = stop(proc, signal.SIGINT)
     assert proc.returncode == 130 and "Traceback" not in err, err
     res = json.loads((out / "results.json").read_text())
@@ -103,11 +100,13 @@ def test_reproduce_and_compare_stop_with_what_they_have(tmp_path):
 
 def test_bench_stopped_writes_the_parts_it_finished(tmp_path):
     out = tmp_path / "b"
-    proc = start("bench", "--only", "link,realtime", "--quick", "--out", str(out), cwd=tmp_path)
-    assert proc.stderr is not None
-    while "bench: realtime" not in proc.stderr.readline():  # link is done
-        assert proc.poll() is None
-    time.sleep(2.0)
+    tmp = tmp_path / "tmp"  # where the realtime part makes its run directory
+    tmp.mkdir()
+    proc = start("bench", "--only", "link,realtime", "--quick", "--out", str(out), cwd=tmp_path,
+                 env={**os.environ, "TMPDIR": str(tmp)})
+    wait_for_line(proc, "bench: realtime")  # link is done
+    waits.wait_for(lambda: list(tmp.glob("hil-bench-rt-*/run/firmware.json")),
+                   "the realtime part's run to start", proc=proc)
     err, _ = stop(proc, signal.SIGINT)
     assert proc.returncode == 130 and "Traceback" not in err, err
     res = json.loads((out / "bench.json").read_text())

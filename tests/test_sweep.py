@@ -7,11 +7,11 @@ import json
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pyarrow.parquet as pq
 import pytest
+from waits import wait_for
 
 from hil_bench.api import run_config
 from hil_bench.sweep.spec import load_spec, points
@@ -74,9 +74,8 @@ def test_a_killed_sweep_resumes_and_completes_every_point_once(tmp_path):
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             start_new_session=True)
     results = out / "results.parquet"
-    deadline = time.time() + 120
-    while time.time() < deadline and not (results.exists() and pq.read_table(results).num_rows):
-        time.sleep(0.1)
+    wait_for(lambda: results.exists() and pq.read_table(results).num_rows,
+             f"a first row in {results}", proc=proc)
     import os
 
     os.killpg(proc.pid, signal.SIGKILL)  # the sweep and its workers, no clean-up at all
@@ -116,9 +115,7 @@ def test_an_existing_scheduler_runs_the_sweep_and_the_json_names_it(tmp_path):
                                "--scheduler-file", str(sched_file)], cwd=tmp_path,
                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)]
     try:
-        deadline = time.time() + 30
-        while time.time() < deadline and not sched_file.exists():
-            time.sleep(0.1)
+        wait_for(sched_file.exists, f"the scheduler's {sched_file}", proc=procs[0])
         address = json.loads(sched_file.read_text())["address"]
         procs.append(subprocess.Popen([sys.executable, "-m", "distributed.cli.dask_worker",
                                        address, "--nworkers", "1", "--nthreads", "1",

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import os
 import random
+import re
 import signal
 import socket
 import statistics
@@ -18,6 +19,7 @@ from pathlib import Path
 
 import pytest
 from vmcu_helpers import open_port, roundtrip, run_command, ticks
+from waits import wait_for
 
 from hil_bench import vmcu
 from hil_bench.commands import vmcu as vmcu_cmd
@@ -104,7 +106,7 @@ def test_lockstep_time_stands_still_between_frames(fw: Path) -> None:
         time.sleep(0.3)
         b = ticks(ser)
     print(f"\nticks over a 300 ms pause: lockstep 10, realtime {b - a}")
-    assert b - a > 150
+    assert b - a > 100  # time ran (a loaded host may pace it behind the wall clock)
 
 
 def test_step_zero_delivers_at_once(fw: Path) -> None:
@@ -128,8 +130,8 @@ def test_crash_is_a_run_error(fw: Path) -> None:
 
 
 def test_crash_surfaces_when_the_block_ends(fw: Path) -> None:
-    with pytest.raises(RunError, match="crashed"), VirtualMCU(fw / "crash.elf"):
-        time.sleep(0.5)
+    with pytest.raises(RunError, match="crashed"), VirtualMCU(fw / "crash.elf") as mcu:
+        wait_for(lambda: not mcu.running, "the firmware to crash")
 
 
 def test_halt_is_a_run_error(fw: Path) -> None:
@@ -178,9 +180,8 @@ def test_elf_without_mmcu_uses_the_board(fw: Path) -> None:
 
 def test_sigterm_exits_cleanly_with_the_report(fw: Path) -> None:
     mcu = VirtualMCU(fw / "ticks.elf", mode="realtime").start()
-    with open_port(mcu.port) as ser:
-        ticks(ser)
-    time.sleep(0.2)
+    with open_port(mcu.port) as ser:  # 0.15 s of its own time: over 0.1 s of cycles and wall
+        wait_for(lambda: ticks(ser) >= 150, "150 ticks of the firmware")
     rep = mcu.stop()
     assert mcu.returncode == 0
     assert rep is not None and rep.cycles > 0.1 * 16e6 and rep.wall_s > 0.1
@@ -191,10 +192,9 @@ def test_sigterm_exits_cleanly_with_the_report(fw: Path) -> None:
 def test_reset_request(fw: Path) -> None:
     with VirtualMCU(fw / "ticks.elf") as mcu, open_port(mcu.port) as ser:
         before = [ticks(ser) for _ in range(6)][-1]
-        mcu.reset()
-        time.sleep(0.1)
-        after = ticks(ser)
-    assert before >= 50 and after <= 11, (before, after)
+        mcu.reset()  # a signal to hil-vmcu: it takes effect when hil-vmcu gets to it
+        wait_for(lambda: ticks(ser) <= 11, "the ticks to start again from 0")
+    assert before >= 50, before
 
 
 def test_vcd_trace(fw: Path, tmp_path: Path) -> None:
@@ -217,13 +217,16 @@ def test_gdb_server(fw: Path) -> None:
     with VirtualMCU(fw / "echo.elf", gdb_port=port) as mcu:
         with socket.create_connection(("127.0.0.1", port), timeout=5) as gdb:
 
-            def packet(p: str) -> bytes:
+            def packet(p: str, answer: bytes = rb"\$[^#]*#..") -> bytes:
+                """Send ``p``; what came until ``answer`` (a reply packet; "+": the ack)."""
                 gdb.sendall(f"${p}#{sum(p.encode()) & 0xFF:02x}".encode())
-                time.sleep(0.1)
-                return gdb.recv(4096)
+                got = b""
+                while not re.search(answer, got):
+                    got += gdb.recv(4096) or pytest.fail(f"gdb server closed, got {got!r}")
+                return got
 
             assert b"$T05" in packet("?") or b"$S05" in packet("?")
-            packet("c")  # halted until gdb says continue
+            packet("c", rb"\+")  # halted until gdb says continue
             with open_port(mcu.port) as ser:
                 assert roundtrip(ser, b"gdb") == b"gdb"
         mcu.check()
@@ -282,10 +285,14 @@ def test_reset_on_open_like_a_board(fw: Path) -> None:
     with VirtualMCU(fw / "ticks.elf", reset_on_open=True) as mcu:
         with open_port(mcu.port) as ser:
             first = [ticks(ser) for _ in range(6)][-1]
-        time.sleep(0.05)
-        with open_port(mcu.port) as ser:
-            again = ticks(ser)
-    assert first >= 40 and again <= 11, (first, again)
+
+        def reopened() -> int:
+            with open_port(mcu.port) as ser:
+                return ticks(ser)
+
+        # hil-vmcu sees the close, then the next open resets the MCU
+        wait_for(lambda: reopened() <= 11, "a reset on opening the port again")
+    assert first >= 40, first
 
 
 def test_profile_gives_each_stage_the_cycles_up_to_the_next_mark(fw: Path) -> None:

@@ -39,7 +39,7 @@ def ticks(ser: serial.Serial) -> int:
     return int(struct.unpack("<I", r[1:])[0])
 
 
-def wait_for_echo(path: str, timeout: float = 8.0) -> float:
+def wait_for_echo(path: str, timeout: float = 60.0) -> float:
     """Open the port and send probes until they come back (the app runs); seconds taken."""
     t0 = time.monotonic()
     with serial.Serial(path, 115200, timeout=0.2) as ser:

@@ -9,6 +9,7 @@ and the horizon MPC with the motors' limits (hmpc, hmpc+tdc; its predictor assum
 from __future__ import annotations
 
 import argparse
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -84,9 +85,11 @@ def run_cases(duration: float | None = None) -> dict[str, tuple[np.ndarray, dict
     from hil_bench.api import run_config
 
     results = {}
-    for c in CASES:
+    for i, c in enumerate(CASES, 1):
         if stop.requested():
             break
+        # progress, and for a test the evidence that the cases before this one are done
+        print(f"reproduce: case {i}/{len(CASES)} {c.key} ...", file=sys.stderr, flush=True)
         run = load_run(
             c.scenario,
             controller=c.controller,
