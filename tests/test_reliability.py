@@ -20,7 +20,7 @@ from waits import wait_for, wait_for_rows
 from hil_bench.api import run_config
 from hil_bench.config import load_run
 from hil_bench.link import FaultConfig, Flag, Hello, Link, PtyPair, Sensor, Status, open_transport
-from hil_bench.link.protocol import StreamDecoder, encode_frame
+from hil_bench.link.protocol import ErrorCode, StreamDecoder, encode_frame
 from hil_bench.plant import Plant
 from hil_bench.records import load_arrays
 from hil_bench.viz.rerun_log import count_rows
@@ -29,13 +29,34 @@ from hil_bench.vmcu import VirtualMCU
 ELF = Path(__file__).resolve().parent.parent / "firmware" / "build" / "avr" / "hil_fw.elf"
 
 
+# A loaded host that stalls for several periods changes every count below: such a run did
+# not test the faults; run again. The evidence: a step that started 40 ms late, the MCU's
+# failsafe (50 ms without a frame; also between the last sample and STOP, when its STATUS
+# passes for STOP's answer and misses the STOP frame), or a burst that overran its receive
+# buffer. (A lost STOP would be a TIMEOUT too: these specs' seeds lose none.)
+STALL_TRIES = 5
+STALL_US = 40_000
+
+
+def host_stalled(s: dict[str, Any]) -> bool:
+    late = (s["lateness_us"]["max"] or 0.0) >= STALL_US
+    error = (s["mcu_status"] or {}).get("error")
+    return late or s["failsafe_events"] > 0 or error in (ErrorCode.TIMEOUT, ErrorCode.RX_OVERRUN)
+
+
 def faulty_run(tmp_path: Path, spec: str, duration: float = 3.0) -> dict[str, Any]:
     run = load_run("paper-delay2", duration_s=duration)
-    s = run_config(run, target="vmcu", faults=FaultConfig.parse(spec), out=tmp_path / "run").summary
-    print(f"\n{spec}: fell {s['fell']}, misses {s['deadline_misses']}, injected "
-          f"{s['faults']}, bench saw crc {s['crc_errors']} framing {s['framing_errors']} "
-          f"gaps {s['dropped_frames']} dup {s['duplicate_frames']}; MCU {s['mcu_status']}")
-    return s
+    for i in range(STALL_TRIES):
+        s = run_config(run, target="vmcu", faults=FaultConfig.parse(spec),
+                       out=tmp_path / f"run{i}").summary
+        print(f"\n{spec}: fell {s['fell']}, misses {s['deadline_misses']}, latest step "
+              f"{(s['lateness_us']['max'] or 0) / 1e3:.0f} ms, injected "
+              f"{s['faults']}, bench saw crc {s['crc_errors']} framing {s['framing_errors']} "
+              f"gaps {s['dropped_frames']} dup {s['duplicate_frames']}; MCU {s['mcu_status']}")
+        if not host_stalled(s):
+            return s
+    pytest.fail(f"{spec}: the host stalled in each of {STALL_TRIES} real-time runs (see their "
+                "lines above)")
 
 
 def test_dropped_frames_are_counted_on_both_ends(tmp_path):

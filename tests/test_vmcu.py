@@ -106,7 +106,7 @@ def test_lockstep_time_stands_still_between_frames(fw: Path) -> None:
         time.sleep(0.3)
         b = ticks(ser)
     print(f"\nticks over a 300 ms pause: lockstep 10, realtime {b - a}")
-    assert b - a > 100  # time ran (a loaded host may pace it behind the wall clock)
+    assert b - a > 150
 
 
 def test_step_zero_delivers_at_once(fw: Path) -> None:
