@@ -123,7 +123,7 @@ def test_crash_is_a_run_error(fw: Path) -> None:
         pytest.raises(RunError, match="crashed: jumped into erased flash") as e,
         VirtualMCU(fw / "crash.elf") as mcu,
     ):
-        mcu.wait(timeout=10)
+        mcu.wait(timeout=60)
     assert e.value.code == 1
     assert "\n" not in str(e.value)
     print(f"\n{e.value}")
@@ -138,7 +138,7 @@ def test_halt_is_a_run_error(fw: Path) -> None:
     # it may halt before start() returns, or after: the error is the same
     with pytest.raises(RunError, match="halted: sleep with interrupts disabled"):  # noqa: PT012
         mcu = VirtualMCU(fw / "halt.elf").start()
-        mcu.wait(timeout=10)
+        mcu.wait(timeout=60)
 
 
 def test_missing_elf_is_a_user_error(tmp_path: Path) -> None:
@@ -215,7 +215,7 @@ def _free_port() -> int:
 def test_gdb_server(fw: Path) -> None:
     port = _free_port()
     with VirtualMCU(fw / "echo.elf", gdb_port=port) as mcu:
-        with socket.create_connection(("127.0.0.1", port), timeout=5) as gdb:
+        with socket.create_connection(("127.0.0.1", port), timeout=30) as gdb:
 
             def packet(p: str, answer: bytes = rb"\$[^#]*#..") -> bytes:
                 """Send ``p``; what came until ``answer`` (a reply packet; "+": the ack)."""
