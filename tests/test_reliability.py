@@ -15,11 +15,12 @@ from typing import Any
 
 import numpy as np
 import pytest
+from waits import wait_for, wait_for_rows
 
 from hil_bench.api import run_config
 from hil_bench.config import load_run
 from hil_bench.link import FaultConfig, Flag, Hello, Link, PtyPair, Sensor, Status, open_transport
-from hil_bench.link.protocol import StreamDecoder, encode_frame
+from hil_bench.link.protocol import ErrorCode, StreamDecoder, encode_frame
 from hil_bench.plant import Plant
 from hil_bench.records import load_arrays
 from hil_bench.viz.rerun_log import count_rows
@@ -28,13 +29,34 @@ from hil_bench.vmcu import VirtualMCU
 ELF = Path(__file__).resolve().parent.parent / "firmware" / "build" / "avr" / "hil_fw.elf"
 
 
+# A loaded host that stalls for several periods changes every count below: such a run did
+# not test the faults; run again. The evidence: a step that started 40 ms late, the MCU's
+# failsafe (50 ms without a frame; also between the last sample and STOP, when its STATUS
+# passes for STOP's answer and misses the STOP frame), or a burst that overran its receive
+# buffer. (A lost STOP would be a TIMEOUT too: these specs' seeds lose none.)
+STALL_TRIES = 5
+STALL_US = 40_000
+
+
+def host_stalled(s: dict[str, Any]) -> bool:
+    late = (s["lateness_us"]["max"] or 0.0) >= STALL_US
+    error = (s["mcu_status"] or {}).get("error")
+    return late or s["failsafe_events"] > 0 or error in (ErrorCode.TIMEOUT, ErrorCode.RX_OVERRUN)
+
+
 def faulty_run(tmp_path: Path, spec: str, duration: float = 3.0) -> dict[str, Any]:
     run = load_run("paper-delay2", duration_s=duration)
-    s = run_config(run, target="vmcu", faults=FaultConfig.parse(spec), out=tmp_path / "run").summary
-    print(f"\n{spec}: fell {s['fell']}, misses {s['deadline_misses']}, injected "
-          f"{s['faults']}, bench saw crc {s['crc_errors']} framing {s['framing_errors']} "
-          f"gaps {s['dropped_frames']} dup {s['duplicate_frames']}; MCU {s['mcu_status']}")
-    return s
+    for i in range(STALL_TRIES):
+        s = run_config(run, target="vmcu", faults=FaultConfig.parse(spec),
+                       out=tmp_path / f"run{i}").summary
+        print(f"\n{spec}: fell {s['fell']}, misses {s['deadline_misses']}, latest step "
+              f"{(s['lateness_us']['max'] or 0) / 1e3:.0f} ms, injected "
+              f"{s['faults']}, bench saw crc {s['crc_errors']} framing {s['framing_errors']} "
+              f"gaps {s['dropped_frames']} dup {s['duplicate_frames']}; MCU {s['mcu_status']}")
+        if not host_stalled(s):
+            return s
+    pytest.fail(f"{spec}: the host stalled in each of {STALL_TRIES} real-time runs (see their "
+                "lines above)")
 
 
 def test_dropped_frames_are_counted_on_both_ends(tmp_path):
@@ -134,17 +156,11 @@ def test_a_killed_virtual_mcu_stops_the_run_with_exit_1_and_a_complete_directory
     proc = subprocess.Popen([sys.executable, "-m", "hil_bench", "run", "--duration", "30",
                              "--quiet", "--out", str(out)], cwd=root, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
-    deadline = time.time() + 60
-    vmcu_pid = None
-    while time.time() < deadline and vmcu_pid is None:
-        time.sleep(0.2)
-        res = subprocess.run(["pgrep", "-P", str(proc.pid), "hil-vmcu"], capture_output=True,
-                             text=True)
-        if res.stdout.strip() and (out / "firmware.json").exists():  # the handshake is done
-            vmcu_pid = int(res.stdout.split()[0])
-    assert vmcu_pid is not None, "no virtual MCU found"
-    time.sleep(1.5)
-    os.kill(vmcu_pid, signal.SIGKILL)
+    wait_for_rows(out, 51, proc)  # past the handshake, the loop runs
+    res = subprocess.run(["pgrep", "-P", str(proc.pid), "hil-vmcu"], capture_output=True,
+                         text=True)
+    assert res.stdout.strip(), "no virtual MCU found"
+    os.kill(int(res.stdout.split()[0]), signal.SIGKILL)
     _, stderr = proc.communicate(timeout=60)
     assert proc.returncode == 1, stderr
     lines = stderr.strip().splitlines()
@@ -259,19 +275,13 @@ def test_serve_listens_on_loopback_only(tmp_path, root):
                              str(tmp_path / "run")], cwd=root, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
     try:
-        seen: set[str] = set()
-        deadline = time.time() + 30
-        while time.time() < deadline and not seen:
-            time.sleep(0.3)
-            seen = _listening(LiveViewer.GRPC_PORT) | _listening(LiveViewer.WEB_PORT)
+        seen = wait_for(lambda: _listening(LiveViewer.GRPC_PORT)
+                        | _listening(LiveViewer.WEB_PORT), "the rerun servers to listen",
+                        proc=proc)
     finally:
         proc.send_signal(signal.SIGINT)
         proc.communicate(timeout=60)
-    assert seen, "the rerun servers never listened"
     assert seen == {"0100007F"}, seen  # 127.0.0.1, nothing on 0.0.0.0 or other interfaces
     assert proc.returncode == 130
-    deadline = time.time() + 10  # the web server the run started is gone with it
-    while time.time() < deadline and (_listening(LiveViewer.GRPC_PORT)
-                                      or _listening(LiveViewer.WEB_PORT)):
-        time.sleep(0.2)
-    assert not _listening(LiveViewer.GRPC_PORT) and not _listening(LiveViewer.WEB_PORT)
+    wait_for(lambda: not (_listening(LiveViewer.GRPC_PORT) or _listening(LiveViewer.WEB_PORT)),
+             "the web server the run started to be gone with it")

@@ -14,12 +14,13 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from pathlib import Path
 
 import psutil
 import pyarrow.parquet as pq
 import pytest
+from waits import wait_for
 
 from hil_bench.api import run_config
 from hil_bench.sweep.spec import load_spec, points
@@ -46,15 +47,6 @@ def write_spec(tmp_path: Path, duration: float = 2.0, name: str = "small") -> Pa
 def sweep(*args: str, cwd: Path, timeout: float = 300) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "hil_bench", "sweep", *args], cwd=cwd,
                           capture_output=True, text=True, timeout=timeout)
-
-
-def wait_until(what: str, ok: Callable[[], object], timeout: float = 120.0) -> None:
-    """Poll ``ok`` until it holds (evidence of a state), failing with ``what`` after
-    ``timeout`` (generous: the machine may be loaded)."""
-    deadline = time.monotonic() + timeout
-    while not ok():
-        assert time.monotonic() < deadline, f"timed out waiting for {what}"
-        time.sleep(0.05)
 
 
 def rows_in(d: Path) -> int:
@@ -118,8 +110,8 @@ def scheduler(tmp_path: Path) -> Iterator[str]:
                              "--scheduler-file", str(sched_file)], cwd=tmp_path,
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
-        wait_until("the scheduler's file", sched_file.exists, 60)
-        wait_until("the scheduler's address", lambda: sched_file.read_text().strip(), 10)
+        wait_for(sched_file.exists, "the scheduler's file", 60)
+        wait_for(lambda: sched_file.read_text().strip(), "the scheduler's address", 10)
         yield json.loads(sched_file.read_text())["address"]
     finally:
         stop_all([proc])
@@ -166,9 +158,8 @@ def test_a_killed_sweep_resumes_and_completes_every_point_once(tmp_path):
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             start_new_session=True)
     results = out / "results.parquet"
-    deadline = time.time() + 120
-    while time.time() < deadline and not (results.exists() and pq.read_table(results).num_rows):
-        time.sleep(0.1)
+    wait_for(lambda: results.exists() and pq.read_table(results).num_rows,
+             f"a first row in {results}", proc=proc)
     import os
 
     os.killpg(proc.pid, signal.SIGKILL)  # the sweep and its workers, no clean-up at all
@@ -401,12 +392,12 @@ def test_a_sweep_whose_workers_died_says_so_and_stops_on_a_signal(tmp_path, sche
     worker = start_worker(scheduler, tmp_path)
     run = Running(str(spec), "--scheduler", scheduler, "--out", str(out), cwd=tmp_path)
     try:
-        wait_until("the first rows", lambda: rows_in(out) > 0)
+        wait_for(lambda: rows_in(out) > 0, "the first rows")
         tree = psutil.Process(worker.pid)
         for p in [*tree.children(recursive=True), tree]:
             p.kill()
         worker.wait(30)
-        wait_until("the no-worker line", lambda: "no worker is left" in run.stderr(), 60)
+        wait_for(lambda: "no worker is left" in run.stderr(), "the no-worker line", 60)
         t0 = time.monotonic()
         for sig in signals:
             run.proc.send_signal(sig)
@@ -488,7 +479,7 @@ def test_sigterm_during_the_local_clusters_start_stops_it_and_writes_nothing(tmp
         return len(seen) >= want
 
     try:
-        wait_until(f"{want} worker processes", workers_started)
+        wait_for(workers_started, f"{want} worker processes")
         t0 = time.monotonic()
         run.proc.send_signal(signal.SIGTERM)
         code, stdout, stderr = run.finish(timeout=60)
@@ -497,8 +488,8 @@ def test_sigterm_during_the_local_clusters_start_stops_it_and_writes_nothing(tmp
         run.kill()
     assert code == 143, stderr
     assert took < 30, took
-    wait_until("its workers' exit", lambda: not any(p.is_running() and p.status() !=
-                                                    psutil.STATUS_ZOMBIE for p in seen), 30)
+    wait_for(lambda: not any(p.is_running() and p.status() != psutil.STATUS_ZOMBIE
+                             for p in seen), "its workers' exit", 30)
     assert not out.exists()
     assert "stopped by SIGTERM" in stdout
     print(f"\nSIGTERM with {len(seen)} of {n} worker processes started: exit 143 after "
@@ -573,7 +564,7 @@ def test_a_second_sweep_into_the_same_directory_is_refused_at_once(tmp_path):
     out = tmp_path / "out"
     first = Running(str(spec), "--workers", "2", "--out", str(out), cwd=tmp_path)
     try:
-        wait_until("the first sweep's rows", lambda: rows_in(out) > 0)
+        wait_for(lambda: rows_in(out) > 0, "the first sweep's rows")
         res = sweep(str(spec), "--workers", "2", "--out", str(out), cwd=tmp_path, timeout=120)
         first.proc.send_signal(signal.SIGTERM)
         code, _, first_err = first.finish(timeout=60)

@@ -20,6 +20,7 @@ from pathlib import Path
 
 import pytest
 from vmcu_helpers import open_port, roundtrip, run_command, ticks
+from waits import wait_for
 
 from hil_bench import vmcu
 from hil_bench.commands import vmcu as vmcu_cmd
@@ -123,22 +124,22 @@ def test_crash_is_a_run_error(fw: Path) -> None:
         pytest.raises(RunError, match="crashed: jumped into erased flash") as e,
         VirtualMCU(fw / "crash.elf") as mcu,
     ):
-        mcu.wait(timeout=10)
+        mcu.wait(timeout=60)
     assert e.value.code == 1
     assert "\n" not in str(e.value)
     print(f"\n{e.value}")
 
 
 def test_crash_surfaces_when_the_block_ends(fw: Path) -> None:
-    with pytest.raises(RunError, match="crashed"), VirtualMCU(fw / "crash.elf"):
-        time.sleep(0.5)
+    with pytest.raises(RunError, match="crashed"), VirtualMCU(fw / "crash.elf") as mcu:
+        wait_for(lambda: not mcu.running, "the firmware to crash")
 
 
 def test_halt_is_a_run_error(fw: Path) -> None:
     # it may halt before start() returns, or after: the error is the same
     with pytest.raises(RunError, match="halted: sleep with interrupts disabled"):  # noqa: PT012
         mcu = VirtualMCU(fw / "halt.elf").start()
-        mcu.wait(timeout=10)
+        mcu.wait(timeout=60)
 
 
 def test_missing_elf_is_a_user_error(tmp_path: Path) -> None:
@@ -180,9 +181,8 @@ def test_elf_without_mmcu_uses_the_board(fw: Path) -> None:
 
 def test_sigterm_exits_cleanly_with_the_report(fw: Path) -> None:
     mcu = VirtualMCU(fw / "ticks.elf", mode="realtime").start()
-    with open_port(mcu.port) as ser:
-        ticks(ser)
-    time.sleep(0.2)
+    with open_port(mcu.port) as ser:  # 0.15 s of its own time: over 0.1 s of cycles and wall
+        wait_for(lambda: ticks(ser) >= 150, "150 ticks of the firmware")
     rep = mcu.stop()
     assert mcu.returncode == 128 + signal.SIGTERM and mcu.stopped_by == signal.SIGTERM
     assert mcu.failure() is None
@@ -194,10 +194,9 @@ def test_sigterm_exits_cleanly_with_the_report(fw: Path) -> None:
 def test_reset_request(fw: Path) -> None:
     with VirtualMCU(fw / "ticks.elf") as mcu, open_port(mcu.port) as ser:
         before = [ticks(ser) for _ in range(6)][-1]
-        mcu.reset()
-        time.sleep(0.1)
-        after = ticks(ser)
-    assert before >= 50 and after <= 11, (before, after)
+        mcu.reset()  # a signal to hil-vmcu: it takes effect when hil-vmcu gets to it
+        wait_for(lambda: ticks(ser) <= 11, "the ticks to start again from 0")
+    assert before >= 50, before
 
 
 def test_vcd_trace(fw: Path, tmp_path: Path) -> None:
@@ -231,7 +230,7 @@ def test_gdb_server(fw: Path) -> None:
     port = _free_port()
     with VirtualMCU(fw / "echo.elf", gdb_port=port) as mcu:
         assert mcu.gdb_address == f"127.0.0.1:{port}"
-        with socket.create_connection(("127.0.0.1", port), timeout=10) as gdb:
+        with socket.create_connection(("127.0.0.1", port), timeout=30) as gdb:
             assert re.search(r"\$[TS]05", _rsp(gdb, "?"))
             _rsp(gdb, "c", reply=False)  # halted until gdb says continue
             with open_port(mcu.port) as ser:
@@ -316,7 +315,7 @@ def _gdb_answers(elf: Path, port: int) -> str:
         )
         assert res.returncode == 0, res.stdout + res.stderr
         return res.stdout
-    with socket.create_connection(("127.0.0.1", port), timeout=10) as gdb:
+    with socket.create_connection(("127.0.0.1", port), timeout=30) as gdb:
         return _rsp(gdb, "?")  # $?#3f
 
 
@@ -394,10 +393,14 @@ def test_reset_on_open_like_a_board(fw: Path) -> None:
     with VirtualMCU(fw / "ticks.elf", reset_on_open=True) as mcu:
         with open_port(mcu.port) as ser:
             first = [ticks(ser) for _ in range(6)][-1]
-        time.sleep(0.05)
-        with open_port(mcu.port) as ser:
-            again = ticks(ser)
-    assert first >= 40 and again <= 11, (first, again)
+
+        def reopened() -> int:
+            with open_port(mcu.port) as ser:
+                return ticks(ser)
+
+        # hil-vmcu sees the close, then the next open resets the MCU
+        wait_for(lambda: reopened() <= 11, "a reset on opening the port again")
+    assert first >= 40, first
 
 
 def test_profile_gives_each_stage_the_cycles_up_to_the_next_mark(fw: Path) -> None:
