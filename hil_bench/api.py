@@ -19,6 +19,8 @@ import numpy as np
 from hil_bench.config import RunConfig, load_run
 from hil_bench.errors import RunError, UserError
 from hil_bench.expect import evaluate, failed, line
+from hil_bench.firmware import CONTROLLER_KEYS
+from hil_bench.firmware import label as firmware_label
 from hil_bench.link import FaultConfig
 from hil_bench.link.protocol import DEFAULT_BAUD
 from hil_bench.plant import Plant
@@ -78,7 +80,9 @@ def describe(res: Result) -> str:
     s = res.summary
     keys = ("scenario", "controller", "target", "steps", "fell", "fall_time_s",
             "max_abs_pitch_deg", "max_abs_torque_nm", "deadline_misses", "error")
-    figures = ", ".join(f"{k}={s[k]}" for k in keys if k in s)
+    fw = firmware_label(s)  # foreign firmware: what ran, not the scenario's controller
+    figures = ", ".join(([fw] if fw else []) + [f"{k}={s[k]}" for k in keys
+                                                if k in s and not (fw and k == "controller")])
     return f"{figures}; run directory {res.dir}" if res.dir else figures
 
 
@@ -100,6 +104,7 @@ def run(
     live_url: str | None = None,
     status_line: bool = False,
     elf: str | Path | None = None,
+    foreign: bool = False,
     events: list[dict[str, Any]] | None = None,
     expect: dict[str, Any] | None = None,
 ) -> Result:
@@ -110,7 +115,7 @@ def run(
                    seed=seed, predict_delay=predict_delay, events=events, expect=expect)
     return run_config(cfg, target=target, pacing=pacing, faults=faults, baud=baud, out=out,
                       force=force, rerun=rerun, live_url=live_url, status_line=status_line,
-                      elf=elf)
+                      elf=elf, foreign=foreign)
 
 
 def run_config(
@@ -127,15 +132,17 @@ def run_config(
     status_line: bool = False,
     wrap_transport: Wrap | None = None,
     elf: str | Path | None = None,
+    foreign: bool = False,
 ) -> Result:
     """``run`` of a configuration already resolved (hil_bench.config.load_run).
     ``out`` must not exist (``force``: it may be a finished run's directory, replaced), or
     be a ``rundir.Claimed`` directory made for this run; ``wrap_transport`` puts a
     transport of the caller's around the serial port's; ``elf`` runs that firmware in the
-    virtual MCU instead of ours (its HELLO is checked for the protocol only)."""
+    virtual MCU instead of ours, ``foreign`` says the board at the port runs its own: their
+    HELLO is checked for the protocol only (hil_bench.firmware)."""
     if faults is None and target != "sil":
         faults = cfg.faults  # the scenario's [faults]: link faults, for runs with a link
-    t = check_target(target, pacing, baud, faults, elf)
+    t = check_target(target, pacing, baud, faults, elf, foreign)
     check_steps(cfg)
     schedule.check(cfg, t.kind, t.pacing)
     run_dir = _claim(out, force)
@@ -238,6 +245,8 @@ def _summary(cfg: RunConfig, t: Target, opened: Opened | None, arr: np.ndarray, 
              loop: LoopResult, extra: dict[str, Any], firmware: dict[str, Any],
              out: Path | None, log: list[dict[str, Any]]) -> dict[str, Any]:
     s = summarize(arr, cfg, target=t.kind, fall_time=plant.fall_time)
+    if t.firmware.foreign:
+        s.update(dict.fromkeys(CONTROLLER_KEYS))  # its controller is its own: firmware says
     link_events = extra.pop("link_events", None)
     if cfg.scenario.events:
         s.update(event_figures(arr, cfg.vehicle.sampling.rate_hz, log,

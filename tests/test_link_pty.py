@@ -13,6 +13,7 @@ from collections.abc import Iterator
 import pytest
 
 from hil_bench.errors import RunError, UserError
+from hil_bench.firmware import OURS, FirmwareUnderTest
 from hil_bench.link import (
     PROTOCOL_VERSION,
     Actuate,
@@ -145,13 +146,16 @@ def test_handshake(bench_and_mcu: tuple[Link, StandInMcu]) -> None:
     link, _ = bench_and_mcu
     hello = link.hello()
     assert hello == HELLO
-    check_hello(hello, param_hash=HELLO.param_hash, mode=2)
+    OURS.check_hello(hello, param_hash=HELLO.param_hash, mode=2)
     with pytest.raises(UserError, match="parameter hash 0x5eed1234 differs"):
-        check_hello(hello, param_hash=1)
+        OURS.check_hello(hello, param_hash=1, mode=2)
     with pytest.raises(UserError, match="protocol version 9"):
         check_hello(Hello(9, 0, 0, 0, 0))
-    with pytest.raises(UserError, match="mode 2"):
-        check_hello(hello, mode=1)
+    with pytest.raises(UserError, match="mode 2 .mpc.tdc., the run's is 1 .mpc.: give "
+                                        "--controller mpc.tdc"):
+        OURS.check_hello(hello, param_hash=HELLO.param_hash, mode=1)
+    # foreign firmware: its own parameters and controller
+    FirmwareUnderTest("foreign", port="x").check_hello(hello, param_hash=1, mode=0)
 
 
 def test_lockstep_rounds_clean(bench_and_mcu: tuple[Link, StandInMcu]) -> None:

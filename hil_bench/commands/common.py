@@ -8,6 +8,7 @@ from typing import Any
 
 from hil_bench import expect
 from hil_bench.config import CONTROLLER_MODES, RunConfig, load_run
+from hil_bench.firmware import label as firmware_label
 from hil_bench.rundir import check_out_file
 from hil_bench.runner.stop import exit_code as stop_exit_code
 
@@ -44,8 +45,9 @@ def load(args: argparse.Namespace, duration: float | None = None) -> RunConfig:
 
 def print_summary(s: dict[str, Any]) -> None:
     fell = f"FELL at {s['fall_time_s']:.2f} s" if s["fell"] else "stayed up"
+    what = firmware_label(s) or s["controller"]  # foreign firmware: not the scenario's
     print(
-        f"{s['scenario']} [{s['controller']}, d={s['delay_samples']}, {s['target']}]: "
+        f"{s['scenario']} [{what}, d={s['delay_samples']}, {s['target']}]: "
         f"{s['steps']} steps, {s['duration_s']:.2f} s, {fell}; "
         f"max |pitch| {s['max_abs_pitch_deg']:.3f} deg (rms {s['rms_pitch_deg']:.3f}), "
         f"max |torque| {s['max_abs_torque_nm']:.1f} N m, max |duty| {s['max_abs_duty']:.3f}"

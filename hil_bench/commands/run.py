@@ -30,6 +30,12 @@ def register(sub: Any) -> None:
     target.add_argument("--vmcu", action="store_true",
                         help="the firmware in the virtual MCU (simavr); the default")
     target.add_argument("--port", help="serial port of a board running the firmware")
+    p.add_argument("--elf", type=Path,
+                   help="run this firmware ELF (anyone's, speaking docs/protocol.md) in the "
+                        "virtual MCU instead of ours: checked for the protocol only")
+    p.add_argument("--foreign", action="store_true",
+                   help="with --port: the board runs its own firmware, not ours built from "
+                        "config/ (its HELLO is checked for the protocol only)")
     p.add_argument("--baud", type=int, default=DEFAULT_BAUD,
                    help=f"link speed (default {DEFAULT_BAUD})")
     p.add_argument("--mode", dest="pacing", choices=PACINGS, default="realtime",
@@ -63,7 +69,8 @@ def cmd_run(args: argparse.Namespace) -> int:
 
     cfg = load(args)
     target = args.port or "vmcu"
-    t = check_target(target, args.pacing, args.baud, args.faults or cfg.faults)  # before work
+    t = check_target(target, args.pacing, args.baud, args.faults or cfg.faults, args.elf,
+                     args.foreign)  # before any work
     check_steps(cfg)
     check_outputs(args)
     out = claim_run_dir(args.out, args.force) if args.out else default_run_dir(cfg.name, t.kind)
@@ -80,7 +87,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     try:
         res = run_config(cfg, target=target, pacing=t.pacing, baud=t.baud, faults=t.faults,
                          out=Claimed(out), live_url=viewer.url if viewer else None,
-                         status_line=not args.quiet)
+                         status_line=not args.quiet, elf=t.firmware.elf,
+                         foreign=args.foreign)
     finally:
         if viewer is not None:
             viewer.close()

@@ -23,8 +23,9 @@ F_CPU_RANGE = (1_000_000, 100_000_000)  # [Hz]: any AVR, and then some
 RAM_MAX = 65_536  # [bytes]: more than any AVR has
 
 
-def check_hello(hello: Hello, *, param_hash: int | None = None, mode: int | None = None) -> None:
-    """Refuse to run against firmware that does not match (docs/protocol.md, Handshake)."""
+def check_hello(hello: Hello) -> None:
+    """What every firmware's HELLO must say: this protocol's version and sane fields (what
+    else is checked depends on whose firmware it is: hil_bench.firmware)."""
     if hello.version != PROTOCOL_VERSION:
         raise UserError(
             f"firmware speaks protocol version {hello.version}, the bench {PROTOCOL_VERSION}:"
@@ -37,13 +38,6 @@ def check_hello(hello: Hello, *, param_hash: int | None = None, mode: int | None
     if hello.mode not in MODE_CODES.values():
         codes = ", ".join(map(str, MODE_CODES.values()))
         raise RunError(f"HELLO field mode = {hello.mode}: not a controller mode ({codes})")
-    if param_hash is not None and hello.param_hash != param_hash:
-        raise UserError(
-            f"firmware parameter hash 0x{hello.param_hash:08x} differs from the config's"
-            f" 0x{param_hash:08x}: rebuild the firmware from this config"
-        )
-    if mode is not None and hello.mode != mode:
-        raise UserError(f"firmware controller mode {hello.mode}, the scenario wants {mode}")
 
 
 def check_actuate(a: Actuate) -> None:

@@ -22,6 +22,7 @@ from typing import Any, Protocol, runtime_checkable
 
 from hil_bench.core import Core, Params
 from hil_bench.errors import RunError
+from hil_bench.firmware import OURS, FirmwareUnderTest
 from hil_bench.link import (
     Actuate,
     FaultConfig,
@@ -32,7 +33,6 @@ from hil_bench.link import (
     Status,
     Stop,
     check_actuate,
-    check_hello,
     check_status,
 )
 from hil_bench.link.protocol import FrameError, MsgType, decode_frame, wire_len
@@ -159,18 +159,15 @@ class SerialEndpoint:
         if self._check_alive is not None:
             self._check_alive()
 
-    def handshake(self, params: Params, strict: bool = True) -> None:
-        """HELLO, checked against the run's parameters (``strict``; else the protocol and
-        the fields only). A board resets when its port opens (DTR) and runs its bootloader
+    def handshake(self, params: Params, firmware: FirmwareUnderTest = OURS) -> None:
+        """HELLO, checked as ``firmware``'s kind decides (ours: against the run's
+        parameters). A board resets when its port opens (DTR) and runs its bootloader
         first: ~1-2 s, hence more tries for a board."""
         try:
             self.hello = self.link.hello(timeout=0.5, tries=8 if self.target == "serial" else 4)
         except RunError as e:
             raise RunError(f"{self.port}: {e}") from None
-        if strict:
-            check_hello(self.hello, param_hash=params_hash(params), mode=params.mode)
-        else:
-            check_hello(self.hello)
+        firmware.check_hello(self.hello, param_hash=params_hash(params), mode=params.mode)
 
     def submit(self, k: int, frame: SensorFrame) -> float:
         msg = Sensor(t_us=int(round(k * self.period * 1e6)) & 0xFFFFFFFF, gyro=frame.gyro,
