@@ -1,5 +1,6 @@
 """``hil-bench push-limit``: the largest push (a 0.1 s horizontal pulse at the body's COG) a
-controller survives with every seed, by bisection over SIL runs on the sweep engine."""
+controller survives with every seed, by bisection over SIL runs on the sweep engine (with
+``--elf``: lockstep runs of that firmware in the virtual MCU)."""
 
 from __future__ import annotations
 
@@ -10,6 +11,8 @@ from typing import Any
 
 from hil_bench.config import CONTROLLER_MODES, load_run
 from hil_bench.errors import UserError
+from hil_bench.firmware import foreign_elf
+from hil_bench.firmware import label as firmware_label
 from hil_bench.records import write_json
 from hil_bench.rundir import check_out_file
 
@@ -26,6 +29,8 @@ def register(sub: Any) -> None:
     p.add_argument("--tol", type=float, default=1.0, help="bisection tolerance [N s]")
     p.add_argument("--workers", type=int, help="worker processes (default: the CPU count)")
     p.add_argument("--scheduler", help="an existing Dask scheduler, e.g. tcp://host:8786")
+    p.add_argument("--elf", type=Path,
+                   help="a foreign firmware ELF: its limit, in the virtual MCU (lockstep)")
     p.add_argument("--json", type=Path, help="write the result as JSON to this path")
     p.set_defaults(func=cmd_push_limit)
 
@@ -39,12 +44,17 @@ def cmd_push_limit(args: argparse.Namespace) -> int:
         raise UserError(f"--seeds {args.seeds}: must be at least 1")
     if args.workers is not None and args.workers < 1:
         raise UserError(f"--workers {args.workers}: must be at least 1")
+    elf = None if args.elf is None else foreign_elf(args.elf).elf
     cfg = load_run(args.scenario, controller=args.controller, delay=args.delay,
                    predict_delay=args.predict_delay, duration_s=args.duration)
     r = push_limit(cfg, seeds=list(range(1, args.seeds + 1)), tol_ns=args.tol,
-                   workers=args.workers or os.cpu_count() or 1, scheduler=args.scheduler)
-    print(f"push-limit: {r['controller']}, d = {r['delay']}, predict_delay "
-          f"{r['predict_delay']}: survives {r['impulse_ns']:.2f} N s with {args.seeds} seeds "
+                   workers=args.workers or os.cpu_count() or 1, scheduler=args.scheduler,
+                   elf=elf)
+    what = (firmware_label(r) or
+            f"{r['controller']}, d = {r['delay']}, predict_delay {r['predict_delay']}")
+    if elf is not None:
+        what += f", d = {r['delay']}"
+    print(f"push-limit: {what}: survives {r['impulse_ns']:.2f} N s with {args.seeds} seeds "
           f"(a seed falls at {r['falls_at_ns']:.2f}); {r['runs']} runs")
     w = r["at_limit"]
     print(f"push-limit: at the limit, worst seed: max |pitch| {w['max_abs_pitch_deg']:.2f} deg, "

@@ -69,6 +69,7 @@ def run_sweep(spec_path: Path, *, workers: int | None = None, scheduler: str | N
                "engine": "dask", "scheduler": c.scheduler,
                "points_per_s": progress.done / wall if wall > 0 else None,
                "steps_per_s": c.steps / wall if wall > 0 else None, "target": spec.target,
+               "elf": None if spec.elf is None else str(spec.elf),
                "results": str(d / RESULTS_FILE), "stopped_by": stop.requested()}
     write_json(d / "summary.json", summary)
     return summary

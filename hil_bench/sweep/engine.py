@@ -34,7 +34,7 @@ def run_batch(points: list[Point], target: str, record: str | None) -> list[dict
         out = None if record is None else Path(record) / p.point_id
         try:
             res = run_config(p.cfg, target=target, pacing="lockstep" if target != "sil" else None,
-                             out=out, force=True, rerun=out is not None)
+                             out=out, force=True, rerun=out is not None, elf=p.elf)
             rows.append(row(p, res.summary))
         except Exception as e:  # noqa: BLE001 - any failure of a point is its row's error
             rows.append(row(p, None, f"{type(e).__name__}: {e}"))

@@ -1,6 +1,7 @@
 """The largest push a controller survives: a 0.1 s horizontal pulse at the body's COG, its
-impulse found by bisection over SIL runs, each impulse's seeds run as points on the sweep
-engine's Dask workers (docs/sweeps.md). An impulse is survived when no seed falls.
+impulse found by bisection over SIL runs (or, for a foreign firmware ELF, lockstep runs of
+it in the virtual MCU), each impulse's seeds run as points on the sweep engine's Dask
+workers (docs/sweeps.md). An impulse is survived when no seed falls.
 """
 
 from __future__ import annotations
@@ -30,30 +31,40 @@ START_NS = 50.0  # the first impulse tried [N s], doubled until a seed falls
 MAX_NS = 5000.0  # the push table's force limit (1e5 N) times PULSE_S, with margin
 
 
-def points(cfg: RunConfig, impulse_ns: float, seeds: list[int]) -> list[Point]:
-    """One SIL point per seed: the scenario's [push] made a PULSE_S pulse of impulse_ns."""
+def points(cfg: RunConfig, impulse_ns: float, seeds: list[int],
+           elf: Path | None = None) -> list[Point]:
+    """One point per seed (SIL, or ``elf`` in the virtual MCU): the scenario's [push] made
+    a PULSE_S pulse of impulse_ns."""
     pushed = apply_values(cfg, {"push.force_n": impulse_ns / PULSE_S,
                                 "push.duration_s": PULSE_S}, "push-limit")
-    return seeded(pushed, {"impulse_ns": impulse_ns}, seeds, "sil")
+    return seeded(pushed, {"impulse_ns": impulse_ns}, seeds, _target(elf), elf)
+
+
+def _target(elf: Path | None) -> str:
+    return "sil" if elf is None else "vmcu"
 
 
 class _Trials:
     """Runs an impulse's seeds on the client and remembers how many runs it took."""
 
-    def __init__(self, client: Any, cfg: RunConfig, seeds: list[int], store: ResultStore):
+    def __init__(self, client: Any, cfg: RunConfig, seeds: list[int], store: ResultStore,
+                 elf: Path | None = None):
         self.client, self.cfg, self.seeds, self.store = client, cfg, seeds, store
+        self.elf = elf
+        self.mode: int | None = None  # the foreign firmware's, from its runs' HELLO
         self.runs = 0
         self.worst: dict[float, dict[str, float]] = {}  # impulse -> AT_LIMIT, worst seed
 
     def survives(self, impulse_ns: float) -> bool:
-        todo = points(self.cfg, impulse_ns, self.seeds)
+        todo = points(self.cfg, impulse_ns, self.seeds, self.elf)
         before = self.store.rows
-        run_points(self.client, todo, "sil", self.store, None, _Quiet())
+        run_points(self.client, todo, _target(self.elf), self.store, None, _Quiet())
         rows = self.store.table.slice(before).to_pylist()  # type: ignore[union-attr]
         failed = [r["error"] for r in rows if r["error"]]
         if failed:
             raise UserError(f"push-limit: a run at {impulse_ns:g} N s failed: {failed[0]}")
         self.runs += len(rows)
+        self.mode = rows[0].get("firmware.mode", self.mode)
         self.worst[impulse_ns] = {k: max(r[k] for r in rows) for k in AT_LIMIT}
         up = sum(not r["fell"] for r in rows)
         print(f"push-limit: {impulse_ns:8.2f} N s: {up} of {len(rows)} seeds stayed up",
@@ -82,17 +93,20 @@ def check(cfg: RunConfig, tol_ns: float) -> None:
 
 
 def push_limit(cfg: RunConfig, *, seeds: list[int], tol_ns: float, workers: int,
-               scheduler: str | None = None) -> dict[str, Any]:
+               scheduler: str | None = None, elf: Path | None = None) -> dict[str, Any]:
     """Bracket the limit by doubling from START_NS, then bisect to ``tol_ns``. Returns the
     largest impulse survived by every seed and the smallest one found to fell a seed, and
-    what the runs at the limit reached (AT_LIMIT, the worst seed's)."""
+    what the runs at the limit reached (AT_LIMIT, the worst seed's). ``elf``: of that
+    foreign firmware in the virtual MCU (``firmware`` then says what ran, ``controller``
+    is None)."""
     check(cfg, tol_ns)
     with tempfile.TemporaryDirectory(prefix="hil-bench-push-limit-") as tmp, \
             dask_client(workers, scheduler) as client:
         client.run(warm_up)
-        trials = _Trials(client, cfg, seeds, ResultStore(Path(tmp) / "results.parquet"))
+        trials = _Trials(client, cfg, seeds, ResultStore(Path(tmp) / "results.parquet"), elf)
         if not trials.survives(0.0):
-            raise UserError(f"push-limit: {cfg.scenario.controller.mode} falls without a push")
+            who = cfg.scenario.controller.mode if elf is None else f"the firmware {elf}"
+            raise UserError(f"push-limit: {who} falls without a push")
         lo, hi = 0.0, START_NS
         while trials.survives(hi):
             lo, hi = hi, 2.0 * hi
@@ -103,8 +117,11 @@ def push_limit(cfg: RunConfig, *, seeds: list[int], tol_ns: float, workers: int,
             mid = 0.5 * (lo + hi)
             lo, hi = (mid, hi) if trials.survives(mid) else (lo, mid)
     sc = cfg.scenario
-    return {"controller": sc.controller.mode, "delay": sc.delay,
-            "predict_delay": cfg.predict_delay, "impulse_ns": lo,
+    foreign = elf is not None  # its controller is its own: firmware says what ran
+    return {"controller": None if foreign else sc.controller.mode, "delay": sc.delay,
+            "predict_delay": None if foreign else cfg.predict_delay,
+            "firmware": {"kind": "foreign", "file": str(elf), "mode": trials.mode}
+            if foreign else None, "impulse_ns": lo,
             "falls_at_ns": hi, "tol_ns": tol_ns, "runs": trials.runs, "seeds": seeds,
             "at_limit": trials.worst[lo],
             "scenario": cfg.name, "duration_s": sc.duration_s, "push_time_s": sc.push.time_s}

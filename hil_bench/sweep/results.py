@@ -39,6 +39,9 @@ def row(p: Point, summary: dict[str, Any] | None, error: str = "") -> dict[str, 
                     out[f"{key}.{sub}"] = v
         elif not isinstance(value, list):
             out[key] = value
+    fw = (summary or {}).get("firmware") or {}
+    if fw:  # what ran, of the nested block: ours or foreign, and the mode its HELLO gave
+        out["firmware.kind"], out["firmware.mode"] = fw.get("kind"), fw.get("mode")
     out["error"] = error
     return {k: (None if isinstance(v, float) and not math.isfinite(v) else v)
             for k, v in out.items()}

@@ -16,9 +16,10 @@ from typing import Any
 
 from hil_bench.config import ConfigError, RunConfig, apply_values, load_run
 from hil_bench.errors import UserError
+from hil_bench.firmware import foreign_elf
 
 TARGETS = ("sil", "vmcu")
-SWEEP_KEYS = {"scenario", "target", "duration_s", "seeds"}
+SWEEP_KEYS = {"scenario", "target", "duration_s", "seeds", "elf"}
 MAX_POINTS = 1_000_000
 
 
@@ -30,6 +31,7 @@ class Point:
     values: dict[str, Any]
     seed: int
     cfg: RunConfig
+    elf: Path | None = None  # foreign firmware in the virtual MCU (None: ours)
 
 
 @dataclass(frozen=True)
@@ -40,6 +42,7 @@ class Spec:
     duration_s: float | None
     seeds: tuple[int, ...]
     grid: dict[str, list[Any]]
+    elf: Path | None = None  # foreign firmware for every point (hil_bench.firmware)
 
     @property
     def size(self) -> int:
@@ -64,8 +67,9 @@ def load_spec(path: Path) -> Spec:
         if key not in SWEEP_KEYS:
             raise UserError(f"{path}: unknown key 'sweep.{key}' (allowed: "
                             f"{', '.join(sorted(SWEEP_KEYS))})")
-    spec = Spec(path, _scenario(path, sweep), _target(path, sweep), _duration(path, sweep),
-                _seeds(path, sweep), _grid(path, grid))
+    elf = _elf(path, sweep)
+    spec = Spec(path, _scenario(path, sweep), _target(path, sweep, elf),
+                _duration(path, sweep), _seeds(path, sweep), _grid(path, grid), elf)
     if spec.size > MAX_POINTS:
         raise UserError(f"{path}: {spec.size:,} points: more than {MAX_POINTS:,}")
     return spec
@@ -78,11 +82,24 @@ def _scenario(path: Path, sweep: dict[str, Any]) -> str:
     return sc
 
 
-def _target(path: Path, sweep: dict[str, Any]) -> str:
-    target = sweep.get("target", "sil")
+def _target(path: Path, sweep: dict[str, Any], elf: Path | None) -> str:
+    target = sweep.get("target", "sil" if elf is None else "vmcu")
     if target not in TARGETS:
         raise UserError(f"{path}: key 'sweep.target' = {target!r}: must be sil or vmcu")
+    if elf is not None and target != "vmcu":
+        raise UserError(f"{path}: key 'sweep.elf': a firmware ELF runs in the virtual MCU: "
+                        f"sweep.target must be \"vmcu\", not {target!r}")
     return target
+
+
+def _elf(path: Path, sweep: dict[str, Any]) -> Path | None:
+    """sweep.elf, relative to the spec's own directory, checked as ``run --elf``'s."""
+    elf = sweep.get("elf")
+    if elf is None:
+        return None
+    if not isinstance(elf, str) or not elf:
+        raise UserError(f"{path}: key 'sweep.elf' must be the path of a firmware ELF")
+    return foreign_elf(path.parent / elf, f"{path}: key 'sweep.elf' =").elf
 
 
 def _duration(path: Path, sweep: dict[str, Any]) -> float | None:
@@ -132,18 +149,18 @@ def points(spec: Spec) -> list[Point]:
         values = dict(zip(keys, combo, strict=True))
         cfg = apply_values(base, values, f"{spec.path} [grid]")
         _check_runnable(cfg, spec, values)
-        out += seeded(cfg, values, spec.seeds, spec.target)
+        out += seeded(cfg, values, spec.seeds, spec.target, spec.elf)
     return out
 
 
-def seeded(cfg: RunConfig, values: dict[str, Any], seeds: Iterable[int], target: str
-           ) -> list[Point]:
+def seeded(cfg: RunConfig, values: dict[str, Any], seeds: Iterable[int], target: str,
+           elf: Path | None = None) -> list[Point]:
     """``cfg`` once per seed, each a point with its id: every sweep's points are built here
-    (a spec's grid, push-limit's impulses, the scripts' cases)."""
+    (a spec's grid, push-limit's impulses, the scripts' cases); ``elf``: foreign firmware."""
     out = []
     for seed in seeds:
         c = dataclasses.replace(cfg, scenario=dataclasses.replace(cfg.scenario, seed=seed))
-        out.append(Point(point_id(c, target), values, seed, c))
+        out.append(Point(point_id(c, target, elf), values, seed, c, elf))
     return out
 
 
@@ -157,10 +174,13 @@ def _check_runnable(cfg: RunConfig, spec: Spec, values: dict[str, Any]) -> None:
         raise UserError(f"{spec.path}: the point {values}: {e}") from None
 
 
-def point_id(cfg: RunConfig, target: str) -> str:
-    """A stable hash of the resolved configuration (seed included) and the target."""
-    data = {"target": target, "scenario": dataclasses.asdict(cfg.scenario),
+def point_id(cfg: RunConfig, target: str, elf: Path | None = None) -> str:
+    """A stable hash of the resolved configuration (seed included), the target and, for
+    foreign firmware, its ELF's bytes (a rebuilt ELF is another point)."""
+    data: dict[str, Any] = {"target": target, "scenario": dataclasses.asdict(cfg.scenario),
             "vehicle": dataclasses.asdict(cfg.vehicle),
             "controller": dataclasses.asdict(cfg.controller)}
+    if elf is not None:
+        data["elf"] = hashlib.sha256(elf.read_bytes()).hexdigest()
     text = json.dumps(data, sort_keys=True, default=str)
     return hashlib.sha256(text.encode()).hexdigest()[:16]
