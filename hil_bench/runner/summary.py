@@ -35,7 +35,8 @@ def summarize(arr: np.ndarray, run: RunConfig, *, target: str,
         "max_abs_torque_nm": float(np.max(np.abs(arr["motor_torque"]), initial=0.0)),
         "max_abs_torque_cmd_nm": float(np.max(np.abs(arr["tau_cmd"]), initial=0.0)),
         "max_abs_duty": float(np.max(np.abs(duty), initial=0.0) / DUTY_FULL_SCALE),
-        "max_abs_est_error_deg": _max_abs_deg(arr["est_pitch"] - pitch),
+        # of the samples the firmware answered: a missed one has no estimate (NaN)
+        "max_abs_est_error_deg": _max_abs_deg((arr["est_pitch"] - pitch)[arr["missed"] == 0]),
         "saturated_steps": int(np.count_nonzero(arr["flags"] & Flag.SATURATED)),
     }
 
