@@ -55,11 +55,14 @@ def test_run_elf_runs_a_foreign_firmware_and_says_so(tmp_path, our_elf):
 
 @pytest.mark.parametrize("what, args, expect", [
     ("missing", ["--elf", "{tmp}/nope.elf"], "--elf {tmp}/nope.elf: file not found"),
-    ("not an ELF", ["--elf", "{tmp}/fw.hex"], "--elf {tmp}/fw.hex: not an ELF file"),
+    ("not an ELF", ["--elf", "{tmp}/fw.hex"],
+     "--elf {tmp}/fw.hex: not an ELF file (give the firmware's .elf, not its .hex or .bin)"),
     ("a directory", ["--elf", "{tmp}"], "--elf {tmp}: a directory, not an ELF file"),
     ("on a board", ["--elf", "{elf}", "--port", "{tmp}/fw.hex"],
-     "a firmware ELF runs in the virtual MCU, not on"),
-    ("foreign without a port", ["--foreign"], "--foreign: names a board running its own"),
+     "--elf {elf}: a firmware ELF runs in the virtual MCU, not on {tmp}/fw.hex: for a board "
+     "running its own firmware give --port DEV --foreign"),
+    ("foreign without a port", ["--foreign"], "--foreign: names a board running its own "
+     "firmware, with --port DEV (for the virtual MCU give --elf FILE)"),
 ])
 def test_a_bad_firmware_option_is_one_line_before_any_work(tmp_path, our_elf, what, args,
                                                            expect):
@@ -68,9 +71,8 @@ def test_a_bad_firmware_option_is_one_line_before_any_work(tmp_path, our_elf, wh
     out = tmp_path / "run"
     res = cli("run", *[a.format(**subst) for a in args], "--out", str(out), timeout=120)
     assert res.returncode == 2, what
-    assert res.stderr.strip() == f"hil-bench: error: {expect.format(**subst)}" or \
-        expect.format(**subst) in res.stderr.strip()
-    assert len(res.stderr.strip().splitlines()) == 1 and not out.exists()
+    assert res.stderr.strip() == f"hil-bench: error: {expect.format(**subst)}"
+    assert not out.exists()
 
 
 def test_the_api_goes_through_the_same_notion(tmp_path, our_elf):
@@ -121,7 +123,12 @@ def test_a_virtual_mcu_in_the_other_pacing_is_refused(tmp_path, our_elf, mcu_mod
         assert str(e.value).startswith(f"{mcu.port}: the virtual MCU there runs in {mcu_mode},"
                                        f" the run's pacing is {run_pacing}")
         assert not (tmp_path / "run").exists()
-        if mcu_mode == "lockstep":  # the same MCU in its own pacing runs
+        if mcu_mode == "lockstep":  # the case through the CLI: one line, exit 2
+            res = cli("run", "--port", mcu.port, "--mode", "realtime", "--duration", "0.3",
+                      "--out", str(tmp_path / "cli"), timeout=120)
+            assert res.returncode == 2 and not (tmp_path / "cli").exists()
+            assert res.stderr.strip().splitlines() == [f"hil-bench: error: {e.value}"]
+            # the same MCU in its own pacing runs
             ok = hil_bench.run("paper-delay2", target=mcu.port, pacing="lockstep",
                                duration=0.3, rerun=False)
             assert ok.summary["completed"]

@@ -190,7 +190,8 @@ def _mcu_pacing(link: Link) -> str | None:
     if first is None or second is None or second <= first:
         return None
     ratio = (second - first) * 1e-3 / wall
-    return "realtime" if 0.3 <= ratio <= 1.5 else "lockstep"
+    # A real-time MCU catching up on a lag (it re-anchors past 250 ms) runs up to ~2x.
+    return "realtime" if 0.3 <= ratio <= 3.0 else "lockstep"
 
 
 def _uptime(link: Link) -> int | None:
