@@ -227,3 +227,20 @@ def test_pytest_hil_elf_reports_the_foreign_firmware_not_the_scenario_s_controll
     section = res.stdout.split("hil-bench runs", 1)[1]
     assert f"firmware: {our_elf}, {LABEL}" in section
     assert "controller=" not in section
+
+
+def test_a_sweep_point_s_id_covers_the_elf_s_bytes(tmp_path, our_elf):
+    """Resume must not take a rebuilt ELF's points for done: its bytes are in the id."""
+    from hil_bench.sweep.spec import load_spec, points
+
+    fw = tmp_path / "specs" / "fw"
+    fw.mkdir(parents=True)
+    shutil.copy(our_elf, fw / "team.elf")
+    spec = load_spec(_spec(tmp_path, 'elf = "fw/team.elf"'))
+    first = [p.point_id for p in points(spec)]
+    assert first == [p.point_id for p in points(spec)] and len(set(first)) == 2
+    with (fw / "team.elf").open("ab") as f:
+        f.write(b"\0")  # rebuilt
+    assert not set(first) & {p.point_id for p in points(spec)}
+    ours = load_spec(_spec(tmp_path, "", 'target = "vmcu"'))
+    assert not set(first) & {p.point_id for p in points(ours)}
