@@ -194,4 +194,5 @@ def _summary(todo_all: list[Point], todo: list[Point], progress: Progress, c: Co
             "engine": "dask", "scheduler": c.scheduler,
             "points_per_s": progress.done / wall if wall > 0 else None,
             "steps_per_s": c.steps / wall if wall > 0 else None, "target": spec.target,
+            "elf": None if spec.elf is None else str(spec.elf),
             "results": str(d / RESULTS_FILE), "stopped_by": stop.requested()}
