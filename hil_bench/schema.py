@@ -31,9 +31,11 @@ def p(
     hi: float | None = None,
     lo_open: bool = False,
     choices: tuple[str, ...] | None = None,
+    means: str | None = None,
 ) -> Any:
-    """A config field: ``lo``/``hi`` are inclusive bounds (``lo_open`` makes lo exclusive)."""
-    meta = {"lo": lo, "hi": hi, "lo_open": lo_open, "choices": choices}
+    """A config field: ``lo``/``hi`` are inclusive bounds (``lo_open`` makes lo exclusive);
+    ``means`` names what the range is ("a probability") in an out-of-range message."""
+    meta = {"lo": lo, "hi": hi, "lo_open": lo_open, "choices": choices, "means": means}
     return field(default=default, metadata=meta)
 
 
@@ -62,11 +64,15 @@ def check_value(v: Any, typ: type, meta: dict[str, Any], where: str) -> Any:
     if choices and v not in choices:
         raise ConfigError(f"{where} = {v!r} is not one of {', '.join(choices)}")
     lo, hi = meta.get("lo"), meta.get("hi")
-    if lo is not None and (v <= lo if meta.get("lo_open") else v < lo):
-        rel = ">" if meta.get("lo_open") else ">="
-        raise ConfigError(f"{where} = {v!r} is out of range: must be {rel} {lo:g}")
-    if hi is not None and v > hi:
-        raise ConfigError(f"{where} = {v!r} is out of range: must be <= {hi:g}")
+    below = lo is not None and (v <= lo if meta.get("lo_open") else v < lo)
+    if below or (hi is not None and v > hi):
+        if meta.get("means"):
+            want = f"{meta['means']} in [{lo:g}, {hi:g}]"
+        elif below:
+            want = f"{'>' if meta.get('lo_open') else '>='} {lo:g}"
+        else:
+            want = f"<= {hi:g}"
+        raise ConfigError(f"{where} = {v!r} is out of range: must be {want}")
     return v
 
 

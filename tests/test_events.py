@@ -144,7 +144,7 @@ def test_a_sweep_sets_an_events_value_by_index(tmp_path):
      "got push, link"),
     ('[[events]]\nt = 2.0\npush = { force_n = 1.0 }\n[[events]]\nt = 1.0\npush = { force_n = 1.0 }',
      "events[1].t = 1 is before events[0].t = 2"),
-    ('[[events]]\nt = 1.0\nlink = { faults = "drop=2" }', "drop='2': expected a probability"),
+    ('[[events]]\nt = 1.0\nlink = { faults = "drop=2" }', "drop='2': drop = 2.0 is out of range: must be a probability"),
     ('[expect]\nmax_abs_pitch_deg = { below = 3 }', "unknown key 'expect.max_abs_pitch_deg.below'"),
     ('[expect]\npitch = { lt = 3 }', "unknown key 'expect.pitch'"),
     ('[expect]\nmax_abs_pitch_deg = {}', "give at least one of lt, le, gt, ge, eq"),

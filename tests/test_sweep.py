@@ -394,7 +394,8 @@ def test_a_sweep_whose_workers_died_says_so_and_stops_on_a_signal(tmp_path, sche
     try:
         wait_for(lambda: rows_in(out) > 0, "the first rows")
         tree = psutil.Process(worker.pid)
-        for p in [*tree.children(recursive=True), tree]:
+        # the nanny first: killed after its worker, it would start a new one
+        for p in [tree, *tree.children(recursive=True)]:
             p.kill()
         worker.wait(30)
         wait_for(lambda: "no worker is left" in run.stderr(), "the no-worker line", 60)

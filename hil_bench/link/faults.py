@@ -41,7 +41,7 @@ _MAX_GARBAGE = 1024
 
 
 def _probability() -> Any:
-    return p(0.0, lo=0.0, hi=1.0)
+    return p(0.0, lo=0.0, hi=1.0, means="a probability")
 
 
 @dataclass(frozen=True, slots=True)
