@@ -175,7 +175,8 @@ def test_dashboard_renders_a_run_offscreen(lockstep_runs, tmp_path, run_cli):
 
 
 @pytest.mark.parametrize("args, expect", [
-    (["--faults", "drop=2"], "faults: drop='2': drop = 2.0 is out of range: must be a probability in [0, 1]"),
+    (["--faults", "drop=2"],
+     "faults: drop='2': drop = 2.0 is out of range: must be a probability in [0, 1]"),
     (["--faults", "nope=1"], "faults: unknown"),
     (["--baud", "0"], "--baud 0: must be a positive number"),
     (["--rate", "100"], "unrecognized arguments: --rate"),  # the rate is config/'s
