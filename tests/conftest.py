@@ -57,3 +57,14 @@ def testfw() -> Path:
     )
     assert r.returncode == 0, r.stderr + r.stdout
     return _ROOT / "sim" / "build" / "testfw"
+
+
+@pytest.fixture(scope="session")
+def foreign_elf(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A foreign firmware's ELF (tests/foreign_fw: a PD balancer of our own that shares no
+    code with firmware/), built once a session at the default baud; skips without avr-gcc."""
+    from foreign_fw import build
+
+    if shutil.which("avr-gcc") is None:
+        pytest.skip("avr-gcc not installed")
+    return build(tmp_path_factory.mktemp("foreign_fw"))
