@@ -16,7 +16,7 @@ SOURCE = Path(__file__).resolve().parent / "pd_fw.c"
 
 
 def build(out_dir: Path, baud: int = DEFAULT_BAUD) -> Path:
-    """``out_dir``/pd_fw-BAUD.elf, built for the boards' MCU and clock (hil_bench.boards) at ``baud``.
+    """``out_dir``/pd_fw-BAUD.elf, for the boards' MCU and clock (hil_bench.boards), at ``baud``.
     Raises RuntimeError naming what failed (no avr-gcc, a compiler error)."""
     if shutil.which("avr-gcc") is None:
         raise RuntimeError("avr-gcc not installed")
