@@ -61,6 +61,7 @@ class Result:
         deadline miss, every expectation of its scenario held and, if given, max |pitch|
         stayed below ``max_pitch_deg``; the message carries the FAIL lines, the summary's
         figures and the run directory."""
+        __tracebackhide__ = True  # pytest shows the test's line, not the bench's frame
         s = self.summary
         problems = [p for p, bad in (
             ("it fell", s["fell"]), ("it did not complete", not s.get("completed", True)),

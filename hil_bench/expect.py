@@ -92,7 +92,7 @@ def evaluate(expect: Expect, summary: dict[str, Any]) -> list[dict[str, Any]]:
     out = []
     for key, cond in expect.items():
         want = f"== {str(cond).lower()}" if isinstance(cond, bool) else cond.text()
-        r: dict[str, Any] = {"key": key, "condition": want, "measured": summary.get(key)}
+        r: dict[str, Any] = {"key": key, "condition": want, "measured": plain(summary.get(key))}
         if key not in summary:
             r.update(result="SKIP", reason=_NOT_MEASURED.get(key, "not measured in this run"))
         elif summary[key] is None:
@@ -103,6 +103,13 @@ def evaluate(expect: Expect, summary: dict[str, Any]) -> list[dict[str, Any]]:
             r.update(result="PASS" if cond.holds(summary[key]) else "FAIL", reason=None)
         out.append(r)
     return out
+
+
+def plain(v: Any) -> Any:
+    """A numpy scalar as the Python number it holds (its repr, ``np.float64(3.22)``, would
+    otherwise show in pytest's assertion messages); anything else as it is."""
+    item = getattr(v, "item", None)
+    return item() if callable(item) and getattr(v, "shape", None) == () else v
 
 
 def failed(results: list[dict[str, Any]] | None) -> list[dict[str, Any]]:

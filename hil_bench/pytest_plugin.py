@@ -39,6 +39,41 @@ def pytest_configure(config: pytest.Config) -> None:
                             "hil_bench.run keywords) hil_run() runs; several parametrise")
     config.addinivalue_line("markers", "hardware: needs a real board: give its port with "
                             "--hil-port (skipped otherwise)")
+    check_options(config)
+
+
+def check_options(config: pytest.Config) -> None:
+    """Bad hil-bench options stop the session with one usage error, before any test runs
+    (not one ERROR per test). The checks are the runs' own (check_target)."""
+    from hil_bench.errors import UserError
+    from hil_bench.runner.targets import check_target
+
+    o = config.option
+    target = o.hil_port or o.hil_target
+    option = "--hil-port" if o.hil_port else "--hil-target"
+    try:
+        check_target(target, None, DEFAULT_BAUD, None)
+    except UserError as e:
+        raise pytest.UsageError(
+            f"{option} {target}: {e} (give sil, vmcu or a serial port)") from None
+    if o.hil_elf is not None:
+        _check_elf(o.hil_elf)
+    try:
+        check_target(target, None, o.hil_baud, None, o.hil_elf)
+    except UserError as e:  # the runs' messages name their own options (--baud, --hil-elf)
+        raise pytest.UsageError(str(e).replace("--baud ", "--hil-baud ", 1)) from None
+
+
+def _check_elf(elf: Path) -> None:
+    """--hil-elf names a readable ELF file."""
+    try:
+        with open(elf, "rb") as f:
+            magic = f.read(4)
+    except OSError as e:
+        raise pytest.UsageError(f"--hil-elf {elf}: cannot read it ({e.strerror})") from None
+    if magic != b"\x7fELF":
+        raise pytest.UsageError(f"--hil-elf {elf}: not an ELF file (build the firmware with "
+                                "avr-gcc and give its .elf)")
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
@@ -117,6 +152,7 @@ class ExpectLink:
         """The next message of ``kind`` (a MsgType or a message class) whose ``fields``
         have the given values (floats compared to 1e-6); fails the test naming what came
         instead."""
+        __tracebackhide__ = True  # a failure shows the test's line, not the plugin's frame
         from hil_bench.link.protocol import MESSAGE_CLASSES
 
         cls = kind if isinstance(kind, type) else next(

@@ -100,6 +100,16 @@ def test_recovery_is_measured_from_the_end_of_the_last_event():
     final = pitch[-100:].mean()
     assert s["recovered_within_s"] > 0.1
     assert np.all(np.abs(pitch[k:] - final) < 1.0) and abs(pitch[k - 1] - final) >= 1.0
+    assert type(s["recovered_within_s"]) is float  # not np.float64: its repr leaks in asserts
+
+
+def test_expectation_values_are_python_numbers_whatever_the_summary_holds():
+    from hil_bench.expect import Condition, Expect, evaluate
+
+    expect = Expect(max_abs_pitch_deg=Condition(lt=5.0), saturated_steps=Condition(le=0.0))
+    res = evaluate(expect, {"max_abs_pitch_deg": np.float64(3.22), "saturated_steps": np.int64(2)})
+    assert [(type(r["measured"]), r["measured"]) for r in res] == [(float, 3.22), (int, 2)]
+    assert "np." not in repr(res)
 
 
 def test_a_fall_fails_recovery_with_the_reason(tmp_path):

@@ -45,6 +45,47 @@ def test_a_failing_run_reports_its_summary_and_directory(tmp_path, root):
     assert "hil-bench runs" in out and "run directory" in out and "scenario=push" in out
 
 
+@pytest.mark.parametrize("args, message", [
+    (["--hil-elf", "missing.elf"], "--hil-elf missing.elf: cannot read it (No such file or "
+                                   "directory)"),
+    (["--hil-elf", "."], "--hil-elf .: cannot read it (Is a directory)"),
+    (["--hil-elf", "test_firmware_team.py"], "--hil-elf test_firmware_team.py: not an ELF "
+                                             "file"),
+    (["--hil-target", "nonsense"], "--hil-target nonsense: serial port nonsense does not "
+                                   "exist (give sil, vmcu or a serial port)"),
+    (["--hil-baud", "0"], "--hil-baud 0: must be a positive number of bits per second"),
+    (["--hil-baud", "300000"], "--hil-baud 300000: the atmega328p's USART at 16 MHz cannot "
+                               "make it"),
+])
+def test_a_bad_option_stops_the_session_with_one_usage_error(tmp_path, root, args, message):
+    res = pytest_in(team_project(tmp_path, root), *args)
+    out = res.stdout + res.stderr
+    assert res.returncode == pytest.ExitCode.USAGE_ERROR, out
+    assert out.count(message) == 1, out
+    assert "ERROR" not in out.replace(f"ERROR: {message}", ""), out  # no ERROR per test
+    assert "passed" not in out and "Traceback" not in out, out
+
+
+def test_a_failing_expectation_shows_plain_numbers_and_no_bench_frames(tmp_path, root):
+    failing = ('PUSH = [{"t": 0.2, "push": {"force_n": 1000.0, "duration_s": 0.1}}]\n'
+               'def test_slow_recovery(hil_run):\n'
+               '    res = hil_run("paper-delay2", duration=2.0, events=PUSH,\n'
+               '                  expect={"recovered_within_s": {"le": 0.01}})\n'
+               '    assert res.summary["recovered_within_s"] < 0.01, res.summary["expectations"]\n'
+               'def test_assert_ok(hil_run):\n'
+               '    hil_run("paper-delay2", duration=2.0, events=PUSH,\n'
+               '            expect={"recovered_within_s": {"le": 0.01}}).assert_ok()\n')
+    project = team_project(tmp_path, root, failing)
+    res = pytest_in(project, "--hil-target", "sil", "test_extra.py")
+    out = res.stdout
+    assert res.returncode == 1 and "2 failed" in out, out
+    assert "np.float64" not in out, out
+    assert "'measured': 0.83" in out and "assert 0.83 < 0.01" in out, out
+    assert "FAIL recovered_within_s = 0.83 (want <= 0.01)" in out, out
+    # assert_ok's frame is hidden: the traceback ends at the test's own line
+    assert "hil_bench/api.py" not in out and "def assert_ok" not in out, out
+
+
 def test_the_firmware_under_test_comes_from_hil_elf_and_runs_under_xdist(tmp_path, root):
     from hil_bench.config import load_run
     from hil_bench.runner.targets import firmware_for

@@ -114,4 +114,4 @@ def _recovery(pitch: np.ndarray, end: int, rate_hz: float) -> tuple[float | None
     if off[-1]:
         return None, f"not back within {RECOVERED_DEG:g} deg of its final mean pitch by the end"
     last_off = np.flatnonzero(off)
-    return (0.0 if not len(last_off) else (last_off[-1] + 1) / rate_hz), None
+    return (0.0 if not len(last_off) else int(last_off[-1] + 1) / rate_hz), None  # not np.float64
