@@ -37,19 +37,20 @@ class Wire:
         self.ser = serial.Serial(port, DEFAULT_BAUD, timeout=0.05)
         self.dec = StreamDecoder()
         self.raw = bytearray()  # every byte received, for byte-for-byte comparisons
+        self.pending: list = []  # frames received and not yet taken
 
     def send(self, msg: object, seq: int) -> None:
         self.ser.write(encode_frame(msg, seq))
 
     def frames(self, n: int, timeout: float = 5.0) -> list:
         """The next n frames (fails the test if they do not come within timeout)."""
-        out: list = []
         deadline = time.monotonic() + timeout
-        while len(out) < n and time.monotonic() < deadline:
+        while len(self.pending) < n and time.monotonic() < deadline:
             data = self.ser.read(64)
             self.raw += data
-            out += [f for f in self.dec.feed(data) if hasattr(f, "msg")]
-        assert len(out) >= n, f"expected {n} frames, got {out}"
+            self.pending += [f for f in self.dec.feed(data) if hasattr(f, "msg")]
+        assert len(self.pending) >= n, f"expected {n} frames, got {self.pending}"
+        out, self.pending = self.pending[:n], self.pending[n:]
         return out
 
 
@@ -95,11 +96,17 @@ def test_a_repeated_sensor_gets_a_copy_and_stop_reports_the_failsafe(wire):
 @pytest.mark.parametrize("wire", ["realtime"], indirect=True)
 def test_the_failsafe_fires_without_sensor_frames(wire):
     wire.frames(1)  # HELLO
-    wire.send(Sensor(**UPRIGHT), 0)
-    assert isinstance(wire.frames(1)[0].msg, Actuate)
-    st = wire.frames(1, timeout=10.0)[0].msg  # unsolicited, 50 ms of emulated time later
+    # STATUS_REQ, SENSOR, STATUS_REQ: the two uptimes bracket the SENSOR's on the MCU's clock
+    wire.ser.write(encode_frame(StatusRequest(), 0) + encode_frame(Sensor(**UPRIGHT), 1)
+                   + encode_frame(StatusRequest(), 2))
+    before, act, after = (f.msg for f in wire.frames(3))
+    assert isinstance(act, Actuate) and not after.flags & Flag.FAILSAFE
+    st = wire.frames(1, timeout=10.0)[0].msg  # unsolicited
     assert isinstance(st, Status) and st.flags & Flag.FAILSAFE
     assert st.error == ErrorCode.TIMEOUT
+    # 50 ms after the SENSOR (uptime in 1 ms ticks), however the host delivered the bytes
+    assert st.uptime_ms - before.uptime_ms >= 50 and st.uptime_ms - after.uptime_ms <= 51, (
+        before, after, st)
 
 
 def test_it_balances_in_lockstep(foreign_elf, tmp_path):
