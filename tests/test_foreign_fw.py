@@ -93,6 +93,25 @@ def test_a_repeated_sensor_gets_a_copy_and_stop_reports_the_failsafe(wire):
     assert isinstance(st, Status) and st.flags & Flag.FAILSAFE and st.frames_ok == 4
 
 
+def test_bad_frames_are_counted_each_as_its_kind(wire):
+    import binascii
+    import struct
+
+    from hil_bench.link.protocol import cobs_encode
+
+    wire.frames(1)  # HELLO
+    unknown = bytes([0x7F]) + struct.pack("<H", 0)
+    unknown += struct.pack("<H", binascii.crc_hqx(unknown, 0xFFFF))
+    bad_crc = bytearray(encode_frame(HelloRequest(), 1))
+    bad_crc[-2] ^= 0x01  # a CRC byte (no zero made: 0x00 is the delimiter)
+    assert 0 not in bad_crc[:-1]
+    wire.ser.write(b"\x00\x00" + b"\x11" * 70 + b"\x00" + bytes(bad_crc)
+                   + cobs_encode(unknown) + b"\x00" + encode_frame(StatusRequest(), 2))
+    st = wire.frames(1)[0].msg
+    assert isinstance(st, Status)
+    assert (st.frames_ok, st.crc_errors, st.framing_errors, st.unknown_types) == (1, 1, 1, 1)
+
+
 @pytest.mark.parametrize("wire", ["realtime"], indirect=True)
 def test_the_failsafe_fires_without_sensor_frames(wire):
     wire.frames(1)  # HELLO

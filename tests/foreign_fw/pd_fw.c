@@ -361,7 +361,20 @@ static void on_sensor(uint16_t seq, const uint8_t *s)
 	send_frame(T_ACTUATE, p, sizeof p, last_actuate, &last_actuate_len);
 }
 
-static const uint8_t payload_len[5] = {0, 0, SENSOR_LEN, 0, 0};
+/* The payload length of each type of protocol.md section 3, -1 for a type it does not have. */
+static int8_t payload_len(uint8_t type)
+{
+	switch (type) {
+	case T_HELLO_REQ:
+	case T_STATUS_REQ:
+	case T_STOP: return 0;
+	case T_SENSOR: return SENSOR_LEN;
+	case T_HELLO: return 14;
+	case T_ACTUATE: return 23;
+	case T_STATUS: return 24;
+	default: return -1;
+	}
+}
 
 static void on_frame(const uint8_t *enc, uint8_t n)
 {
@@ -378,11 +391,11 @@ static void on_frame(const uint8_t *enc, uint8_t n)
 		return;
 	}
 	uint8_t type = raw[0];
-	if (type < T_HELLO_REQ || type > T_STOP) {
+	if (payload_len(type) < 0) {
 		unknown_types++;
 		return;
 	}
-	if (len - 5 != payload_len[type]) {
+	if (len - 5 != payload_len(type)) {
 		framing_errors++;
 		return;
 	}
