@@ -9,8 +9,8 @@ import serial
 
 import hil_bench
 from hil_bench.config import load_run
-from hil_bench.core import params_for_run
 from hil_bench.link import Link
+from hil_bench.params import params_for_run
 from hil_bench.records import COLUMNS, load_arrays
 from hil_bench.runner.endpoints import CoreEndpoint, Endpoint, SerialEndpoint
 
