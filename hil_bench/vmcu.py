@@ -25,7 +25,7 @@ from pathlib import Path
 from types import TracebackType
 from typing import IO
 
-from hil_bench.boards import BOARDS, F_CPU, MCU
+from hil_bench.boards import BOARDS, F_CPU, MCU, USART_TOLERANCE
 from hil_bench.build import VMCU_BIN, build_sim
 from hil_bench.errors import RunError, UserError
 from hil_bench.paths import FIRMWARE_DIR, SIM_DIR, rel
@@ -140,6 +140,10 @@ class VirtualMCU:
     ``link`` is the symlink to the pty (a temporary path if None); ``port`` gives it.
     ``gdb_port`` starts simavr's GDB server, on 127.0.0.1 unless ``gdb_host`` names another
     address (it has no authentication).
+    ``baud`` is the rate the host's end of the link runs at: a firmware whose UART0 runs
+    at another rate (beyond boards.USART_TOLERANCE) is refused as soon as a byte moves,
+    a UserError naming both rates (None: not checked, as with a bootloader and then an
+    application, each at its own rate).
     ``profile`` is a file for the cycle profile of the firmware's marked stages, written as
     it runs and complete once it has stopped (``read_profile``; docs/vmcu.md).
 
@@ -163,6 +167,7 @@ class VirtualMCU:
         mcu: str = MCU,
         freq: int = F_CPU,
         step_ms: float | None = None,
+        baud: int | None = None,
         reset_on_open: bool | None = None,
         flash_out: str | os.PathLike[str] | None = None,
         cycles: int | None = None,
@@ -187,6 +192,7 @@ class VirtualMCU:
         self.mcu = mcu
         self.freq = freq
         self.step_ms = step_ms
+        self.baud = baud
         self.reset_on_open = reset_on_open
         self.flash_out = Path(flash_out) if flash_out is not None else None
         self.cycles = cycles
@@ -242,6 +248,9 @@ class VirtualMCU:
             args += ["--mode", self.mode]
         if self.step_ms is not None:
             args += ["--step-ms", f"{self.step_ms:g}"]
+        if self.baud is not None:
+            tolerance = f"{100 * USART_TOLERANCE:g}"  # percent; its home is boards.py
+            args += ["--baud", str(int(self.baud)), "--baud-tolerance", tolerance]
         if self.reset_on_open is not None:
             args.append("--reset-on-open" if self.reset_on_open else "--no-reset-on-open")
         if self.vcd is not None:

@@ -41,6 +41,8 @@ struct vmcu {
 	int reset_on_open;    /* -1: default (on with a bootloader) */
 	int verbose;
 	double step_ms;
+	unsigned long baud;    /* --baud: the host's rate, 0: not checked */
+	double baud_tolerance; /* --baud-tolerance: how far the firmware's may be off [%] */
 	uint64_t cycle_limit;
 
 	/* simulation */

@@ -27,6 +27,9 @@ static void usage(FILE *f)
 	      "                      bootloader, whose timeouts run on the MCU's clock)\n"
 	      "  --step-ms MS        lockstep: emulated time from one burst of input to the next\n"
 	      "                      (default 10; 0: input goes in as soon as it comes)\n"
+	      "  --baud BAUD         the rate the host's end of the link runs at: a firmware\n"
+	      "                      whose UART0 runs at another rate is refused (exit 2)\n"
+	      "  --baud-tolerance PCT  how far off it may be, in percent (needed with --baud)\n"
 	      "  --reset-on-open     external reset (MCUSR.EXTRF) whenever a client opens the\n"
 	      "                      port, like a board's DTR auto-reset (default with a bootloader)\n"
 	      "  --no-reset-on-open\n"
@@ -56,6 +59,8 @@ void parse_args(int argc, char **argv)
 		O_LINK,
 		O_MODE,
 		O_STEP,
+		O_BAUD,
+		O_BAUDTOL,
 		O_RESET,
 		O_NORESET,
 		O_VCD,
@@ -74,6 +79,8 @@ void parse_args(int argc, char **argv)
 		{"link", required_argument, 0, O_LINK},
 		{"mode", required_argument, 0, O_MODE},
 		{"step-ms", required_argument, 0, O_STEP},
+		{"baud", required_argument, 0, O_BAUD},
+		{"baud-tolerance", required_argument, 0, O_BAUDTOL},
 		{"reset-on-open", no_argument, 0, O_RESET},
 		{"no-reset-on-open", no_argument, 0, O_NORESET},
 		{"vcd", required_argument, 0, O_VCD},
@@ -115,6 +122,16 @@ void parse_args(int argc, char **argv)
 			if (*end || g.step_ms < 0 || g.step_ms > 60000)
 				die(EXIT_USAGE, "bad --step-ms '%s'", optarg);
 			break;
+		case O_BAUD:
+			g.baud = strtoul(optarg, &end, 10);
+			if (*end || !g.baud || g.baud > 100000000UL)
+				die(EXIT_USAGE, "bad --baud '%s'", optarg);
+			break;
+		case O_BAUDTOL:
+			g.baud_tolerance = strtod(optarg, &end);
+			if (*end || !(g.baud_tolerance > 0 && g.baud_tolerance < 50))
+				die(EXIT_USAGE, "bad --baud-tolerance '%s' (percent, above 0)", optarg);
+			break;
 		case O_RESET: g.reset_on_open = 1; break;
 		case O_NORESET: g.reset_on_open = 0; break;
 		case O_VCD: g.vcd_path = optarg; break;
@@ -152,6 +169,9 @@ void parse_args(int argc, char **argv)
 		die(EXIT_USAGE, "unexpected argument '%s'", argv[optind]);
 	if (!g.elf && !g.bootloader)
 		die(EXIT_USAGE, "give a firmware ELF (--elf) or a bootloader (--bootloader)");
+	/* the tolerance's home is hil_bench/boards.py (USART_TOLERANCE): no copy of it here */
+	if (g.baud && !g.baud_tolerance)
+		die(EXIT_USAGE, "--baud needs --baud-tolerance PCT");
 	if (g.gdb_host && !g.gdb_port)
 		die(EXIT_USAGE, "--gdb-host needs --gdb PORT");
 	if (!g.gdb_host)

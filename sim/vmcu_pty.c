@@ -62,6 +62,8 @@ static queue_t rxq, txq;
 static uint64_t tx_dropped;
 static int sigpipe[2] = {-1, -1};
 
+static void check_uart_rate(void);
+
 uint32_t pty_rx_count(void)
 {
 	return q_count(&rxq);
@@ -243,6 +245,7 @@ void pump_io(void)
 	    avr_regbit_get(g.avr, g.uart->rxen)) {
 		avr_irq_t *in = g.uart->io.irq + UART_IRQ_INPUT;
 		while (q_count(&rxq) && !uart_fifo_isfull(&g.uart->input)) {
+			check_uart_rate();
 			uint8_t b = rxq.buf[rxq.tail % QSIZE];
 			rxq.tail++;
 			avr_raise_irq(in, b);
@@ -307,6 +310,7 @@ static void uart_out_hook(struct avr_irq_t *irq, uint32_t value, void *param)
 {
 	(void)irq;
 	(void)param;
+	check_uart_rate();
 	g.tx_bytes++;
 	if (!client) {
 		tx_dropped++;
@@ -350,9 +354,9 @@ void find_uart(void)
 	uart_setup_flags();
 }
 
-/* The baud the firmware set on USART0 (ATmega328P: UCSR0A.U2X0, UBRR0H:L), the speed at
- * which simavr moves its bytes: the pty itself has none. */
-unsigned long uart0_baud(void)
+/* USART0's rate registers (ATmega328P and its kin: UCSR0A.U2X0, UBRR0H:L); 0 if USART0
+ * lives elsewhere on this MCU. */
+static int uart0_setting(unsigned *ubrr, unsigned *u2x)
 {
 	static const char *const at_0xc0[] = {"atmega48",   "atmega88",   "atmega168",  "atmega328",
 	                                      "atmega164",  "atmega324",  "atmega644",  "atmega1284",
@@ -361,8 +365,45 @@ unsigned long uart0_baud(void)
 	for (size_t i = 0; g.avr && i < sizeof(at_0xc0) / sizeof(at_0xc0[0]); i++)
 		known |= strncmp(g.avr->mmcu, at_0xc0[i], strlen(at_0xc0[i])) == 0;
 	if (!known)
-		return 0; /* USART0 lives elsewhere on this part: not reported */
-	unsigned ubrr = ((g.avr->data[0xC5] & 0x0f) << 8) | g.avr->data[0xC4];
-	unsigned div = (g.avr->data[0xC0] & 0x02) ? 8 : 16;
-	return (unsigned long)(g.avr->frequency / (div * (ubrr + 1ul)));
+		return 0;
+	*ubrr = ((g.avr->data[0xC5] & 0x0f) << 8) | g.avr->data[0xC4];
+	*u2x = (g.avr->data[0xC0] & 0x02) != 0;
+	return 1;
+}
+
+static unsigned long rate_of(unsigned ubrr, unsigned u2x)
+{
+	return (unsigned long)(g.avr->frequency / ((u2x ? 8ul : 16ul) * (ubrr + 1ul)));
+}
+
+/* The baud the firmware set on USART0, the speed at which simavr moves its bytes (the pty
+ * itself has none); 0 if unknown for this MCU. */
+unsigned long uart0_baud(void)
+{
+	unsigned ubrr, u2x;
+	return uart0_setting(&ubrr, &u2x) ? rate_of(ubrr, u2x) : 0;
+}
+
+/* --baud: the rate the host's end of the link runs at. The emulated UART moves bytes
+ * whatever the two ends' rates, so a firmware built for another rate would run with no
+ * word and wrong timing: refuse it when the rate it set for the byte that now moves
+ * differs from --baud by more than the UART's tolerance. Called for every byte; only a
+ * new setting is looked at (a bootloader's rate, then the application's). */
+static void check_uart_rate(void)
+{
+	static unsigned seen_ubrr = ~0u, seen_u2x = ~0u;
+	unsigned ubrr, u2x;
+	if (!g.baud || !uart0_setting(&ubrr, &u2x) || (ubrr == seen_ubrr && u2x == seen_u2x))
+		return;
+	seen_ubrr = ubrr;
+	seen_u2x = u2x;
+	unsigned long fw = rate_of(ubrr, u2x);
+	double off = ((double)fw - (double)g.baud) / (double)g.baud;
+	if (off < 0)
+		off = -off;
+	if (100.0 * off > g.baud_tolerance)
+		die(EXIT_USAGE,
+		    "firmware's UART runs at %lu baud (UBRR0=%u, U2X0=%u), the bench at %lu: rebuild it "
+		    "for %lu or give --baud %lu",
+		    fw, ubrr, u2x, g.baud, g.baud, fw);
 }

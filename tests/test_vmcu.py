@@ -272,7 +272,8 @@ def test_cli_vmcu_stopped_by_a_signal_says_so_and_exits_128_plus_n(
     """README's exit codes hold for hil-bench vmcu: 130 for SIGINT, 128 + n for signal n,
     with a last line that names the signal, the report before it and the link removed."""
     link = tmp_path / "vmcu-tty"
-    proc = _start_cli(root, "--elf", str(fw / "echo.elf"), "--link", str(link))
+    proc = _start_cli(root, "--elf", str(fw / "echo.elf"), "--link", str(link),
+                      "--baud", "250000")
     try:
         assert proc.stdout is not None
         assert proc.stdout.readline().strip() == str(link)
@@ -290,6 +291,82 @@ def test_cli_vmcu_stopped_by_a_signal_says_so_and_exits_128_plus_n(
     assert "ran " in lines[-2] and "cycles" in lines[-2]
     assert "Traceback" not in err and not link.exists()
     print(f"\n{to} {sig.name}: exit {proc.returncode}, {lines[-1]}")
+
+
+# The test firmware's UART: echo.elf at 250,000 baud (UBRR0 3), echo115k.elf "at 115,200"
+# but with UBRR0 = 16 MHz / 16 / 115200 - 1 truncated to 7: 125,000 baud, 8.5 % off.
+WRONG_RATE = "firmware's UART runs at {fw} baud (UBRR0={ubrr}, U2X0=0), the bench at {bench}: " \
+             "rebuild it for {bench} or give --baud {fw}"
+
+
+@pytest.mark.parametrize(("elf", "baud", "fw_baud", "ubrr"), [
+    ("echo.elf", 500000, 250000, 3),
+    ("echo115k.elf", 115200, 125000, 7),
+])
+def test_firmware_at_another_uart_rate_than_baud_is_refused(
+        fw: Path, elf: str, baud: int, fw_baud: int, ubrr: int) -> None:
+    """The emulated UART moves bytes whatever the rates: --baud makes the virtual MCU
+    compare the firmware's UBRR0/U2X0 with the link's rate and refuse (exit 2) at the
+    first byte, with one line naming both rates and both fixes."""
+    want = WRONG_RATE.format(fw=fw_baud, ubrr=ubrr, bench=baud)
+    mcu = VirtualMCU(fw / elf, baud=baud)
+    with pytest.raises(UserError) as e, mcu, open_port(mcu.port) as ser:
+        ser.write(b"x")
+        assert mcu.exited(timeout=20), "the virtual MCU ran on at the wrong rate"
+    assert mcu.returncode == vmcu.EXIT_USAGE and not isinstance(e.value, RunError)
+    assert str(e.value) == f"virtual MCU: {want}"
+    assert f"hil-vmcu: error: {want}" in mcu.output  # hil-vmcu itself logs it
+    print(f"\n{e.value}")
+
+
+def test_run_refuses_an_elf_at_another_rate_before_the_run(fw: Path, tmp_path: Path) -> None:
+    """hil_bench.run(elf=...) with the bench at 500,000 and the ELF's UART at 250,000:
+    refused at the handshake with the virtual MCU's line, exit 2, nothing written."""
+    import hil_bench
+
+    t0 = time.monotonic()
+    with pytest.raises(UserError) as e:
+        hil_bench.run("paper-delay2", target="vmcu", elf=fw / "echo.elf", baud=500000,
+                      duration=1.0, out=tmp_path / "run", rerun=False)
+    assert e.value.code == 2 and not isinstance(e.value, RunError)
+    assert str(e.value) == "virtual MCU: " + WRONG_RATE.format(fw=250000, ubrr=3, bench=500000)
+    assert not (tmp_path / "run").exists()
+    print(f"\nrefused after {time.monotonic() - t0:.2f} s: {e.value}")
+
+
+def test_firmware_at_the_rate_of_baud_runs(fw: Path) -> None:
+    with VirtualMCU(fw / "echo.elf", baud=250000) as mcu, open_port(mcu.port) as ser:
+        assert roundtrip(ser, b"same rate") == b"same rate"
+        mcu.check()
+    assert mcu.stopped_by == signal.SIGTERM and "at 250000 baud" in mcu.report.line
+
+
+def test_cli_vmcu_checks_the_uart_against_the_bench_default(
+        fw: Path, tmp_path: Path, root: Path) -> None:
+    """hil-bench vmcu --elf E (--baud defaults to the bench's 500,000, what hil-bench run
+    --port uses): a firmware at 250,000 is refused at its first byte, one line, exit 2."""
+    link = tmp_path / "tty"
+    proc = _start_cli(root, "--elf", str(fw / "echo.elf"), "--link", str(link))
+    try:
+        assert proc.stdout is not None
+        assert proc.stdout.readline().strip() == str(link)
+        with open_port(str(link)) as ser:
+            ser.write(b"x")
+            _, err = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 2, err
+    want = WRONG_RATE.format(fw=250000, ubrr=3, bench=500000)
+    assert err.strip().splitlines()[-1] == f"hil-bench: error: virtual MCU: {want}", err
+    assert "Traceback" not in err and not link.exists()
+
+
+def test_cli_vmcu_baud_not_with_a_bootloader(root: Path) -> None:
+    code, line = run_command(vmcu_cmd.register, ["vmcu", "--bootloader", "uno", "--baud",
+                                                 "500000"])
+    assert code == 2 and "--baud 500000: not with --bootloader" in line, line
 
 
 def _tcp_listeners(port: int) -> list[str]:

@@ -14,6 +14,7 @@ from typing import Any
 
 from hil_bench.boards import BOARDS
 from hil_bench.errors import UserError
+from hil_bench.link.protocol import DEFAULT_BAUD
 from hil_bench.paths import rel
 from hil_bench.runner import stop
 from hil_bench.vmcu import DEFAULT_ELF, MODES, VirtualMCU
@@ -42,6 +43,10 @@ def register(sub: Any) -> None:
         choices=MODES,
         help="lockstep (fast, for CI) or realtime; default lockstep, realtime with --bootloader",
     )
+    p.add_argument("--baud", type=int,
+                   help="the rate its clients open the port at: a firmware whose UART runs at "
+                   f"another is refused (default {DEFAULT_BAUD}, what hil-bench run --port "
+                   "uses; not with --bootloader, whose rate is the board's)")
     p.add_argument("--vcd", type=Path, help="write a VCD trace (UART0 bytes, ports B, C, D)")
     p.add_argument("--gdb", type=int, metavar="PORT", help="GDB server on PORT (starts halted)")
     p.add_argument("--gdb-host", metavar="HOST",
@@ -63,6 +68,7 @@ def register(sub: Any) -> None:
 def cmd_vmcu(args: argparse.Namespace) -> int:
     if args.gdb_host is not None and args.gdb is None:
         raise UserError("--gdb-host needs --gdb PORT")
+    baud = _baud(args)
     mcu = VirtualMCU(
         elf=args.elf,
         bootloader=args.bootloader,
@@ -72,6 +78,7 @@ def cmd_vmcu(args: argparse.Namespace) -> int:
         gdb_port=args.gdb,
         gdb_host=args.gdb_host,
         step_ms=args.step_ms,
+        baud=baud,
         flash_out=args.flash_out,
         profile=args.profile,
         verbose=args.verbose,
@@ -94,12 +101,26 @@ def cmd_vmcu(args: argparse.Namespace) -> int:
     return stop.exit_code(by.name)
 
 
+def _baud(args: argparse.Namespace) -> int | None:
+    """The rate the firmware's UART is checked against: --baud, the bench's default for an
+    ELF; none for a bootloader (it talks at the board's rate, the application at its own)."""
+    if args.bootloader is not None:
+        if args.baud is not None:
+            raise UserError(f"--baud {args.baud}: not with --bootloader (it talks at "
+                            f"{BOARDS[args.bootloader].baud} baud, the application it starts "
+                            "at its own rate)")
+        return None
+    if args.baud is not None and args.baud <= 0:
+        raise UserError(f"--baud {args.baud}: must be a positive number of bits per second")
+    return DEFAULT_BAUD if args.baud is None else args.baud
+
+
 def _announce(args: argparse.Namespace, mcu: VirtualMCU) -> None:
     """The port on stdout (for scripts), what runs where on stderr."""
     what = (
         f"bootloader {args.bootloader} ({BOARDS[args.bootloader].baud} baud)"
         if args.bootloader
-        else str(mcu.elf)
+        else f"{mcu.elf} (its UART checked at {mcu.baud} baud)"
     )
     print(mcu.port, flush=True)
     print(

@@ -21,7 +21,7 @@ from pathlib import Path
 from typing import Any, Protocol, runtime_checkable
 
 from hil_bench.core import Core, Params
-from hil_bench.errors import RunError
+from hil_bench.errors import RunError, UserError
 from hil_bench.link import (
     Actuate,
     FaultConfig,
@@ -155,9 +155,19 @@ class SerialEndpoint:
         self._last = (0, 0)
 
     def check_alive(self) -> None:
-        """Raise the MCU's own death (RunError) if it is known to be gone."""
-        if self._check_alive is not None:
+        """Raise the MCU's own death (RunError) if it is known to be gone. Before the
+        handshake a user's mistake (UserError: a UART at the wrong rate) stays one; once the
+        run has started it is a RunError: the rows recorded so far are kept."""
+        if self._check_alive is None:
+            return
+        try:
             self._check_alive()
+        except RunError:
+            raise
+        except UserError as e:
+            if self.hello is None:
+                raise
+            raise RunError(str(e)) from None
 
     def handshake(self, params: Params, strict: bool = True) -> None:
         """HELLO, checked against the run's parameters (``strict``; else the protocol and
@@ -165,7 +175,8 @@ class SerialEndpoint:
         first: ~1-2 s, hence more tries for a board."""
         try:
             self.hello = self.link.hello(timeout=0.5, tries=8 if self.target == "serial" else 4)
-        except RunError as e:
+        except (RunError, OSError) as e:
+            self.check_alive()  # the MCU's own reason first: a UART at the wrong rate, ...
             raise RunError(f"{self.port}: {e}") from None
         if strict:
             check_hello(self.hello, param_hash=params_hash(params), mode=params.mode)

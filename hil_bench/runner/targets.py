@@ -108,7 +108,8 @@ def open_endpoint(run: RunConfig, t: Target, stack: contextlib.ExitStack,
     elf = t.elf or firmware_for(run, t.baud, params)
     # lockstep: each SENSOR advances the MCU's clock by one period, as the plant's
     step_ms = 1e3 / run.vehicle.sampling.rate_hz if t.pacing == "lockstep" else None
-    mcu = stack.enter_context(VirtualMCU(elf, mode=t.pacing, step_ms=step_ms))
+    # baud: a firmware whose UART runs at another rate than the link's is refused
+    mcu = stack.enter_context(VirtualMCU(elf, mode=t.pacing, step_ms=step_ms, baud=t.baud))
     ep = _serial_endpoint(run, t, mcu.port, params, mcu.check, stack, wrap)
     return Opened(ep, {"elf": str(elf)}, mcu)
 
