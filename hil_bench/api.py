@@ -239,6 +239,7 @@ def _summary(cfg: RunConfig, t: Target, opened: Opened | None, arr: np.ndarray, 
              out: Path | None, log: list[dict[str, Any]]) -> dict[str, Any]:
     s = summarize(arr, cfg, target=t.kind, fall_time=plant.fall_time)
     link_events = extra.pop("link_events", None)
+    late = extra.pop("late_replies", None)
     if cfg.scenario.events:
         s.update(event_figures(arr, cfg.vehicle.sampling.rate_hz, log,
                                link_events if cfg.scenario.link_events else None,
@@ -249,7 +250,8 @@ def _summary(cfg: RunConfig, t: Target, opened: Opened | None, arr: np.ndarray, 
                   "wall_s": loop.wall_s, "cpu_s": loop.cpu_s,
                   "logging_share": loop.log_s / loop.wall_s if loop.wall_s > 0 else None,
                   **_misses(arr, loop.misses), **extra,
-                  **timing(arr, baud=t.baud, f_cpu=firmware.get("f_cpu")),
+                  **timing(arr, baud=t.baud, f_cpu=firmware.get("f_cpu"),
+                           period_s=plant.params.period, late=late),
                   "firmware": firmware or None})
     s.update({"completed": loop.completed and loop.error is None, "stopped_by": loop.stopped_by,
               "error": None if loop.error is None else str(loop.error)})

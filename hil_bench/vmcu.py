@@ -45,6 +45,11 @@ _REPORT_RE = re.compile(
 )
 _READY_RE = re.compile(r"UART0 on (?P<pty>/\S+)")
 _GDB_RE = re.compile(r"GDB server on (?P<address>\S+):")
+# realtime: an episode of emulated time behind wall time (sim/vmcu_pace.c, track_lag), its
+# wall times on CLOCK_MONOTONIC: time.perf_counter's clock on Linux
+_BEHIND_RE = re.compile(r"behind real time by up to (?P<ms>[\d.]+) ms from (?P<t0>[\d.]+) "
+                        r"to (?P<t1>[\d.]+) s")
+BEHIND_KEEP = 10_000  # episodes kept (the oldest dropped)
 _ERROR_PREFIX = "hil-vmcu: error: "
 
 
@@ -211,6 +216,9 @@ class VirtualMCU:
         self._lines: collections.deque[str] = collections.deque(maxlen=400)
         self._reader: threading.Thread | None = None
         self._ready = threading.Event()
+        # realtime: (from, to [perf_counter s], by up to [ms]) when the emulator fell behind
+        self.behind: collections.deque[tuple[float, float, float]] = collections.deque(
+            maxlen=BEHIND_KEEP)
 
     # -- public -------------------------------------------------------------------------
 
@@ -305,6 +313,12 @@ class VirtualMCU:
             self._cleanup()
             raise
         return self
+
+    def behind_ms(self, t0: float, t1: float) -> float:
+        """How far (at most) the emulated clock was behind wall time during [t0, t1]
+        (perf_counter s; realtime mode), from the episodes hil-vmcu has reported: 0 if it
+        kept within 1 ms of it."""
+        return max((ms for a, b, ms in list(self.behind) if a <= t1 and b >= t0), default=0.0)
 
     def stop(self, timeout: float = 5.0) -> VmcuReport | None:
         """Stop it (SIGTERM, then kill after ``timeout``); returns the exit report."""
@@ -409,9 +423,13 @@ class VirtualMCU:
     def _consume(self, stream: IO[str]) -> None:
         for raw in stream:
             line = raw.rstrip("\n")
-            self._lines.append(line)
             if self.echo_stderr:
                 print(line, file=sys.stderr, flush=True)
+            b = _BEHIND_RE.search(line)
+            if b:  # kept apart: a loaded machine's many episodes would crowd out the rest
+                self.behind.append((float(b["t0"]), float(b["t1"]), float(b["ms"])))
+                continue
+            self._lines.append(line)
             g = _GDB_RE.search(line)
             if g and self.gdb_address is None:
                 self.gdb_address = g["address"]

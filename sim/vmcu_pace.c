@@ -22,6 +22,9 @@
 
 #define IO_PERIOD_US 100u        /* emulated time between two services of the pty */
 #define LAG_LIMIT_NS 250000000LL /* realtime: further behind than this, re-anchor */
+/* realtime: behind wall time by more than this is reported (a line when it is over), so
+ * that a late reply can be laid at the emulator's door rather than the firmware's */
+#define LAG_REPORT_NS 1000000LL
 /* realtime: wait only when this far ahead of wall time (each wait oversleeps by ~60 us;
  * PWM timers make the AVR's sleeps as short as 128 us) */
 #define PACE_SLACK_NS 500000LL
@@ -99,10 +102,33 @@ static int lockstep_idle(void)
 
 /* ------------------------------------------------------------------ realtime */
 
+/* Realtime: an episode of emulated time behind wall time by more than LAG_REPORT_NS gets
+ * one line once it is over, with its wall times on CLOCK_MONOTONIC (the clock of the
+ * bench's perf_counter): "behind real time by up to 3.2 ms from 12.345678 to 12.351234 s". */
+static int64_t lag_from_ns, lag_max_ns;
+
+static void track_lag(int64_t ahead)
+{
+	if (-ahead > LAG_REPORT_NS) {
+		int64_t now = now_ns();
+		if (!lag_from_ns)
+			lag_from_ns = now + ahead; /* when it was last on time, as far as we know */
+		if (-ahead > lag_max_ns)
+			lag_max_ns = -ahead;
+		return;
+	}
+	if (lag_from_ns) {
+		msg("behind real time by up to %.3f ms from %.6f to %.6f s", lag_max_ns / 1e6,
+		    lag_from_ns / 1e9, now_ns() / 1e9);
+		lag_from_ns = lag_max_ns = 0;
+	}
+}
+
 static void pace_realtime(avr_cycle_count_t target, int wake_on_input)
 {
 	for (;;) {
 		int64_t a = ahead_ns(target);
+		track_lag(a);
 		if (a < -LAG_LIMIT_NS) { /* cannot keep up: do not try to catch up in a burst */
 			g.lag_events++;
 			if (g.verbose)
@@ -158,8 +184,12 @@ static avr_cycle_count_t io_timer(avr_t *avr, avr_cycle_count_t when, void *para
 		avr_gdb_processor(avr, 0);
 	pump_io();
 	extint_tune();
-	if (g.mode == MODE_REALTIME && ahead_ns(avr->cycle) > PACE_SLACK_NS)
-		pace_realtime(avr->cycle, 1);
+	if (g.mode == MODE_REALTIME) {
+		int64_t a = ahead_ns(avr->cycle);
+		track_lag(a);
+		if (a > PACE_SLACK_NS)
+			pace_realtime(avr->cycle, 1);
+	}
 	return when + io_period;
 }
 

@@ -334,6 +334,27 @@ def test_run_refuses_an_elf_at_another_rate_before_the_run(fw: Path, tmp_path: P
     print(f"\nrefused after {time.monotonic() - t0:.2f} s: {e.value}")
 
 
+def test_realtime_reports_falling_behind_at_once(fw: Path) -> None:
+    """Stopped for 30 ms (SIGSTOP, as a busy machine does to it), the realtime virtual MCU
+    says it fell behind as soon as it has caught up, with the wall times (the bench's
+    perf_counter clock), not only past 250 ms: a late reply can be laid at its door."""
+    with VirtualMCU(fw / "ticks.elf", mode="realtime") as mcu, open_port(mcu.port) as ser:
+        assert roundtrip(ser, b"a") == b"a"
+        t0 = time.perf_counter()
+        os.kill(mcu.pid, signal.SIGSTOP)
+        time.sleep(0.03)  # the stall itself
+        os.kill(mcu.pid, signal.SIGCONT)
+        assert roundtrip(ser, b"b") == b"b"
+        deadline = time.monotonic() + 10
+        while mcu.behind_ms(t0, time.perf_counter()) < 25 and time.monotonic() < deadline:
+            assert roundtrip(ser, b"c") == b"c"  # it reports once back within 1 ms
+        t1 = time.perf_counter()
+    print(f"\nbehind: {list(mcu.behind)}")
+    assert mcu.behind_ms(t0, t1) >= 25
+    start, end, _ = max(mcu.behind, key=lambda e: e[2])
+    assert t0 - 0.01 <= start and end <= t1
+
+
 def test_firmware_at_the_rate_of_baud_runs(fw: Path) -> None:
     with VirtualMCU(fw / "echo.elf", baud=250000) as mcu, open_port(mcu.port) as ser:
         assert roundtrip(ser, b"same rate") == b"same rate"

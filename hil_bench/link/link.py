@@ -48,6 +48,7 @@ class Link:
         self._rtt_of: dict[int, float] = {}  # echo seq -> RTT [s] of Actuates not yet taken
         self.last_answer: tuple[float, float] | None = None  # (arrival, RTT) of the newest
         self._last_wire = b""
+        self.sent_at = 0.0  # when the last send() began (this link's clock)
         self._tx_seq = 0
         self._frames_sent = 0
         self._frames_resent = 0
@@ -61,8 +62,9 @@ class Link:
         seq = self._tx_seq
         self._tx_seq = (seq + 1) & 0xFFFF
         data = encode_frame(msg, seq)
+        self.sent_at = self.clock()  # the round trip's start (before a write that may stall)
         if isinstance(msg, Sensor):
-            self.rtt.sent(seq, self.clock())
+            self.rtt.sent(seq, self.sent_at)
         self._write(data)
         self._last_wire = data
         return seq
@@ -131,15 +133,19 @@ class Link:
         reply_by: float,
         on_status: Callable[[Status], None],
         resend_every: float | None = None,
+        on_late: Callable[[Actuate, float], None] | None = None,
     ) -> tuple[Actuate, float] | None:
         """The ACTUATE answering SENSOR ``seq`` and its round trip [s], or None after
-        ``reply_by`` (on this link's clock). Answers to earlier samples are skipped; STATUS
-        frames the MCU sends on its own (failsafe) go to ``on_status``. With
-        ``resend_every``, the SENSOR is sent again (same seq) after each such wait."""
+        ``reply_by`` (on this link's clock). Answers that come too late (to earlier
+        samples, or to this one once ``reply_by`` has passed: what has arrived by then is
+        read first) go to ``on_late`` with their round trip; STATUS frames the MCU sends on
+        its own (failsafe) go to ``on_status``. With ``resend_every``, the SENSOR is sent
+        again (same seq) after each such wait."""
         next_resend = math.inf if resend_every is None else self.clock() + resend_every
         while True:
             now = self.clock()
             if now >= reply_by:
+                self._take_late(on_status, on_late)
                 return None
             if now >= next_resend:
                 self.resend()
@@ -147,13 +153,31 @@ class Link:
             frame = self.recv(min(reply_by, next_resend) - now)
             if frame is None:
                 continue
-            m = frame.msg
-            if isinstance(m, Status):
-                on_status(m)
-            elif isinstance(m, Actuate):
-                rtt = self._rtt_of.pop(m.echo_seq, math.nan)
-                if m.echo_seq == seq:
-                    return m, rtt
+            got = self._answer(frame, seq, on_status, on_late)
+            if got is not None:
+                return got
+
+    def _answer(self, frame: Frame, seq: int, on_status: Callable[[Status], None],
+                on_late: Callable[[Actuate, float], None] | None) -> tuple[Actuate, float] | None:
+        """A frame met while waiting for the answer to ``seq``: that answer, or None."""
+        m = frame.msg
+        if isinstance(m, Status):
+            on_status(m)
+        elif isinstance(m, Actuate):
+            rtt = self._rtt_of.pop(m.echo_seq, math.nan)
+            if m.echo_seq == seq:
+                return m, rtt
+            if on_late is not None:
+                on_late(m, rtt)
+        return None
+
+    def _take_late(self, on_status: Callable[[Status], None],
+                   on_late: Callable[[Actuate, float], None] | None) -> None:
+        """At a deadline: the frames already received (or readable without waiting) are
+        late answers; whether the awaited one is among them tells a bench that looked too
+        late from an answer that came too late."""
+        while (frame := self.recv(0.0)) is not None:
+            self._answer(frame, -1, on_status, on_late)
 
     # -- requests --
 

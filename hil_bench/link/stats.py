@@ -113,6 +113,21 @@ class RttTracker:
         }
 
 
+@dataclass(slots=True)
+class LateReply:
+    """A deadline miss as the bench measured it, on its clock (perf_counter s); whose
+    lateness it was is decided from these by runner/summary.py's ``attribute``."""
+
+    k: int  # the sample
+    seq: int  # its SENSOR's seq
+    sent: float  # when the SENSOR went out
+    reply_by: float  # the pacer's deadline for the answer
+    gave_up: float  # when the bench stopped waiting (past reply_by: how late it looked)
+    answered: float | None = None  # when its ACTUATE came after all (None: never)
+    cycles: int | None = None  # that ACTUATE's control step [MCU cycles]
+    vmcu_behind_ms: float = 0.0  # how far the virtual MCU's clock fell behind meanwhile
+
+
 @dataclass(frozen=True, slots=True)
 class LinkStats:
     """A snapshot of one link end's receive side (and what it sent)."""

@@ -36,6 +36,7 @@ from hil_bench.link import (
     check_status,
 )
 from hil_bench.link.protocol import FrameError, MsgType, decode_frame, wire_len
+from hil_bench.link.stats import LateReply
 from hil_bench.params import params_hash
 from hil_bench.plant.sensors import SensorFrame
 from hil_bench.runner import stop
@@ -44,6 +45,7 @@ NAN = math.nan
 LOCKSTEP_TIMEOUT_S = 2.0  # no ACTUATE for this long in lockstep: the MCU is dead
 LOCKSTEP_RESEND_S = 0.1  # lockstep: send the same SENSOR again (same seq) after this long
 DEAD_AFTER_S = 2.0  # real time: no ACTUATE for this long: the link is dead
+LATE_OPEN = 256  # real time: misses still matched with an answer that comes late
 _STATUS_WIRE = wire_len(MsgType.STATUS)
 
 
@@ -153,6 +155,12 @@ class SerialEndpoint:
         self._seq = 0
         self._sent = 0.0
         self._last = (0, 0)
+        # real time: the deadline misses, and the answers that came after their deadline
+        self.late: list[LateReply] = []
+        self._open: dict[int, LateReply] = {}  # seq -> a miss whose answer may still come
+        self._late_answers: list[tuple[int, float, int]] = []  # (seq, when, cycles)
+        # the virtual MCU's clock behind wall time between two times [ms] (None: a board)
+        self.vmcu_behind: Callable[[float, float], float] | None = None
 
     def check_alive(self) -> None:
         """Raise the MCU's own death (RunError) if it is known to be gone. Before the
@@ -187,7 +195,9 @@ class SerialEndpoint:
         msg = Sensor(t_us=int(round(k * self.period * 1e6)) & 0xFFFFFFFF, gyro=frame.gyro,
                      acc_x=frame.acc_x, acc_z=frame.acc_z, enc_l=frame.enc_l, enc_r=frame.enc_r)
         self._seq = self.link.send(msg)
-        self._sent = self.link.clock()
+        # from when the SENSOR began to go out, as its round trip: a bench that stalls in
+        # the write takes that time from its own slack, not from the MCU's period
+        self._sent = self.link.sent_at
         return self._sent
 
     def collect(self, k: int, reply_by: float | None) -> dict[str, Any] | None:
@@ -199,7 +209,12 @@ class SerialEndpoint:
                 raise RunError(f"{self.port}: no ACTUATE for sample {k} within "
                                f"{LOCKSTEP_TIMEOUT_S:g} s: the MCU stopped answering")
         else:
-            got = self.link.await_actuate(self._seq, reply_by, self.events.on_status)
+            got = self.link.await_actuate(self._seq, reply_by, self.events.on_status,
+                                          on_late=self._on_late)
+            if got is None:
+                self._missed(k, reply_by)
+            if self._late_answers:
+                self._match_late()
             if got is None:
                 return None
         a, rtt = got
@@ -208,6 +223,35 @@ class SerialEndpoint:
         self.events.mcu_failsafe = bool(a.flags & Flag.FAILSAFE)
         self._last = (a.duty_l, a.duty_r)
         return _actuate_columns(a, rtt * 1e3)
+
+    # --- real time: what each deadline miss was made of --------------------------------
+
+    def _missed(self, k: int, reply_by: float) -> None:
+        miss = LateReply(k, self._seq, self._sent, reply_by, self.link.clock())
+        self.late.append(miss)
+        self._open[self._seq] = miss
+        if len(self._open) > LATE_OPEN:  # its answer is not coming any more
+            del self._open[next(iter(self._open))]
+
+    def _on_late(self, a: Actuate, rtt: float) -> None:
+        self._late_answers.append((a.echo_seq, self.link.clock(), a.cycles))
+
+    def _match_late(self) -> None:
+        """The late answers just read, each to its miss (if it is one: a resend's repeat
+        answer is not)."""
+        for seq, when, cycles in self._late_answers:
+            miss = self._open.pop(seq, None)
+            if miss is not None:
+                miss.answered, miss.cycles = when, cycles
+        self._late_answers.clear()
+
+    def late_replies(self) -> list[LateReply]:
+        """The run's deadline misses, with how far the virtual MCU fell behind real time
+        during each one's wait (as far as it has reported)."""
+        if self.vmcu_behind is not None:
+            for miss in self.late:
+                miss.vmcu_behind_ms = self.vmcu_behind(miss.sent, miss.reply_by)
+        return self.late
 
     def held(self) -> dict[str, Any]:
         """After a miss the last command stays (zero once the MCU said it went to failsafe);
@@ -291,6 +335,7 @@ class SerialEndpoint:
             "faults": {k: v for k, v in self.link.report().items() if k != "link"} or None,
             "link_events": [{"index": e["index"], "failsafe_ms": e["failsafe_ms"]}
                             for e in self.events.link_events],
+            "late_replies": self.late_replies(),  # summary.timing says whose each was
         }, error
 
 

@@ -3,12 +3,15 @@ README's "What the numbers mean" say what they mean), and those only a HIL run h
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
 from hil_bench.config import RunConfig
 from hil_bench.link.protocol import DUTY_FULL_SCALE, Flag, MsgType, wire_len, wire_time_s
+from hil_bench.link.stats import LateReply
+from hil_bench.runner.pacing import SPIN_S
 
 
 def summarize(arr: np.ndarray, run: RunConfig, *, target: str,
@@ -40,23 +43,89 @@ def summarize(arr: np.ndarray, run: RunConfig, *, target: str,
     }
 
 
-def timing(arr: np.ndarray, *, baud: int, f_cpu: int | None) -> dict[str, Any]:
+def timing(arr: np.ndarray, *, baud: int, f_cpu: int | None, period_s: float | None = None,
+           late: list[LateReply] | None = None) -> dict[str, Any]:
     """A HIL run's timing: round trips against their physical floor, lateness, the MCU's
-    control step (over the samples it answered)."""
+    control step (over the samples it answered), and whose lateness each deadline miss was
+    (``late``, the endpoint's record of them; docs/bench.md, "What the numbers mean")."""
     cycles = arr["fw_cycles"][arr["missed"] == 0].astype(float)
     med_cycles = float(np.median(cycles)) if len(cycles) else 0.0
-    return {
+    out: dict[str, Any] = {
         "rtt_ms": percentiles(arr["rtt_ms"].astype(float)),
         "rtt_limit_ms": rtt_limit_ms(baud, med_cycles, f_cpu) if f_cpu else None,
         "lateness_us": percentiles(arr["lateness_us"].astype(float)),
         "fw_cycles": {"p50": med_cycles, "max": float(cycles.max()) if len(cycles) else 0.0},
     }
+    if late is not None and f_cpu and period_s:
+        # the steps the MCU is known to have taken: in time, and those answered late
+        steps = np.concatenate([cycles, [r.cycles for r in late if r.cycles is not None]])
+        rtt = arr["rtt_ms"][arr["missed"] == 0].astype(float)
+        rtt = rtt[np.isfinite(rtt)]
+        typical = Typical(cycles=float(np.median(steps)) if len(steps) else 0.0,
+                          rtt_s=float(np.median(rtt)) * 1e-3 if len(rtt) else 0.0)
+        causes = [attribute(r, period_s=period_s, wire_s=wire_s(baud), f_cpu=f_cpu,
+                            typical=typical) for r in late]
+        out["late_replies"] = {c: causes.count(c) for c in LATE_CAUSES}
+        first = zip(late[:LATE_LISTED], causes, strict=False)  # causes: one per miss
+        out["late_replies_first"] = [[r.k, c] for r, c in first]
+    return out
+
+
+def wire_s(baud: int) -> float:
+    """SENSOR and ACTUATE on the wire at ``baud`` [s]."""
+    return wire_time_s(wire_len(MsgType.SENSOR) + wire_len(MsgType.ACTUATE), baud)
 
 
 def rtt_limit_ms(baud: int, fw_cycles: float, f_cpu: int) -> float:
     """The physical floor of a round trip: SENSOR and ACTUATE on the wire plus the step."""
-    wire = wire_time_s(wire_len(MsgType.SENSOR) + wire_len(MsgType.ACTUATE), baud)
-    return 1e3 * (wire + fw_cycles / f_cpu)
+    return 1e3 * (wire_s(baud) + fw_cycles / f_cpu)
+
+
+# Whose lateness a deadline miss was, in this order of precedence (docs/bench.md):
+LATE_CAUSES = ("mcu", "host", "vmcu", "link")
+HOST_SLACK_S = SPIN_S  # the bench looking at a deadline later than its pacer's own margin
+LATE_LISTED = 20  # late_replies_first: the first misses, each with its cause
+
+
+@dataclass(frozen=True)
+class Typical:
+    """A run's median control step (of the answers in time and late) and median round
+    trip (of the answers in time): what a miss is measured against."""
+
+    cycles: float  # [MCU cycles]
+    rtt_s: float
+
+
+def attribute(r: LateReply, *, period_s: float, wire_s: float, f_cpu: int,
+              typical: Typical) -> str:
+    """Whose lateness the deadline miss ``r`` was; docs/bench.md, "What the numbers mean",
+    says the same. The step is its late answer's cycles (the run's median step if no
+    answer came); the time it had is from its SENSOR to its deadline; the round trip it
+    needed is the run's median (at least the floor: both frames' wire time and the step):
+
+    - "mcu": the floor is longer than the period: the firmware's step overran it;
+    - "host": the bench was late past its slack: its answer had come when the bench gave
+      up, more than HOST_SLACK_S past the deadline (it looked too late), or the step began
+      so late that its time was shorter than the round trip needs (after a miss the MCU
+      gets no extra time: runner/pacing.py);
+    - "vmcu": the virtual MCU's clock fell behind wall time, during the step's time, by
+      more than that time's slack over the round trip: the emulator was slow, not the
+      firmware;
+    - "link": none of these: the bench and the MCU were on time, the frames were late or
+      lost between them (link faults, the pty, a board's USB adapter).
+    """
+    cycles = typical.cycles if r.cycles is None else r.cycles
+    floor = wire_s + cycles / f_cpu
+    if floor > period_s:
+        return "mcu"
+    needed = max(floor, typical.rtt_s)
+    had = r.reply_by - r.sent
+    answer_was_in = r.answered is not None and r.answered <= r.gave_up
+    if (answer_was_in and r.gave_up - r.reply_by > HOST_SLACK_S) or had < needed:
+        return "host"
+    if r.vmcu_behind_ms * 1e-3 > had - needed:
+        return "vmcu"
+    return "link"
 
 
 def percentiles(v: np.ndarray) -> dict[str, float | None]:

@@ -111,6 +111,7 @@ def open_endpoint(run: RunConfig, t: Target, stack: contextlib.ExitStack,
     # baud: a firmware whose UART runs at another rate than the link's is refused
     mcu = stack.enter_context(VirtualMCU(elf, mode=t.pacing, step_ms=step_ms, baud=t.baud))
     ep = _serial_endpoint(run, t, mcu.port, params, mcu.check, stack, wrap)
+    ep.vmcu_behind = mcu.behind_ms  # a late reply may be the emulator's, not the firmware's
     return Opened(ep, {"elf": str(elf)}, mcu)
 
 
