@@ -181,9 +181,13 @@ class Link:
 
     # -- requests --
 
-    def hello(self, timeout: float = 0.5, tries: int = 4) -> Hello:
-        """Ask for HELLO (again after each timeout); RunError if the MCU never answers."""
+    def hello(self, timeout: float = 0.5, tries: int = 4,
+              alive: Callable[[], None] | None = None) -> Hello:
+        """Ask for HELLO (again after each timeout); RunError if the MCU never answers.
+        ``alive`` is called before each try: it raises when the MCU is known to be gone."""
         for _ in range(tries):
+            if alive is not None:
+                alive()
             self.send(HelloRequest())
             frame = self.recv_type(Hello, timeout)
             if frame is not None:

@@ -182,7 +182,8 @@ class SerialEndpoint:
         the fields only). A board resets when its port opens (DTR) and runs its bootloader
         first: ~1-2 s, hence more tries for a board."""
         try:
-            self.hello = self.link.hello(timeout=0.5, tries=8 if self.target == "serial" else 4)
+            self.hello = self.link.hello(timeout=0.5, tries=8 if self.target == "serial" else 4,
+                                         alive=self.check_alive)
         except (RunError, OSError) as e:
             self.check_alive()  # the MCU's own reason first: a UART at the wrong rate, ...
             raise RunError(f"{self.port}: {e}") from None
