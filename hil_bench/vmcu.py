@@ -25,7 +25,7 @@ from pathlib import Path
 from types import TracebackType
 from typing import IO
 
-from hil_bench.boards import BOARDS, F_CPU, MCU
+from hil_bench.boards import BOARDS, F_CPU, MCU, USART_TOLERANCE
 from hil_bench.build import VMCU_BIN, build_sim
 from hil_bench.errors import RunError, UserError
 from hil_bench.paths import FIRMWARE_DIR, SIM_DIR, rel
@@ -45,6 +45,11 @@ _REPORT_RE = re.compile(
 )
 _READY_RE = re.compile(r"UART0 on (?P<pty>/\S+)")
 _GDB_RE = re.compile(r"GDB server on (?P<address>\S+):")
+# realtime: an episode of emulated time behind wall time (sim/vmcu_pace.c, track_lag), its
+# wall times on CLOCK_MONOTONIC: time.perf_counter's clock on Linux
+_BEHIND_RE = re.compile(r"behind real time by up to (?P<ms>[\d.]+) ms from (?P<t0>[\d.]+) "
+                        r"to (?P<t1>[\d.]+) s")
+BEHIND_KEEP = 10_000  # episodes kept (the oldest dropped)
 _ERROR_PREFIX = "hil-vmcu: error: "
 
 
@@ -140,6 +145,10 @@ class VirtualMCU:
     ``link`` is the symlink to the pty (a temporary path if None); ``port`` gives it.
     ``gdb_port`` starts simavr's GDB server, on 127.0.0.1 unless ``gdb_host`` names another
     address (it has no authentication).
+    ``baud`` is the rate the host's end of the link runs at: a firmware whose UART0 runs
+    at another rate (beyond boards.USART_TOLERANCE) is refused as soon as a byte moves,
+    a UserError naming both rates (None: not checked, as with a bootloader and then an
+    application, each at its own rate).
     ``profile`` is a file for the cycle profile of the firmware's marked stages, written as
     it runs and complete once it has stopped (``read_profile``; docs/vmcu.md).
 
@@ -163,6 +172,7 @@ class VirtualMCU:
         mcu: str = MCU,
         freq: int = F_CPU,
         step_ms: float | None = None,
+        baud: int | None = None,
         reset_on_open: bool | None = None,
         flash_out: str | os.PathLike[str] | None = None,
         cycles: int | None = None,
@@ -187,6 +197,7 @@ class VirtualMCU:
         self.mcu = mcu
         self.freq = freq
         self.step_ms = step_ms
+        self.baud = baud
         self.reset_on_open = reset_on_open
         self.flash_out = Path(flash_out) if flash_out is not None else None
         self.cycles = cycles
@@ -205,6 +216,9 @@ class VirtualMCU:
         self._lines: collections.deque[str] = collections.deque(maxlen=400)
         self._reader: threading.Thread | None = None
         self._ready = threading.Event()
+        # realtime: (from, to [perf_counter s], by up to [ms]) when the emulator fell behind
+        self.behind: collections.deque[tuple[float, float, float]] = collections.deque(
+            maxlen=BEHIND_KEEP)
 
     # -- public -------------------------------------------------------------------------
 
@@ -242,6 +256,9 @@ class VirtualMCU:
             args += ["--mode", self.mode]
         if self.step_ms is not None:
             args += ["--step-ms", f"{self.step_ms:g}"]
+        if self.baud is not None:
+            tolerance = f"{100 * USART_TOLERANCE:g}"  # percent; its home is boards.py
+            args += ["--baud", str(int(self.baud)), "--baud-tolerance", tolerance]
         if self.reset_on_open is not None:
             args.append("--reset-on-open" if self.reset_on_open else "--no-reset-on-open")
         if self.vcd is not None:
@@ -296,6 +313,12 @@ class VirtualMCU:
             self._cleanup()
             raise
         return self
+
+    def behind_ms(self, t0: float, t1: float) -> float:
+        """How far (at most) the emulated clock was behind wall time during [t0, t1]
+        (perf_counter s; realtime mode), from the episodes hil-vmcu has reported: 0 if it
+        kept within 1 ms of it."""
+        return max((ms for a, b, ms in list(self.behind) if a <= t1 and b >= t0), default=0.0)
 
     def stop(self, timeout: float = 5.0) -> VmcuReport | None:
         """Stop it (SIGTERM, then kill after ``timeout``); returns the exit report."""
@@ -400,9 +423,13 @@ class VirtualMCU:
     def _consume(self, stream: IO[str]) -> None:
         for raw in stream:
             line = raw.rstrip("\n")
-            self._lines.append(line)
             if self.echo_stderr:
                 print(line, file=sys.stderr, flush=True)
+            b = _BEHIND_RE.search(line)
+            if b:  # kept apart: a loaded machine's many episodes would crowd out the rest
+                self.behind.append((float(b["t0"]), float(b["t1"]), float(b["ms"])))
+                continue
+            self._lines.append(line)
             g = _GDB_RE.search(line)
             if g and self.gdb_address is None:
                 self.gdb_address = g["address"]
