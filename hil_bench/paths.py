@@ -18,3 +18,7 @@ def rel(path: Path) -> str:
         return str(path.relative_to(ROOT))
     except ValueError:
         return str(path)
+
+# The protocol's golden frames (docs/protocol.md, section 7): package data, so that an
+# installed hil-bench has them for check-fw; the Python and C tests read the same file.
+PROTO_VECTORS = Path(__file__).resolve().parent / "link" / "frames.json"

@@ -16,10 +16,11 @@ from strategies import messages, u16
 
 from hil_bench.link import messages as table
 from hil_bench.link import protocol as p
+from hil_bench.paths import PROTO_VECTORS
 
 ROOT = Path(__file__).parents[1]
 LIB = ROOT / "firmware" / "build" / "host" / "libhilcore.so"
-VECTORS = ROOT / "tests" / "vectors" / "frames.json"
+VECTORS = PROTO_VECTORS  # the one copy, package data
 
 
 # ctypes mirror of hil_proto.h (checked against hil_proto_abi()): the message structs from

@@ -1,4 +1,4 @@
-"""The shared test vectors (tests/vectors/frames.json) against the Python implementation.
+"""The shared test vectors (hil_bench/link/frames.json) against the Python implementation.
 
 tests/test_proto_c.py checks the same file against the C implementation. The file is
 golden: regenerate it only when the spec changes, with
@@ -18,8 +18,7 @@ import pytest
 
 from hil_bench.link import protocol as p
 from hil_bench.link.protocol import field_names
-
-VECTORS = Path(__file__).parent / "vectors" / "frames.json"
+from hil_bench.paths import PROTO_VECTORS as VECTORS
 
 # ---- building the file ----------------------------------------------------------------
 
@@ -293,6 +292,5 @@ def test_worked_example_in_spec() -> None:
 if __name__ == "__main__":
     if sys.argv[1:] != ["--write"]:
         raise SystemExit("usage: tests/test_proto_vectors.py --write")
-    VECTORS.parent.mkdir(exist_ok=True)
     VECTORS.write_text(json.dumps(build(), indent=1) + "\n")
     print(f"wrote {VECTORS}")

@@ -4,7 +4,7 @@
  * A frame on the wire is COBS(raw) followed by one 0x00 delimiter, where
  *   raw = type u8 | seq u16 | payload | CRC-16/CCITT-FALSE u16 (over type..payload)
  * and every multi-byte field is little-endian. The Python side (hil_bench/link/) implements
- * the same spec; tests/vectors/frames.json holds golden frames that both must reproduce.
+ * the same spec; hil_bench/link/frames.json holds golden frames that both must reproduce.
  *
  * Portable C99 for the host and the ATmega328P: no AVR headers, no malloc, no stdio, fixed
  * buffers (the decoder is 80-odd bytes of RAM), every length bounded.

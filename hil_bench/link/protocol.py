@@ -4,7 +4,7 @@ A frame on the wire is ``COBS(raw) + b"\\x00"`` with
 ``raw = type u8 | seq u16 | payload | CRC-16/CCITT-FALSE u16``, all little-endian.
 The message types and payload layouts come from the message table
 (hil_bench/link/messages.py), as the C side's do (hil_bench/link/protogen.py generates
-them). firmware/core/hil_proto.c implements the same spec; tests/vectors/frames.json holds
+them). firmware/core/hil_proto.c implements the same spec; hil_bench/link/frames.json holds
 golden frames that both must reproduce.
 """
 
