@@ -20,6 +20,7 @@ COMMAND_MODULES = [
     "hil_bench.commands.push_limit",
     "hil_bench.commands.vmcu",
     "hil_bench.commands.flash",
+    "hil_bench.commands.check_fw",
 ]
 
 

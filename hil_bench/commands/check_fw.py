@@ -1,0 +1,43 @@
+"""``hil-bench check-fw ELF`` or ``--port DEV``: the conformance suite for any firmware that
+claims docs/protocol.md (docs/check-fw.md): one PASS/FAIL/SKIP line per check, then the
+count; exit 0 when every check passed or was skipped, 3 when one failed."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+from typing import Any
+
+from hil_bench.commands.common import EXPECTATION_FAILED
+from hil_bench.link.protocol import DEFAULT_BAUD
+from hil_bench.rundir import check_out_file, write_text
+from hil_bench.runner import stop
+
+
+def register(sub: Any) -> None:
+    p = sub.add_parser("check-fw", help="conformance checks of a firmware (ELF or board)",
+                       description=__doc__)
+    p.add_argument("elf", nargs="?", type=Path, help="firmware ELF, run in the virtual MCU")
+    p.add_argument("--port", help="a board running its firmware, instead of an ELF")
+    p.add_argument("--baud", type=int, default=DEFAULT_BAUD,
+                   help=f"the link's rate (default {DEFAULT_BAUD})")
+    p.add_argument("--junit", type=Path, help="write a JUnit XML report (one testcase a check)")
+    p.set_defaults(func=cmd_check_fw)
+
+
+def cmd_check_fw(args: argparse.Namespace) -> int:
+    from hil_bench.checkfw import FAIL, check_firmware, junit_xml, summary_line
+
+    if args.junit is not None:
+        check_out_file(args.junit, "--junit")
+    with stop.StopSignals():  # a signal ends the suite between two checks
+        results = check_firmware(args.elf, args.port, args.baud,
+                                 on_result=lambda r: print(r.line(), flush=True))
+    print(summary_line(results))
+    if args.junit is not None:
+        where = str(args.elf) if args.elf is not None else args.port
+        write_text(args.junit, junit_xml(results, where).decode())
+    if stop.requested():
+        print(f"check-fw: stopped by {stop.requested()} after {len(results)} checks")
+        return stop.exit_code(stop.requested())
+    return EXPECTATION_FAILED if any(r.outcome == FAIL for r in results) else 0
