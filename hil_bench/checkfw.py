@@ -313,7 +313,7 @@ class Suite:
                 check_hello(f.msg)
                 self.hello = f.msg
                 return _hello_text(f.msg)
-        got = [type(f.msg).__name__ for f in self.p.frames[-8:]]
+        got = [f.msg.TYPE.name for f in self.p.frames[-8:]]
         errs = self.p.decoder.counts.errors
         raise Failed(f"no HELLO for 4 HELLO_REQ at {self.baud} baud (received: "
                      f"{', '.join(got) or 'no frame'}; {errs} undecodable)")
@@ -410,9 +410,11 @@ class Suite:
         second = self.p.answer(Actuate, ANSWER_S, lambda m: m.echo_seq == seq)
         if second is None:
             raise Failed(f"one ACTUATE for two SENSORs with seq {seq}: the repeat is unanswered")
+        if second.seq != first.seq:
+            raise Failed(f"the repeat was a new sample: ACTUATE seq {first.seq}, then "
+                         f"{second.seq} (a second control step), {_diff(first.msg, second.msg)}")
         if second != first:
-            raise Failed(f"the repeat's ACTUATE differs: seq {first.seq} then {second.seq}, "
-                         f"{_diff(first.msg, second.msg)}")
+            raise Failed(f"the repeat's ACTUATE differs: {_diff(first.msg, second.msg)}")
         return f"SENSOR seq {seq} twice: ACTUATE seq {first.seq} twice, identical"
 
     def check_out_of_order_seq(self) -> str:
