@@ -1,0 +1,179 @@
+"""``hil-bench check-fw``: the conformance suite against real firmware in the real virtual MCU
+(simavr, real time, over a real pty): ours as the bench builds it, the smallest firmware of
+the protocol (tests/checkfw_fw/tinyfw.c) and its variants that each break one rule, and the
+virtual MCU's echo firmware, which speaks no protocol at all."""
+
+from __future__ import annotations
+
+import shutil
+import signal
+import subprocess
+import sys
+import time
+import xml.etree.ElementTree as ET
+from pathlib import Path
+
+import pytest
+
+from hil_bench.checkfw import Suite
+from hil_bench.config import load_run
+from hil_bench.paths import FIRMWARE_DIR
+from hil_bench.runner.targets import firmware_for
+from hil_bench.vmcu import VirtualMCU
+
+TINY = Path(__file__).parent / "checkfw_fw" / "tinyfw.c"
+CHECKS = list(Suite.CHECKS)
+# What each variant of tinyfw.c breaks: exactly these checks must fail.
+VARIANTS = {
+    "": set(),
+    "NO_BOOT_HELLO": {"hello-boot"},
+    "STEP_ON_REPEAT": {"repeated-sensor"},
+    "NO_FAILSAFE": {"failsafe"},
+}
+
+
+@pytest.fixture(scope="module")
+def own_elf() -> Path:
+    """Our firmware, built for paper-delay2 as `hil-bench run` builds it."""
+    return firmware_for(load_run("paper-delay2"), 500_000)
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    """tinyfw.c built once per variant (avr-gcc, the bench's C codec beside it)."""
+    if shutil.which("avr-gcc") is None:
+        pytest.skip("avr-gcc not installed")
+    out = tmp_path_factory.mktemp("tinyfw")
+    elfs = {}
+    for v in VARIANTS:
+        elf = out / f"tiny-{v or 'ok'}.elf"
+        cmd = ["avr-gcc", "-mmcu=atmega328p", "-DF_CPU=16000000UL", "-Os", "-std=gnu99",
+               "-Wall", "-Wextra", "-Werror", *([f"-D{v}"] if v else []),
+               f"-I{FIRMWARE_DIR / 'core'}", str(TINY), str(FIRMWARE_DIR / "core" / "hil_proto.c"),
+               "-o", str(elf)]
+        r = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+        assert r.returncode == 0, r.stderr
+        elfs[v] = elf
+    return elfs
+
+
+def lines(stdout: str) -> dict[str, tuple[str, str]]:
+    """The check lines by check name: (outcome, detail)."""
+    out = {}
+    for ln in stdout.splitlines():
+        head, _, detail = ln.partition(": ")
+        outcome, _, name = head.partition(" ")
+        if outcome in ("PASS", "FAIL", "SKIP"):
+            out[name] = (outcome, detail)
+    return out
+
+
+def junit(path: Path) -> ET.Element:
+    root = ET.parse(path).getroot()
+    assert root.tag == "testsuite" and [c.get("name") for c in root.iter("testcase")] == CHECKS
+    return root
+
+
+def test_our_firmware_passes_every_check(run_cli, own_elf, tmp_path):
+    report = tmp_path / "check-fw.xml"
+    res = run_cli("check-fw", str(own_elf), "--junit", str(report), timeout=180)
+    print("\n" + res.stdout)
+    assert res.returncode == 0, res.stdout + res.stderr
+    got = lines(res.stdout)
+    assert list(got) == CHECKS
+    for name, (outcome, detail) in got.items():
+        # A SKIP only with its reason: a host too loaded to keep 100 Hz three times over
+        assert outcome == "PASS" or (outcome == "SKIP" and name == "failsafe"
+                                     and "could not keep 100 Hz" in detail), (name, detail)
+    assert res.stdout.splitlines()[-1].startswith(f"check-fw: {len(CHECKS)} passed, 0 failed")
+    root = junit(report)
+    assert root.get("tests") == str(len(CHECKS)) and root.get("failures") == "0"
+    assert "mode 2" in got["hello-request"][1]  # our HELLO: MPC + TDC, as built
+
+
+def test_our_firmware_on_a_port_passes_as_a_board_would(run_cli, own_elf):
+    """--port: the same firmware in a virtual MCU the test starts, opened as a board (it
+    resets when its port opens, as an Uno does)."""
+    with VirtualMCU(own_elf, mode="realtime", reset_on_open=True) as mcu:
+        res = run_cli("check-fw", "--port", mcu.port, timeout=180)
+    print("\n" + res.stdout)
+    assert res.returncode == 0, res.stdout + res.stderr
+    assert {o for o, _ in lines(res.stdout).values()} <= {"PASS", "SKIP"}
+    assert lines(res.stdout)["hello-boot"][0] == "PASS"
+
+
+@pytest.mark.parametrize("variant", list(VARIANTS), ids=lambda v: v or "conforming")
+def test_each_broken_rule_fails_its_own_check(run_cli, tiny, variant, tmp_path):
+    """The smallest conforming firmware passes everything (the checks are not our
+    firmware's quirks); each variant fails exactly the check of the rule it breaks."""
+    report = tmp_path / "r.xml"
+    res = run_cli("check-fw", str(tiny[variant]), "--junit", str(report), timeout=180)
+    print("\n" + res.stdout)
+    got = lines(res.stdout)
+    assert list(got) == CHECKS
+    failed = {n for n, (o, _) in got.items() if o == "FAIL"}
+    skipped = {n for n, (o, d) in got.items() if o == "SKIP"}
+    assert skipped <= {"failsafe"}, got  # only the loaded-host SKIP, with its reason
+    assert failed == VARIANTS[variant], res.stdout
+    assert res.returncode == (3 if failed else 0), res.stderr
+    root = junit(report)
+    assert root.get("failures") == str(len(failed))
+    assert {c.get("name") for c in root.iter("testcase") if c.find("failure") is not None} \
+        == failed
+
+
+def test_a_firmware_that_speaks_no_protocol_fails_hello_and_skips_the_rest(run_cli, testfw,
+                                                                           tmp_path):
+    """The echo firmware sends back what it gets: no HELLO, so nothing else can be judged."""
+    report = tmp_path / "echo.xml"
+    res = run_cli("check-fw", str(testfw / "echo.elf"), "--junit", str(report), timeout=180)
+    print("\n" + res.stdout)
+    assert res.returncode == 3, res.stderr
+    got = lines(res.stdout)
+    assert [n for n, (o, _) in got.items() if o == "FAIL"] == ["hello-boot", "hello-request",
+                                                              "baud"]
+    assert all(o == "SKIP" and "no HELLO" in d for n, (o, d) in got.items()
+               if n not in ("hello-boot", "hello-request", "baud"))
+    assert "HELLO_REQ" in got["hello-request"][1]  # what came back instead: its own frames
+    root = junit(report)
+    assert (root.get("tests"), root.get("failures"), root.get("skipped")) == ("13", "3", "10")
+
+
+@pytest.mark.parametrize(("argv", "message"), [
+    (["/nonexistent/fw.elf"], "ELF not found: /nonexistent/fw.elf"),
+    ([], "give a firmware ELF or --port DEV"),
+    (["--port", "/dev/does-not-exist"], "serial port /dev/does-not-exist does not exist"),
+    (["--port", "/dev/null"], "cannot open serial port /dev/null"),
+    (["fw.elf", "--port", "/dev/null"], "give a firmware ELF or --port DEV"),
+    (["--port", "/dev/null", "--baud", "0"], "--baud 0: must be a positive number"),
+    (["--port", "/dev/null", "--junit", "/"], "--junit /: is a directory"),
+])
+def test_bad_usage_is_one_line_and_exit_2(run_cli, argv, message):
+    res = run_cli("check-fw", *argv, timeout=60)
+    assert res.returncode == 2, res.stdout + res.stderr
+    assert len(res.stderr.strip().splitlines()) == 1, res.stderr
+    assert res.stderr.startswith("hil-bench: error: ")
+    assert message in res.stderr and "Traceback" not in res.stderr
+
+
+def test_sigint_ends_the_suite_between_checks_with_the_report_so_far(testfw, tmp_path, root):
+    """Ctrl-C: the check under way finishes (at most a few seconds), the JUnit report holds
+    the checks done, exit 130."""
+    report = tmp_path / "stopped.xml"
+    proc = subprocess.Popen([sys.executable, "-m", "hil_bench", "check-fw",
+                             str(testfw / "echo.elf"), "--junit", str(report)], cwd=root,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        first = proc.stdout.readline()  # the first check's line: the suite is under way
+        assert first.startswith("FAIL hello-boot"), first
+        proc.send_signal(signal.SIGINT)
+        t = time.monotonic()
+        out, err = proc.communicate(timeout=30)
+        took = time.monotonic() - t
+    finally:
+        proc.kill()
+        proc.wait()
+    assert proc.returncode == 130, err
+    assert took < 10 and "stopped by SIGINT" in out
+    done = [c.get("name") for c in ET.parse(report).getroot().iter("testcase")]
+    assert done and done == CHECKS[: len(done)] and len(done) < len(CHECKS)
