@@ -632,11 +632,13 @@ def summary_line(results: list[Result]) -> str:
             f"({len(results)} checks)")
 
 
-def junit_xml(results: list[Result], where: str) -> bytes:
-    """The results as a JUnit XML report: one testcase per check."""
+def junit_xml(results: list[Result], where: str, error: str | None = None) -> bytes:
+    """The results as a JUnit XML report: one testcase per check, and one ``error`` more
+    when the suite could not finish (the virtual MCU died: ``error`` says how)."""
     c = counts(results)
-    suite = ET.Element("testsuite", name="hil-bench check-fw", tests=str(len(results)),
-                       failures=str(c[FAIL]), errors="0", skipped=str(c[SKIP]),
+    suite = ET.Element("testsuite", name="hil-bench check-fw",
+                       tests=str(len(results) + (error is not None)), failures=str(c[FAIL]),
+                       errors=str(int(error is not None)), skipped=str(c[SKIP]),
                        time=f"{sum(r.seconds for r in results):.3f}")
     ET.SubElement(ET.SubElement(suite, "properties"), "property", name="firmware",
                   value=where)
@@ -649,4 +651,7 @@ def junit_xml(results: list[Result], where: str) -> bytes:
             ET.SubElement(case, "skipped", message=r.detail)
         else:
             ET.SubElement(case, "system-out").text = r.detail
+    if error is not None:
+        case = ET.SubElement(suite, "testcase", classname="check-fw", name="target")
+        ET.SubElement(case, "error", message=error)
     return ET.tostring(ET.ElementTree(suite).getroot(), encoding="utf-8", xml_declaration=True)

@@ -177,3 +177,15 @@ def test_sigint_ends_the_suite_between_checks_with_the_report_so_far(testfw, tmp
     assert took < 10 and "stopped by SIGINT" in out
     done = [c.get("name") for c in ET.parse(report).getroot().iter("testcase")]
     assert done and done == CHECKS[: len(done)] and len(done) < len(CHECKS)
+
+
+def test_a_crashing_firmware_is_exit_1_with_the_virtual_mcus_line_and_a_junit_error(
+        run_cli, testfw, tmp_path):
+    report = tmp_path / "crash.xml"
+    res = run_cli("check-fw", str(testfw / "crash.elf"), "--junit", str(report), timeout=120)
+    assert res.returncode == 1, res.stdout + res.stderr
+    (line,) = res.stderr.strip().splitlines()  # one line, no traceback
+    assert line.startswith("hil-bench: error: virtual MCU: firmware crashed"), line
+    root = ET.parse(report).getroot()
+    assert root.get("errors") == "1"
+    assert "firmware crashed" in root.find("testcase/error").get("message")

@@ -9,6 +9,7 @@ from pathlib import Path
 from typing import Any
 
 from hil_bench.commands.common import EXPECTATION_FAILED
+from hil_bench.errors import RunError
 from hil_bench.link.protocol import DEFAULT_BAUD
 from hil_bench.rundir import check_out_file, write_text
 from hil_bench.runner import stop
@@ -26,18 +27,34 @@ def register(sub: Any) -> None:
 
 
 def cmd_check_fw(args: argparse.Namespace) -> int:
-    from hil_bench.checkfw import FAIL, check_firmware, junit_xml, summary_line
+    from hil_bench.checkfw import FAIL, Result, check_firmware, summary_line
 
     if args.junit is not None:
         check_out_file(args.junit, "--junit")
-    with stop.StopSignals():  # a signal ends the suite between two checks
-        results = check_firmware(args.elf, args.port, args.baud,
-                                 on_result=lambda r: print(r.line(), flush=True))
+    results: list[Result] = []
+
+    def show(r: Result) -> None:
+        print(r.line(), flush=True)
+        results.append(r)
+
+    try:
+        with stop.StopSignals():  # a signal ends the suite between two checks
+            check_firmware(args.elf, args.port, args.baud, on_result=show)
+    except RunError as e:  # the virtual MCU died: the checks done are reported all the same
+        _write_junit(args, results, str(e))
+        raise
+    _write_junit(args, results)
     print(summary_line(results))
-    if args.junit is not None:
-        where = str(args.elf) if args.elf is not None else args.port
-        write_text(args.junit, junit_xml(results, where).decode())
     if stop.requested():
         print(f"check-fw: stopped by {stop.requested()} after {len(results)} checks")
         return stop.exit_code(stop.requested())
     return EXPECTATION_FAILED if any(r.outcome == FAIL for r in results) else 0
+
+
+def _write_junit(args: argparse.Namespace, results: list[Any], error: str | None = None
+                 ) -> None:
+    from hil_bench.checkfw import junit_xml
+
+    if args.junit is not None:
+        where = str(args.elf) if args.elf is not None else args.port
+        write_text(args.junit, junit_xml(results, where, error).decode())
