@@ -49,6 +49,7 @@ from hil_bench.paths import PROTO_VECTORS
 from hil_bench.runner import stop
 
 FAILSAFE_MS = 50  # docs/protocol.md, Timing: no valid SENSOR for 5 periods
+STOP_MS = 10  # STOP's STATUS comes "at once": within a period of the request before it
 PERIOD_S = 0.01  # the protocol's sample period T
 ANSWER_S = 0.5  # how long an answer may take (a loaded host, a USB adapter)
 BOOT_S = 3.0  # a board resets when its port opens: the bootloader waits first
@@ -243,10 +244,15 @@ class Suite:
         return f
 
     def status(self) -> Status:
-        """STATUS_REQ's answer: the first STATUS that counts every frame sent so far
-        (an earlier one, the failsafe's own, is passed over)."""
+        """STATUS_REQ's answer (an earlier STATUS, the failsafe's own, is passed over)."""
         self.p.send(StatusRequest())
-        want = None if self.counters is None else self.counters.expected(self.p.sent)["ok"]
+        return self.status_answer()
+
+    def status_answer(self, uncounted: int = 0) -> Status:
+        """The first STATUS that counts every frame sent so far but the last ``uncounted``
+        (the ones still to come behind it in the same write)."""
+        want = None if self.counters is None else \
+            self.counters.expected(self.p.sent)["ok"] - uncounted
         f = self.p.answer(Status, ANSWER_S,
                           lambda m: want is None or _since(m.frames_ok, want) >= 0)
         if f is None:
@@ -263,6 +269,26 @@ class Suite:
                                       "framing": f.msg.framing_errors - s.framing,
                                       "unknown": f.msg.unknown_types - s.unknown})
         return f.msg
+
+    def stopped(self, stop_wire: bytes) -> int:
+        """STATUS_REQ and STOP in one write: STOP's STATUS must say failsafe, and come at
+        once (not the failsafe's own 50 ms later); the ms between the two STATUS."""
+        _, req = self.p.next_wire(StatusRequest())
+        self.p.write(req + stop_wire, ok=2)
+        first = self.status_answer(uncounted=1)
+        if first.flags & Flag.FAILSAFE:
+            raise _Spoiled("the MCU was in the failsafe before STOP")
+        try:
+            second = self.status_answer()
+        except Failed:
+            raise Failed(f"no STATUS within {ANSWER_S:g} s of STOP") from None
+        ms = _since(second.uptime_ms, first.uptime_ms)
+        if not second.flags & Flag.FAILSAFE:
+            raise Failed(f"STOP's STATUS has flags 0x{second.flags:02x}: no failsafe")
+        if ms > STOP_MS:
+            raise Failed(f"STOP's STATUS came {ms} ms after the STATUS_REQ's (MCU clock): "
+                         "not at once (the failsafe's own, after the timeout?)")
+        return ms
 
     def counted(self, before: Status, after: Status, **deltas: int) -> str:
         """Each counter moved by what was sent between the two STATUS (``deltas``)."""
@@ -337,26 +363,37 @@ class Suite:
         """The bench -> MCU frames of the shared vectors, byte for byte, each answered."""
         self.p.drain()
         before = self.status()
-        answers = {"HELLO_REQ": Hello, "STATUS_REQ": Status, "SENSOR": Actuate,
-                   "STOP": Status}
         names = []
         for entry in golden_frames():
-            wire, seq = bytes.fromhex(entry["wire"]), entry["seq"]
-            self.p.write(wire, ok=1)
-            cls = answers[entry["type"]]
-            echo: Callable[[Any], bool] = (lambda m, s=seq: m.echo_seq == s) \
-                if cls is Actuate else (lambda _m: True)
-            f = self.p.answer(cls, ANSWER_S, echo)
-            if f is None:
-                raise Failed(f"{entry['name']} ({entry['wire']}): no {cls.__name__} answer")
-            _check_any(f.msg)
-            if entry["type"] == "STOP" and not f.msg.flags & Flag.FAILSAFE:
-                raise Failed("the golden STOP's STATUS has no failsafe flag")
-            names.append(entry["name"])
+            wire, seq, name = bytes.fromhex(entry["wire"]), entry["seq"], entry["name"]
+            names.append(name)
+            try:
+                self._golden(entry["type"], wire, seq)
+            except Failed as e:
+                raise Failed(f"{name} ({entry['wire']}): {e}") from None
         after = self.status()
-        counts = self.counted(before, after, ok=len(names))
+        counts = self.counted(before, after, ok=len(names) + 1)  # + stopped()'s STATUS_REQ
         return f"{len(names)} frames from {PROTO_VECTORS.name} answered ({', '.join(names)}); " \
             f"{counts}"
+
+    def _golden(self, kind: str, wire: bytes, seq: int) -> None:
+        """One golden frame sent verbatim, and its answer."""
+        if kind == "STOP":
+            try:
+                self.stopped(wire)
+            except _Spoiled:  # in the failsafe already (a host stall): judge STOP's flag
+                if not self.status_answer().flags & Flag.FAILSAFE:
+                    raise Failed("STOP's STATUS has no failsafe flag") from None
+            return
+        self.p.write(wire, ok=1)
+        if kind == "STATUS_REQ":
+            self.status_answer()
+            return
+        cls = Hello if kind == "HELLO_REQ" else Actuate
+        f = self.p.answer(cls, ANSWER_S, lambda m: cls is Hello or m.echo_seq == seq)
+        if f is None:
+            raise Failed(f"no {cls.__name__} answer within {ANSWER_S:g} s")
+        _check_any(f.msg)
 
     def check_empty_frame(self) -> str:
         """Idle delimiters are no frame: not counted, nothing answered, nothing lost."""
@@ -434,15 +471,17 @@ class Suite:
 
     def check_stop(self) -> str:
         """STOP: duty 0 and the failsafe at once, answered with STATUS saying so."""
-        self.answered_sensor()
-        self.p.send(Stop())
-        f = self.p.answer(Status, ANSWER_S, lambda m: bool(m.flags & Flag.FAILSAFE))
-        if f is None:
-            raise Failed(f"no STATUS with the failsafe flag within {ANSWER_S:g} s of STOP")
-        s = self.status()
-        if not s.flags & Flag.FAILSAFE:
-            raise Failed("STATUS_REQ after STOP: the failsafe flag is clear again")
-        return f"STATUS flags 0x{f.msg.flags:02x} (failsafe), still set on STATUS_REQ"
+        for _ in range(3):
+            self.answered_sensor()
+            try:
+                ms = self.stopped(self.p.next_wire(Stop())[1])
+            except _Spoiled:
+                continue  # a host stall let the timeout come first: try again
+            if not self.status().flags & Flag.FAILSAFE:
+                raise Failed("STATUS_REQ after STOP: the failsafe flag is clear again")
+            return (f"STATUS with the failsafe flag {ms} ms after the STATUS_REQ sent with "
+                    "STOP (MCU clock), still set on STATUS_REQ")
+        raise Skipped("the MCU was in the failsafe before each of 3 STOPs (host stalls)")
 
     def check_failsafe(self) -> str:
         """SENSORs at 100 Hz, then none: within 50 ms (the MCU's own clock) an unsolicited
@@ -570,16 +609,20 @@ def upright_sensor() -> Sensor:
 @contextlib.contextmanager
 def _target(elf: Path | None, port: str | None, baud: int
             ) -> Iterator[tuple[Probe, Callable[[int], Probe] | None, Callable[[], None]]]:
-    """A probe on the firmware, just reset: the ELF in a real-time virtual MCU that resets
-    when the port opens (as an Uno does), or the board on ``port``. Also a way to reopen the
-    port at another baud (boards only) and a check that the virtual MCU is still alive."""
+    """A probe on the firmware, just reset: the ELF in a real-time virtual MCU reset once
+    its port is open (as an Uno is when its port opens), or the board on ``port``. Also a
+    way to reopen the port at another baud (boards only) and a check that the virtual MCU
+    is still alive."""
     with contextlib.ExitStack() as stack:
         if elf is not None:
             from hil_bench.vmcu import VirtualMCU
 
-            mcu = stack.enter_context(VirtualMCU(elf, mode="realtime", reset_on_open=True))
+            mcu = stack.enter_context(VirtualMCU(elf, mode="realtime"))
             transport = open_transport(mcu.port, baud)
             stack.callback(transport.close)
+            # Reset once the port is open (as opening an Uno's port does), not on the open
+            # itself: pyserial flushes its input after the open, a boot HELLO with it.
+            mcu.reset()
             yield Probe(transport), None, mcu.check
             return
         assert port is not None

@@ -29,6 +29,7 @@ VARIANTS = {
     "NO_BOOT_HELLO": {"hello-boot"},
     "STEP_ON_REPEAT": {"repeated-sensor"},
     "NO_FAILSAFE": {"failsafe"},
+    "IGNORE_STOP": {"golden-frames", "stop"},  # the vectors hold a STOP too
 }
 
 
@@ -92,14 +93,17 @@ def test_our_firmware_passes_every_check(run_cli, own_elf, tmp_path):
 
 
 def test_our_firmware_on_a_port_passes_as_a_board_would(run_cli, own_elf):
-    """--port: the same firmware in a virtual MCU the test starts, opened as a board (it
-    resets when its port opens, as an Uno does)."""
-    with VirtualMCU(own_elf, mode="realtime", reset_on_open=True) as mcu:
+    """--port: the same firmware in a virtual MCU the test starts, opened as a board that
+    does not reset when its port opens: its boot HELLO went unheard, a SKIP that says so;
+    every other check passes."""
+    with VirtualMCU(own_elf, mode="realtime") as mcu:
         res = run_cli("check-fw", "--port", mcu.port, timeout=180)
     print("\n" + res.stdout)
     assert res.returncode == 0, res.stdout + res.stderr
-    assert {o for o, _ in lines(res.stdout).values()} <= {"PASS", "SKIP"}
-    assert lines(res.stdout)["hello-boot"][0] == "PASS"
+    got = lines(res.stdout)
+    outcome, detail = got.pop("hello-boot")
+    assert outcome == "SKIP" and "does not reset when its port opens" in detail, detail
+    assert all(o == "PASS" or n == "failsafe" and o == "SKIP" for n, (o, _) in got.items())
 
 
 @pytest.mark.parametrize("variant", list(VARIANTS), ids=lambda v: v or "conforming")

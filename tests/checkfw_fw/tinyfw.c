@@ -8,6 +8,7 @@
  *   -DNO_BOOT_HELLO   no unsolicited HELLO after reset
  *   -DSTEP_ON_REPEAT  a repeated SENSOR is a new sample (a second ACTUATE, a new seq)
  *   -DNO_FAILSAFE     frames stopping changes nothing
+ *   -DIGNORE_STOP     STOP is counted and otherwise ignored (the timeout stops it later)
  *
  * ATmega328P at 16 MHz, 500,000 baud (U2X, UBRR 3), Timer0 1 ms tick.
  */
@@ -19,8 +20,8 @@
 
 #include "hil_proto.h"
 
-#define RING 128u /* power of two */
-#define FAILSAFE_MS 50u
+#define RING          128u /* power of two */
+#define FAILSAFE_MS   50u
 #define FLAG_FAILSAFE 0x08u
 
 static volatile uint8_t rx_buf[RING];
@@ -149,10 +150,12 @@ int main(void)
 				hello();
 			else if (rx.type == HIL_PROTO_STATUS_REQ)
 				status();
+#ifndef IGNORE_STOP
 			else if (rx.type == HIL_PROTO_STOP) {
 				failsafe = 1;
 				status();
 			}
+#endif
 		}
 #ifndef NO_FAILSAFE
 		if (!failsafe && now_ms() - last_ms >= FAILSAFE_MS) {
