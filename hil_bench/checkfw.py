@@ -485,28 +485,26 @@ class Suite:
 
     def check_failsafe(self) -> str:
         """SENSORs at 100 Hz, then none: within 50 ms (the MCU's own clock) an unsolicited
-        STATUS with the failsafe flag and error 3. A host stall that starves the MCU first
-        spoils a try; up to 3 are made."""
+        STATUS with the failsafe flag and error 3. The MCU in the failsafe before the gap
+        (a host stall) spoils a try; up to 3 are made."""
         why = ""
         for _ in range(3):
             try:
                 return self._failsafe_once()
             except _Spoiled as e:
                 why = str(e)
-        raise Skipped(f"the host could not keep 100 Hz for long enough: {why}")
+        raise Skipped(f"the host stalled past the timeout before each of 3 gaps: {why}")
 
     def _failsafe_once(self) -> str:
         self.p.drain()
         t = time.monotonic()
-        for _ in range(20):
+        for _ in range(20):  # a run's stream first (a stall in it changes nothing below)
             self.answered_sensor()
             t += PERIOD_S
-            late = time.monotonic() - t
-            if late > 0.03:
-                raise _Spoiled(f"{late * 1e3:.0f} ms late for a period")
             time.sleep(max(0.0, t - time.monotonic()))
-        seq = self.p.send(self.sensor())
-        self.p.send(StatusRequest())  # right behind: its uptime dates the last SENSOR
+        seq, sensor = self.p.next_wire(self.sensor())
+        _, request = self.p.next_wire(StatusRequest())  # its answer's uptime dates the SENSOR
+        self.p.write(sensor + request, ok=2)
         sent = time.monotonic()
         self.actuate_for(seq)
         last = self.p.answer(Status, ANSWER_S)
@@ -514,7 +512,9 @@ class Suite:
             raise Failed("no STATUS for the STATUS_REQ behind the last SENSOR")
         if last.msg.flags & Flag.FAILSAFE:
             raise _Spoiled("the MCU was in the failsafe already")
-        fs = self.p.answer(Status, 1.0, lambda m: bool(m.flags & Flag.FAILSAFE))
+        # the failsafe's STATUS after ``last`` (not one of a stall before the last SENSOR)
+        fs = self.p.answer(Status, 1.0, lambda m: bool(m.flags & Flag.FAILSAFE)
+                           and _since(m.uptime_ms, last.msg.uptime_ms) >= 0)
         wall_ms = (time.monotonic() - sent) * 1e3
         if fs is None:
             raise Failed("no STATUS with the failsafe flag within 1 s of the last SENSOR")

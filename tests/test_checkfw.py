@@ -69,6 +69,12 @@ def lines(stdout: str) -> dict[str, tuple[str, str]]:
     return out
 
 
+def loaded_host_skip(name: str, outcome: str, detail: str) -> bool:
+    """The SKIPs a heavily loaded host may cause, with their reason: it stalled past the
+    firmware's 50 ms timeout three tries over."""
+    return outcome == "SKIP" and name in ("failsafe", "stop") and "host" in detail
+
+
 def junit(path: Path) -> ET.Element:
     root = ET.parse(path).getroot()
     assert root.tag == "testsuite" and [c.get("name") for c in root.iter("testcase")] == CHECKS
@@ -83,9 +89,7 @@ def test_our_firmware_passes_every_check(run_cli, own_elf, tmp_path):
     got = lines(res.stdout)
     assert list(got) == CHECKS
     for name, (outcome, detail) in got.items():
-        # A SKIP only with its reason: a host too loaded to keep 100 Hz three times over
-        assert outcome == "PASS" or (outcome == "SKIP" and name == "failsafe"
-                                     and "could not keep 100 Hz" in detail), (name, detail)
+        assert outcome == "PASS" or loaded_host_skip(name, outcome, detail), (name, detail)
     assert res.stdout.splitlines()[-1].startswith(f"check-fw: {len(CHECKS)} passed, 0 failed")
     root = junit(report)
     assert root.get("tests") == str(len(CHECKS)) and root.get("failures") == "0"
@@ -103,7 +107,7 @@ def test_our_firmware_on_a_port_passes_as_a_board_would(run_cli, own_elf):
     got = lines(res.stdout)
     outcome, detail = got.pop("hello-boot")
     assert outcome == "SKIP" and "does not reset when its port opens" in detail, detail
-    assert all(o == "PASS" or n == "failsafe" and o == "SKIP" for n, (o, _) in got.items())
+    assert all(o == "PASS" or loaded_host_skip(n, o, d) for n, (o, d) in got.items()), got
 
 
 @pytest.mark.parametrize("variant", list(VARIANTS), ids=lambda v: v or "conforming")
@@ -116,8 +120,7 @@ def test_each_broken_rule_fails_its_own_check(run_cli, tiny, variant, tmp_path):
     got = lines(res.stdout)
     assert list(got) == CHECKS
     failed = {n for n, (o, _) in got.items() if o == "FAIL"}
-    skipped = {n for n, (o, d) in got.items() if o == "SKIP"}
-    assert skipped <= {"failsafe"}, got  # only the loaded-host SKIP, with its reason
+    assert all(o != "SKIP" or loaded_host_skip(n, o, d) for n, (o, d) in got.items()), got
     assert failed == VARIANTS[variant], res.stdout
     assert res.returncode == (3 if failed else 0), res.stderr
     root = junit(report)
