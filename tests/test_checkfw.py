@@ -9,6 +9,8 @@ import shutil
 import signal
 import subprocess
 import sys
+import termios
+import threading
 import time
 import xml.etree.ElementTree as ET
 from pathlib import Path
@@ -17,6 +19,8 @@ import pytest
 
 from hil_bench.checkfw import Suite
 from hil_bench.config import load_run
+from hil_bench.link import Frame, Hello, HelloRequest, PtyPair, StreamDecoder
+from hil_bench.link.protocol import encode_frame
 from hil_bench.paths import FIRMWARE_DIR
 from hil_bench.runner.targets import firmware_for
 from hil_bench.vmcu import VirtualMCU
@@ -196,3 +200,35 @@ def test_a_crashing_firmware_is_exit_1_with_the_virtual_mcus_line_and_a_junit_er
     root = ET.parse(report).getroot()
     assert root.get("errors") == "1"
     assert "firmware crashed" in root.find("testcase/error").get("message")
+
+
+def test_a_board_at_another_rate_is_named_with_the_baud_to_give(run_cli):
+    """A stand-in board on a pty pair whose UART runs at 115,200: it hears nothing at the
+    given 500,000 (it answers only when the port is set to its rate, which the pty's master
+    sees), so check-fw opens the port at the other rates and names the one it answers at."""
+    with PtyPair() as pty:
+        done = threading.Event()
+
+        def board() -> None:
+            dec, seq = StreamDecoder(), 0
+            while not done.is_set():
+                for ev in dec.feed(pty.peer.read_available(0.05)):
+                    at_its_rate = termios.tcgetattr(pty.peer.fd)[4] == termios.B115200
+                    if isinstance(ev, Frame) and isinstance(ev.msg, HelloRequest) \
+                            and at_its_rate:
+                        pty.peer.write(encode_frame(Hello(1, 7, 0, 16_000_000, 0), seq))
+                        seq += 1
+
+        thread = threading.Thread(target=board, daemon=True)
+        thread.start()
+        try:
+            res = run_cli("check-fw", "--port", pty.device, timeout=120)
+        finally:
+            done.set()
+            thread.join(5)
+    print("\n" + res.stdout)
+    assert res.returncode == 3, res.stdout + res.stderr
+    got = lines(res.stdout)
+    assert got["baud"] == ("FAIL", "no answer at 500000 baud; it answers at 115200: give "
+                                   "--baud 115200, or build the firmware for 500000")
+    assert got["hello-boot"][0] == "SKIP" and got["hello-request"][0] == "FAIL"

@@ -40,8 +40,8 @@ def cmd_check_fw(args: argparse.Namespace) -> int:
     try:
         with stop.StopSignals():  # a signal ends the suite between two checks
             check_firmware(args.elf, args.port, args.baud, on_result=show)
-    except RunError as e:  # the virtual MCU died: the checks done are reported all the same
-        _write_junit(args, results, str(e))
+    except (RunError, OSError) as e:  # the virtual MCU died, the board went away: the
+        _write_junit(args, results, str(e))  # checks done are reported all the same
         raise
     _write_junit(args, results)
     print(summary_line(results))
