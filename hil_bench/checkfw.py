@@ -18,7 +18,7 @@ import xml.etree.ElementTree as ET
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from hil_bench.errors import RunError, UserError
 from hil_bench.link.checks import check_actuate, check_hello, check_status
@@ -47,6 +47,9 @@ from hil_bench.link.protocol import (
 from hil_bench.link.transport import Transport, open_transport, read_available
 from hil_bench.paths import PROTO_VECTORS
 from hil_bench.runner import stop
+
+if TYPE_CHECKING:
+    from hil_bench.plant import Plant
 
 FAILSAFE_MS = 50  # docs/protocol.md, Timing: no valid SENSOR for 5 periods
 STOP_MS = 10  # STOP's STATUS comes "at once": within a period of the request before it
@@ -186,12 +189,13 @@ class Counters:
 class Suite:
     """The checks, run in order against one probe (docs/check-fw.md)."""
 
-    def __init__(self, probe: Probe, baud: int, where: str, upright: Sensor,
+    def __init__(self, probe: Probe, baud: int, where: str, plant: Plant,
                  reopen: Callable[[int], Probe] | None = None, board: bool = False) -> None:
         self.p = probe
         self.baud = baud
         self.where = where
-        self.upright = upright
+        self.plant = plant  # the vehicle the SENSORs read, driven by the answers' duties
+        self.plant_answers: list[Actuate] = []  # the answers that drove it, in order
         self.reopen = reopen  # a port at another baud (boards only: a pty carries any rate)
         self.board = board
         self.counters: Counters | None = None
@@ -202,10 +206,12 @@ class Suite:
 
     # -- running --
 
+    # golden-frames comes late: its SENSOR of extreme values is no vehicle's, and a
+    # firmware's estimate may take a while to recover from it (ours: 4 deg off, STOP or not)
     CHECKS = (
-        "hello-boot", "hello-request", "baud", "golden-frames", "empty-frame",
-        "oversize-frame", "bad-crc", "unknown-type", "repeated-sensor", "out-of-order-seq",
-        "stop", "failsafe", "status-counters",
+        "hello-boot", "hello-request", "baud", "empty-frame", "oversize-frame", "bad-crc",
+        "unknown-type", "repeated-sensor", "out-of-order-seq", "stop", "failsafe",
+        "golden-frames", "status-counters",
     )
 
     def run(self, on_result: Callable[[Result], None] = lambda _r: None) -> list[Result]:
@@ -232,15 +238,20 @@ class Suite:
     # -- helpers --
 
     def sensor(self) -> Sensor:
-        """The upright vehicle's frame at the next sample time."""
+        """The plant's sensor frame now; the vehicle moves on only when it is answered."""
+        f = self.plant.sense()
         self.k += 1
-        return Sensor(**{**_fields(self.upright), "t_us": (self.k * 10_000) & 0xFFFFFFFF})
+        return Sensor(t_us=(self.k * 10_000) & 0xFFFFFFFF, gyro=f.gyro, acc_x=f.acc_x,
+                      acc_z=f.acc_z, enc_l=f.enc_l, enc_r=f.enc_r)
 
     def actuate_for(self, seq: int, timeout: float = ANSWER_S) -> Frame:
+        """The ACTUATE answering SENSOR ``seq``; its duty drives the plant one period on."""
         f = self.p.answer(Actuate, timeout, lambda m: m.echo_seq == seq)
         if f is None:
             raise Failed(f"no ACTUATE echoing SENSOR seq {seq} within {timeout:g} s")
         check_actuate(f.msg)
+        self.plant.advance(f.msg.duty_l, f.msg.duty_r)
+        self.plant_answers.append(f.msg)
         return f
 
     def status(self) -> Status:
@@ -593,14 +604,13 @@ def _hello_text(h: Hello) -> str:
             f" f_cpu {h.f_cpu:,} Hz, mode {h.mode}")
 
 
-def upright_sensor() -> Sensor:
-    """What the plant's sensor model reads for the vehicle standing upright at rest."""
+def plant_for_checks() -> Plant:
+    """The vehicle the suite's SENSORs read: the bench's main scenario (paper-delay2),
+    upright at rest at the start, through the plant's sensor model."""
     from hil_bench.config import load_run
     from hil_bench.plant import Plant
 
-    f = Plant(load_run("paper-delay2")).sense()
-    return Sensor(t_us=0, gyro=f.gyro, acc_x=f.acc_x, acc_z=f.acc_z, enc_l=f.enc_l,
-                  enc_r=f.enc_r)
+    return Plant(load_run("paper-delay2"))
 
 
 # ---- running the suite -----------------------------------------------------------------
@@ -653,16 +663,23 @@ def check_firmware(elf: str | Path | None = None, port: str | None = None,
             raise UserError(f"ELF not found: {elf}")
     elif port is not None and "://" not in port and not Path(port).exists():
         raise UserError(f"serial port {port} does not exist")
-    upright = upright_sensor()
-    where = str(elf) if elf is not None else str(port)
-    with _target(elf, port, baud) as (probe, reopen, alive):
-        suite = Suite(probe, baud, where, upright, reopen, board=port is not None)
+    with open_suite(elf, port, baud) as (suite, alive):
 
         def report(r: Result) -> None:
             alive()  # a crashed virtual MCU is the cause of any FAIL: say that instead
             on_result(r)
 
         return suite.run(report)
+
+
+@contextlib.contextmanager
+def open_suite(elf: Path | None, port: str | None, baud: int
+               ) -> Iterator[tuple[Suite, Callable[[], None]]]:
+    """The suite on its target (checked arguments), and the virtual MCU's liveness check."""
+    plant = plant_for_checks()
+    where = str(elf) if elf is not None else str(port)
+    with _target(elf, port, baud) as (probe, reopen, alive):
+        yield Suite(probe, baud, where, plant, reopen, board=port is not None), alive
 
 
 def counts(results: list[Result]) -> dict[str, int]:

@@ -5,6 +5,7 @@ virtual MCU's echo firmware, which speaks no protocol at all."""
 
 from __future__ import annotations
 
+import math
 import shutil
 import signal
 import subprocess
@@ -17,9 +18,16 @@ from pathlib import Path
 
 import pytest
 
-from hil_bench.checkfw import Suite
+from hil_bench.checkfw import Suite, open_suite
 from hil_bench.config import load_run
-from hil_bench.link import Frame, Hello, HelloRequest, PtyPair, StreamDecoder
+from hil_bench.link import (
+    Flag,
+    Frame,
+    Hello,
+    HelloRequest,
+    PtyPair,
+    StreamDecoder,
+)
 from hil_bench.link.protocol import encode_frame
 from hil_bench.paths import FIRMWARE_DIR
 from hil_bench.runner.targets import firmware_for
@@ -232,3 +240,23 @@ def test_a_board_at_another_rate_is_named_with_the_baud_to_give(run_cli):
     assert got["baud"] == ("FAIL", "no answer at 500000 baud; it answers at 115200: give "
                                    "--baud 115200, or build the firmware for 500000")
     assert got["hello-boot"][0] == "SKIP" and got["hello-request"][0] == "FAIL"
+
+
+def test_the_suites_sensor_frames_do_not_upset_a_balancing_firmware(own_elf):
+    """Every SENSOR the checks send comes from the plant, driven by the firmware's own
+    answers: ours balances throughout the suite (but for the golden frames' answers, which
+    are not the plant's), its estimate near upright, never a tilt cut-off; the plant stays
+    up."""
+    with open_suite(own_elf, None, 500_000) as (suite, alive):
+        results = suite.run()
+        alive()
+    assert [r.outcome for r in results if r.outcome == "FAIL"] == []
+    answers = suite.plant_answers
+    assert len(answers) >= 25  # every check but golden-frames sends the plant's frames
+    for a in answers:
+        assert a.flags & Flag.BALANCING and not a.flags & Flag.TILT_CUTOFF, a
+    worst = max(abs(a.pitch) for a in answers)
+    print(f"\n{len(answers)} answers to the plant's SENSORs: max |pitch estimate| "
+          f"{math.degrees(worst):.2f} deg, plant pitch now "
+          f"{math.degrees(suite.plant.y[1]):.2f} deg")
+    assert worst < math.radians(2) and not suite.plant.fell
