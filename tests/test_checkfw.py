@@ -145,7 +145,8 @@ def test_a_firmware_that_speaks_no_protocol_fails_hello_and_skips_the_rest(run_c
                                                                            tmp_path):
     """The echo firmware sends back what it gets: no HELLO, so nothing else can be judged."""
     report = tmp_path / "echo.xml"
-    res = run_cli("check-fw", str(testfw / "echo.elf"), "--junit", str(report), timeout=180)
+    res = run_cli("check-fw", str(testfw / "echo.elf"), "--baud", "250000", "--junit",
+                  str(report), timeout=180)
     print("\n" + res.stdout)
     assert res.returncode == 3, res.stderr
     got = lines(res.stdout)
@@ -180,7 +181,8 @@ def test_sigint_ends_the_suite_between_checks_with_the_report_so_far(testfw, tmp
     the checks done, exit 130."""
     report = tmp_path / "stopped.xml"
     proc = subprocess.Popen([sys.executable, "-m", "hil_bench", "check-fw",
-                             str(testfw / "echo.elf"), "--junit", str(report)], cwd=root,
+                             str(testfw / "echo.elf"), "--baud", "250000", "--junit",
+                             str(report)], cwd=root,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         first = proc.stdout.readline()  # the first check's line: the suite is under way
@@ -201,13 +203,23 @@ def test_sigint_ends_the_suite_between_checks_with_the_report_so_far(testfw, tmp
 def test_a_crashing_firmware_is_exit_1_with_the_virtual_mcus_line_and_a_junit_error(
         run_cli, testfw, tmp_path):
     report = tmp_path / "crash.xml"
-    res = run_cli("check-fw", str(testfw / "crash.elf"), "--junit", str(report), timeout=120)
+    res = run_cli("check-fw", str(testfw / "crash.elf"), "--baud", "250000", "--junit",
+                  str(report), timeout=120)
     assert res.returncode == 1, res.stdout + res.stderr
     (line,) = res.stderr.strip().splitlines()  # one line, no traceback
     assert line.startswith("hil-bench: error: virtual MCU: firmware crashed"), line
     root = ET.parse(report).getroot()
     assert root.get("errors") == "1"
     assert "firmware crashed" in root.find("testcase/error").get("message")
+
+
+def test_an_elf_whose_uart_runs_at_another_rate_is_one_line_naming_both(run_cli, testfw):
+    """The echo firmware's UART runs at 250,000 baud; check-fw at its default 500,000: the
+    virtual MCU sees UBRR0/U2X0 and stops with the rate to give, exit 2."""
+    res = run_cli("check-fw", str(testfw / "echo.elf"), timeout=120)
+    assert res.returncode == 2, res.stdout + res.stderr
+    (line,) = res.stderr.strip().splitlines()
+    assert "firmware's UART runs at 250000 baud" in line and "give --baud 250000" in line
 
 
 def test_a_board_at_another_rate_is_named_with_the_baud_to_give(run_cli):
