@@ -108,6 +108,18 @@ def test_our_firmware_passes_every_check(run_cli, own_elf, tmp_path):
     assert "mode 2" in got["hello-request"][1]  # our HELLO: MPC + TDC, as built
 
 
+def test_a_foreign_firmware_passes_every_check(run_cli, foreign_elf):
+    """tests/foreign_fw, a PD balancer written from docs/protocol.md alone: check-fw judges
+    it by the protocol, not by our parameters."""
+    res = run_cli("check-fw", str(foreign_elf), timeout=180)
+    print("\n" + res.stdout)
+    assert res.returncode == 0, res.stdout + res.stderr
+    got = lines(res.stdout)
+    assert list(got) == CHECKS
+    for name, (outcome, detail) in got.items():
+        assert outcome == "PASS" or loaded_host_skip(name, outcome, detail), (name, detail)
+
+
 def test_our_firmware_on_a_port_passes_as_a_board_would(run_cli, own_elf):
     """--port: the same firmware in a virtual MCU the test starts, opened as a board that
     does not reset when its port opens: its boot HELLO went unheard, a SKIP that says so;
