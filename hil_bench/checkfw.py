@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from hil_bench.errors import RunError, UserError
+from hil_bench.firmware import foreign_elf
 from hil_bench.link.checks import check_actuate, check_hello, check_status
 from hil_bench.link.protocol import (
     CRC,
@@ -659,9 +660,7 @@ def check_firmware(elf: str | Path | None = None, port: str | None = None,
     if isinstance(baud, bool) or not isinstance(baud, int) or baud <= 0:
         raise UserError(f"--baud {baud}: must be a positive number of bits per second")
     if elf is not None:
-        elf = Path(elf)
-        if not elf.is_file():
-            raise UserError(f"ELF not found: {elf}")
+        elf = foreign_elf(elf, "check-fw").elf  # exists, readable, an ELF: else one line
     elif port is not None and "://" not in port and not Path(port).exists():
         raise UserError(f"serial port {port} does not exist")
     with open_suite(elf, port, baud) as (suite, alive):

@@ -46,6 +46,7 @@ def check_options(config: pytest.Config) -> None:
     """Bad hil-bench options stop the session with one usage error, before any test runs
     (not one ERROR per test). The checks are the runs' own (check_target)."""
     from hil_bench.errors import UserError
+    from hil_bench.firmware import foreign_elf
     from hil_bench.runner.targets import check_target
 
     o = config.option
@@ -56,24 +57,12 @@ def check_options(config: pytest.Config) -> None:
     except UserError as e:
         raise pytest.UsageError(
             f"{option} {target}: {e} (give sil, vmcu or a serial port)") from None
-    if o.hil_elf is not None:
-        _check_elf(o.hil_elf)
     try:
+        if o.hil_elf is not None:
+            foreign_elf(o.hil_elf, "--hil-elf")  # exists, readable, an ELF file
         check_target(target, None, o.hil_baud, None, o.hil_elf)
     except UserError as e:  # the runs' messages name their own options (--baud, --hil-elf)
         raise pytest.UsageError(str(e).replace("--baud ", "--hil-baud ", 1)) from None
-
-
-def _check_elf(elf: Path) -> None:
-    """--hil-elf names a readable ELF file."""
-    try:
-        with open(elf, "rb") as f:
-            magic = f.read(4)
-    except OSError as e:
-        raise pytest.UsageError(f"--hil-elf {elf}: cannot read it ({e.strerror})") from None
-    if magic != b"\x7fELF":
-        raise pytest.UsageError(f"--hil-elf {elf}: not an ELF file (build the firmware with "
-                                "avr-gcc and give its .elf)")
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:

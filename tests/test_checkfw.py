@@ -172,7 +172,7 @@ def test_a_firmware_that_speaks_no_protocol_fails_hello_and_skips_the_rest(run_c
 
 
 @pytest.mark.parametrize(("argv", "message"), [
-    (["/nonexistent/fw.elf"], "ELF not found: /nonexistent/fw.elf"),
+    (["/nonexistent/fw.elf"], "check-fw /nonexistent/fw.elf: file not found"),
     ([], "give a firmware ELF or --port DEV"),
     (["--port", "/dev/does-not-exist"], "serial port /dev/does-not-exist does not exist"),
     (["--port", "/dev/null"], "cannot open serial port /dev/null"),

@@ -46,9 +46,8 @@ def test_a_failing_run_reports_its_summary_and_directory(tmp_path, root):
 
 
 @pytest.mark.parametrize("args, message", [
-    (["--hil-elf", "missing.elf"], "--hil-elf missing.elf: cannot read it (No such file or "
-                                   "directory)"),
-    (["--hil-elf", "."], "--hil-elf .: cannot read it (Is a directory)"),
+    (["--hil-elf", "missing.elf"], "--hil-elf missing.elf: file not found"),
+    (["--hil-elf", "."], "--hil-elf .: a directory, not an ELF file"),
     (["--hil-elf", "test_firmware_team.py"], "--hil-elf test_firmware_team.py: not an ELF "
                                              "file"),
     (["--hil-target", "nonsense"], "--hil-target nonsense: serial port nonsense does not "
