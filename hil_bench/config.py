@@ -7,10 +7,12 @@ line naming the file, the key and the problem (ConfigError, exit code 2).
 from __future__ import annotations
 
 import dataclasses
+import os
+import stat
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 from hil_bench.events import Event, check_order
 from hil_bench.expect import Expect
@@ -130,6 +132,11 @@ class MpcGains:
     k_rate: float = p(lo=-1e6, hi=1e6)
     k_speed: float = p(lo=-1e6, hi=1e6)
 
+    def check(self, where: str) -> None:
+        if self.k_pitch == self.k_rate == self.k_speed == 0.0:
+            raise ConfigError(f"{where}: k_pitch, k_rate and k_speed are all 0: the MPC "
+                              "would ask for no torque")
+
 
 @dataclass(frozen=True)
 class Tdc:
@@ -150,7 +157,7 @@ class Hmpc:
 
     horizon: int = p(lo=1, hi=200)  # samples
     blocks: tuple[int, ...] = p(lo=1, hi=200)  # samples per input block
-    iterations: int = p(lo=0, hi=255)  # fast-gradient iterations a step
+    iterations: int = p(lo=1, hi=255)  # fast-gradient iterations a step (0: no torque)
     # LQR weights (Bryson's rule: the size accepted for each); the [mpc] gains' design too
     pitch_deg: float = pos(hi=90.0)
     rate: float = pos(hi=100.0)  # rad/s
@@ -217,6 +224,9 @@ class Mismatch:
 
 @dataclass(frozen=True)
 class Scenario:
+    # Tables of a scenario file that load_run reads (and takes out) before building it.
+    READ_APART: ClassVar[tuple[str, ...]] = ("faults", "set")
+
     name: str = p("")  # the run's name; "" means the file's name
     description: str = p("")
     duration_s: float = p(10.0, lo=0.0, hi=1e6, lo_open=True)
@@ -247,22 +257,42 @@ class Scenario:
                               "from ([[events]])")
 
 
-def _read_toml(path: Path) -> dict[str, Any]:
+def read_toml(path: Path, named_by: str = "") -> dict[str, Any]:
+    """A config file's table. Only a regular file is read (a FIFO or /dev/zero would block
+    or never end); ``named_by`` says where its name came from (a scenario's key), for the
+    one line of an error. Every config file hil-bench reads comes through here."""
+    where = f"{named_by}{path}"
     try:
-        with path.open("rb") as fh:
-            return tomllib.load(fh)
+        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK)  # a FIFO's open would wait for a writer
     except FileNotFoundError:
-        raise ConfigError(f"{path}: file not found") from None
-    except IsADirectoryError:
-        raise ConfigError(f"{path}: is a directory, not a TOML file") from None
-    except tomllib.TOMLDecodeError as e:
-        raise ConfigError(f"{path}: not valid TOML: {e}") from None
-    except UnicodeDecodeError:
-        raise ConfigError(f"{path}: not valid TOML: not UTF-8 text") from None
+        raise ConfigError(f"{where}: file not found") from None
+    except OSError as e:
+        raise ConfigError(f"{where}: cannot read it: {e.strerror}") from None
+    with os.fdopen(fd, "rb") as fh:
+        mode = os.fstat(fd).st_mode
+        if stat.S_ISDIR(mode):
+            raise ConfigError(f"{where}: is a directory, not a TOML file")
+        if not stat.S_ISREG(mode):
+            raise ConfigError(f"{where}: not a regular file ({_file_kind(mode)}), not a "
+                              "TOML file")
+        try:
+            return tomllib.load(fh)
+        except tomllib.TOMLDecodeError as e:
+            raise ConfigError(f"{where}: not valid TOML: {e}") from None
+        except UnicodeDecodeError:
+            raise ConfigError(f"{where}: not valid TOML: not UTF-8 text") from None
+        except OSError as e:
+            raise ConfigError(f"{where}: cannot read it: {e.strerror}") from None
 
 
-def load_file(cls: type, path: Path) -> Any:
-    return build(cls, _read_toml(path), str(path))
+def _file_kind(mode: int) -> str:
+    kinds = ((stat.S_ISFIFO, "a FIFO"), (stat.S_ISCHR, "a character device"),
+             (stat.S_ISBLK, "a block device"), (stat.S_ISSOCK, "a socket"))
+    return next((name for test, name in kinds if test(mode)), "not a file")
+
+
+def load_file(cls: type, path: Path, named_by: str = "") -> Any:
+    return build(cls, read_toml(path, named_by), str(path))
 
 
 # --- what a run needs ---------------------------------------------------------------------
@@ -327,12 +357,14 @@ def load_run(
     overrides. ``events`` and ``expect`` (as the TOML tables: a list of event tables, the
     [expect] table) replace the scenario's."""
     path = scenario_path(name_or_path)
-    raw = _read_toml(path)
-    faults = _faults(raw.pop("faults", None), path)
-    values = set_values(raw.pop("set", None), path)
+    raw = read_toml(path)
+    apart = {key: raw.pop(key, None) for key in Scenario.READ_APART}
+    faults = _faults(apart["faults"], path)
+    values = set_values(apart["set"], path)
     sc: Scenario = build(Scenario, raw, str(path))
-    vehicle = load_file(Vehicle, _relative(path, sc.vehicle))
-    settings = load_file(ControllerSettings, _relative(path, sc.controller_settings))
+    vehicle = load_file(Vehicle, _relative(path, sc.vehicle), _named(path, "vehicle"))
+    settings = load_file(ControllerSettings, _relative(path, sc.controller_settings),
+                         _named(path, "controller_settings"))
     cfg = RunConfig(sc.name or path.stem, sc, vehicle, settings, path, faults)
     if values:  # before the command line's overrides, which win
         cfg = apply_values(cfg, values, f"{path} [set]")
@@ -422,6 +454,11 @@ def _flatten(table: dict[str, Any], prefix: str = "") -> dict[str, Any]:
         else:
             out[f"{prefix}{key}"] = value
     return out
+
+
+def _named(scenario_file: Path, key: str) -> str:
+    """The start of an error about the file a scenario's ``key`` names."""
+    return f"{scenario_file}: key '{key}' names "
 
 
 def _relative(scenario_file: Path, ref: str) -> Path:

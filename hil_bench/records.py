@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 
 from hil_bench.errors import StorageError
-from hil_bench.rundir import write_text
+from hil_bench.rundir import create_parents, write_text
 
 ARRAYS_FILE = "arrays.npy"
 FLUSH_EVERY = 25  # rows between hand-overs to a streaming rerun recorder (it batches further)
@@ -220,7 +220,7 @@ def load_arrays(path: Path | str) -> np.ndarray:
 
 def write_json(path: Path, data: dict[str, Any]) -> None:
     """Write atomically (temp file + rename), so a reader never sees half a file."""
-    path.parent.mkdir(parents=True, exist_ok=True)
+    create_parents(path)
     write_text(path, json.dumps(_clean(data), indent=2) + "\n")
 
 

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import contextlib
 import datetime as dt
+import hashlib
 import json
 import os
 import shutil
@@ -39,9 +40,14 @@ class Claimed:
     path: Path
 
 
+NAME_BYTES = 64  # of a scenario's name in a default run directory's name (a file name's
+# limit is 255 bytes, and the name's own limit is its file's)
+
+
 def default_run_dir(name: str, target: str, base: Path = RUNS_DIR) -> Path:
     """A new directory ``base/<time>-<name>-<target>`` (``-2``, ``-3``... when taken)."""
     stamp = dt.datetime.now().strftime("%Y%m%d-%H%M%S")
+    name = name_part(name)
     _mkdir_parents(base, "--out")
     for n in range(1, 10_000):
         path = base / f"{stamp}-{name}-{target}{'' if n == 1 else f'-{n}'}"
@@ -53,6 +59,19 @@ def default_run_dir(name: str, target: str, base: Path = RUNS_DIR) -> Path:
         except OSError as e:
             raise UserError(f"cannot create the run directory {path}: {e.strerror}") from None
     raise UserError(f"{base}: no free run directory name for {stamp}-{name}-{target}")
+
+
+def name_part(name: str) -> str:
+    """``name`` as a part of a directory name: a slash (a ``name`` key may hold one) is
+    ``_``, and a name longer than NAME_BYTES is cut, with 8 hex digits of its hash so that
+    two long names that differ only at their end still give different directories."""
+    name = name.replace("/", "_").replace("\0", "_")
+    raw = name.encode()
+    if len(raw) <= NAME_BYTES:
+        return name
+    digest = hashlib.sha256(raw).hexdigest()[:8]
+    head = raw[: NAME_BYTES - 9].decode(errors="ignore")  # whole characters only
+    return f"{head}~{digest}"
 
 
 def claim_run_dir(out: Path, force: bool = False) -> Path:
@@ -109,12 +128,32 @@ def check_out_dir(path: Path, option: str) -> None:
 
 
 def check_out_file(path: Path, option: str) -> None:
-    """A file the command will write at the end: its directory must exist and take files,
-    and it must not be a directory (checked before any work)."""
+    """A file the command will write at the end: not a directory, and its directory either
+    takes files or can be made in the nearest directory that exists (checked before any
+    work, creating nothing: a command that then fails leaves no directory behind;
+    ``create_parents`` makes them when the file is written)."""
     if path.is_dir():
         raise UserError(f"{option} {path}: is a directory; give a file name")
-    _mkdir_parents(path.parent, option)
-    _check_writable(path.parent, option)
+    _check_writable(_existing_ancestor(path.parent, option), option)
+
+
+def create_parents(path: Path) -> None:
+    """The directories above a file about to be written (those check_out_file checked)."""
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise StorageError(f"{path.parent}: cannot create it: {e.strerror}") from None
+
+
+def _existing_ancestor(directory: Path, option: str) -> Path:
+    """``directory`` or the nearest of its parents that exists; a file on the way is an
+    error naming the option."""
+    for candidate in (directory, *directory.parents):
+        if candidate.is_dir():
+            return candidate
+        if candidate.exists() or candidate.is_symlink():
+            raise UserError(f"{option} {directory}: a part of the path is a file")
+    return Path(".")  # a relative path whose first part does not exist
 
 
 def discard_run_files(path: Path) -> None:

@@ -4,8 +4,10 @@ One definition gives the type, the default, the bounds and the check; ``build`` 
 table into the dataclass or stops with one line naming the file, the key and the problem
 (ConfigError, exit code 2). Field types: float, int, str, bool, another such dataclass (a
 sub-table), ``X | None`` (optional: None means absent) and ``tuple[X, ...]`` of a dataclass
-X (an array of tables, ``[[name]]``). ``dataclasses.asdict`` of a built value gives back a
-table that ``build`` accepts, which is how values are set by dotted key (config.apply_values).
+X (an array of tables, ``[[name]]``). A class's ``READ_APART`` names the tables of its file
+that its loader reads before ``build`` (and takes out): they are allowed keys too.
+``dataclasses.asdict`` of a built value gives back a table that ``build`` accepts, which is
+how values are set by dotted key (config.apply_values).
 """
 
 from __future__ import annotations
@@ -96,8 +98,9 @@ def build(cls: type, data: Any, file: str, prefix: str = "") -> Any:
     fields = {f.name: f for f in dataclasses.fields(cls)}
     for key in data:
         if key not in fields:
+            allowed = [*fields, *getattr(cls, "READ_APART", ())]
             raise ConfigError(
-                f"{file}: unknown key '{prefix}{key}' (allowed here: {', '.join(fields)})"
+                f"{file}: unknown key '{prefix}{key}' (allowed here: {', '.join(allowed)})"
             )
     hints = typing.get_type_hints(cls)
     values: dict[str, Any] = {}

@@ -176,3 +176,57 @@ def test_resolved_scenario_of_a_set_scenario_repeats_the_run(tmp_path):
     assert "[set]" not in (tmp_path / "run" / "scenario.toml").read_text()
     assert first.arrays.tobytes() == again.arrays.tobytes()
     assert again.summary["rate_hz"] == 500.0 and again.summary["steps"] == 500
+
+
+# --- issue 19: what is not a regular file, values that leave the controller idle, the keys --
+
+
+@pytest.mark.parametrize("key", ["controller_settings", "vehicle"])
+def test_a_scenario_naming_what_is_not_a_regular_file_is_refused(tmp_path, key, run_cli):
+    """/dev/zero never ends and a FIFO's open waits for a writer: both were read forever."""
+    import os
+
+    fifo = tmp_path / "fifo.toml"
+    os.mkfifo(fifo)
+    for target, kind in (("/dev/zero", "a character device"), (str(fifo), "a FIFO")):
+        sc = write(tmp_path, f'{key} = "{target}"\n', "sc.toml")
+        res = run_cli("sim", "--scenario", str(sc), "--duration", "1", timeout=20)
+        lines = res.stderr.strip().splitlines()
+        assert res.returncode == 2 and len(lines) == 1, res.stderr
+        assert f"sc.toml: key '{key}' names {target}: not a regular file ({kind})" in lines[0]
+
+
+def test_a_scenario_at_a_fifo_is_refused(tmp_path, run_cli):
+    import os
+
+    fifo = tmp_path / "scenario.toml"
+    os.mkfifo(fifo)
+    res = run_cli("sim", "--scenario", str(fifo), "--duration", "1", timeout=20)
+    lines = res.stderr.strip().splitlines()
+    assert res.returncode == 2 and len(lines) == 1, res.stderr
+    assert f"{fifo}: not a regular file (a FIFO)" in lines[0]
+
+
+@pytest.mark.parametrize("values, expect", [
+    ('"hmpc.iterations" = 0', "key 'hmpc.iterations' = 0 is out of range: must be >= 1"),
+    ('"mpc.k_pitch" = 0.0\n"mpc.k_rate" = 0.0\n"mpc.k_speed" = 0.0',
+     "k_pitch, k_rate and k_speed are all 0"),
+])
+def test_values_that_leave_the_controller_idle_are_refused(tmp_path, values, expect):
+    """0 iterations gave no torque at all: the vehicle fell, and the run said exit 0."""
+    sc = write(tmp_path, f'[controller]\nmode = "hmpc"\n[set]\n{values}\n')
+    with pytest.raises(ConfigError, match=expect):
+        load_run(str(sc))
+
+
+def test_the_top_level_unknown_key_message_lists_every_table_of_a_scenario(tmp_path):
+    """[faults] and [set] are read apart from the Scenario table, and were missing."""
+    import dataclasses
+
+    from hil_bench.config import Scenario
+
+    with pytest.raises(ConfigError) as e:
+        load_run(str(write(tmp_path, "fautls = 1\n")))
+    allowed = str(e.value).split("allowed here: ")[1].rstrip(")").split(", ")
+    assert "faults" in allowed and "set" in allowed
+    assert set(allowed) == {f.name for f in dataclasses.fields(Scenario)} | {"faults", "set"}

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import shlex
 from pathlib import Path
 from typing import Any
 
@@ -33,6 +34,11 @@ def check_outputs(args: argparse.Namespace) -> None:
     """--json is written at the end: check it can be, before any work."""
     if args.json is not None:
         check_out_file(args.json, "--json")
+
+
+def replay_command(run_dir: Path) -> str:
+    """The command that opens a run's recording, quoted so it can be pasted into a shell."""
+    return f"hil-bench replay {shlex.quote(str(run_dir))}"
 
 
 def load(args: argparse.Namespace, duration: float | None = None) -> RunConfig:

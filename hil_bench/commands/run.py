@@ -15,6 +15,7 @@ from hil_bench.commands.common import (
     exit_code,
     load,
     print_summary,
+    replay_command,
 )
 from hil_bench.errors import RunError, UserError
 from hil_bench.link.protocol import DEFAULT_BAUD, ErrorCode
@@ -95,7 +96,7 @@ def cmd_run(args: argparse.Namespace) -> int:
           f"{_us(s['lateness_us']['p99'])}, control step "
           f"{s['fw_cycles']['p50']:,.0f} cycles")
     _mcu_error(s)
-    print(f"recording: {out}  (open it with: hil-bench replay {out})")
+    print(f"recording: {out}  (open it with: {replay_command(out)})")
     if args.json:
         write_json(args.json, s)
     return exit_code(s)

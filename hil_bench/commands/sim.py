@@ -5,7 +5,14 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
-from hil_bench.commands.common import add_run_options, check_outputs, exit_code, load, print_summary
+from hil_bench.commands.common import (
+    add_run_options,
+    check_outputs,
+    exit_code,
+    load,
+    print_summary,
+    replay_command,
+)
 from hil_bench.records import write_json
 
 
@@ -23,7 +30,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
     print_summary(res.summary)
     if args.out:
         print(f"recording: {args.out}/arrays.npy (hil_bench.records.load_arrays reads it); "
-              f"open it in rerun: hil-bench replay {args.out}")
+              f"open it in rerun: {replay_command(args.out)}")
     if args.json:
         write_json(args.json, res.summary)
     return exit_code(res.summary)

@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from hil_bench.records import ARRAYS_FILE
+from hil_bench.rundir import create_parents
 from hil_bench.viz.rerun_log import PANELS, SERIES
 
 WINDOW_S = 10.0  # seconds of history shown
@@ -104,6 +105,7 @@ def main(argv: list[str] | None = None) -> int:
         app.processEvents()
         exporter = ImageExporter(dash.win.scene())
         exporter.parameters()["width"] = 1400
+        create_parents(args.png)  # checked by the command before, made only now
         exporter.export(str(args.png))
         print(f"{args.png}: {shown} samples")
         return 0
