@@ -351,3 +351,50 @@ def test_dashboard_png_into_a_directory_is_refused(tmp_path, run_cli):
     assert run_cli("sim", "--duration", "0.5", "--out", str(run)).returncode == 0
     res = run_cli("dashboard", str(run), "--png", str(tmp_path))
     one_line(res, 2, "is a directory; give a file name")
+
+
+# --- issue 19: --json's directories, long scenario names, the printed replay command --------
+
+
+def test_json_directories_are_checked_not_created_before_work(tmp_path):
+    """A command that exits 2 leaves nothing; one that writes its --json makes its
+    directories then."""
+    for command in (["sim", "--duration", "0.001"], ["run", "--duration", "0.004"]):
+        res = cli(*command, "--json", str(tmp_path / "newdir/deep/s.json"), cwd=tmp_path)
+        one_line(res, 2, "shorter than one sample")
+        assert list(tmp_path.iterdir()) == []
+    res = cli("sim", "--duration", "0.5", "--json", str(tmp_path / "newdir/deep/s.json"),
+              cwd=tmp_path)
+    assert res.returncode == 0, res.stderr
+    assert json.loads((tmp_path / "newdir/deep/s.json").read_text())["steps"] == 50
+
+
+def test_a_scenario_with_a_long_file_name_gets_a_default_run_directory(tmp_path, root):
+    """245 characters are a legal file name; with the time and the target before and after
+    it, they were not a legal directory name. Two such names that differ only at their end
+    still get directories of their own names."""
+    text = (root / "config/scenarios/paper-delay2.toml").read_text()
+    names = ["a" * 244 + "1", "a" * 244 + "2"]
+    for name in names:
+        (tmp_path / f"{name}.toml").write_text(text)
+        res = cli("run", "--mode", "lockstep", "--duration", "0.3", "--quiet", "--scenario",
+                  str(tmp_path / f"{name}.toml"), cwd=tmp_path)
+        assert res.returncode == 0, res.stderr
+    dirs = sorted((tmp_path / "runs").iterdir())
+    assert len(dirs) == 2 and all(len(d.name.encode()) <= 100 for d in dirs)
+    stems = {re.sub(r"-vmcu(-\d+)?$", "", d.name.split("-", 2)[2]) for d in dirs}
+    assert len(stems) == 2 and all(s.startswith("a" * 40) for s in stems), stems
+    assert sorted(complete(d)["scenario"] for d in dirs) == names
+
+
+def test_the_printed_replay_command_can_be_pasted_into_a_shell(tmp_path, root):
+    import shlex
+
+    (tmp_path / "my ride.toml").write_text((root / "config/scenarios/push.toml").read_text())
+    res = cli("run", "--mode", "lockstep", "--duration", "0.3", "--quiet", "--scenario",
+              str(tmp_path / "my ride.toml"), cwd=tmp_path)
+    assert res.returncode == 0, res.stderr
+    line = next(ln for ln in res.stdout.splitlines() if ln.startswith("recording: "))
+    words = shlex.split(line.split("open it with: ", 1)[1].rstrip(")"))
+    assert words[:2] == ["hil-bench", "replay"] and len(words) == 3, line
+    assert (tmp_path / words[2] / "recording.rrd").is_file() and " " in words[2]
