@@ -16,12 +16,13 @@ import json
 import math
 import operator
 import os
+import warnings
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from hil_bench.errors import StorageError
+from hil_bench.errors import RunError, StorageError
 from hil_bench.rundir import create_parents, write_text
 
 ARRAYS_FILE = "arrays.npy"
@@ -210,12 +211,63 @@ def columns_markdown() -> str:
 
 
 def load_arrays(path: Path | str) -> np.ndarray:
-    """The valid rows of a recording (a run directory or its arrays.npy)."""
+    """The valid rows of a recording (a run directory or its arrays.npy). A file cut short
+    gives the whole rows it holds, with a warning (see open_arrays)."""
     p = Path(path)
     if p.is_dir():
         p = p / ARRAYS_FILE
-    arr = np.load(p)
+    arr, counted = open_arrays(p, mmap=False)
+    if len(arr) < counted:
+        warnings.warn(cut_line(p, len(arr), counted), stacklevel=2)
     return arr[arr["valid"] == 1]
+
+
+def open_arrays(path: Path, mmap: bool = True) -> tuple[np.ndarray, int]:
+    """Every row an arrays file holds (valid or not; read-only memory map or a copy), and
+    the rows its header counts. A live run's file is never shorter than its header says
+    (a chunk's disk space comes before the header counts it); a file that is (cut by a copy
+    or a truncate) still holds whole rows up to the cut, and those are returned, since no
+    recorded row should be lost. A file that is empty, whose header is cut or is not a
+    recording's is a RunError naming it."""
+    try:
+        with path.open("rb") as fh:
+            shape, dtype = _npy_header(fh)
+            offset, size = fh.tell(), os.fstat(fh.fileno()).st_size
+    except FileNotFoundError:
+        raise RunError(f"{path}: no such file") from None
+    except OSError as e:
+        raise RunError(f"{path}: cannot read it: {e.strerror}") from None
+    except ValueError as e:
+        raise RunError(f"{path}: not a readable recording ({e})") from None
+    if len(shape) != 1 or dtype.names is None or "valid" not in dtype.names:
+        raise RunError(f"{path}: not a recording's arrays (shape {shape}, dtype {dtype})")
+    rows = min(shape[0], max(size - offset, 0) // dtype.itemsize)
+    if rows == 0:
+        return np.zeros(0, dtype=dtype), shape[0]
+    if mmap:
+        return np.memmap(path, dtype=dtype, mode="r", offset=offset, shape=(rows,)), shape[0]
+    with path.open("rb") as fh:
+        fh.seek(offset)
+        return np.fromfile(fh, dtype=dtype, count=rows), shape[0]
+
+
+def cut_line(path: Path, held: int, counted: int) -> str:
+    return (f"{path}: cut short: it holds {held} of the {counted} rows its header counts "
+            "(those are read)")
+
+
+def _npy_header(fh: Any) -> tuple[tuple[int, ...], np.dtype]:
+    """The shape and dtype of a .npy file's header (ValueError when it is not one)."""
+    version = np.lib.format.read_magic(fh)
+    if version == (1, 0):
+        shape, fortran, dtype = np.lib.format.read_array_header_1_0(fh)
+    elif version == (2, 0):
+        shape, fortran, dtype = np.lib.format.read_array_header_2_0(fh)
+    else:
+        raise ValueError(f".npy version {version}")
+    if fortran:
+        raise ValueError("Fortran order")
+    return shape, dtype
 
 
 def write_json(path: Path, data: dict[str, Any]) -> None:

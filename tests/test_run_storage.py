@@ -398,3 +398,50 @@ def test_the_printed_replay_command_can_be_pasted_into_a_shell(tmp_path, root):
     words = shlex.split(line.split("open it with: ", 1)[1].rstrip(")"))
     assert words[:2] == ["hil-bench", "replay"] and len(words) == 3, line
     assert (tmp_path / words[2] / "recording.rrd").is_file() and " " in words[2]
+
+
+def _cut_copy(run: Path, to: Path, size: int | None = None, data: bytes | None = None) -> Path:
+    """A copy of a run directory whose arrays.npy is cut to ``size`` bytes (or is ``data``)."""
+    shutil.copytree(run, to)
+    arrays = to / "arrays.npy"
+    if data is not None:
+        arrays.write_bytes(data)
+    else:
+        os.truncate(arrays, size)
+    return to
+
+
+@pytest.mark.parametrize("how", ["empty", "header cut", "not a .npy"])
+def test_an_unreadable_arrays_file_is_one_line_naming_it_exit_1(tmp_path, how):
+    """np.load's tracebacks were `mmap length is greater than file size`, `EOFError`."""
+    from hil_bench.errors import RunError
+
+    run = tmp_path / "r"
+    assert cli("sim", "--duration", "0.5", "--out", str(run), cwd=tmp_path).returncode == 0
+    cut = {"empty": dict(size=0), "header cut": dict(size=100),
+           "not a .npy": dict(data=b"garbage " * 1000)}[how]
+    bad = _cut_copy(run, tmp_path / "bad", **cut)
+    res = cli("dashboard", str(bad), "--png", str(tmp_path / "x.png"), cwd=tmp_path,
+              env={**os.environ, "QT_QPA_PLATFORM": "offscreen"})
+    one_line(res, 1, f"{bad / 'arrays.npy'}: not a readable recording")
+    assert not (tmp_path / "x.png").exists()
+    with pytest.raises(RunError, match="arrays.npy: not a readable recording"):
+        load_arrays(bad)
+
+
+def test_an_arrays_file_cut_inside_its_rows_gives_the_rows_it_holds(tmp_path):
+    """Cut in the middle of row 31 of 50 (a copy that stopped): the 30 whole rows are read,
+    and the reader is told the file is short of what its header counts."""
+    from hil_bench.records import DTYPE, HEADER_LEN
+
+    run = tmp_path / "r"
+    assert cli("sim", "--duration", "0.5", "--out", str(run), cwd=tmp_path).returncode == 0
+    bad = _cut_copy(run, tmp_path / "bad", size=HEADER_LEN + 30 * DTYPE.itemsize + 7)
+    with pytest.warns(UserWarning, match="cut short: it holds 30 of the 50 rows"):
+        arr = load_arrays(bad)
+    assert list(arr["k"]) == list(range(30))
+    assert arr.tobytes() == load_arrays(run)[:30].tobytes()  # the same rows, to the bit
+    res = cli("dashboard", str(bad), "--png", str(tmp_path / "x.png"), cwd=tmp_path,
+              env={**os.environ, "QT_QPA_PLATFORM": "offscreen"})
+    assert res.returncode == 0, res.stderr
+    assert "30 samples" in res.stdout and "cut short: it holds 30 of the 50" in res.stderr

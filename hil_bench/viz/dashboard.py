@@ -19,7 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
-from hil_bench.records import ARRAYS_FILE
+from hil_bench.errors import UserError
+from hil_bench.records import ARRAYS_FILE, cut_line, open_arrays
 from hil_bench.rundir import create_parents
 from hil_bench.viz.rerun_log import PANELS, SERIES
 
@@ -43,6 +44,7 @@ class Dashboard:
         pg.setConfigOptions(antialias=False, background="w", foreground="k")
         self.path = path
         self._size = -1
+        self._said_cut = False
         self.arr = self._reload()
         self.win = pg.GraphicsLayoutWidget(title=title)
         self.win.resize(1400, 900)
@@ -66,7 +68,11 @@ class Dashboard:
         """The arrays as the file holds them now (mapped again after it grew)."""
         size = self.path.stat().st_size
         if size != self._size:
-            self.arr = np.load(self.path, mmap_mode="r")
+            self.arr, counted = open_arrays(self.path)
+            if len(self.arr) < counted and not self._said_cut:
+                print(f"hil-bench dashboard: {cut_line(self.path, len(self.arr), counted)}",
+                      file=sys.stderr)
+                self._said_cut = True
             self._size = size
         return self.arr
 
@@ -116,4 +122,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    try:
+        sys.exit(main())
+    except UserError as e:  # run --dashboard's process: one line, as the commands give
+        sys.exit(f"hil-bench dashboard: error: {e}")
