@@ -44,7 +44,9 @@ def complete(run_dir: Path) -> dict:
     arr = load_arrays(run_dir)
     assert len(arr) == s["steps"]
     if (run_dir / "recording.rrd").exists():
-        assert count_rows(run_dir / "recording.rrd")["/pitch/plant"] == len(arr) + 1
+        rows = count_rows(run_dir / "recording.rrd")["/pitch/plant"]
+        full = any(m in (s["error"] or "") for m in ("left on", "too large"))
+        assert rows <= len(arr) + 1 if full else rows == len(arr) + 1  # a full disk: what fit
     assert not list(run_dir.glob("*.tmp")) and not list(run_dir.glob(".*.tmp"))
     return s
 
@@ -445,3 +447,37 @@ def test_an_arrays_file_cut_inside_its_rows_gives_the_rows_it_holds(tmp_path):
               env={**os.environ, "QT_QPA_PLATFORM": "offscreen"})
     assert res.returncode == 0, res.stderr
     assert "30 samples" in res.stdout and "cut short: it holds 30 of the 50" in res.stderr
+
+
+def test_a_disk_filled_by_another_process_keeps_the_hil_run_s_recording(tmp_path):
+    """Another process takes the last byte while a HIL run records: the run stops with one
+    line, and its rerun recording is kept and reads back (it was deleted, and a file cut
+    inside its last message is one rerun refuses whole)."""
+    with small_fs(tmp_path / "disk", "8m") as disk:
+        out = disk / "r"
+        proc = subprocess.Popen([sys.executable, "-m", "hil_bench", "run", "--mode", "lockstep",
+                                 "--duration", "1000", "--quiet", "--out", str(out)],
+                                cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                text=True)
+        try:
+            while not (out / "arrays.npy").exists() or len(load_arrays(out)) < 200:
+                assert proc.poll() is None, proc.communicate()
+                time.sleep(0.05)
+            with contextlib.suppress(OSError), open(disk / "filler", "wb") as fh:
+                while True:  # until ENOSPC
+                    fh.write(b"\0" * 65536)
+                    fh.flush()
+            _, err = proc.communicate(timeout=120)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.communicate()
+        assert proc.returncode == 1, err
+        assert len(err.strip().splitlines()) == 1 and str(out) in err, err
+        s = json.loads((out / "summary.json").read_text())
+        assert s["error"] and not s["completed"] and len(load_arrays(out)) == s["steps"]
+        assert not (out / "recording.rrd.part").exists()
+        rows = count_rows(out / "recording.rrd")["/pitch/plant"] - 1  # less its static row
+        assert 200 <= rows <= s["steps"], (rows, s["steps"])
+        print(f"\nfilled by another process: {err.strip()}; {s['steps']} rows in the arrays, "
+              f"{rows} in the recording")

@@ -14,6 +14,7 @@ from __future__ import annotations
 import contextlib
 import math
 import os
+import struct
 import warnings
 from collections.abc import Iterator
 from pathlib import Path
@@ -107,16 +108,21 @@ class RerunRecorder:
         self.sent = rows
 
     def close(self) -> None:
-        """Finish the file and give it its name; a file that could not be finished (a full
-        disk) is removed rather than left half-written."""
-        try:
-            with self._storage():
-                self.rec.flush()
-                self.rec.disconnect()
-                os.replace(self.part, self.path)
-        except StorageError:
-            self.part.unlink(missing_ok=True)
-            raise
+        """Finish the file and give it its name. One the SDK could not finish (a full disk)
+        gets its name too: it holds every batch written before the fault, and rerun reads
+        it as it reads a file a crash cut short, as the arrays hold their rows to there."""
+        error: StorageError | None = None
+        for step in (self.rec.flush, self.rec.disconnect):
+            try:
+                with self._storage():
+                    step()
+            except StorageError as e:
+                error = error or e
+        with self._storage():
+            cut_to_whole_messages(self.part)  # a full disk may have cut the last one
+            os.replace(self.part, self.path)
+        if error is not None:
+            raise error
 
     @contextlib.contextmanager
     def _storage(self) -> Iterator[None]:
@@ -126,7 +132,37 @@ class RerunRecorder:
             yield
         except (RuntimeError, OSError) as e:
             raise StorageError(f"{self.path}: the rerun recording could not be written ({e});"
-                               " the arrays are complete") from None
+                               " it holds what was written before, the arrays are complete"
+                               ) from None
+
+
+# rerun's file framing: a stream header ("RRF2", version, options), then messages, each a
+# header (kind, payload length: u64 little-endian) and its payload.
+RRD_MAGIC, RRD_STREAM_HEADER = b"RRF2", 12
+RRD_MESSAGE_HEADER = struct.Struct("<QQ")
+
+
+def cut_to_whole_messages(path: Path) -> int:
+    """Cut an .rrd back to its last whole message; returns the bytes cut. rerun refuses a
+    whole file whose last message is cut short ("exceeds file size"), which is what a disk
+    that filled under the SDK's writer thread leaves; the messages before it are intact."""
+    size = path.stat().st_size
+    with path.open("r+b") as fh:
+        if fh.read(len(RRD_MAGIC)) != RRD_MAGIC:
+            return 0  # not a framing this knows: leave it as rerun wrote it
+        end = RRD_STREAM_HEADER
+        while end < size:
+            fh.seek(end)
+            head = fh.read(RRD_MESSAGE_HEADER.size)
+            if len(head) < RRD_MESSAGE_HEADER.size:
+                break
+            _, length = RRD_MESSAGE_HEADER.unpack(head)
+            if end + RRD_MESSAGE_HEADER.size + length > size:
+                break
+            end += RRD_MESSAGE_HEADER.size + length
+        if end < size:
+            fh.truncate(end)
+    return size - min(end, size)
 
 
 def count_rows(path: Path) -> dict[str, int]:
