@@ -4,6 +4,7 @@ expected outcome."""
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
@@ -275,3 +276,57 @@ def test_serve_listens_on_loopback_only(tmp_path, root):
                                       or _listening(LiveViewer.WEB_PORT)):
         time.sleep(0.2)
     assert not _listening(LiveViewer.GRPC_PORT) and not _listening(LiveViewer.WEB_PORT)
+
+
+def _descendants(pid: int) -> list[int]:
+    """Every process below ``pid`` (of its main thread, which starts them all here)."""
+    with open(f"/proc/{pid}/task/{pid}/children") as fh:
+        children = [int(c) for c in fh.read().split()]
+    return children + [d for c in children for d in _descendants(c)]
+
+
+def test_serve_s_servers_die_with_a_killed_run_and_a_busy_port_is_refused(tmp_path, root):
+    """SIGKILL of `run --serve` left rerun's servers (ppid 1) on both ports, and the next
+    `run --serve` streamed silently into them, exit 0. Now the servers die with the run;
+    a run refuses ports it did not take, unless --connect asks to stream there."""
+    from hil_bench.viz.rerun_log import LiveViewer
+
+    ports = (LiveViewer.GRPC_PORT, LiveViewer.WEB_PORT)
+    assert not any(_listening(p) for p in ports), "a rerun viewer is already running here"
+    proc = subprocess.Popen([sys.executable, "-m", "hil_bench", "run", "--serve", "--mode",
+                             "lockstep", "--duration", "600", "--quiet", "--out",
+                             str(tmp_path / "first")], cwd=root, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    servers: list[int] = []
+    try:
+        deadline = time.time() + 60
+        while not all(_listening(p) for p in ports):
+            assert proc.poll() is None and time.time() < deadline, proc.communicate()
+            time.sleep(0.05)
+        servers = _descendants(proc.pid)
+        second = subprocess.run([sys.executable, "-m", "hil_bench", "run", "--serve", "--mode",
+                                 "lockstep", "--duration", "1", "--quiet", "--out",
+                                 str(tmp_path / "second")], cwd=root, capture_output=True,
+                                text=True, timeout=120)
+        assert second.returncode == 2 and len(second.stderr.strip().splitlines()) == 1
+        assert f"port {LiveViewer.GRPC_PORT} (127.0.0.1) is in use" in second.stderr
+        assert not (tmp_path / "second").exists()
+        asked = subprocess.run([sys.executable, "-m", "hil_bench", "run", "--connect", "--mode",
+                                "lockstep", "--duration", "0.5", "--quiet", "--out",
+                                str(tmp_path / "third")], cwd=root, capture_output=True,
+                               text=True, timeout=120)
+        assert asked.returncode == 0, asked.stderr  # streamed into the first run's viewer
+        proc.kill()
+        proc.communicate(timeout=30)
+        deadline = time.time() + 10
+        while any(_listening(p) for p in ports) and time.time() < deadline:
+            time.sleep(0.05)
+        assert not any(_listening(p) for p in ports), "the servers outlived the killed run"
+        print(f"\nports free {10 - (deadline - time.time()):.2f} s after SIGKILL")
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+        for pid in servers:  # should the servers have survived, they go now
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGKILL)

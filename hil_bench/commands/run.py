@@ -22,6 +22,7 @@ from hil_bench.link.protocol import DEFAULT_BAUD, ErrorCode
 from hil_bench.records import write_json
 from hil_bench.rundir import Claimed, check_out_file, claim_run_dir, default_run_dir
 from hil_bench.runner.pacing import MODES
+from hil_bench.viz.rerun_log import LiveViewer  # rerun itself is imported only when used
 
 
 def register(sub: Any) -> None:
@@ -41,6 +42,9 @@ def register(sub: Any) -> None:
     live.add_argument("--viewer", action="store_true", help="stream to the rerun viewer")
     live.add_argument("--serve", action="store_true",
                       help="serve rerun's web viewer on 127.0.0.1 and stream to it")
+    live.add_argument("--connect", nargs="?", const=LiveViewer.URL, metavar="URL",
+                      help="stream into a rerun viewer already running (default "
+                           f"{LiveViewer.URL}); --viewer and --serve refuse its ports")
     p.add_argument("--dashboard", action="store_true",
                    help="live pyqtgraph dashboard (a process of its own, reading the arrays)")
     p.add_argument("--quiet", action="store_true", help="no status line while running")
@@ -66,20 +70,16 @@ def cmd_run(args: argparse.Namespace) -> int:
     t = check_target(target, args.mode, args.baud, args.faults or cfg.faults)  # before work
     check_steps(cfg)
     check_outputs(args)
-    out = claim_run_dir(args.out, args.force) if args.out else default_run_dir(cfg.name, t.kind)
-    viewer = None
-    if args.viewer or args.serve:
-        from hil_bench.viz.rerun_log import LiveViewer
-
-        viewer = LiveViewer("serve" if args.serve else "spawn")
-        if viewer.web_url:
-            print(f"rerun web viewer: {viewer.web_url}")
+    viewer = _viewer(args)  # before the run directory: a busy port leaves nothing behind
     dashboard = None
-    if args.dashboard:
-        dashboard = subprocess.Popen([sys.executable, "-m", "hil_bench.viz.dashboard", str(out)])
     try:
+        out = (claim_run_dir(args.out, args.force) if args.out
+               else default_run_dir(cfg.name, t.kind))
+        if args.dashboard:
+            dashboard = subprocess.Popen([sys.executable, "-m", "hil_bench.viz.dashboard",
+                                          str(out)])
         res = run_config(cfg, target=target, mode=t.mode, baud=t.baud, faults=t.faults,
-                         out=Claimed(out), live_url=viewer.url if viewer else None,
+                         out=Claimed(out), live_url=viewer.url if viewer else args.connect,
                          status_line=not args.quiet)
     finally:
         if viewer is not None:
@@ -100,6 +100,16 @@ def cmd_run(args: argparse.Namespace) -> int:
     if args.json:
         write_json(args.json, s)
     return exit_code(s)
+
+
+def _viewer(args: argparse.Namespace) -> Any:
+    """The rerun viewer --viewer or --serve starts (a LiveViewer), or None."""
+    if not (args.viewer or args.serve):
+        return None
+    viewer = LiveViewer("serve" if args.serve else "spawn")
+    if viewer.web_url:
+        print(f"rerun web viewer: {viewer.web_url}")
+    return viewer
 
 
 # What the MCU's last STATUS error means (docs/protocol.md); 3 (SENSOR timeout) is the
@@ -125,8 +135,6 @@ def _us(v: float | None) -> str:
 
 
 def cmd_replay(args: argparse.Namespace) -> int:
-    from hil_bench.viz.rerun_log import LiveViewer
-
     rrd = args.run_dir / "recording.rrd" if args.run_dir.is_dir() else args.run_dir
     if not rrd.exists():
         raise UserError(f"{rrd}: no rerun recording there")

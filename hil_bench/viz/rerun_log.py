@@ -83,8 +83,13 @@ class RerunRecorder:
         if live_url is None:
             self.rec.save(str(self.part), default_blueprint=blueprint(), write_footer=False)
         else:
-            self.rec.set_sinks(rr.FileSink(str(self.part), write_footer=False),
-                               rr.GrpcSink(live_url),
+            try:
+                grpc = rr.GrpcSink(live_url)
+            except RuntimeError as e:  # not a URL rerun streams to
+                from hil_bench.errors import UserError
+
+                raise UserError(f"viewer URL {live_url} (--connect): {e}") from None
+            self.rec.set_sinks(rr.FileSink(str(self.part), write_footer=False), grpc,
                                default_blueprint=blueprint())
         for entity, _, _, label in SERIES:
             self.rec.log(entity, rr.SeriesLines(names=label), static=True)
@@ -180,19 +185,33 @@ def count_rows(path: Path) -> dict[str, int]:
 
 class LiveViewer:
     """A rerun viewer the run streams to: the native one (``spawn``) or the web viewer
-    served on 127.0.0.1 only (``serve``). Started with an argument list, never a shell."""
+    served on 127.0.0.1 only (``serve``). Started with an argument list, never a shell.
+
+    A run streams only into a viewer it started: ports already taken (a viewer left open,
+    another run's) are refused with one line before any work (``--connect`` streams into
+    such a viewer on purpose). The web server dies with the bench, even a SIGKILLed one:
+    the kernel sends it SIGTERM when its parent dies (PR_SET_PDEATHSIG); a process group
+    alone would outlive a parent that could not clean up. The native viewer is the user's
+    window and stays open after the run."""
 
     GRPC_PORT = 9876
     WEB_PORT = 9090
+    URL = f"rerun+http://127.0.0.1:{GRPC_PORT}/proxy"  # what --connect streams to by default
+    START_S = 20.0  # for the viewer to listen, on a loaded machine
 
     @staticmethod
     def executable() -> str:
-        """The rerun viewer that rerun-sdk installs beside this Python."""
+        """The rerun viewer binary that rerun-sdk installs (not its Python wrapper, which
+        starts the binary as a child of its own: a signal to the wrapper would orphan it)."""
+        import importlib.util
         import shutil
-        import sys
 
-        exe = Path(sys.executable).parent / "rerun"
-        found = str(exe) if exe.exists() else shutil.which("rerun")
+        spec = importlib.util.find_spec("rerun_cli")
+        if spec is not None and spec.origin is not None:
+            exe = Path(spec.origin).parent / "rerun"
+            if exe.exists():
+                return str(exe)
+        found = shutil.which("rerun")
         if found is None:
             from hil_bench.errors import UserError
 
@@ -202,22 +221,56 @@ class LiveViewer:
     def __init__(self, kind: str) -> None:
         import subprocess
 
+        serve = kind == "serve"
+        ports = (self.GRPC_PORT, self.WEB_PORT) if serve else (self.GRPC_PORT,)
+        for port in ports:
+            check_port_free(port)
         args = [self.executable(), "--port", str(self.GRPC_PORT), "--bind", "127.0.0.1",
                 "--expect-data-soon"]
-        if kind == "serve":
+        if serve:
             args += ["--serve-web", "--web-viewer-port", str(self.WEB_PORT)]
-        # A session of its own: the rerun on PATH is a wrapper that starts the viewer binary
-        # as its child, and close() must end both.
+        # A session of its own: Ctrl-C in the terminal is the bench's to handle, and close()
+        # ends the server's whole group.
         self.proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                                     start_new_session=True)
-        self.url = f"rerun+http://127.0.0.1:{self.GRPC_PORT}/proxy"
-        self.web_url = (f"http://127.0.0.1:{self.WEB_PORT}/?url={self.url}"
-                        if kind == "serve" else None)
+                                     start_new_session=True,
+                                     preexec_fn=die_with_parent(os.getpid()) if serve else None)
+        self.url = self.URL
+        self.web_url = f"http://127.0.0.1:{self.WEB_PORT}/?url={self.url}" if serve else None
+        try:
+            self._wait_listening(ports)
+        except BaseException:
+            self._stop()
+            raise
+
+    def _wait_listening(self, ports: tuple[int, ...]) -> None:
+        """Until the viewer this started listens on ``ports`` (it exits when it cannot bind
+        them: a port taken since the check is the same one line)."""
+        import time
+
+        from hil_bench.errors import RunError
+
+        deadline = time.monotonic() + self.START_S
+        waiting = list(ports)
+        while waiting:
+            code = self.proc.poll()
+            if code is not None:
+                for port in ports:
+                    check_port_free(port)
+                raise RunError(f"the rerun viewer exited at start (status {code})")
+            if time.monotonic() > deadline:
+                raise RunError(f"the rerun viewer did not listen on 127.0.0.1:{waiting[0]} "
+                               f"within {self.START_S:g} s")
+            if _accepts(waiting[0]):
+                waiting.pop(0)
+            else:
+                time.sleep(0.05)
 
     def close(self) -> None:
         """The viewer stays open for the user (native); the web server stops with the run."""
-        if self.web_url is None:
-            return
+        if self.web_url is not None:
+            self._stop()
+
+    def _stop(self) -> None:
         import signal
         import subprocess
 
@@ -229,3 +282,46 @@ class LiveViewer:
             with contextlib.suppress(ProcessLookupError):
                 os.killpg(self.proc.pid, signal.SIGKILL)
             self.proc.wait()
+
+
+PR_SET_PDEATHSIG = 1  # linux/prctl.h
+
+
+def die_with_parent(parent: int):  # type: ignore[no-untyped-def]  # a preexec_fn
+    """For a child: SIGTERM when the process ``parent`` dies, however it dies (the kernel
+    sends it when the thread that forked the child exits: the bench's main thread); and
+    an exit now if it died before the call."""
+    import ctypes
+    import signal
+
+    libc = ctypes.CDLL(None, use_errno=True)
+
+    def apply() -> None:
+        libc.prctl(PR_SET_PDEATHSIG, signal.SIGTERM, 0, 0, 0)
+        if os.getppid() != parent:
+            os._exit(1)
+    return apply
+
+
+def check_port_free(port: int) -> None:
+    """A one-line UserError when something listens on 127.0.0.1:``port`` (a rerun viewer
+    that was left open, another run's): a run streams only into a viewer it started."""
+    import socket
+
+    from hil_bench.errors import UserError
+
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # TIME_WAIT is free
+        try:
+            sock.bind(("127.0.0.1", port))
+        except OSError:
+            raise UserError(f"port {port} (127.0.0.1) is in use by another process: a rerun "
+                            "viewer left running? --connect streams into it") from None
+
+
+def _accepts(port: int) -> bool:
+    import socket
+
+    with contextlib.suppress(OSError), socket.create_connection(("127.0.0.1", port), 0.5):
+        return True
+    return False
