@@ -230,3 +230,16 @@ def test_the_top_level_unknown_key_message_lists_every_table_of_a_scenario(tmp_p
     allowed = str(e.value).split("allowed here: ")[1].rstrip(")").split(", ")
     assert "faults" in allowed and "set" in allowed
     assert set(allowed) == {f.name for f in dataclasses.fields(Scenario)} | {"faults", "set"}
+
+
+def test_a_sweep_spec_at_a_fifo_is_refused(tmp_path, run_cli):
+    """The sweep's spec is a config file too, read through the same check."""
+    import os
+
+    fifo = tmp_path / "spec.toml"
+    os.mkfifo(fifo)
+    res = run_cli("sweep", str(fifo), "--out", str(tmp_path / "out"), timeout=30)
+    lines = res.stderr.strip().splitlines()
+    assert res.returncode == 2 and len(lines) == 1, res.stderr
+    assert f"{fifo}: not a regular file (a FIFO)" in lines[0]
+    assert not (tmp_path / "out").exists()

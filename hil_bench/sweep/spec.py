@@ -8,12 +8,11 @@ import hashlib
 import itertools
 import json
 import math
-import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from hil_bench.config import ConfigError, RunConfig, apply_values, load_run
+from hil_bench.config import ConfigError, RunConfig, apply_values, load_run, read_toml
 from hil_bench.errors import UserError
 
 TARGETS = ("sil", "vmcu")
@@ -47,12 +46,7 @@ class Spec:
 
 def load_spec(path: Path) -> Spec:
     """The spec at ``path``; a bad one is a UserError (exit 2) naming the key."""
-    try:
-        raw = tomllib.loads(path.read_text())
-    except FileNotFoundError:
-        raise UserError(f"{path}: file not found") from None
-    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as e:
-        raise UserError(f"{path}: not a valid TOML file: {e}") from None
+    raw = read_toml(path)  # a regular file only, as every config file
     for key in raw:
         if key not in ("sweep", "grid"):
             raise UserError(f"{path}: unknown table [{key}] (a spec has [sweep] and [grid])")
