@@ -330,3 +330,61 @@ def test_serve_s_servers_die_with_a_killed_run_and_a_busy_port_is_refused(tmp_pa
         for pid in servers:  # should the servers have survived, they go now
             with contextlib.suppress(ProcessLookupError):
                 os.kill(pid, signal.SIGKILL)
+
+
+def test_connect_needs_a_viewer_and_one_that_goes_away_does_not_fail_the_run(tmp_path, root):
+    """--connect streams into a viewer already running: none there is one line, exit 2;
+    one that is closed mid-run costs the run nothing (it said the recording could not be
+    written, exit 1, though the file had every row)."""
+    import socket
+
+    from hil_bench.viz.rerun_log import LiveViewer
+
+    def free_port() -> int:
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", 0))
+            return s.getsockname()[1]
+
+    grpc = free_port()
+    url = f"rerun+http://127.0.0.1:{grpc}/proxy"
+    none = subprocess.run([sys.executable, "-m", "hil_bench", "run", "--connect", url,
+                           "--duration", "1", "--out", str(tmp_path / "none")], cwd=root,
+                          capture_output=True, text=True, timeout=60)
+    assert none.returncode == 2 and len(none.stderr.strip().splitlines()) == 1, none.stderr
+    assert f"--connect {url}: no viewer listens at 127.0.0.1:{grpc}" in none.stderr
+    assert not (tmp_path / "none").exists()
+    viewer = subprocess.Popen([LiveViewer.executable(), "--port", str(grpc), "--bind",
+                               "127.0.0.1", "--serve-web", "--web-viewer-port", str(free_port())],
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    out = tmp_path / "r"
+    proc = None
+    try:
+        while not _listening(grpc):
+            assert viewer.poll() is None
+            time.sleep(0.05)
+        proc = subprocess.Popen([sys.executable, "-m", "hil_bench", "run", "--connect", url,
+                                 "--mode", "lockstep", "--duration", "600", "--quiet", "--out",
+                                 str(out)], cwd=root, stdout=subprocess.PIPE,
+                                stderr=subprocess.PIPE, text=True)
+        while not (out / "arrays.npy").exists() or len(load_arrays(out)) < 100:
+            assert proc.poll() is None, proc.communicate()
+            time.sleep(0.05)
+        viewer.kill()  # the user closed it
+        viewer.wait()
+        rows = len(load_arrays(out))
+        while len(load_arrays(out)) < rows + 100:  # the run goes on without it
+            assert proc.poll() is None, proc.communicate()
+            time.sleep(0.05)
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        for p in (proc, viewer):
+            if p is not None and p.poll() is None:
+                p.kill()
+                p.communicate()
+    assert proc.returncode == 130, err
+    assert err.strip().splitlines() == [f"hil-bench: warning: the rerun viewer at {url} went "
+                                        "away during the run; the recording file is complete"]
+    s = json.loads((out / "summary.json").read_text())
+    assert s["error"] is None and s["stopped_by"]
+    assert count_rows(out / "recording.rrd")["/pitch/plant"] == s["steps"] + 1

@@ -22,7 +22,7 @@ from hil_bench.link.protocol import DEFAULT_BAUD, ErrorCode
 from hil_bench.records import write_json
 from hil_bench.rundir import Claimed, check_out_file, claim_run_dir, default_run_dir
 from hil_bench.runner.pacing import MODES
-from hil_bench.viz.rerun_log import LiveViewer  # rerun itself is imported only when used
+from hil_bench.viz.rerun_log import LiveViewer, check_viewer  # rerun: imported when used
 
 
 def register(sub: Any) -> None:
@@ -103,7 +103,10 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 
 def _viewer(args: argparse.Namespace) -> Any:
-    """The rerun viewer --viewer or --serve starts (a LiveViewer), or None."""
+    """The rerun viewer --viewer or --serve starts (a LiveViewer), or None; the one
+    --connect names must listen now."""
+    if args.connect is not None:
+        check_viewer(args.connect)
     if not (args.viewer or args.serve):
         return None
     viewer = LiveViewer("serve" if args.serve else "spawn")

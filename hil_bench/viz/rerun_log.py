@@ -12,8 +12,10 @@ hour, and a run that crashes has no footer anyway. rerun reads such files by sca
 from __future__ import annotations
 
 import contextlib
+import logging
 import math
 import os
+import socket
 import struct
 import warnings
 from collections.abc import Iterator
@@ -27,8 +29,10 @@ from hil_bench.errors import StorageError
 # before rerun is first imported; a RUST_LOG of the user's own wins.
 # Its file writer's own errors (a full disk) are off too: RerunRecorder turns them into the
 # run's one error line.
+# So are its gRPC client's, about a viewer that went away: close() says it in one line.
 os.environ.setdefault("RUST_LOG", "warn,re_log_encoding::rrd::file_sink=off,"
-                                  "re_sdk::recording_stream=off")
+                                  "re_sdk::recording_stream=off,re_grpc_client::write=off")
+log = logging.getLogger(__name__)
 
 DEG = math.degrees(1.0)
 Q15 = 1.0 / 32767.0
@@ -79,6 +83,7 @@ class RerunRecorder:
         # Rows per batch: 4 a second while a viewer watches, else one a second (every batch
         # is one chunk per series, ~1.5 kB of overhead each in the file).
         self.batch_rows = 25 if live_url else 100
+        self.live_url = live_url
         self.rec = rr.RecordingStream("hil-bench", recording_id=name)
         if live_url is None:
             self.rec.save(str(self.part), default_blueprint=blueprint(), write_footer=False)
@@ -122,7 +127,13 @@ class RerunRecorder:
                 with self._storage():
                     step()
             except StorageError as e:
-                error = error or e
+                if self.live_url is not None and "gRPC" in str(e):
+                    # The viewer's sink failed, not the file's (rerun names it so): the
+                    # viewer was closed or never came; the file has every row.
+                    log.warning(f"hil-bench: warning: the rerun viewer at {self.live_url} "
+                                "went away during the run; the recording file is complete")
+                else:
+                    error = error or e
         with self._storage():
             cut_to_whole_messages(self.part)  # a full disk may have cut the last one
             os.replace(self.part, self.path)
@@ -256,7 +267,9 @@ class LiveViewer:
             if code is not None:
                 for port in ports:
                     check_port_free(port)
-                raise RunError(f"the rerun viewer exited at start (status {code})")
+                headless = not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
+                hint = "; with no display, --serve" if headless and self.web_url is None else ""
+                raise RunError(f"the rerun viewer exited at start (status {code}{hint})")
             if time.monotonic() > deadline:
                 raise RunError(f"the rerun viewer did not listen on 127.0.0.1:{waiting[0]} "
                                f"within {self.START_S:g} s")
@@ -303,11 +316,27 @@ def die_with_parent(parent: int):  # type: ignore[no-untyped-def]  # a preexec_f
     return apply
 
 
+def check_viewer(url: str) -> None:
+    """``url`` (--connect) names a rerun viewer that listens now: one line, exit 2, else."""
+    from urllib.parse import urlsplit
+
+    from hil_bench.errors import UserError
+
+    parts = urlsplit(url)
+    if parts.scheme not in ("rerun", "rerun+http", "rerun+https") or not parts.hostname:
+        raise UserError(f"--connect {url}: not a rerun viewer URL (rerun+http://HOST:PORT/proxy)")
+    port = parts.port or LiveViewer.GRPC_PORT
+    try:
+        with socket.create_connection((parts.hostname, port), 2.0):
+            pass
+    except OSError as e:
+        raise UserError(f"--connect {url}: no viewer listens at {parts.hostname}:{port} "
+                        f"({e.strerror or e}); start one, or use --viewer or --serve") from None
+
+
 def check_port_free(port: int) -> None:
     """A one-line UserError when something listens on 127.0.0.1:``port`` (a rerun viewer
     that was left open, another run's): a run streams only into a viewer it started."""
-    import socket
-
     from hil_bench.errors import UserError
 
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
@@ -320,8 +349,6 @@ def check_port_free(port: int) -> None:
 
 
 def _accepts(port: int) -> bool:
-    import socket
-
     with contextlib.suppress(OSError), socket.create_connection(("127.0.0.1", port), 0.5):
         return True
     return False
