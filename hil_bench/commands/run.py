@@ -75,6 +75,13 @@ def cmd_run(args: argparse.Namespace) -> int:
     try:
         out = (claim_run_dir(args.out, args.force) if args.out
                else default_run_dir(cfg.name, t.kind))
+    except BaseException:
+        if viewer is not None:
+            viewer.stop()  # no run: no window left open for it
+        raise
+    if viewer is not None and viewer.web_url:
+        print(f"rerun web viewer: {viewer.web_url}")
+    try:
         if args.dashboard:
             dashboard = subprocess.Popen([sys.executable, "-m", "hil_bench.viz.dashboard",
                                           str(out)])
@@ -109,10 +116,7 @@ def _viewer(args: argparse.Namespace) -> Any:
         check_viewer(args.connect)
     if not (args.viewer or args.serve):
         return None
-    viewer = LiveViewer("serve" if args.serve else "spawn")
-    if viewer.web_url:
-        print(f"rerun web viewer: {viewer.web_url}")
-    return viewer
+    return LiveViewer("serve" if args.serve else "spawn")
 
 
 # What the MCU's last STATUS error means (docs/protocol.md); 3 (SENSOR timeout) is the

@@ -250,7 +250,7 @@ class LiveViewer:
         try:
             self._wait_listening(ports)
         except BaseException:
-            self._stop()
+            self.stop()
             raise
 
     def _wait_listening(self, ports: tuple[int, ...]) -> None:
@@ -281,9 +281,10 @@ class LiveViewer:
     def close(self) -> None:
         """The viewer stays open for the user (native); the web server stops with the run."""
         if self.web_url is not None:
-            self._stop()
+            self.stop()
 
-    def _stop(self) -> None:
+    def stop(self) -> None:
+        """End the viewer, whichever kind (a run that never started has nothing to show)."""
         import signal
         import subprocess
 
