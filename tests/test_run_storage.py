@@ -481,3 +481,14 @@ def test_a_disk_filled_by_another_process_keeps_the_hil_run_s_recording(tmp_path
         assert 200 <= rows <= s["steps"], (rows, s["steps"])
         print(f"\nfilled by another process: {err.strip()}; {s['steps']} rows in the arrays, "
               f"{rows} in the recording")
+
+
+def test_a_scenario_name_with_a_slash_gets_a_default_run_directory(tmp_path, root):
+    """A `name` key may hold a `/`, which made the default name a path into nowhere."""
+    (tmp_path / "s.toml").write_text('name = "left/right"\n'
+                                     + (root / "config/scenarios/push.toml").read_text())
+    res = cli("run", "--mode", "lockstep", "--duration", "0.3", "--quiet", "--scenario",
+              str(tmp_path / "s.toml"), cwd=tmp_path)
+    assert res.returncode == 0, res.stderr
+    (run,) = (tmp_path / "runs").iterdir()
+    assert run.name.endswith("-left_right-vmcu") and complete(run)["scenario"] == "left/right"
