@@ -20,6 +20,7 @@ import struct
 import warnings
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -34,6 +35,8 @@ os.environ.setdefault("RUST_LOG", "warn,re_log_encoding::rrd::file_sink=off,"
                                   "re_sdk::recording_stream=off,re_grpc_client::write=off")
 log = logging.getLogger(__name__)
 
+FLUSH_S = 10.0  # the longest close() waits for the SDK's writers (a loaded machine: seconds)
+_ABANDONED: list[object] = []  # streams whose writer stopped answering (RerunRecorder._flush)
 DEG = math.degrees(1.0)
 Q15 = 1.0 / 32767.0
 
@@ -84,6 +87,7 @@ class RerunRecorder:
         # is one chunk per series, ~1.5 kB of overhead each in the file).
         self.batch_rows = 25 if live_url else 100
         self.live_url = live_url
+        self._stuck = False  # the SDK's writer stopped answering (see _flush)
         self.rec = rr.RecordingStream("hil-bench", recording_id=name)
         if live_url is None:
             self.rec.save(str(self.part), default_blueprint=blueprint(), write_footer=False)
@@ -122,7 +126,7 @@ class RerunRecorder:
         gets its name too: it holds every batch written before the fault, and rerun reads
         it as it reads a file a crash cut short, as the arrays hold their rows to there."""
         error: StorageError | None = None
-        for step in (self.rec.flush, self.rec.disconnect):
+        for step in (self._flush, self._disconnect):
             try:
                 with self._storage():
                     step()
@@ -140,6 +144,22 @@ class RerunRecorder:
         if error is not None:
             raise error
 
+    def _flush(self) -> None:
+        """Everything sent reaches the sinks, for at most FLUSH_S. The SDK's file writer
+        stops answering once a write failed (a disk another process filled): a flush with
+        no bound waited for ever, and so would disconnect() and rerun's own flush at exit.
+        A timeout (its RuntimeError, a StorageError here) abandons the stream instead."""
+        try:
+            self.rec.flush(timeout_sec=FLUSH_S)
+        except RuntimeError:
+            self._stuck = True
+            _abandon(self.rec)
+            raise
+
+    def _disconnect(self) -> None:
+        if not self._stuck:
+            self.rec.disconnect()
+
     @contextlib.contextmanager
     def _storage(self) -> Iterator[None]:
         """The SDK's file writer fails with a RuntimeError (a full disk, say): a StorageError
@@ -150,6 +170,21 @@ class RerunRecorder:
             raise StorageError(f"{self.path}: the rerun recording could not be written ({e});"
                                " it holds what was written before, the arrays are complete"
                                ) from None
+
+
+def _abandon(rec: Any) -> None:
+    """Keep a stream whose writer stopped answering from ever being flushed again: rerun's
+    exit handler, its ``__del__`` (at the interpreter's exit) and a drop all wait for the
+    writer. It is kept referenced, its class made one without ``__del__``."""
+    import rerun as rr
+
+    class Abandoned(type(rec)):  # type: ignore[misc]
+        def __del__(self) -> None:
+            pass
+
+    rec.__class__ = Abandoned
+    _ABANDONED.append(rec)
+    rr.unregister_shutdown()
 
 
 # rerun's file framing: a stream header ("RRF2", version, options), then messages, each a
