@@ -332,21 +332,13 @@ def test_serve_s_servers_die_with_a_killed_run_and_a_busy_port_is_refused(tmp_pa
                 os.kill(pid, signal.SIGKILL)
 
 
-def _rows(run_dir: Path) -> int:
-    """Valid rows of a live run's arrays so far (0 before its file has its header)."""
-    from hil_bench.errors import RunError
-
-    try:
-        return len(load_arrays(run_dir))
-    except RunError:  # created, its header not yet written
-        return 0
-
-
 def test_connect_needs_a_viewer_and_one_that_goes_away_does_not_fail_the_run(tmp_path, root):
     """--connect streams into a viewer already running: none there is one line, exit 2;
     one that is closed mid-run costs the run nothing (it said the recording could not be
     written, exit 1, though the file had every row)."""
     import socket
+
+    from test_run_storage import live_rows
 
     from hil_bench.viz.rerun_log import LiveViewer
 
@@ -376,7 +368,7 @@ def test_connect_needs_a_viewer_and_one_that_goes_away_does_not_fail_the_run(tmp
                                  "--mode", "lockstep", "--duration", "600", "--quiet", "--out",
                                  str(out)], cwd=root, stdout=subprocess.PIPE,
                                 stderr=subprocess.PIPE, text=True)
-        while _rows(out) < 100:
+        while live_rows(out) < 100:
             assert proc.poll() is None, proc.communicate()
             time.sleep(0.05)
         viewer.kill()  # the user closed it

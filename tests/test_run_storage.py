@@ -449,7 +449,7 @@ def test_an_arrays_file_cut_inside_its_rows_gives_the_rows_it_holds(tmp_path):
     assert "30 samples" in res.stdout and "cut short: it holds 30 of the 50" in res.stderr
 
 
-def _rows(run_dir: Path) -> int:
+def live_rows(run_dir: Path) -> int:
     """Valid rows of a live run's arrays so far (0 before its file has its header)."""
     from hil_bench.errors import RunError
 
@@ -470,7 +470,7 @@ def test_a_disk_filled_by_another_process_keeps_the_hil_run_s_recording(tmp_path
                                 cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                                 text=True)
         try:
-            while _rows(out) < 200:
+            while live_rows(out) < 200:
                 assert proc.poll() is None, proc.communicate()
                 time.sleep(0.05)
             with contextlib.suppress(OSError), open(disk / "filler", "wb") as fh:
