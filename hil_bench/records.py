@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 
 from hil_bench.errors import RunError, StorageError
-from hil_bench.rundir import create_parents, write_text
+from hil_bench.rundir import NEW_PREFIX, create_parents, write_text
 
 ARRAYS_FILE = "arrays.npy"
 FLUSH_EVERY = 25  # rows between hand-overs to a streaming rerun recorder (it batches further)
@@ -96,16 +96,25 @@ class ArrayRecorder:
 
     def __init__(self, path: Path) -> None:
         self.path = path
+        # Made under a temporary name and renamed once it has its header and first chunk:
+        # a reader (the live dashboard) never sees an arrays file without a header.
+        fresh = path.with_name(NEW_PREFIX + path.name)
         try:
-            self.fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_EXCL, 0o644)
+            self.fd = os.open(fresh, os.O_RDWR | os.O_CREAT | os.O_EXCL, 0o644)
         except OSError as e:
             raise StorageError(f"{path}: {e.strerror}") from None
         self.rows = 0
         self.capacity = 0
         self.arr: np.ndarray = np.zeros(0, dtype=DTYPE)
-        self._grow()
+        try:
+            self._grow(fresh)
+            os.rename(fresh, path)  # the run's own directory: nothing else is there
+        except BaseException:
+            os.close(self.fd)
+            fresh.unlink(missing_ok=True)
+            raise
 
-    def _grow(self) -> None:
+    def _grow(self, path: Path | None = None) -> None:
         """Allocate the next chunk on disk, then map it (OSError when the disk is full)."""
         new = self.capacity + CHUNK_ROWS
         try:
@@ -114,7 +123,7 @@ class ArrayRecorder:
         except OSError as e:
             raise StorageError(f"{self.path}: {e.strerror}") from None
         os.pwrite(self.fd, npy_header(new), 0)
-        self.arr = np.memmap(self.path, dtype=DTYPE, mode="r+", offset=HEADER_LEN,
+        self.arr = np.memmap(path or self.path, dtype=DTYPE, mode="r+", offset=HEADER_LEN,
                              shape=(new,))
         self.capacity = new
 

@@ -28,9 +28,11 @@ RUNS_DIR = Path("runs")
 SUMMARY_FILE = "summary.json"
 # Every file a run writes; --force replaces these and only these.
 RESERVE_FILE = ".hil-bench-reserve"
+NEW_PREFIX = ".new-"  # the arrays file's name until it has its header (records.ArrayRecorder)
 RESERVE_BYTES = 64 * 1024  # kept free for the summary of a run that filled the disk
 RUN_FILES = ("arrays.npy", "recording.rrd", SUMMARY_FILE, "firmware.json", "scenario.toml",
-             "vehicle.toml", "controller.toml", RESERVE_FILE, "recording.rrd.part")
+             "vehicle.toml", "controller.toml", RESERVE_FILE, "recording.rrd.part",
+             f"{NEW_PREFIX}arrays.npy")
 
 
 @dataclass(frozen=True)

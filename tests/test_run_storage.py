@@ -502,3 +502,26 @@ def test_a_scenario_name_with_a_slash_gets_a_default_run_directory(tmp_path, roo
     assert res.returncode == 0, res.stderr
     (run,) = (tmp_path / "runs").iterdir()
     assert run.name.endswith("-left_right-vmcu") and complete(run)["scenario"] == "left/right"
+
+
+def test_a_new_arrays_file_has_its_header_before_it_has_its_name(tmp_path):
+    """A reader of a live run (the dashboard, started before the run's first row) saw an
+    empty arrays.npy for a moment: `not a readable recording`. Every write of the header
+    now happens while the name is free, the first one at least."""
+    from hil_bench.records import ArrayRecorder, open_arrays
+
+    seen: list[bool] = []
+    real_pwrite = os.pwrite
+
+    def spy(fd, data, offset):  # type: ignore[no-untyped-def]
+        seen.append((tmp_path / "arrays.npy").exists())
+        return real_pwrite(fd, data, offset)
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(os, "pwrite", spy)
+        rec = ArrayRecorder(tmp_path / "arrays.npy")
+    assert seen == [False]  # the header was there before the name
+    arr, counted = open_arrays(tmp_path / "arrays.npy")
+    assert counted == len(arr) > 0
+    rec.close()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["arrays.npy"]
