@@ -4,6 +4,7 @@ expected outcome."""
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
@@ -285,3 +286,104 @@ def test_serve_listens_on_loopback_only(tmp_path, root):
     assert proc.returncode == 130
     wait_for(lambda: not (_listening(LiveViewer.GRPC_PORT) or _listening(LiveViewer.WEB_PORT)),
              "the web server the run started to be gone with it")
+
+
+def _descendants(pid: int) -> list[int]:
+    """Every process below ``pid`` (of its main thread, which starts them all here)."""
+    with open(f"/proc/{pid}/task/{pid}/children") as fh:
+        children = [int(c) for c in fh.read().split()]
+    return children + [d for c in children for d in _descendants(c)]
+
+
+def test_serve_s_servers_die_with_a_killed_run_and_a_busy_port_is_refused(tmp_path, root):
+    """SIGKILL of `run --serve` left rerun's servers (ppid 1) on both ports, and the next
+    `run --serve` streamed silently into them, exit 0. Now the servers die with the run;
+    a run refuses ports it did not take, unless --connect asks to stream there."""
+    from hil_bench.viz.rerun_log import LiveViewer
+
+    ports = (LiveViewer.GRPC_PORT, LiveViewer.WEB_PORT)
+    assert not any(_listening(p) for p in ports), "a rerun viewer is already running here"
+    proc = subprocess.Popen([sys.executable, "-m", "hil_bench", "run", "--serve", "--mode",
+                             "lockstep", "--duration", "600", "--quiet", "--out",
+                             str(tmp_path / "first")], cwd=root, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    servers: list[int] = []
+    try:
+        wait_for(lambda: all(_listening(p) for p in ports), "the run's rerun servers", proc=proc)
+        servers = _descendants(proc.pid)
+        second = subprocess.run([sys.executable, "-m", "hil_bench", "run", "--serve", "--mode",
+                                 "lockstep", "--duration", "1", "--quiet", "--out",
+                                 str(tmp_path / "second")], cwd=root, capture_output=True,
+                                text=True, timeout=120)
+        assert second.returncode == 2 and len(second.stderr.strip().splitlines()) == 1
+        assert f"port {LiveViewer.GRPC_PORT} (127.0.0.1) is in use" in second.stderr
+        assert not (tmp_path / "second").exists()
+        asked = subprocess.run([sys.executable, "-m", "hil_bench", "run", "--connect", "--mode",
+                                "lockstep", "--duration", "0.5", "--quiet", "--out",
+                                str(tmp_path / "third")], cwd=root, capture_output=True,
+                               text=True, timeout=120)
+        assert asked.returncode == 0, asked.stderr  # streamed into the first run's viewer
+        proc.kill()
+        proc.communicate(timeout=30)
+        t_kill = time.monotonic()
+        wait_for(lambda: not any(_listening(p) for p in ports),
+                 "the servers to die with the killed run", timeout=10)
+        print(f"\nports free {time.monotonic() - t_kill:.2f} s after SIGKILL")
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+        for pid in servers:  # should the servers have survived, they go now
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGKILL)
+
+
+def test_connect_needs_a_viewer_and_one_that_goes_away_does_not_fail_the_run(tmp_path, root):
+    """--connect streams into a viewer already running: none there is one line, exit 2;
+    one that is closed mid-run costs the run nothing (it said the recording could not be
+    written, exit 1, though the file had every row)."""
+    import socket
+
+    from hil_bench.viz.rerun_log import LiveViewer
+
+    def free_port() -> int:
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", 0))
+            return s.getsockname()[1]
+
+    grpc = free_port()
+    url = f"rerun+http://127.0.0.1:{grpc}/proxy"
+    none = subprocess.run([sys.executable, "-m", "hil_bench", "run", "--connect", url,
+                           "--duration", "1", "--out", str(tmp_path / "none")], cwd=root,
+                          capture_output=True, text=True, timeout=60)
+    assert none.returncode == 2 and len(none.stderr.strip().splitlines()) == 1, none.stderr
+    assert f"--connect {url}: no viewer listens at 127.0.0.1:{grpc}" in none.stderr
+    assert not (tmp_path / "none").exists()
+    viewer = subprocess.Popen([LiveViewer.executable(), "--port", str(grpc), "--bind",
+                               "127.0.0.1", "--serve-web", "--web-viewer-port", str(free_port())],
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    out = tmp_path / "r"
+    proc = None
+    try:
+        wait_for(lambda: _listening(grpc), "the viewer's gRPC port", proc=viewer)
+        proc = subprocess.Popen([sys.executable, "-m", "hil_bench", "run", "--connect", url,
+                                 "--mode", "lockstep", "--duration", "600", "--quiet", "--out",
+                                 str(out)], cwd=root, stdout=subprocess.PIPE,
+                                stderr=subprocess.PIPE, text=True)
+        wait_for_rows(out, 100, proc)
+        viewer.kill()  # the user closed it
+        viewer.wait()
+        wait_for_rows(out, len(load_arrays(out)) + 100, proc)  # the run goes on without it
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        for p in (proc, viewer):
+            if p is not None and p.poll() is None:
+                p.kill()
+                p.communicate()
+    assert proc.returncode == 130, err
+    assert err.strip().splitlines() == [f"hil-bench: warning: the rerun viewer at {url} went "
+                                        "away during the run; the recording file is complete"]
+    s = json.loads((out / "summary.json").read_text())
+    assert s["error"] is None and s["stopped_by"]
+    assert count_rows(out / "recording.rrd")["/pitch/plant"] == s["steps"] + 1

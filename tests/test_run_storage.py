@@ -18,7 +18,7 @@ from pathlib import Path
 
 import pytest
 from fake_mcu import FakeMcu, hello_for
-from waits import wait_for
+from waits import wait_for, wait_for_rows
 
 from hil_bench.records import load_arrays
 from hil_bench.viz.rerun_log import count_rows
@@ -44,7 +44,9 @@ def complete(run_dir: Path) -> dict:
     arr = load_arrays(run_dir)
     assert len(arr) == s["steps"]
     if (run_dir / "recording.rrd").exists():
-        assert count_rows(run_dir / "recording.rrd")["/pitch/plant"] == len(arr) + 1
+        rows = count_rows(run_dir / "recording.rrd")["/pitch/plant"]
+        full = any(m in (s["error"] or "") for m in ("left on", "too large"))
+        assert rows <= len(arr) + 1 if full else rows == len(arr) + 1  # a full disk: what fit
     assert not list(run_dir.glob("*.tmp")) and not list(run_dir.glob(".*.tmp"))
     return s
 
@@ -349,3 +351,163 @@ def test_dashboard_png_into_a_directory_is_refused(tmp_path, run_cli):
     assert run_cli("sim", "--duration", "0.5", "--out", str(run)).returncode == 0
     res = run_cli("dashboard", str(run), "--png", str(tmp_path))
     one_line(res, 2, "is a directory; give a file name")
+
+
+# --- issue 19: --json's directories, long scenario names, the printed replay command --------
+
+
+def test_json_directories_are_checked_not_created_before_work(tmp_path):
+    """A command that exits 2 leaves nothing; one that writes its --json makes its
+    directories then."""
+    for command in (["sim", "--duration", "0.001"], ["run", "--duration", "0.004"]):
+        res = cli(*command, "--json", str(tmp_path / "newdir/deep/s.json"), cwd=tmp_path)
+        one_line(res, 2, "shorter than one sample")
+        assert list(tmp_path.iterdir()) == []
+    res = cli("sim", "--duration", "0.5", "--json", str(tmp_path / "newdir/deep/s.json"),
+              cwd=tmp_path)
+    assert res.returncode == 0, res.stderr
+    assert json.loads((tmp_path / "newdir/deep/s.json").read_text())["steps"] == 50
+
+
+def test_a_scenario_with_a_long_file_name_gets_a_default_run_directory(tmp_path, root):
+    """245 characters are a legal file name; with the time and the target before and after
+    it, they were not a legal directory name. Two such names that differ only at their end
+    still get directories of their own names."""
+    text = (root / "config/scenarios/paper-delay2.toml").read_text()
+    names = ["a" * 244 + "1", "a" * 244 + "2"]
+    for name in names:
+        (tmp_path / f"{name}.toml").write_text(text)
+        res = cli("run", "--mode", "lockstep", "--duration", "0.3", "--quiet", "--scenario",
+                  str(tmp_path / f"{name}.toml"), cwd=tmp_path)
+        assert res.returncode == 0, res.stderr
+    dirs = sorted((tmp_path / "runs").iterdir())
+    assert len(dirs) == 2 and all(len(d.name.encode()) <= 100 for d in dirs)
+    stems = {re.sub(r"-vmcu(-\d+)?$", "", d.name.split("-", 2)[2]) for d in dirs}
+    assert len(stems) == 2 and all(s.startswith("a" * 40) for s in stems), stems
+    assert sorted(complete(d)["scenario"] for d in dirs) == names
+
+
+def test_the_printed_replay_command_can_be_pasted_into_a_shell(tmp_path, root):
+    import shlex
+
+    (tmp_path / "my ride.toml").write_text((root / "config/scenarios/push.toml").read_text())
+    res = cli("run", "--mode", "lockstep", "--duration", "0.3", "--quiet", "--scenario",
+              str(tmp_path / "my ride.toml"), cwd=tmp_path)
+    assert res.returncode == 0, res.stderr
+    line = next(ln for ln in res.stdout.splitlines() if ln.startswith("recording: "))
+    words = shlex.split(line.split("open it with: ", 1)[1].rstrip(")"))
+    assert words[:2] == ["hil-bench", "replay"] and len(words) == 3, line
+    assert (tmp_path / words[2] / "recording.rrd").is_file() and " " in words[2]
+
+
+def _cut_copy(run: Path, to: Path, size: int | None = None, data: bytes | None = None) -> Path:
+    """A copy of a run directory whose arrays.npy is cut to ``size`` bytes (or is ``data``)."""
+    shutil.copytree(run, to)
+    arrays = to / "arrays.npy"
+    if data is not None:
+        arrays.write_bytes(data)
+    else:
+        os.truncate(arrays, size)
+    return to
+
+
+@pytest.mark.parametrize("how", ["empty", "header cut", "not a .npy"])
+def test_an_unreadable_arrays_file_is_one_line_naming_it_exit_1(tmp_path, how):
+    """np.load's tracebacks were `mmap length is greater than file size`, `EOFError`."""
+    from hil_bench.errors import RunError
+
+    run = tmp_path / "r"
+    assert cli("sim", "--duration", "0.5", "--out", str(run), cwd=tmp_path).returncode == 0
+    cut = {"empty": dict(size=0), "header cut": dict(size=100),
+           "not a .npy": dict(data=b"garbage " * 1000)}[how]
+    bad = _cut_copy(run, tmp_path / "bad", **cut)
+    res = cli("dashboard", str(bad), "--png", str(tmp_path / "x.png"), cwd=tmp_path,
+              env={**os.environ, "QT_QPA_PLATFORM": "offscreen"})
+    one_line(res, 1, f"{bad / 'arrays.npy'}: not a readable recording")
+    assert not (tmp_path / "x.png").exists()
+    with pytest.raises(RunError, match="arrays.npy: not a readable recording"):
+        load_arrays(bad)
+
+
+def test_an_arrays_file_cut_inside_its_rows_gives_the_rows_it_holds(tmp_path):
+    """Cut in the middle of row 31 of 50 (a copy that stopped): the 30 whole rows are read,
+    and the reader is told the file is short of what its header counts."""
+    from hil_bench.records import DTYPE, HEADER_LEN
+
+    run = tmp_path / "r"
+    assert cli("sim", "--duration", "0.5", "--out", str(run), cwd=tmp_path).returncode == 0
+    bad = _cut_copy(run, tmp_path / "bad", size=HEADER_LEN + 30 * DTYPE.itemsize + 7)
+    with pytest.warns(UserWarning, match="cut short: it holds 30 of the 50 rows"):
+        arr = load_arrays(bad)
+    assert list(arr["k"]) == list(range(30))
+    assert arr.tobytes() == load_arrays(run)[:30].tobytes()  # the same rows, to the bit
+    res = cli("dashboard", str(bad), "--png", str(tmp_path / "x.png"), cwd=tmp_path,
+              env={**os.environ, "QT_QPA_PLATFORM": "offscreen"})
+    assert res.returncode == 0, res.stderr
+    assert "30 samples" in res.stdout and "cut short: it holds 30 of the 50" in res.stderr
+
+
+def test_a_disk_filled_by_another_process_keeps_the_hil_run_s_recording(tmp_path):
+    """Another process takes the last byte while a HIL run records: the run stops with one
+    line, and its rerun recording is kept and reads back (it was deleted, and a file cut
+    inside its last message is one rerun refuses whole)."""
+    with small_fs(tmp_path / "disk", "8m") as disk:
+        out = disk / "r"
+        proc = subprocess.Popen([sys.executable, "-m", "hil_bench", "run", "--mode", "lockstep",
+                                 "--duration", "1000", "--quiet", "--out", str(out)],
+                                cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                text=True)
+        try:
+            wait_for_rows(out, 200, proc)
+            with contextlib.suppress(OSError), open(disk / "filler", "wb") as fh:
+                while True:  # until ENOSPC
+                    fh.write(b"\0" * 65536)
+                    fh.flush()
+            _, err = proc.communicate(timeout=120)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.communicate()
+        assert proc.returncode == 1, err
+        assert len(err.strip().splitlines()) == 1 and str(out) in err, err
+        s = json.loads((out / "summary.json").read_text())
+        assert s["error"] and not s["completed"] and len(load_arrays(out)) == s["steps"]
+        assert not (out / "recording.rrd.part").exists()
+        rows = count_rows(out / "recording.rrd")["/pitch/plant"] - 1  # less its static row
+        assert 200 <= rows <= s["steps"], (rows, s["steps"])
+        print(f"\nfilled by another process: {err.strip()}; {s['steps']} rows in the arrays, "
+              f"{rows} in the recording")
+
+
+def test_a_scenario_name_with_a_slash_gets_a_default_run_directory(tmp_path, root):
+    """A `name` key may hold a `/`, which made the default name a path into nowhere."""
+    (tmp_path / "s.toml").write_text('name = "left/right"\n'
+                                     + (root / "config/scenarios/push.toml").read_text())
+    res = cli("run", "--mode", "lockstep", "--duration", "0.3", "--quiet", "--scenario",
+              str(tmp_path / "s.toml"), cwd=tmp_path)
+    assert res.returncode == 0, res.stderr
+    (run,) = (tmp_path / "runs").iterdir()
+    assert run.name.endswith("-left_right-vmcu") and complete(run)["scenario"] == "left/right"
+
+
+def test_a_new_arrays_file_has_its_header_before_it_has_its_name(tmp_path):
+    """A reader of a live run (the dashboard, started before the run's first row) saw an
+    empty arrays.npy for a moment: `not a readable recording`. Every write of the header
+    now happens while the name is free, the first one at least."""
+    from hil_bench.records import ArrayRecorder, open_arrays
+
+    seen: list[bool] = []
+    real_pwrite = os.pwrite
+
+    def spy(fd, data, offset):  # type: ignore[no-untyped-def]
+        seen.append((tmp_path / "arrays.npy").exists())
+        return real_pwrite(fd, data, offset)
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(os, "pwrite", spy)
+        rec = ArrayRecorder(tmp_path / "arrays.npy")
+    assert seen == [False]  # the header was there before the name
+    arr, counted = open_arrays(tmp_path / "arrays.npy")
+    assert counted == len(arr) > 0
+    rec.close()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["arrays.npy"]

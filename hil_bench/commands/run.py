@@ -15,12 +15,14 @@ from hil_bench.commands.common import (
     exit_code,
     load,
     print_summary,
+    replay_command,
 )
 from hil_bench.errors import RunError, UserError
 from hil_bench.link.protocol import DEFAULT_BAUD, ErrorCode
 from hil_bench.records import write_json
 from hil_bench.rundir import Claimed, check_out_file, claim_run_dir, default_run_dir
 from hil_bench.runner.pacing import PACINGS
+from hil_bench.viz.rerun_log import LiveViewer, check_viewer  # rerun: imported when used
 
 
 def register(sub: Any) -> None:
@@ -47,6 +49,9 @@ def register(sub: Any) -> None:
     live.add_argument("--viewer", action="store_true", help="stream to the rerun viewer")
     live.add_argument("--serve", action="store_true",
                       help="serve rerun's web viewer on 127.0.0.1 and stream to it")
+    live.add_argument("--connect", nargs="?", const=LiveViewer.URL, metavar="URL",
+                      help="stream into a rerun viewer already running (default "
+                           f"{LiveViewer.URL}); --viewer and --serve refuse its ports")
     p.add_argument("--dashboard", action="store_true",
                    help="live pyqtgraph dashboard (a process of its own, reading the arrays)")
     p.add_argument("--quiet", action="store_true", help="no status line while running")
@@ -73,20 +78,23 @@ def cmd_run(args: argparse.Namespace) -> int:
                      args.foreign)  # before any work
     check_steps(cfg)
     check_outputs(args)
-    out = claim_run_dir(args.out, args.force) if args.out else default_run_dir(cfg.name, t.kind)
-    viewer = None
-    if args.viewer or args.serve:
-        from hil_bench.viz.rerun_log import LiveViewer
-
-        viewer = LiveViewer("serve" if args.serve else "spawn")
-        if viewer.web_url:
-            print(f"rerun web viewer: {viewer.web_url}")
+    viewer = _viewer(args)  # before the run directory: a busy port leaves nothing behind
     dashboard = None
-    if args.dashboard:
-        dashboard = subprocess.Popen([sys.executable, "-m", "hil_bench.viz.dashboard", str(out)])
     try:
+        out = (claim_run_dir(args.out, args.force) if args.out
+               else default_run_dir(cfg.name, t.kind))
+    except BaseException:
+        if viewer is not None:
+            viewer.stop()  # no run: no window left open for it
+        raise
+    if viewer is not None and viewer.web_url:
+        print(f"rerun web viewer: {viewer.web_url}")
+    try:
+        if args.dashboard:
+            dashboard = subprocess.Popen([sys.executable, "-m", "hil_bench.viz.dashboard",
+                                          str(out)])
         res = run_config(cfg, target=target, pacing=t.pacing, baud=t.baud, faults=t.faults,
-                         out=Claimed(out), live_url=viewer.url if viewer else None,
+                         out=Claimed(out), live_url=viewer.url if viewer else args.connect,
                          status_line=not args.quiet, elf=t.firmware.elf,
                          foreign=args.foreign)
     finally:
@@ -104,10 +112,20 @@ def cmd_run(args: argparse.Namespace) -> int:
           f"{_us(s['lateness_us']['p99'])}, control step "
           f"{s['fw_cycles']['p50']:,.0f} cycles")
     _mcu_error(s)
-    print(f"recording: {out}  (open it with: hil-bench replay {out})")
+    print(f"recording: {out}  (open it with: {replay_command(out)})")
     if args.json:
         write_json(args.json, s)
     return exit_code(s)
+
+
+def _viewer(args: argparse.Namespace) -> Any:
+    """The rerun viewer --viewer or --serve starts (a LiveViewer), or None; the one
+    --connect names must listen now."""
+    if args.connect is not None:
+        check_viewer(args.connect)
+    if not (args.viewer or args.serve):
+        return None
+    return LiveViewer("serve" if args.serve else "spawn")
 
 
 # What the MCU's last STATUS error means (docs/protocol.md); 3 (SENSOR timeout) is the
@@ -133,8 +151,6 @@ def _us(v: float | None) -> str:
 
 
 def cmd_replay(args: argparse.Namespace) -> int:
-    from hil_bench.viz.rerun_log import LiveViewer
-
     rrd = args.run_dir / "recording.rrd" if args.run_dir.is_dir() else args.run_dir
     if not rrd.exists():
         raise UserError(f"{rrd}: no rerun recording there")
