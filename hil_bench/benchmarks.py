@@ -157,7 +157,7 @@ def _profiled_run(run: RunConfig) -> tuple[Result, list[StepProfile], Path]:
     elf = firmware_for(run, DEFAULT_BAUD)
     with tempfile.TemporaryDirectory(prefix="hil-bench-profile-") as tmp:
         path = Path(tmp) / "profile.txt"
-        with VirtualMCU(elf, mode="lockstep", profile=path) as mcu:
+        with VirtualMCU(elf, pacing="lockstep", profile=path) as mcu:
             res = run_config(run, target=mcu.port, pacing="lockstep")
         return res, read_profile(path), elf
 

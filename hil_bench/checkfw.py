@@ -629,7 +629,7 @@ def _target(elf: Path | None, port: str | None, baud: int
             from hil_bench.vmcu import VirtualMCU
 
             # a UART at another rate than ``baud`` stops the virtual MCU with one line
-            mcu = stack.enter_context(VirtualMCU(elf, mode="realtime", baud=baud))
+            mcu = stack.enter_context(VirtualMCU(elf, pacing="realtime", baud=baud))
             transport = open_transport(mcu.port, baud)
             stack.callback(transport.close)
             # Reset once the port is open (as opening an Uno's port does), not on the open

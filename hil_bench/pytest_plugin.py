@@ -192,7 +192,7 @@ def hil_vmcu(request: pytest.FixtureRequest, hil_firmware: Path | None) -> Itera
 
     baud = request.config.getoption("--hil-baud")
     elf = hil_firmware or firmware_for(load_run("paper-delay2"), baud)
-    with VirtualMCU(elf, mode="lockstep", baud=baud) as mcu:  # its UART at --hil-baud
+    with VirtualMCU(elf, pacing="lockstep", baud=baud) as mcu:  # its UART at --hil-baud
         transport = open_transport(mcu.port, baud)
         try:
             yield HilVmcu(mcu, ExpectLink(Link(transport)))

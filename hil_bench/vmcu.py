@@ -29,10 +29,10 @@ from hil_bench.boards import BOARDS, F_CPU, MCU, USART_TOLERANCE
 from hil_bench.build import VMCU_BIN, build_sim
 from hil_bench.errors import RunError, UserError
 from hil_bench.paths import FIRMWARE_DIR, SIM_DIR, rel
+from hil_bench.runner.pacing import PACINGS
 from hil_bench.runner.stop import SIGNALS as STOP_SIGNALS
 
 DEFAULT_ELF = FIRMWARE_DIR / "build" / "avr" / "hil_fw.elf"
-MODES = ("lockstep", "realtime")
 
 # Exit status of hil-vmcu (sim/hil_vmcu.c); EXIT_SIGNAL + n: stopped by signal n.
 EXIT_STOPPED, EXIT_RUNTIME, EXIT_USAGE, EXIT_CRASHED, EXIT_HALTED = 0, 1, 2, 3, 4
@@ -139,9 +139,10 @@ def _check_elf(elf: Path) -> None:
 class VirtualMCU:
     """hil-vmcu as a context manager: ``with VirtualMCU(elf) as mcu: open(mcu.port) ...``.
 
-    ``mode`` is "lockstep" or "realtime"; None means lockstep for an ELF and realtime for a
-    bootloader (bootloaders time out on the MCU's clock). ``bootloader`` is a board name
-    (uno, nano, nano-old) or a HEX path; without ``elf`` the application flash is empty.
+    ``pacing`` (hil-vmcu's ``--mode``) is "lockstep" or "realtime"; None means lockstep for
+    an ELF and realtime for a bootloader (bootloaders time out on the MCU's clock).
+    ``bootloader`` is a board name (uno, nano, nano-old) or a HEX path; without ``elf`` the
+    application flash is empty.
     ``link`` is the symlink to the pty (a temporary path if None); ``port`` gives it.
     ``gdb_port`` starts simavr's GDB server, on 127.0.0.1 unless ``gdb_host`` names another
     address (it has no authentication).
@@ -164,7 +165,7 @@ class VirtualMCU:
         elf: str | os.PathLike[str] | None = None,
         bootloader: str | os.PathLike[str] | None = None,
         link: str | os.PathLike[str] | None = None,
-        mode: str | None = None,
+        pacing: str | None = None,
         vcd: str | os.PathLike[str] | None = None,
         gdb_port: int | None = None,
         *,
@@ -181,8 +182,8 @@ class VirtualMCU:
         echo_stderr: bool = False,
         start_timeout: float = 10.0,
     ) -> None:
-        if mode is not None and mode not in MODES:
-            raise UserError(f"unknown mode {mode!r} (realtime or lockstep)")
+        if pacing is not None and pacing not in PACINGS:
+            raise UserError(f"unknown pacing {pacing!r} (realtime or lockstep)")
         if step_ms is not None and not (math.isfinite(step_ms) and step_ms >= 0):
             # 0 is meaningful: every burst of input at once (docs/vmcu.md)
             raise UserError(f"--step-ms {step_ms:g}: must be a number of milliseconds >= 0")
@@ -190,7 +191,7 @@ class VirtualMCU:
         if self.elf is None and bootloader is None:
             self.elf = DEFAULT_ELF
         self.bootloader = bootloader
-        self.mode = mode
+        self.pacing = pacing
         self.vcd = Path(vcd) if vcd is not None else None
         self.gdb_port = gdb_port
         self.gdb_host = gdb_host
@@ -252,8 +253,8 @@ class VirtualMCU:
             args += ["--bootloader", str(resolve_bootloader(self.bootloader))]
             if self.elf is None:
                 args += ["--mcu", self.mcu, "--freq", str(self.freq)]
-        if self.mode is not None:
-            args += ["--mode", self.mode]
+        if self.pacing is not None:
+            args += ["--mode", self.pacing]
         if self.step_ms is not None:
             args += ["--step-ms", f"{self.step_ms:g}"]
         if self.baud is not None:

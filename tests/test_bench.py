@@ -140,7 +140,7 @@ def test_handshake_mismatch_is_a_one_line_error(tmp_path, root, run_cli):
                             "SCENARIO=paper-nodelay", f"AVR_BUILD={tmp_path}"],
                            capture_output=True, text=True)
     assert build.returncode == 0, build.stderr
-    with VirtualMCU(tmp_path / "hil_fw.elf", mode="lockstep") as mcu:
+    with VirtualMCU(tmp_path / "hil_fw.elf", pacing="lockstep") as mcu:
         res = run_cli("run", "--port", mcu.port, "--scenario", "paper-delay2", "--mode",
                       "lockstep", "--duration", "1", "--out", str(tmp_path / "run"))
     assert res.returncode == 2, res.stderr

@@ -124,7 +124,7 @@ def test_our_firmware_on_a_port_passes_as_a_board_would(run_cli, own_elf):
     """--port: the same firmware in a virtual MCU the test starts, opened as a board that
     does not reset when its port opens: its boot HELLO went unheard, a SKIP that says so;
     every other check passes."""
-    with VirtualMCU(own_elf, mode="realtime") as mcu:
+    with VirtualMCU(own_elf, pacing="realtime") as mcu:
         res = run_cli("check-fw", "--port", mcu.port, timeout=180)
     print("\n" + res.stdout)
     assert res.returncode == 0, res.stdout + res.stderr

@@ -94,7 +94,7 @@ def sensor_msg(k: int, f) -> Sensor:
 
 def test_hello_after_boot_names_version_params_and_mode(firmware):
     run = load_run("paper-delay2")
-    with VirtualMCU(firmware, mode="lockstep") as mcu:
+    with VirtualMCU(firmware, pacing="lockstep") as mcu:
         link = Link(open_transport(mcu.port, BAUD))
         hello = link.hello()
     assert hello.version == PROTOCOL_VERSION
@@ -108,7 +108,7 @@ def test_closed_loop_lockstep_round_trips_keep_the_vehicle_up(firmware):
     run = load_run("paper-delay2", duration_s=3.0)
     plant = Plant(run)
     cycles = []
-    with VirtualMCU(firmware, mode="lockstep") as mcu:
+    with VirtualMCU(firmware, pacing="lockstep") as mcu:
         link = Link(open_transport(mcu.port, BAUD))
         link.hello()
         for k in range(run.steps):
@@ -145,7 +145,7 @@ def test_cycle_profile_times_every_stage_of_the_real_control_step(firmware):
     cycles = []
     with tempfile.TemporaryDirectory(prefix="hil-test-profile-") as tmp:
         path = Path(tmp) / "profile.txt"
-        with VirtualMCU(firmware, mode="lockstep", profile=path) as mcu:
+        with VirtualMCU(firmware, pacing="lockstep", profile=path) as mcu:
             link = Link(open_transport(mcu.port, BAUD))
             try:
                 link.hello()
@@ -202,7 +202,7 @@ def test_firmware_duties_equal_the_host_build_on_a_recorded_sequence(firmware):
     run = load_run("paper-delay2", duration_s=5.0)
     rec = run_config(run).arrays
     duty_diff, pitch_diff = [], []
-    with VirtualMCU(firmware, mode="lockstep") as mcu:
+    with VirtualMCU(firmware, pacing="lockstep") as mcu:
         link = Link(open_transport(mcu.port, BAUD))
         link.hello()
         for r in rec:
@@ -221,7 +221,7 @@ def test_firmware_duties_equal_the_host_build_on_a_recorded_sequence(firmware):
 def test_garbage_and_corrupt_frames_are_counted_and_valid_frames_still_answered(firmware):
     plant = Plant(load_run("paper-delay2", duration_s=1.0))
     rng = np.random.default_rng(3)
-    with VirtualMCU(firmware, mode="lockstep") as mcu:
+    with VirtualMCU(firmware, pacing="lockstep") as mcu:
         port = open_transport(mcu.port, BAUD)
         link = Link(port)
         link.hello()
@@ -249,7 +249,7 @@ def test_failsafe_engages_within_50_ms_and_control_resumes(firmware):
     """Real time: frames at 100 Hz, then none for 200 ms, then again. The times are the MCU's
     own (STATUS uptime), so a stall of the test machine does not change them."""
     plant = Plant(load_run("paper-delay2", duration_s=5.0))
-    with VirtualMCU(firmware, mode="realtime") as mcu:
+    with VirtualMCU(firmware, pacing="realtime") as mcu:
         link = Link(open_transport(mcu.port, BAUD))
         link.hello()
 
@@ -307,7 +307,7 @@ def test_a_duplicated_sensor_frame_is_answered_again_without_a_second_step(firmw
     the firmware answers the repeated SENSOR with the very same ACTUATE bytes."""
     run = load_run("paper-delay2", duration_s=1.0)
     rec = run_config(run).arrays
-    with VirtualMCU(firmware, mode="lockstep") as mcu:
+    with VirtualMCU(firmware, pacing="lockstep") as mcu:
         port = open_transport(mcu.port, BAUD)
         link = Link(port)
         link.hello()

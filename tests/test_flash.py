@@ -119,7 +119,7 @@ def test_avrdude_failing_shows_its_last_line(fw: Path, tmp_path: Path) -> None:
 @needs_avrdude
 def test_avrdude_failing_without_a_bootloader(fw: Path) -> None:
     # the plain echo firmware answers avrdude with its own bytes: never in sync
-    with VirtualMCU(fw / "echo.elf", mode="realtime") as mcu, pytest.raises(RunError) as e:
+    with VirtualMCU(fw / "echo.elf", pacing="realtime") as mcu, pytest.raises(RunError) as e:
         flash.flash("uno", mcu.port, fw / "echo.hex")
     print(f"\n{e.value}")
     assert "avrdude failed" in str(e.value)

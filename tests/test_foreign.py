@@ -93,7 +93,7 @@ def test_the_api_goes_through_the_same_notion(tmp_path, our_elf):
 def test_our_firmware_on_a_port_is_checked_and_the_errors_say_what_to_do(tmp_path, our_elf):
     """Ours (the default on a port): the controller mode first, naming --controller, then
     the parameter hash, saying how to get matching firmware; --foreign runs it as it is."""
-    with VirtualMCU(our_elf, mode="lockstep") as mcu:
+    with VirtualMCU(our_elf, pacing="lockstep") as mcu:
         kw = {"target": mcu.port, "pacing": "lockstep", "duration": 0.3, "rerun": False}
         with pytest.raises(UserError) as e:
             hil_bench.run("paper-delay2", controller="mpc", out=tmp_path / "a", **kw)
@@ -116,7 +116,7 @@ def test_our_firmware_on_a_port_is_checked_and_the_errors_say_what_to_do(tmp_pat
                                                   ("realtime", "lockstep")])
 def test_a_virtual_mcu_in_the_other_pacing_is_refused(tmp_path, our_elf, mcu_mode,
                                                       run_pacing):
-    with VirtualMCU(our_elf, mode=mcu_mode) as mcu:
+    with VirtualMCU(our_elf, pacing=mcu_mode) as mcu:
         with pytest.raises(UserError) as e:
             hil_bench.run("paper-delay2", target=mcu.port, pacing=run_pacing, duration=0.3,
                           rerun=False, out=tmp_path / "run")

@@ -57,7 +57,7 @@ class Wire:
 @pytest.fixture
 def wire(foreign_elf: Path, request: pytest.FixtureRequest):
     mode = getattr(request, "param", "lockstep")
-    with VirtualMCU(foreign_elf, mode=mode, reset_on_open=True) as mcu:  # HELLO at boot
+    with VirtualMCU(foreign_elf, pacing=mode, reset_on_open=True) as mcu:  # HELLO at boot
         w = Wire(str(mcu.port))
         try:
             yield w

@@ -221,7 +221,7 @@ def test_random_bytes_at_line_rate_then_valid_frames(tmp_path, root):
     subprocess.run(["make", "-s", "-C", str(root / "firmware"), "avr"], check=True)
     rng = np.random.default_rng(11)
     garbage = bytearray()
-    with VirtualMCU(ELF, mode="realtime") as mcu:
+    with VirtualMCU(ELF, pacing="realtime") as mcu:
         port = open_transport(mcu.port, 500_000)
         link = Link(port)
         link.hello()

@@ -36,7 +36,7 @@ def fw(testfw: Path) -> Path:
 @pytest.mark.parametrize("mode", ["lockstep", "realtime"])
 def test_echo_roundtrip(fw: Path, mode: str) -> None:
     rng = random.Random(4)
-    with VirtualMCU(fw / "echo.elf", mode=mode) as mcu, open_port(mcu.port) as ser:
+    with VirtualMCU(fw / "echo.elf", pacing=mode) as mcu, open_port(mcu.port) as ser:
         assert os.path.realpath(mcu.port) == mcu.pty
         times = []
         for _ in range(40):
@@ -69,7 +69,7 @@ def test_lockstep_is_faster_than_realtime(fw: Path) -> None:
     reports = {}
     for mode in ("realtime", "lockstep"):
         for busy in (True, False):
-            with VirtualMCU(fw / "ticks.elf", mode=mode) as mcu:
+            with VirtualMCU(fw / "ticks.elf", pacing=mode) as mcu:
                 rate, seen = _tick_rate(mcu, busy)
             rates[mode, busy] = rate
             reports[mode, busy] = mcu.report
@@ -95,14 +95,14 @@ def test_lockstep_is_faster_than_realtime(fw: Path) -> None:
 
 def test_lockstep_time_stands_still_between_frames(fw: Path) -> None:
     """A 50 ms failsafe would not fire while the host takes its time between frames."""
-    with VirtualMCU(fw / "ticks.elf", mode="lockstep") as mcu, open_port(mcu.port) as ser:
+    with VirtualMCU(fw / "ticks.elf", pacing="lockstep") as mcu, open_port(mcu.port) as ser:
         ticks(ser)  # the first query may still fall into the boot's own step on a busy host
         time.sleep(0.1)
         a = ticks(ser)
         time.sleep(0.3)
         b = ticks(ser)
     assert b - a == 10  # one step, not the 300 ms the host waited
-    with VirtualMCU(fw / "ticks.elf", mode="realtime") as mcu, open_port(mcu.port) as ser:
+    with VirtualMCU(fw / "ticks.elf", pacing="realtime") as mcu, open_port(mcu.port) as ser:
         a = ticks(ser)
         time.sleep(0.3)
         b = ticks(ser)
@@ -112,7 +112,7 @@ def test_lockstep_time_stands_still_between_frames(fw: Path) -> None:
 
 def test_step_zero_delivers_at_once(fw: Path) -> None:
     with (
-        VirtualMCU(fw / "ticks.elf", mode="lockstep", step_ms=0) as mcu,
+        VirtualMCU(fw / "ticks.elf", pacing="lockstep", step_ms=0) as mcu,
         open_port(mcu.port) as ser,
     ):
         seen = [ticks(ser) for _ in range(20)]
@@ -180,7 +180,7 @@ def test_elf_without_mmcu_uses_the_board(fw: Path) -> None:
 
 
 def test_sigterm_exits_cleanly_with_the_report(fw: Path) -> None:
-    mcu = VirtualMCU(fw / "ticks.elf", mode="realtime").start()
+    mcu = VirtualMCU(fw / "ticks.elf", pacing="realtime").start()
     with open_port(mcu.port) as ser:  # 0.15 s of its own time: over 0.1 s of cycles and wall
         wait_for(lambda: ticks(ser) >= 150, "150 ticks of the firmware")
     rep = mcu.stop()
@@ -337,7 +337,7 @@ def test_realtime_reports_falling_behind_at_once(fw: Path) -> None:
     """Stopped for 30 ms (SIGSTOP, as a busy machine does to it), the realtime virtual MCU
     says it fell behind as soon as it has caught up, with the wall times (the bench's
     perf_counter clock), not only past 250 ms: a late reply can be laid at its door."""
-    with VirtualMCU(fw / "ticks.elf", mode="realtime") as mcu, open_port(mcu.port) as ser:
+    with VirtualMCU(fw / "ticks.elf", pacing="realtime") as mcu, open_port(mcu.port) as ser:
         assert roundtrip(ser, b"a") == b"a"
         t0 = time.perf_counter()
         os.kill(mcu.pid, signal.SIGSTOP)

@@ -17,7 +17,8 @@ from hil_bench.errors import UserError
 from hil_bench.link.protocol import DEFAULT_BAUD
 from hil_bench.paths import rel
 from hil_bench.runner import stop
-from hil_bench.vmcu import DEFAULT_ELF, MODES, VirtualMCU
+from hil_bench.runner.pacing import PACINGS
+from hil_bench.vmcu import DEFAULT_ELF, VirtualMCU
 
 DEFAULT_LINK = Path("/tmp/hil-bench-vmcu")
 
@@ -40,7 +41,7 @@ def register(sub: Any) -> None:
                    help=f"symlink to the pty (default {DEFAULT_LINK})")
     p.add_argument(
         "--mode",
-        choices=MODES,
+        choices=PACINGS,
         help="lockstep (fast, for CI) or realtime; default lockstep, realtime with --bootloader",
     )
     p.add_argument("--baud", type=int,
@@ -73,7 +74,7 @@ def cmd_vmcu(args: argparse.Namespace) -> int:
         elf=args.elf,
         bootloader=args.bootloader,
         link=args.link,
-        mode=args.mode,
+        pacing=args.mode,
         vcd=args.vcd,
         gdb_port=args.gdb,
         gdb_host=args.gdb_host,

@@ -130,7 +130,7 @@ def open_endpoint(run: RunConfig, t: Target, stack: contextlib.ExitStack,
     # lockstep: each SENSOR advances the MCU's clock by one period, as the plant's
     step_ms = 1e3 / run.vehicle.sampling.rate_hz if t.pacing == "lockstep" else None
     # baud: a firmware whose UART runs at another rate than the link's is refused
-    mcu = stack.enter_context(VirtualMCU(elf, mode=t.pacing, step_ms=step_ms, baud=t.baud))
+    mcu = stack.enter_context(VirtualMCU(elf, pacing=t.pacing, step_ms=step_ms, baud=t.baud))
     ep = _serial_endpoint(run, t, mcu.port, params, mcu.check, stack, wrap)
     ep.vmcu_behind = mcu.behind_ms  # a late reply may be the emulator's, not the firmware's
     return Opened(ep, {"elf": str(elf), **t.firmware.block(file=elf)}, mcu)
