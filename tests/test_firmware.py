@@ -245,6 +245,25 @@ def test_garbage_and_corrupt_frames_are_counted_and_valid_frames_still_answered(
     assert status.frames_ok == 40 + 2  # the SENSORs, HELLO_REQ and STATUS_REQ
 
 
+def test_stop_is_answered_by_its_own_status_with_a_failsafe_status_unread(firmware):
+    """Real time: the firmware's failsafe STATUS (50 ms after the last SENSOR, unsolicited)
+    may wait unread when the run sends STOP; STOP's answer is the STATUS that counts the
+    STOP frame, not that one (the summary's MCU counters missed the STOP)."""
+    from hil_bench.runner.endpoints import _stop_mcu
+
+    plant = Plant(load_run("paper-delay2"))
+    with VirtualMCU(firmware, pacing="realtime") as mcu:
+        transport = open_transport(mcu.port, BAUD)
+        link = Link(transport)
+        link.hello()
+        link.send(sensor_msg(0, plant.sense()))
+        assert link.recv_type(Actuate, 1.0) is not None
+        wait_for(lambda: transport.in_waiting > 0, "the failsafe's STATUS", timeout=30)
+        status = _stop_mcu(link)
+    assert status is not None and status.flags & Flag.FAILSAFE
+    assert status.frames_ok == 3  # HELLO_REQ, SENSOR and STOP (the failsafe's: 2)
+
+
 def test_failsafe_engages_within_50_ms_and_control_resumes(firmware):
     """Real time: frames at 100 Hz, then none for 200 ms, then again. The times are the MCU's
     own (STATUS uptime), so a stall of the test machine does not change them."""

@@ -355,6 +355,11 @@ def _actuate_columns(a: Actuate, rtt_ms: float) -> dict[str, Any]:
 def _stop_mcu(link: Link) -> Status | None:
     """STOP: the MCU zeroes its duty now; its STATUS answer closes the run's report. After
     a second stop signal, one STOP and no waiting for its answer."""
+    try:  # what came before STOP (the failsafe's own STATUS, 50 ms after the last
+        while link.recv(0.0) is not None:  # SENSOR) must not pass for STOP's answer
+            pass
+    except OSError:
+        return None
     for _ in range(3):  # a lost frame or a stalled machine: ask again
         try:
             link.send(Stop())
