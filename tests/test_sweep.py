@@ -44,9 +44,23 @@ def write_spec(tmp_path: Path, duration: float = 2.0, name: str = "small") -> Pa
     return spec
 
 
-def sweep(*args: str, cwd: Path, timeout: float = 300) -> subprocess.CompletedProcess:
+def sweep(*args: str, cwd: Path, timeout: float = 300,
+          env: dict[str, str] | None = None) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "hil_bench", "sweep", *args], cwd=cwd,
-                          capture_output=True, text=True, timeout=timeout)
+                          capture_output=True, text=True, timeout=timeout, env=env)
+
+
+def test_a_local_sweep_leaves_no_dask_scratch_space_behind(tmp_path):
+    """The local cluster's workers keep their scratch space (and Dask's lock files) in a
+    directory of the sweep's own, gone with it; it was dask-scratch-space in the TMPDIR."""
+    tmp = tmp_path / "tmp"
+    tmp.mkdir()
+    spec = tmp_path / "s.toml"
+    spec.write_text(SPEC.format(duration=0.5).replace("seeds = 2", "seeds = 1"))
+    res = sweep(str(spec), "--workers", "1", "--out", str(tmp_path / "out"), cwd=tmp_path,
+                env={**os.environ, "TMPDIR": str(tmp)})
+    assert res.returncode == 0, res.stderr
+    assert list(tmp.iterdir()) == []
 
 
 def rows_in(d: Path) -> int:
@@ -120,7 +134,8 @@ def scheduler(tmp_path: Path) -> Iterator[str]:
 def start_worker(address: str, cwd: Path) -> subprocess.Popen:
     """A real ``dask worker`` (its nanny in this process, the worker a child of it)."""
     return subprocess.Popen([sys.executable, "-m", "distributed.cli.dask_worker", address,
-                             "--nworkers", "1", "--nthreads", "1", "--no-dashboard"],
+                             "--nworkers", "1", "--nthreads", "1", "--no-dashboard",
+                             "--local-directory", str(cwd)],
                             cwd=cwd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
 
 

@@ -11,6 +11,7 @@ import contextlib
 import logging
 import os
 import sys
+import tempfile
 import time
 from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
@@ -80,7 +81,12 @@ def dask_client(workers: int | None, scheduler: str | None) -> Iterator[Any]:
             with _scheduler_client(check_address(scheduler)) as client:
                 yield client
         else:
-            with _local_client(check_workers(workers)) as client:
+            n = check_workers(workers)
+            # the workers' scratch space (and its lock files) in a directory of the sweep's
+            # own, removed with the cluster, not dask-scratch-space left in /tmp
+            with tempfile.TemporaryDirectory(prefix="hil-bench-dask-") as scratch, \
+                    dask.config.set({"temporary-directory": scratch}), \
+                    _local_client(n) as client:
                 yield client
 
 
