@@ -303,10 +303,13 @@ def test_serve_s_servers_die_with_a_killed_run_and_a_busy_port_is_refused(tmp_pa
 
     ports = (LiveViewer.GRPC_PORT, LiveViewer.WEB_PORT)
     assert not any(_listening(p) for p in ports), "a rerun viewer is already running here"
+    tmp = tmp_path / "tmp"  # what the killed run cannot clean up (its virtual MCU's link)
+    tmp.mkdir()
     proc = subprocess.Popen([sys.executable, "-m", "hil_bench", "run", "--serve", "--mode",
                              "lockstep", "--duration", "600", "--quiet", "--out",
                              str(tmp_path / "first")], cwd=root, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
+                            stderr=subprocess.PIPE, text=True,
+                            env={**os.environ, "TMPDIR": str(tmp)})
     servers: list[int] = []
     try:
         wait_for(lambda: all(_listening(p) for p in ports), "the run's rerun servers", proc=proc)
