@@ -122,7 +122,8 @@ def scheduler(tmp_path: Path) -> Iterator[str]:
     proc = subprocess.Popen([sys.executable, "-m", "distributed.cli.dask_scheduler",
                              "--host", "127.0.0.1", "--port", "0", "--no-dashboard",
                              "--scheduler-file", str(sched_file)], cwd=tmp_path,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            env={**os.environ, "DASK_TEMPORARY_DIRECTORY": str(tmp_path)})
     try:
         wait_for(sched_file.exists, "the scheduler's file", 60)
         wait_for(lambda: sched_file.read_text().strip(), "the scheduler's address", 10)
