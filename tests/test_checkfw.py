@@ -93,15 +93,22 @@ def junit(path: Path) -> ET.Element:
     return root
 
 
-def test_our_firmware_passes_every_check(run_cli, own_elf, tmp_path):
-    report = tmp_path / "check-fw.xml"
-    res = run_cli("check-fw", str(own_elf), "--junit", str(report), timeout=180)
+def passed_every_check(res: subprocess.CompletedProcess) -> dict[str, tuple[str, str]]:
+    """check-fw's lines, once every check is known to have passed (or been skipped for the
+    loaded host's reasons); exit 0."""
     print("\n" + res.stdout)
     assert res.returncode == 0, res.stdout + res.stderr
     got = lines(res.stdout)
     assert list(got) == CHECKS
     for name, (outcome, detail) in got.items():
         assert outcome == "PASS" or loaded_host_skip(name, outcome, detail), (name, detail)
+    return got
+
+
+def test_our_firmware_passes_every_check(run_cli, own_elf, tmp_path):
+    report = tmp_path / "check-fw.xml"
+    res = run_cli("check-fw", str(own_elf), "--junit", str(report), timeout=180)
+    got = passed_every_check(res)
     assert res.stdout.splitlines()[-1].startswith(f"check-fw: {len(CHECKS)} passed, 0 failed")
     root = junit(report)
     assert root.get("tests") == str(len(CHECKS)) and root.get("failures") == "0"
@@ -111,13 +118,8 @@ def test_our_firmware_passes_every_check(run_cli, own_elf, tmp_path):
 def test_a_foreign_firmware_passes_every_check(run_cli, foreign_elf):
     """tests/foreign_fw, a PD balancer written from docs/protocol.md alone: check-fw judges
     it by the protocol, not by our parameters."""
-    res = run_cli("check-fw", str(foreign_elf), timeout=180)
-    print("\n" + res.stdout)
-    assert res.returncode == 0, res.stdout + res.stderr
-    got = lines(res.stdout)
-    assert list(got) == CHECKS
-    for name, (outcome, detail) in got.items():
-        assert outcome == "PASS" or loaded_host_skip(name, outcome, detail), (name, detail)
+    got = passed_every_check(run_cli("check-fw", str(foreign_elf), timeout=180))
+    assert "param hash 0x00000000" in got["hello-request"][1]  # its own: not ours faked
 
 
 def test_our_firmware_on_a_port_passes_as_a_board_would(run_cli, own_elf):
