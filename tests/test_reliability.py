@@ -272,7 +272,7 @@ def test_serve_listens_on_loopback_only(tmp_path, root):
     from hil_bench.viz.rerun_log import LiveViewer
 
     proc = subprocess.Popen([sys.executable, "-m", "hil_bench", "run", "--serve", "--mode",
-                             "lockstep", "--duration", "20", "--quiet", "--out",
+                             "lockstep", "--duration", "600", "--quiet", "--out",  # until ^C
                              str(tmp_path / "run")], cwd=root, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
     try:
