@@ -279,11 +279,12 @@ def test_serve_listens_on_loopback_only(tmp_path, root):
         seen = wait_for(lambda: _listening(LiveViewer.GRPC_PORT)
                         | _listening(LiveViewer.WEB_PORT), "the rerun servers to listen",
                         proc=proc)
+        wait_for_rows(tmp_path / "run", 1, proc)  # the Ctrl-C comes once the run has begun
     finally:
         proc.send_signal(signal.SIGINT)
-        proc.communicate(timeout=60)
+        out, err = proc.communicate(timeout=60)
     assert seen == {"0100007F"}, seen  # 127.0.0.1, nothing on 0.0.0.0 or other interfaces
-    assert proc.returncode == 130
+    assert proc.returncode == 130, out + err
     wait_for(lambda: not (_listening(LiveViewer.GRPC_PORT) or _listening(LiveViewer.WEB_PORT)),
              "the web server the run started to be gone with it")
 
