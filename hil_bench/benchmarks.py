@@ -248,6 +248,7 @@ def _realtime_run(run: RunConfig, baud: int, rerun: bool = False,
 def _timing(s: dict[str, Any]) -> dict[str, Any]:
     keys = ("deadline_misses", "steps", "fell", "rtt_ms", "rtt_limit_ms", "lateness_us",
             "logging_share", "cpu_s", "wall_s", "fw_cycles", "completed", "error",
+            "skipped_periods", "host_stages_us",  # the bench's own time, by stage
             "vmcu")  # its exit report: how often it fell behind real time
     return {**{k: s.get(k) for k in keys}, "f_cpu": (s.get("firmware") or {}).get("f_cpu")}
 

@@ -16,11 +16,13 @@ import time
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 
 from hil_bench.api import run_config
 from hil_bench.config import load_run
 from hil_bench.link import FaultConfig
+from hil_bench.runner.stages import STAGES
 
 CAUSES = ("mcu", "host", "vmcu", "link")
 
@@ -76,6 +78,39 @@ def test_a_stalled_bench_is_host_late() -> None:
     assert held["t"].stalls >= 3
     assert late["host"] >= held["t"].stalls  # each stall: its own sample at least
     assert late["mcu"] == 0  # the paper's step fits 10 ms by far
+
+
+def test_a_stall_longer_than_periods_skips_them() -> None:
+    """A 50 ms stall of the bench at 100 Hz: the periods that end while it stalls are
+    skipped (no SENSOR, the held command, the plant on in wall-clock time), counted, and
+    laid at the host's door; the steps after it start within their period again, with no
+    catch-up burst (each step of today's bench lagged the stall for many periods)."""
+    held: dict[str, _Stall] = {}
+
+    def wrap(t: Any) -> _Stall:
+        held["t"] = _Stall(t, every=80, stall_s=0.05)
+        return held["t"]
+
+    res = run_config(load_run("paper-delay2", duration_s=3.0), target="vmcu", rerun=False,
+                     wrap_transport=wrap)
+    s, arr = res.summary, res.arrays
+    late = _late(s)
+    stalls = held["t"].stalls
+    assert stalls >= 3 and len(arr) == s["steps"] == 300  # every period has its row
+    assert s["skipped_periods"] >= 3 * stalls  # 50 ms: its own sample, then >= 3 passed
+    assert late["host"] >= s["skipped_periods"] + stalls
+    skipped = arr["lateness_us"] >= 1e4
+    assert np.count_nonzero(skipped) == s["skipped_periods"]
+    assert np.all(arr["missed"][skipped] == 1)
+    assert np.all(np.isnan(arr["rtt_ms"][skipped]))
+    # one SENSOR per step that was not skipped (the handshake's and STOP's frames aside)
+    sensors = s["steps"] - s["skipped_periods"]
+    assert held["t"].writes >= sensors and held["t"].writes <= sensors + 8, held["t"].writes
+    # where the steps' time went: every stage measured; the stall is in the SENSOR's write
+    stages = s["host_stages_us"]
+    assert list(stages) == list(STAGES)
+    assert all(0 <= v["p50"] <= v["p99"] <= v["max"] for v in stages.values()), stages
+    assert stages["write"]["max"] >= 5e4 > stages["write"]["p50"]
 
 
 def test_delayed_frames_are_link_late(tmp_path: Path) -> None:

@@ -22,7 +22,7 @@ from hil_bench.link.protocol import (
     encode_frame,
 )
 from hil_bench.link.stats import LinkStats, RttTracker, SeqTracker
-from hil_bench.link.transport import Transport, read_available
+from hil_bench.link.transport import Transport, raw_fd, read_available, write_fd
 
 
 class Link:
@@ -49,6 +49,8 @@ class Link:
         self.last_answer: tuple[float, float] | None = None  # (arrival, RTT) of the newest
         self._last_wire = b""
         self.sent_at = 0.0  # when the last send() began (this link's clock)
+        self.write_s = 0.0  # how long the last send()'s write took [s]
+        self.decode_s = 0.0  # time spent decoding received bytes, all told [s]
         self._tx_seq = 0
         self._frames_sent = 0
         self._frames_resent = 0
@@ -66,6 +68,7 @@ class Link:
         if isinstance(msg, Sensor):
             self.rtt.sent(seq, self.sent_at)
         self._write(data)
+        self.write_s = self.clock() - self.sent_at
         self._last_wire = data
         return seq
 
@@ -75,7 +78,11 @@ class Link:
         self._frames_resent += 1
 
     def _write(self, data: bytes) -> None:
-        self.transport.write(data)
+        fd = raw_fd(self.transport)
+        if fd is not None:
+            write_fd(fd, data)
+        else:
+            self.transport.write(data)
         self._frames_sent += 1
         self._bytes_sent += len(data)
 
@@ -124,6 +131,7 @@ class Link:
                         self._rtt_of.clear()
                     self._rtt_of[ev.msg.echo_seq] = rtt
             self._pending.append(ev)
+        self.decode_s += self.clock() - now
 
     # -- the answer to a SENSOR --
 

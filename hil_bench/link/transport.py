@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import Protocol, runtime_checkable
 
 import serial
+from serial import serialposix
 
 from hil_bench.errors import UserError
 from hil_bench.link.protocol import DEFAULT_BAUD
@@ -97,11 +98,53 @@ def _fileno(t: object) -> int | None:
     return fd if isinstance(fd, int) and fd >= 0 else None
 
 
+def raw_fd(t: object) -> int | None:
+    """The descriptor of a plain POSIX pyserial port (a device or a pty), or None.
+
+    The link reads and writes it directly: pyserial's write adds a select() and a Timeout
+    object to every call, its read a loop of them, which costs a few microseconds each on
+    the 1 kHz path (docs/bench.md). The port stays open through pyserial (its settings, its
+    lock, its close)."""
+    if not isinstance(t, serialposix.Serial):
+        return None
+    return _fileno(t)
+
+
+def write_fd(fd: int, data: bytes | bytearray | memoryview) -> None:
+    """All of data to a non-blocking descriptor, waiting for room if the driver is full."""
+    view = memoryview(data)
+    while view:
+        try:
+            n = os.write(fd, view)
+        except BlockingIOError:
+            select.select([], [fd], [])
+            continue
+        view = view[n:]
+
+
+def read_fd(fd: int, timeout: float) -> bytes:
+    """Wait at most timeout [s] for bytes on fd; all there are, or b"" if none came.
+    A descriptor that is readable but gives nothing is a port gone (pyserial's check)."""
+    if not select.select([fd], [], [], max(0.0, timeout))[0]:
+        return b""
+    try:
+        data = os.read(fd, 4096)
+    except BlockingIOError:
+        return b""
+    if not data:
+        raise serial.SerialException("device reports readiness to read but returned no data "
+                                     "(device disconnected or multiple access on port?)")
+    return data
+
+
 def read_available(t: Transport, timeout: float) -> bytes:
     """Wait at most timeout [s] for the first byte; return all bytes there are (or b"")."""
     own = getattr(t, "read_available", None)
     if own is not None:
         return own(timeout)
+    fd = raw_fd(t)
+    if fd is not None:
+        return read_fd(fd, timeout)
     n = t.in_waiting
     if n:
         return t.read(n)

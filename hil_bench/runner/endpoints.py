@@ -59,6 +59,10 @@ class Endpoint(Protocol):
     def submit(self, k: int, frame: SensorFrame) -> float: ...
     def collect(self, k: int, reply_by: float | None) -> dict[str, Any] | None: ...
     def held(self) -> dict[str, Any]: ...
+    # a period that passed before the bench could start it: what acts, the miss noted
+    def skip(self, k: int, due: float) -> dict[str, Any]: ...
+    # the last step's write and decoding time [s] (None: no link), for runner.stages
+    def io_times(self) -> tuple[float, float] | None: ...
     def check_alive(self) -> None: ...  # raises RunError when the MCU is known to be gone
     def firmware_info(self) -> dict[str, Any]: ...  # firmware.json
     def start_link_event(self, index: int, faults: FaultConfig) -> None: ...
@@ -99,6 +103,12 @@ class CoreEndpoint:
 
     def held(self) -> dict[str, Any]:
         raise AssertionError("the core always answers")
+
+    def skip(self, k: int, due: float) -> dict[str, Any]:
+        raise AssertionError("a SIL run is never paced to the clock")
+
+    def io_times(self) -> None:
+        return None  # in-process: no frames
 
     def check_alive(self) -> None:
         """In-process: alive while the bench is."""
@@ -155,6 +165,7 @@ class SerialEndpoint:
         self._seq = 0
         self._sent = 0.0
         self._last = (0, 0)
+        self._decode0 = 0.0  # the link's decoding time before this step's SENSOR
         # real time: the deadline misses, and the answers that came after their deadline
         self.late: list[LateReply] = []
         self._open: dict[int, LateReply] = {}  # seq -> a miss whose answer may still come
@@ -192,6 +203,7 @@ class SerialEndpoint:
     def submit(self, k: int, frame: SensorFrame) -> float:
         msg = Sensor(t_us=int(round(k * self.period * 1e6)) & 0xFFFFFFFF, gyro=frame.gyro,
                      acc_x=frame.acc_x, acc_z=frame.acc_z, enc_l=frame.enc_l, enc_r=frame.enc_r)
+        self._decode0 = self.link.decode_s
         self._seq = self.link.send(msg)
         # from when the SENSOR began to go out, as its round trip: a bench that stalls in
         # the write takes that time from its own slack, not from the MCU's period
@@ -251,11 +263,26 @@ class SerialEndpoint:
                 miss.vmcu_behind_ms = self.vmcu_behind(miss.sent, miss.reply_by)
         return self.late
 
+    def io_times(self) -> tuple[float, float]:
+        """This step's SENSOR write and the decoding of what came since [s]."""
+        return self.link.write_s, self.link.decode_s - self._decode0
+
+    def skip(self, k: int, due: float) -> dict[str, Any]:
+        """Sample k's period ended (``due``) before the bench could start it: a stall of
+        the bench, so no SENSOR; the held command acts and the miss is the host's (it had
+        no time at all). It does not count towards a dead link: the MCU was not asked."""
+        now = self.link.clock()
+        self.late.append(LateReply(k, -1, now, due, now))
+        return self._hold(count=False)
+
     def held(self) -> dict[str, Any]:
         """After a miss the last command stays (zero once the MCU said it went to failsafe);
         misses for DEAD_AFTER_S in a row end the run."""
+        return self._hold(count=True)
+
+    def _hold(self, count: bool) -> dict[str, Any]:
         ev = self.events
-        ev.missed_in_a_row += 1
+        ev.missed_in_a_row += count
         if ev.missed_in_a_row * self.period >= DEAD_AFTER_S:
             self.check_alive()
             raise RunError(self._dead_why())

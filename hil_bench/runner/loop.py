@@ -26,6 +26,7 @@ from hil_bench.records import Recording
 from hil_bench.runner import stop
 from hil_bench.runner.endpoints import Endpoint
 from hil_bench.runner.schedule import Actions
+from hil_bench.runner.stages import StageTimes, stamp
 from hil_bench.runner.stop import StopSignals
 
 STATUS_EVERY_S = 0.5
@@ -53,6 +54,8 @@ class LoopResult:
     wall_s: float = 0.0
     cpu_s: float = 0.0  # the bench process, all threads
     log_s: float = 0.0  # wall time spent recording (arrays + rerun)
+    skipped: int = 0  # of misses: periods that passed before the bench could start them
+    stages: StageTimes | None = None  # the time of each step's stages
 
 
 def run_loop(plant: Plant, endpoint: Endpoint, pacer: Pacer, recording: Recording,
@@ -64,6 +67,9 @@ def run_loop(plant: Plant, endpoint: Endpoint, pacer: Pacer, recording: Recordin
     period = plant.params.period
     sense, integrate, queue, columns = plant.sense, plant.integrate, plant.queue, plant.columns
     submit, collect, held = endpoint.submit, endpoint.collect, endpoint.held
+    skip, io_times = endpoint.skip, endpoint.io_times
+    period_us = period * 1e6
+    stages = res.stages = StageTimes(steps)
     begin, reply_by, answered, write = pacer.begin, pacer.reply_by, pacer.answered, recording.write
     clock, next_status = time.perf_counter, 0.0
     actions = actions or {}
@@ -79,30 +85,44 @@ def run_loop(plant: Plant, endpoint: Endpoint, pacer: Pacer, recording: Recordin
                     res.stopped_by = stop.requested()
                     break
                 lateness_us = begin(k)
+                skipped = lateness_us >= period_us  # its whole period has passed: a stall
                 if k in actions:
                     for act in actions[k]:
                         act()
+                t0 = clock()
                 f = sense()
                 row = columns()
-                sent = submit(k, f)
-                integrate()  # [t_k, t_(k+1)) while the controller computes
-                reply = collect(k, reply_by(k, sent))
+                t1 = clock()
+                if skipped:  # no SENSOR: the plant goes on in wall-clock time, held command
+                    t2 = t1
+                    integrate()
+                    t3 = clock()
+                    reply = None
+                else:
+                    sent = submit(k, f)
+                    t2 = clock()
+                    integrate()  # [t_k, t_(k+1)) while the controller computes
+                    t3 = clock()
+                    reply = collect(k, reply_by(k, sent))
+                t4 = clock()
                 missed = reply is None
                 answered(not missed)
                 if missed:
-                    reply = held()
+                    reply = skip(k, pacer.t0 + (k + 1) * period) if skipped else held()
                     res.misses += 1
+                    res.skipped += skipped
                 queue(reply["duty_l"], reply["duty_r"])
-                t_log = clock()
                 row.update(reply)
                 row.update(k=k, t=k * period, gyro=f.gyro, acc_x=f.acc_x, acc_z=f.acc_z,
                            enc_l=f.enc_l, enc_r=f.enc_r, duty_act_l=plant.duty_acting[0],
                            duty_act_r=plant.duty_acting[1], lateness_us=lateness_us,
                            missed=int(missed))
                 write(row)
-                res.log_s += clock() - t_log
-                if status_line and clock() >= next_status:
-                    next_status = clock() + STATUS_EVERY_S
+                t5 = clock()
+                res.log_s += t5 - t4
+                stamp(stages, k, (t0, t1, t2, t3, t4, t5), io_times(), skipped)
+                if status_line and t5 >= next_status:
+                    next_status = t5 + STATUS_EVERY_S
                     _status(row, res.misses)
             else:
                 res.completed = True
