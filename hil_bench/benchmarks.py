@@ -8,6 +8,7 @@ and noisy); timing figures of real-time runs are percentiles over every sample o
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import math
 import re
@@ -21,6 +22,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from hil_bench import pd_example
 from hil_bench.config import RunConfig, apply_values, load_run
 from hil_bench.link.protocol import DEFAULT_BAUD
 from hil_bench.rundir import SUMMARY_FILE
@@ -264,10 +266,29 @@ def bench_realtime(duration: float = 60.0) -> dict[str, Any]:
 RATES = (100.0, 200.0, 500.0, 1000.0)
 CEILING_RATES = (2000.0,)  # tried while the rate before kept every deadline
 RATE_BAUD = 1_000_000
-# The firmwares of the rate sweep: the paper's controller, and the same firmware built with
-# controller "none" (duty 0), for the bench's own ceiling: whatever the core's step then costs.
-RATE_FIRMWARES = {"mpc+tdc": "the paper's controller (paper-delay2)",
-                  "none": "controller none (paper-delay2, --controller none)"}
+FAST_BAUD = 2_000_000  # exact at 16 MHz with U2X (UBRR 0): half of 1 Mbaud's wire time
+
+
+@dataclasses.dataclass(frozen=True)
+class RateFirmware:
+    """A firmware of the rate sweep: one of our controllers (``mode``) built for each rate,
+    or the light example firmware (``mode`` None: firmware/examples/pd_fw.c, a float PD
+    whose step is ~0.7 ms), at ``baud``."""
+
+    mode: str | None
+    baud: int
+    label: str
+
+
+# The firmwares of the rate sweep: the paper's controller; the same firmware built with
+# controller "none" (duty 0), whose step is all the core then does: the bench's own
+# ceiling, at 1 and 2 Mbaud; and a light firmware of its own, as users' balancing loops are.
+RATE_FIRMWARES = {
+    "mpc+tdc": RateFirmware("mpc+tdc", RATE_BAUD, "the paper's controller (paper-delay2)"),
+    "none": RateFirmware("none", RATE_BAUD, "controller none (paper-delay2, --controller none)"),
+    "none-2M": RateFirmware("none", FAST_BAUD, "controller none at 2 Mbaud"),
+    "pd": RateFirmware(None, RATE_BAUD, "light firmware (firmware/examples/pd_fw.c)"),
+}
 
 
 def cannot_answer(first: dict[str, Any] | None, rate_hz: float) -> str | None:
@@ -286,11 +307,12 @@ def cannot_answer(first: dict[str, Any] | None, rate_hz: float) -> str | None:
 
 def rate_sweep(run: RunConfig, duration: float, rates: tuple[float, ...] = RATES,
                more: tuple[float, ...] = CEILING_RATES, baud: int = RATE_BAUD,
-               elf: Path | None = None) -> dict[str, Any]:
+               elf_for: Callable[[float], Path] | None = None) -> dict[str, Any]:
     """Real-time runs of ``run`` for ``duration`` s at each of ``rates`` (then ``more``,
-    while the last rate kept every deadline), the firmware built for each rate and ``baud``. A
-    rate whose period is not longer than the floor measured at the first rate is skipped
-    (no reply could come in time). ``ceiling_hz``: the highest rate without a miss."""
+    while the last rate kept every deadline), the firmware built for each rate and ``baud``
+    (or ``elf_for(rate)``'s). A rate whose period is not longer than the floor measured at
+    the first rate is skipped (no reply could come in time). ``ceiling_hz``: the highest
+    rate without a miss."""
     from hil_bench.runner import stop
 
     out: dict[str, Any] = {"by_rate": {}}
@@ -306,6 +328,7 @@ def rate_sweep(run: RunConfig, duration: float, rates: tuple[float, ...] = RATES
             out["by_rate"][f"{rate:g}"] = {"skipped": why, "period_ms": 1e3 / rate}
             continue
         timed = dataclasses.replace(run.scenario, duration_s=duration)
+        elf = None if elf_for is None else elf_for(rate)
         r = _timing(_realtime_run(at_rate(dataclasses.replace(run, scenario=timed), rate),
                                   baud, elf=elf))
         out["by_rate"][f"{rate:g}"] = {**r, "period_ms": 1e3 / rate}
@@ -317,21 +340,25 @@ def rate_sweep(run: RunConfig, duration: float, rates: tuple[float, ...] = RATES
 
 
 def bench_rates(duration: float = 60.0, rates: tuple[float, ...] = RATES,
-                more: tuple[float, ...] = CEILING_RATES, baud: int = RATE_BAUD
-                ) -> dict[str, Any]:
+                more: tuple[float, ...] = CEILING_RATES) -> dict[str, Any]:
     """The rate sweep (``rate_sweep``) for each of RATE_FIRMWARES: deadline misses, round
-    trip against its floor, lateness, at each rate; the highest rate without a miss. With
-    controller none the vehicle falls (at about 1.3 s): the plant then lies still and the
-    run goes on to its end, the bench's work per step unchanged (docs/bench.md)."""
+    trip against its floor, lateness and the bench's time by stage, at each rate; the
+    highest rate without a miss. With controller none the vehicle falls (at about 1.3 s):
+    the plant then lies still and the run goes on to its end, the bench's work per step
+    unchanged (docs/bench.md)."""
     from hil_bench.runner import stop
 
-    out: dict[str, Any] = {"baud": baud, "duration_s": duration, "firmwares": {}}
-    for mode, label in RATE_FIRMWARES.items():
-        if stop.requested():
-            break
-        sweep = rate_sweep(load_run("paper-delay2", controller=mode), duration, rates, more,
-                           baud)
-        out["firmwares"][mode] = {"label": label, **sweep}
+    out: dict[str, Any] = {"duration_s": duration, "firmwares": {}}
+    with tempfile.TemporaryDirectory(prefix="hil-bench-fw-") as tmp:
+        for key, fw in RATE_FIRMWARES.items():
+            if stop.requested():
+                break
+            elf_for = None
+            if fw.mode is None:
+                elf_for = functools.partial(pd_example.build, Path(tmp), fw.baud)
+            sweep = rate_sweep(load_run("paper-delay2", controller=fw.mode or "none"),
+                               duration, rates, more, fw.baud, elf_for)
+            out["firmwares"][key] = {"label": fw.label, "baud": fw.baud, **sweep}
     return out
 
 

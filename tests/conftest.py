@@ -61,9 +61,10 @@ def testfw() -> Path:
 
 @pytest.fixture(scope="session")
 def foreign_elf(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """A foreign firmware's ELF (tests/foreign_fw: a PD balancer of our own that shares no
-    code with firmware/), built once a session at the default baud; skips without avr-gcc."""
-    from foreign_fw import build
+    """A foreign firmware's ELF (firmware/examples/pd_fw.c: a PD balancer of our own that
+    shares no code with firmware/core), built once a session at the default baud; skips
+    without avr-gcc."""
+    from hil_bench.pd_example import build
 
     if shutil.which("avr-gcc") is None:
         pytest.skip("avr-gcc not installed")

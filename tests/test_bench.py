@@ -13,6 +13,7 @@ from waits import wait_for_rows
 
 from hil_bench.link.protocol import Flag
 from hil_bench.records import load_arrays
+from hil_bench.runner.stages import STAGES
 from hil_bench.viz.rerun_log import count_rows
 from hil_bench.vmcu import VirtualMCU
 
@@ -248,26 +249,33 @@ def test_at_rate_scales_the_plant_step():
     assert got == {100.0: 4, 200.0: 2, 500.0: 1, 2000.0: 1}
 
 
-def test_bench_rates_runs_both_firmwares_and_a_fall_does_not_end_a_run(tmp_path, run_cli):
+def test_bench_rates_runs_every_firmware_and_a_fall_does_not_end_a_run(tmp_path, run_cli):
     """The bench entry with tiny runs (no timing asserted: speed targets are the
-    benchmarks'): both firmwares at 100 and 200 Hz against the virtual MCU; controller none
-    falls at about 1.3 s and its run still goes on to the end."""
+    benchmarks'): each firmware at its baud at 100 and 200 Hz against the virtual MCU, the
+    bench's stages timed; controller none falls at about 1.3 s and its run still goes on
+    to the end."""
     res = run_cli("bench", "--only", "rates", "--quick", "--rate-seconds", "1.6", "--out",
                   str(tmp_path), timeout=600)
     assert res.returncode == 0, res.stderr
     data = json.loads((tmp_path / "bench.json").read_text())["rates"]
-    assert set(data["firmwares"]) == {"mpc+tdc", "none"} and data["baud"] == 1_000_000
+    assert set(data["firmwares"]) == {"mpc+tdc", "none", "none-2M", "pd"}
+    assert {k: fw["baud"] for k, fw in data["firmwares"].items()} == {
+        "mpc+tdc": 1_000_000, "none": 1_000_000, "none-2M": 2_000_000, "pd": 1_000_000}
     for mode, fw in data["firmwares"].items():
+        wire_ms = 0.55 * 1_000_000 / fw["baud"]
         for rate, steps in (("100", 160), ("200", 320)):
             v = fw["by_rate"][rate]
             assert v["completed"] and v["steps"] == steps, (mode, rate, v)
-            assert isinstance(v["deadline_misses"], int) and v["rtt_limit_ms"] > 0.55
+            assert isinstance(v["deadline_misses"], int) and v["rtt_limit_ms"] > wire_ms
             assert v["fw_cycles"]["p50"] > 0
+            assert set(v["host_stages_us"]) == set(STAGES), v["host_stages_us"]
     assert data["firmwares"]["none"]["by_rate"]["100"]["fell"]
     assert not data["firmwares"]["mpc+tdc"]["by_rate"]["100"]["fell"]
     table = (tmp_path / "bench.md").read_text()
-    assert "Rate sweep: real time against the virtual MCU at 1,000,000 baud" in table
-    assert "| controller none (paper-delay2, --controller none) | 200 |" in table
+    assert "Rate sweep: real time against the virtual MCU, 1.6 s a rate" in table
+    assert "| controller none (paper-delay2, --controller none) | 1,000,000 | 200 |" in table
+    assert "| controller none at 2 Mbaud | 2,000,000 | 200 |" in table
+    assert "The bench's time per step by stage" in table
     bad = run_cli("bench", "--only", "rates", "--rate-seconds", "0", "--out",
                   str(tmp_path / "x"))
     assert bad.returncode == 2 and "--rate-seconds 0" in bad.stderr

@@ -116,7 +116,7 @@ def test_our_firmware_passes_every_check(run_cli, own_elf, tmp_path):
 
 
 def test_a_foreign_firmware_passes_every_check(run_cli, foreign_elf):
-    """tests/foreign_fw, a PD balancer written from docs/protocol.md alone: check-fw judges
+    """firmware/examples/pd_fw.c, a PD balancer written from docs/protocol.md alone: check-fw judges
     it by the protocol, not by our parameters."""
     got = passed_every_check(run_cli("check-fw", str(foreign_elf), timeout=180))
     assert "param hash 0x00000000" in got["hello-request"][1]  # its own: not ours faked

@@ -1,4 +1,4 @@
-"""The foreign firmware of tests/foreign_fw (a PD balancer of our own, no code shared with
+"""The foreign firmware of firmware/examples/pd_fw.c (a PD balancer of our own, no code shared with
 firmware/) on the bench as a team's own firmware: it speaks the protocol and balances the
 vehicle in lockstep, in real time and under the pytest plugin's --hil-elf."""
 

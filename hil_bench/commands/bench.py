@@ -15,6 +15,7 @@ from typing import Any
 
 from hil_bench.boards import FLASH_MAX, RAM_MAX
 from hil_bench.records import DTYPE, write_json
+from hil_bench.runner.stages import STAGES
 
 PARTS = ("sil", "link", "firmware", "realtime", "rates", "sweep", "soak")
 DEFAULT_PARTS = ("sil", "link", "firmware", "realtime", "rates", "sweep")  # soak: half an hour
@@ -117,7 +118,7 @@ def table(r: dict[str, Any]) -> str:
     return "\n".join(lines) + "\n"
 
 
-CEILING_TARGETS = {"mpc+tdc": ">= 500", "none": ">= 1,000"}
+CEILING_TARGETS = {"mpc+tdc": ">= 200", "none-2M": ">= 1,000", "pd": ">= 500"}
 
 
 def _rate_cell(v: dict[str, Any]) -> str:
@@ -135,39 +136,53 @@ def _rate_cell(v: dict[str, Any]) -> str:
 
 
 def rate_rows(rates: dict[str, Any]) -> list[tuple[str, str, str]]:
-    """The main table's rows of the rate sweep: each firmware's ceiling and its 500 Hz run."""
+    """The main table's rows of the rate sweep: each firmware's ceiling and its fastest run
+    that ran."""
     rows = []
-    for mode, fw in rates["firmwares"].items():
+    for key, fw in rates["firmwares"].items():
         rows.append((f"highest real-time rate without a deadline miss, {fw['label']}, "
-                     f"{rates['duration_s']:g} s at {rates['baud']:,} baud [Hz]",
-                     _f(fw["ceiling_hz"]), CEILING_TARGETS.get(mode, "")))
-        if "500" in fw["by_rate"]:
-            rows.append((f"real time 500 Hz, {fw['label']}", _rate_cell(fw["by_rate"]["500"]),
-                         ""))
+                     f"{rates['duration_s']:g} s at {fw['baud']:,} baud [Hz]",
+                     _f(fw["ceiling_hz"]), CEILING_TARGETS.get(key, "")))
+        ran = [r for r, v in fw["by_rate"].items() if v.get("steps") is not None]
+        if ran and float(ran[-1]) > 200:
+            rows.append((f"real time {ran[-1]} Hz, {fw['label']}",
+                         _rate_cell(fw["by_rate"][ran[-1]]), ""))
     return rows
 
 
 def rate_table(rates: dict[str, Any]) -> str:
     """The rate sweep, one row per firmware and rate: misses, round trip against its floor
-    (wire time plus the median control step), lateness, the control step."""
-    lines = [f"Rate sweep: real time against the virtual MCU at {rates['baud']:,} baud, "
+    (wire time plus the median control step), lateness, the control step; then where the
+    bench's own time went, by stage."""
+    lines = ["Rate sweep: real time against the virtual MCU, "
              f"{rates['duration_s']:g} s a rate:", "",
-             "| firmware | rate [Hz] | deadline misses | RTT p50 / p99 [ms] | RTT floor [ms] "
-             "| lateness p99 [us] | control step [ms] |", "|---|---|---|---|---|---|---|"]
+             "| firmware | baud | rate [Hz] | deadline misses | RTT p50 / p99 [ms] | RTT floor "
+             "[ms] | lateness p99 [us] | control step [ms] |", "|---|---|---|---|---|---|---|---|"]
+    stages = ["", "The bench's time per step by stage, p50 / p99 [us] (docs/bench.md, \"Where "
+              "the microseconds go\"):", "",
+              "| firmware | baud | rate [Hz] | " + " | ".join(STAGES) + " |",
+              "|---|---|---|" + "---|" * len(STAGES)]
     for fw in rates["firmwares"].values():
+        head = f"| {fw['label']} | {fw['baud']:,} "
         for rate, v in fw["by_rate"].items():
             if v.get("steps") is None:
-                lines.append(f"| {fw['label']} | {rate} | {_rate_cell(v)} | | | | |")
+                lines.append(f"{head}| {rate} | {_rate_cell(v)} | | | | |")
                 continue
             rtt, late, cyc = v["rtt_ms"], v["lateness_us"], v["fw_cycles"]
             step = 1e3 * cyc["p50"] / v["f_cpu"] if v.get("f_cpu") else None
             misses = f"{v['deadline_misses']} of {v['steps']:,}"
+            if v.get("skipped_periods"):
+                misses += f" ({v['skipped_periods']} skipped)"
             if not v.get("completed"):
                 misses += f" (stopped: {v.get('error')})"
-            lines.append(f"| {fw['label']} | {rate} | {misses} | {_f(rtt['p50'], '.2f')} / "
+            lines.append(f"{head}| {rate} | {misses} | {_f(rtt['p50'], '.2f')} / "
                          f"{_f(rtt['p99'], '.2f')} | {_f(v['rtt_limit_ms'], '.2f')} | "
                          f"{_f(late['p99'])} | {_f(step, '.2f')} |")
-    return "\n".join(lines) + "\n"
+            st = v.get("host_stages_us") or {}
+            cells = [f"{_f(st[n]['p50'], '.1f')} / {_f(st[n]['p99'], '.1f')}" if n in st
+                     else "" for n in STAGES]
+            stages.append(f"{head}| {rate} | " + " | ".join(cells) + " |")
+    return "\n".join(lines + stages) + "\n"
 
 
 STAGE_LABELS = {

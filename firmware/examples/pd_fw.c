@@ -13,7 +13,9 @@
  *     plus a little wheel-speed damping, then the series motor inverted to a duty.
  *
  * Build: avr-gcc -mmcu=atmega328p -DF_CPU=16000000UL -DBAUD=500000 -Os -o pd_fw.elf
- *        pd_fw.c -lm   (tests/foreign_fw/__init__.py does this).
+ *        pd_fw.c -lm   (hil_bench/pd_example.py does this). -DPERIOD_S=0.002f and
+ *        -DALPHA=0.996f build it for another sample rate (here 500 Hz, the same 0.49 s
+ *        filter time constant).
  */
 #include <avr/interrupt.h>
 #include <avr/io.h>
@@ -48,7 +50,9 @@
 #define FAILSAFE_MS  50
 
 /* The vehicle (config/vehicle.toml) and sensor scales (docs/own-firmware.md). */
-#define PERIOD_S         0.01f
+#ifndef PERIOD_S
+#define PERIOD_S 0.01f /* the bench's sample period [s] */
+#endif
 #define GYRO_LSB_PER_DPS 65.5f
 #define RAD_PER_COUNT    (6.2831853f / 4096.0f)
 #define MOTOR_K          0.03f /* series motor: torque = K i|i| per wheel [N m/A^2] */
@@ -58,10 +62,12 @@
 #define TILT_CUTOFF_RAD  0.436f /* 25 deg: the platform is on the ground */
 
 /* Gains, tuned in lockstep runs against the bench (paper-delay2, push). */
-#define KP    3000.0f /* [N m/rad] */
-#define KD    800.0f  /* [N m s/rad] */
-#define KV    20.0f   /* [N m s/rad] of wheel speed over ground */
-#define ALPHA 0.98f   /* complementary filter: gyro weight per period */
+#define KP 3000.0f /* [N m/rad] */
+#define KD 800.0f  /* [N m s/rad] */
+#define KV 20.0f   /* [N m s/rad] of wheel speed over ground */
+#ifndef ALPHA
+#define ALPHA 0.98f /* complementary filter: gyro weight per period (tau 0.49 s at 100 Hz) */
+#endif
 
 /* --- time: Timer2 1 ms tick, Timer1 counts cycles of the control step --------------- */
 static volatile uint32_t ms_now;
