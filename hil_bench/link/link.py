@@ -22,7 +22,7 @@ from hil_bench.link.protocol import (
     encode_frame,
 )
 from hil_bench.link.stats import LinkStats, RttTracker, SeqTracker
-from hil_bench.link.transport import Transport, raw_fd, read_available, write_fd
+from hil_bench.link.transport import Transport, raw_fd, read_available, read_fd, write_fd
 
 
 class Link:
@@ -88,19 +88,27 @@ class Link:
 
     # -- receiving --
 
-    def recv(self, timeout: float) -> Frame | None:
-        """The next frame, waiting at most timeout [s]; None if none came."""
+    def recv(self, timeout: float, spin_until: float = 0.0) -> Frame | None:
+        """The next frame, waiting at most timeout [s]; None if none came. Until
+        ``spin_until`` (this link's clock) a port's descriptor is polled without sleeping."""
         if self._pending:
             return self._pending.popleft()
         deadline = self.clock() + timeout
         while True:
-            data = read_available(self.transport, max(0.0, deadline - self.clock()))
+            data = self._read(max(0.0, deadline - self.clock()), spin_until)
             if data:
                 self._ingest(data)
                 if self._pending:
                     return self._pending.popleft()
             elif self.clock() >= deadline:
                 return None  # past the deadline, bytes already there are still read
+
+    def _read(self, timeout: float, spin_until: float) -> bytes:
+        fd = raw_fd(self.transport)
+        spin = spin_until - self.clock()
+        if fd is not None and spin > 0.0:
+            return read_fd(fd, timeout, spin)
+        return read_available(self.transport, timeout)
 
     def recv_type(self, cls: type, timeout: float) -> Frame | None:
         """Wait for a frame carrying a cls message; frames of other types are discarded."""
@@ -142,13 +150,15 @@ class Link:
         on_status: Callable[[Status], None],
         resend_every: float | None = None,
         on_late: Callable[[Actuate, float], None] | None = None,
+        spin_until: float = 0.0,
     ) -> tuple[Actuate, float] | None:
         """The ACTUATE answering SENSOR ``seq`` and its round trip [s], or None after
         ``reply_by`` (on this link's clock). Answers that come too late (to earlier
         samples, or to this one once ``reply_by`` has passed: what has arrived by then is
         read first) go to ``on_late`` with their round trip; STATUS frames the MCU sends on
         its own (failsafe) go to ``on_status``. With ``resend_every``, the SENSOR is sent
-        again (same seq) after each such wait."""
+        again (same seq) after each such wait. Until ``spin_until`` the port is polled
+        without sleeping (``recv``)."""
         next_resend = math.inf if resend_every is None else self.clock() + resend_every
         while True:
             now = self.clock()
@@ -158,7 +168,7 @@ class Link:
             if now >= next_resend:
                 self.resend()
                 next_resend = now + (resend_every or 0.0)
-            frame = self.recv(min(reply_by, next_resend) - now)
+            frame = self.recv(min(reply_by, next_resend) - now, spin_until)
             if frame is None:
                 continue
             got = self._answer(frame, seq, on_status, on_late)

@@ -16,6 +16,7 @@ import logging
 import os
 import select
 import termios
+import time
 import tty
 from pathlib import Path
 from typing import Protocol, runtime_checkable
@@ -122,9 +123,27 @@ def write_fd(fd: int, data: bytes | bytearray | memoryview) -> None:
         view = view[n:]
 
 
-def read_fd(fd: int, timeout: float) -> bytes:
+def read_fd(fd: int, timeout: float, spin_s: float = 0.0) -> bytes:
     """Wait at most timeout [s] for bytes on fd; all there are, or b"" if none came.
-    A descriptor that is readable but gives nothing is a port gone (pyserial's check)."""
+    A descriptor that is readable but gives nothing is a port gone (pyserial's check).
+
+    ``spin_s``: first poll without sleeping for up to that long. A process blocked in
+    select() takes tens of microseconds to wake on a VM, and its next steps then run up to
+    twice slower from cold caches (docs/bench.md, "Where the microseconds go")."""
+    if spin_s > 0.0:
+        start = time.perf_counter()
+        end = start + min(spin_s, timeout)
+        while True:
+            try:
+                data = os.read(fd, 4096)
+            except BlockingIOError:
+                data = b""
+            if data:
+                return data  # (an empty read is no data yet: the port's VMIN is 0)
+            now = time.perf_counter()
+            if now >= end:
+                break
+        timeout -= now - start
     if not select.select([fd], [], [], max(0.0, timeout))[0]:
         return b""
     try:

@@ -46,6 +46,9 @@ LOCKSTEP_TIMEOUT_S = 2.0  # no ACTUATE for this long in lockstep: the MCU is dea
 LOCKSTEP_RESEND_S = 0.1  # lockstep: send the same SENSOR again (same seq) after this long
 DEAD_AFTER_S = 2.0  # real time: no ACTUATE for this long: the link is dead
 LATE_OPEN = 256  # real time: misses still matched with an answer that comes late
+# real time: poll for the ACTUATE without sleeping for this long from the SENSOR (a reply
+# within it is read at once; a slower controller's costs no more of a spinning core)
+REPLY_SPIN_S = 0.001
 _STATUS_WIRE = wire_len(MsgType.STATUS)
 
 
@@ -220,7 +223,8 @@ class SerialEndpoint:
                                f"{LOCKSTEP_TIMEOUT_S:g} s: the MCU stopped answering")
         else:
             got = self.link.await_actuate(self._seq, reply_by, self.events.on_status,
-                                          on_late=self._on_late)
+                                          on_late=self._on_late,
+                                          spin_until=self._sent + REPLY_SPIN_S)
             if got is None:
                 self._missed(k, reply_by)
             if self._late_answers:
