@@ -52,7 +52,8 @@ $(B)/boot/optiboot_atmega328.hex: $(B)/boot/optiboot_atmega328.elf
 
 # hil-vmcu from its parts (vmcu.h lists them). -MMD -MP write each object's header
 # dependencies next to it (build/obj/*.d), so that editing a header rebuilds what uses it.
-VMCU_SRC := hil_vmcu.c vmcu_args.c vmcu_gdb.c vmcu_load.c vmcu_pace.c vmcu_prof.c vmcu_pty.c
+VMCU_SRC := hil_vmcu.c vmcu_args.c vmcu_gdb.c vmcu_load.c vmcu_log.c vmcu_pace.c vmcu_prof.c vmcu_pty.c \
+            vmcu_sig.c
 VMCU_OBJ := $(VMCU_SRC:%.c=$(B)/obj/%.o)
 
 $(B)/hil-vmcu: $(VMCU_OBJ)

@@ -1,6 +1,7 @@
 /*
- * vmcu_args.c: hil-vmcu's command line, into the options in g.
+ * vmcu_args.c: hil-vmcu's command line, into a const struct vmcu_opts.
  */
+#include <fcntl.h>
 #include <getopt.h>
 #include <signal.h>
 #include <stdio.h>
@@ -11,6 +12,7 @@
 
 #include "vmcu.h"
 #include "vmcu_args.h"
+#include "vmcu_log.h"
 
 static void usage(FILE *f)
 {
@@ -42,6 +44,8 @@ static void usage(FILE *f)
 	      "  --profile FILE      cycles of the firmware's control step by stage, from its\n"
 	      "                      marks in GPIOR0, one step a line (docs/vmcu.md)\n"
 	      "  --cycles N          stop after N emulated cycles\n"
+	      "  --status-fd FD      one JSON object a line on FD: ready, lag, report, error\n"
+	      "                      (docs/vmcu.md)\n"
 	      "  --exit-with-parent  stop when the process that started this one dies\n"
 	      "  -v, --verbose       show simavr's messages and port events\n"
 	      "SIGINT/SIGTERM/SIGHUP stop it (status 128 + the signal's number: 130, 143, 129);\n"
@@ -49,8 +53,34 @@ static void usage(FILE *f)
 	      f);
 }
 
-void parse_args(int argc, char **argv)
+static const char *const mode_names[] = {
+#define VMCU_MODE_ARG(name, arg) [MODE_##name] = arg,
+	VMCU_MODES(VMCU_MODE_ARG)
+#undef VMCU_MODE_ARG
+};
+
+const char *mode_name(enum vmcu_mode mode)
 {
+	return mode_names[mode];
+}
+
+/* --mode MODE, one of VMCU_MODES; exit 2 naming them otherwise */
+static enum vmcu_mode parse_mode(const char *arg)
+{
+	char all[128] = "";
+	for (int m = 0; m < MODE_COUNT; m++) {
+		if (strcmp(arg, mode_names[m]) == 0)
+			return (enum vmcu_mode)m;
+		snprintf(all + strlen(all), sizeof(all) - strlen(all), "%s%s", m ? " or " : "",
+		         mode_names[m]);
+	}
+	die(EXIT_USAGE, "bad --mode '%s' (%s)", arg, all);
+}
+
+const struct vmcu_opts *parse_args(int argc, char **argv)
+{
+	static struct vmcu_opts o = {.step_ms = 10.0, .status_fd = -1};
+	int mode = -1, reset_on_open = -1; /* -1: the default, which depends on the rest */
 	enum {
 		O_ELF = 256,
 		O_BOOT,
@@ -69,6 +99,7 @@ void parse_args(int argc, char **argv)
 		O_FLASHOUT,
 		O_PROFILE,
 		O_CYCLES,
+		O_STATUS,
 		O_PARENT
 	};
 	static const struct option opts[] = {
@@ -89,6 +120,7 @@ void parse_args(int argc, char **argv)
 		{"flash-out", required_argument, 0, O_FLASHOUT},
 		{"profile", required_argument, 0, O_PROFILE},
 		{"cycles", required_argument, 0, O_CYCLES},
+		{"status-fd", required_argument, 0, O_STATUS},
 		{"exit-with-parent", no_argument, 0, O_PARENT},
 		{"verbose", no_argument, 0, 'v'},
 		{"help", no_argument, 0, 'h'},
@@ -98,58 +130,60 @@ void parse_args(int argc, char **argv)
 	char *end;
 	while ((c = getopt_long(argc, argv, "vh", opts, NULL)) != -1) {
 		switch (c) {
-		case O_ELF: g.elf = optarg; break;
-		case O_BOOT: g.bootloader = optarg; break;
-		case O_MCU: g.mcu = optarg; break;
+		case O_ELF: o.elf = optarg; break;
+		case O_BOOT: o.bootloader = optarg; break;
+		case O_MCU: o.mcu = optarg; break;
 		case O_FREQ: {
 			unsigned long v = strtoul(optarg, &end, 10);
 			if (*end || v == 0 || v > 100000000UL)
 				die(EXIT_USAGE, "bad --freq '%s'", optarg);
-			g.freq = (uint32_t)v;
+			o.freq = (uint32_t)v;
 			break;
 		}
-		case O_LINK: g.link = optarg; break;
+		case O_LINK: o.link = optarg; break;
 		case O_MODE:
-			if (strcmp(optarg, "realtime") == 0)
-				g.mode = MODE_REALTIME;
-			else if (strcmp(optarg, "lockstep") == 0)
-				g.mode = MODE_LOCKSTEP;
-			else
-				die(EXIT_USAGE, "bad --mode '%s' (realtime or lockstep)", optarg);
-			break;
+mode = (int)parse_mode(optarg); break;
 		case O_STEP:
-			g.step_ms = strtod(optarg, &end);
-			if (*end || g.step_ms < 0 || g.step_ms > 60000)
+			o.step_ms = strtod(optarg, &end);
+			if (*end || o.step_ms < 0 || o.step_ms > 60000)
 				die(EXIT_USAGE, "bad --step-ms '%s'", optarg);
 			break;
 		case O_BAUD:
-			g.baud = strtoul(optarg, &end, 10);
-			if (*end || !g.baud || g.baud > 100000000UL)
+			o.baud = strtoul(optarg, &end, 10);
+			if (*end || !o.baud || o.baud > 100000000UL)
 				die(EXIT_USAGE, "bad --baud '%s'", optarg);
 			break;
 		case O_BAUDTOL:
-			g.baud_tolerance = strtod(optarg, &end);
-			if (*end || !(g.baud_tolerance > 0 && g.baud_tolerance < 50))
+			o.baud_tolerance = strtod(optarg, &end);
+			if (*end || !(o.baud_tolerance > 0 && o.baud_tolerance < 50))
 				die(EXIT_USAGE, "bad --baud-tolerance '%s' (percent, above 0)", optarg);
 			break;
-		case O_RESET: g.reset_on_open = 1; break;
-		case O_NORESET: g.reset_on_open = 0; break;
-		case O_VCD: g.vcd_path = optarg; break;
+		case O_RESET: reset_on_open = 1; break;
+		case O_NORESET: reset_on_open = 0; break;
+		case O_VCD: o.vcd_path = optarg; break;
 		case O_GDB: {
 			long v = strtol(optarg, &end, 10);
 			if (*end || v <= 0 || v > 65535)
 				die(EXIT_USAGE, "bad --gdb port '%s'", optarg);
-			g.gdb_port = (int)v;
+			o.gdb_port = (int)v;
 			break;
 		}
-		case O_GDBHOST: g.gdb_host = optarg; break;
-		case O_FLASHOUT: g.flash_out = optarg; break;
-		case O_PROFILE: g.profile_path = optarg; break;
+		case O_GDBHOST: o.gdb_host = optarg; break;
+		case O_FLASHOUT: o.flash_out = optarg; break;
+		case O_PROFILE: o.profile_path = optarg; break;
 		case O_CYCLES:
-			g.cycle_limit = strtoull(optarg, &end, 10);
-			if (*end || !g.cycle_limit)
+			o.cycle_limit = strtoull(optarg, &end, 10);
+			if (*end || !o.cycle_limit)
 				die(EXIT_USAGE, "bad --cycles '%s'", optarg);
 			break;
+		case O_STATUS: {
+			long v = strtol(optarg, &end, 10);
+			if (*end || v < 0 || v > 1 << 20 || fcntl((int)v, F_GETFD) < 0)
+				die(EXIT_USAGE, "bad --status-fd '%s': not an open file descriptor", optarg);
+			o.status_fd = (int)v;
+			log_setup(0, o.status_fd); /* what is wrong with the rest goes there too */
+			break;
+		}
 		case O_PARENT: {
 			/* stop (as on SIGTERM) when the process that started us dies */
 			pid_t parent = getppid();
@@ -158,33 +192,34 @@ void parse_args(int argc, char **argv)
 				exit(EXIT_SIGNAL + SIGTERM); /* as if it had come */
 			break;
 		}
-		case 'v': g.verbose = 1; break;
+		case 'v': o.verbose = 1; break;
 		case 'h': usage(stdout); exit(0);
 		default: usage(stderr); exit(EXIT_USAGE);
 		}
 	}
-	if (optind < argc && !g.elf)
-		g.elf = argv[optind++];
+	if (optind < argc && !o.elf)
+		o.elf = argv[optind++];
 	if (optind < argc)
 		die(EXIT_USAGE, "unexpected argument '%s'", argv[optind]);
-	if (!g.elf && !g.bootloader)
+	if (!o.elf && !o.bootloader)
 		die(EXIT_USAGE, "give a firmware ELF (--elf) or a bootloader (--bootloader)");
 	/* the tolerance's home is hil_bench/boards.py (USART_TOLERANCE): no copy of it here */
-	if (g.baud && !g.baud_tolerance)
+	if (o.baud && !o.baud_tolerance)
 		die(EXIT_USAGE, "--baud needs --baud-tolerance PCT");
-	if (g.gdb_host && !g.gdb_port)
+	if (o.gdb_host && !o.gdb_port)
 		die(EXIT_USAGE, "--gdb-host needs --gdb PORT");
-	if (!g.gdb_host)
-		g.gdb_host = "127.0.0.1";
-	if (g.reset_on_open < 0)
-		g.reset_on_open = g.bootloader != NULL;
+	if (!o.gdb_host)
+		o.gdb_host = "127.0.0.1";
+	o.reset_on_open = reset_on_open < 0 ? o.bootloader != NULL : reset_on_open;
 	/* bootloaders poll with timeouts on the MCU's clock: lockstep would run them out early */
-	if (g.mode < 0)
-		g.mode = g.bootloader ? MODE_REALTIME : MODE_LOCKSTEP;
-	if (g.bootloader && !g.elf) {
-		if (!g.mcu)
-			g.mcu = "atmega328p";
-		if (!g.freq)
+	if (mode < 0)
+		mode = o.bootloader ? MODE_REALTIME : MODE_LOCKSTEP;
+	o.mode = (enum vmcu_mode)mode;
+	if (o.bootloader && !o.elf) {
+		if (!o.mcu)
+			o.mcu = "atmega328p";
+		if (!o.freq)
 			die(EXIT_USAGE, "a bootloader HEX does not give the board's clock: give --freq");
 	}
+	return &o;
 }

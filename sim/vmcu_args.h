@@ -4,7 +4,9 @@
 #ifndef VMCU_ARGS_H
 #define VMCU_ARGS_H
 
-/* the options into g, with their defaults; --help exits 0, a bad option exits 2 */
-void parse_args(int argc, char **argv);
+#include "vmcu.h"
+
+/* The options, with their defaults; --help exits 0, a bad option exits 2. */
+const struct vmcu_opts *parse_args(int argc, char **argv);
 
 #endif /* VMCU_ARGS_H */

@@ -27,6 +27,7 @@
 
 #include "vmcu.h"
 #include "vmcu_gdb.h"
+#include "vmcu_log.h"
 
 static struct sockaddr_in gdb_addr;
 static int in_gdb_init; /* avr_gdb_init() is running */
@@ -49,38 +50,38 @@ int bind(int fd, const struct sockaddr *addr, socklen_t len)
 }
 
 /* --gdb-host as an IPv4 address: a dotted quad or a name that resolves to one */
-static void resolve_host(void)
+static void resolve_host(const char *host)
 {
 	gdb_addr.sin_family = AF_INET;
-	if (inet_pton(AF_INET, g.gdb_host, &gdb_addr.sin_addr) == 1)
+	if (inet_pton(AF_INET, host, &gdb_addr.sin_addr) == 1)
 		return;
 	struct addrinfo hints = {.ai_family = AF_INET, .ai_socktype = SOCK_STREAM}, *res = NULL;
-	int err = getaddrinfo(g.gdb_host, NULL, &hints, &res);
+	int err = getaddrinfo(host, NULL, &hints, &res);
 	if (err || !res)
 		die(EXIT_USAGE, "bad --gdb-host '%s': not an IPv4 address or the name of one (%s)",
-		    g.gdb_host, err ? gai_strerror(err) : "no address");
+		    host, err ? gai_strerror(err) : "no address");
 	gdb_addr.sin_addr = ((struct sockaddr_in *)res->ai_addr)->sin_addr;
 	freeaddrinfo(res);
 }
 
-void start_gdb(void)
+void start_gdb(avr_t *avr, const char *host, int port)
 {
-	resolve_host();
+	resolve_host(host);
 	char ip[INET_ADDRSTRLEN];
 	inet_ntop(AF_INET, &gdb_addr.sin_addr, ip, sizeof(ip));
-	g.avr->gdb_port = g.gdb_port;
+	avr->gdb_port = port;
 	in_gdb_init = 1;
-	int r = avr_gdb_init(g.avr);
+	int r = avr_gdb_init(avr);
 	in_gdb_init = 0;
 	if (r == 0 && !bound_here)
 		die(EXIT_RUNTIME, "the GDB server's bind() did not come through hil-vmcu: it would "
 		                  "listen on every interface (is simavr linked statically?)");
 	if (r != 0)
-		die(EXIT_USAGE, "cannot start the GDB server on %s:%d: %s", ip, g.gdb_port,
+		die(EXIT_USAGE, "cannot start the GDB server on %s:%d: %s", ip, port,
 		    bind_errno ? strerror(bind_errno) : "see simavr's message above");
-	g.avr->state = cpu_Stopped;
-	msg("GDB server on %s:%d: the AVR is halted until gdb continues it", ip, g.gdb_port);
+	avr->state = cpu_Stopped;
+	msg("GDB server on %s:%d: the AVR is halted until gdb continues it", ip, port);
 	if ((ntohl(gdb_addr.sin_addr.s_addr) >> 24) != 127)
 		msg("the GDB server has no authentication: whoever reaches %s:%d controls the AVR", ip,
-		    g.gdb_port);
+		    port);
 }

@@ -4,8 +4,10 @@
 #ifndef VMCU_GDB_H
 #define VMCU_GDB_H
 
-/* the GDB server on g.gdb_host:g.gdb_port (exit 2 if it cannot listen there), the AVR
- * halted until gdb continues it */
-void start_gdb(void);
+#include "sim_avr.h"
+
+/* the GDB server of avr on host:port (exit 2 if it cannot listen there), the AVR halted
+ * until gdb continues it */
+void start_gdb(avr_t *avr, const char *host, int port);
 
 #endif /* VMCU_GDB_H */

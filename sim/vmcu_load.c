@@ -17,6 +17,7 @@
 
 #include "vmcu.h"
 #include "vmcu_load.h"
+#include "vmcu_log.h"
 
 static const struct {
 	const char *mcu;
@@ -63,54 +64,54 @@ static int check_elf_header(const char *path)
 
 static elf_firmware_t fw; /* large: keep it off the stack */
 
-static void load_elf(void)
+static void load_elf(const struct vmcu_opts *o, struct vmcu_board *b)
 {
 	struct stat st;
-	if (stat(g.elf, &st) != 0)
-		die(EXIT_USAGE, "ELF not found: %s", g.elf);
-	int arch = check_elf_header(g.elf);
+	if (stat(o->elf, &st) != 0)
+		die(EXIT_USAGE, "ELF not found: %s", o->elf);
+	int arch = check_elf_header(o->elf);
 	memset(&fw, 0, sizeof(fw));
-	if (elf_read_firmware(g.elf, &fw) != 0)
-		die(EXIT_USAGE, "cannot load ELF %s", g.elf);
-	if (fw.mmcu[0] && g.mcu && strcmp(fw.mmcu, g.mcu) != 0)
-		die(EXIT_USAGE, "%s is built for %s, not for %s", g.elf, fw.mmcu, g.mcu);
+	if (elf_read_firmware(o->elf, &fw) != 0)
+		die(EXIT_USAGE, "cannot load ELF %s", o->elf);
+	if (fw.mmcu[0] && b->mcu && strcmp(fw.mmcu, b->mcu) != 0)
+		die(EXIT_USAGE, "%s is built for %s, not for %s", o->elf, fw.mmcu, b->mcu);
 	if (!fw.mmcu[0]) {
-		if (!g.mcu)
-			die(EXIT_USAGE, "%s has no .mmcu section naming its MCU: give --mcu", g.elf);
-		int want = arch_of_mcu(g.mcu);
+		if (!b->mcu)
+			die(EXIT_USAGE, "%s has no .mmcu section naming its MCU: give --mcu", o->elf);
+		int want = arch_of_mcu(b->mcu);
 		if (want >= 0 && arch != want)
-			die(EXIT_USAGE, "%s is built for AVR architecture avr%d, not for %s (avr%d)", g.elf,
-			    arch, g.mcu, want);
-		snprintf(fw.mmcu, sizeof(fw.mmcu), "%s", g.mcu);
+			die(EXIT_USAGE, "%s is built for AVR architecture avr%d, not for %s (avr%d)", o->elf,
+			    arch, b->mcu, want);
+		snprintf(fw.mmcu, sizeof(fw.mmcu), "%s", b->mcu);
 	}
-	if (fw.frequency && g.freq && fw.frequency != g.freq)
-		die(EXIT_USAGE, "%s is built for %" PRIu32 " Hz, not for %" PRIu32 " Hz", g.elf,
-		    fw.frequency, g.freq);
+	if (fw.frequency && b->freq && fw.frequency != b->freq)
+		die(EXIT_USAGE, "%s is built for %" PRIu32 " Hz, not for %" PRIu32 " Hz", o->elf,
+		    fw.frequency, b->freq);
 	if (!fw.frequency) {
-		if (!g.freq)
-			die(EXIT_USAGE, "%s has no .mmcu section giving its clock: give --freq", g.elf);
-		fw.frequency = g.freq;
+		if (!b->freq)
+			die(EXIT_USAGE, "%s has no .mmcu section giving its clock: give --freq", o->elf);
+		fw.frequency = b->freq;
 	}
-	g.mcu = fw.mmcu;
-	g.freq = fw.frequency;
+	b->mcu = fw.mmcu;
+	b->freq = fw.frequency;
 }
 
-static void check_elf_fits(void)
+static void check_elf_fits(const char *elf, const struct vmcu_board *b)
 {
-	if ((uint64_t)fw.flashbase + fw.flashsize > (uint64_t)g.avr->flashend + 1)
+	if ((uint64_t)fw.flashbase + fw.flashsize > (uint64_t)b->avr->flashend + 1)
 		die(EXIT_USAGE,
 		    "%s has %" PRIu32 " bytes of code, more than the %" PRIu32 " bytes of flash of the %s",
-		    g.elf, fw.flashsize, g.avr->flashend + 1, g.mcu);
+		    elf, fw.flashsize, b->avr->flashend + 1, b->mcu);
 }
 
-static void make_avr(void)
+static void make_avr(const struct vmcu_opts *o, struct vmcu_board *b)
 {
-	g.avr = avr_make_mcu_by_name(g.mcu);
-	if (!g.avr)
-		die(EXIT_USAGE, "simavr does not know the MCU '%s'", g.mcu);
-	avr_init(g.avr);
-	g.avr->log = (uint8_t)(g.verbose ? LOG_TRACE : LOG_ERROR);
-	g.avr->frequency = g.freq;
+	b->avr = avr_make_mcu_by_name(b->mcu);
+	if (!b->avr)
+		die(EXIT_USAGE, "simavr does not know the MCU '%s'", b->mcu);
+	avr_init(b->avr);
+	b->avr->log = (uint8_t)(o->verbose ? LOG_TRACE : LOG_ERROR);
+	b->avr->frequency = b->freq;
 }
 
 static int hexval(const char *p, int n)
@@ -131,7 +132,7 @@ static int hexval(const char *p, int n)
 
 /* Intel HEX into flash (simavr's reader rejects the type 03 records Arduino's bootloaders
  * carry). Returns the lowest address written. */
-static uint32_t load_ihex(const char *path)
+static uint32_t load_ihex(const struct vmcu_board *b, const char *path)
 {
 	FILE *f = fopen(path, "r");
 	if (!f)
@@ -150,11 +151,11 @@ static uint32_t load_ihex(const char *path)
 		uint8_t rec[5 + 255];
 		uint8_t sum = 0;
 		for (int i = 0; i < 5 + count; i++) {
-			int b = hexval(line + 1 + 2 * i, 2);
-			if (b < 0)
+			int x = hexval(line + 1 + 2 * i, 2);
+			if (x < 0)
 				die(EXIT_USAGE, "%s:%" PRIu32 ": not an Intel HEX record", path, lineno);
-			rec[i] = (uint8_t)b;
-			sum = (uint8_t)(sum + b);
+			rec[i] = (uint8_t)x;
+			sum = (uint8_t)(sum + x);
 		}
 		if (sum != 0)
 			die(EXIT_USAGE, "%s:%" PRIu32 ": bad checksum", path, lineno);
@@ -162,9 +163,9 @@ static uint32_t load_ihex(const char *path)
 		switch (rec[3]) {
 		case 0x00: {
 			uint32_t a = upper + addr;
-			if ((uint64_t)a + (uint32_t)count > (uint64_t)g.avr->flashend + 1)
-				die(EXIT_USAGE, "%s does not fit in the flash of the %s", path, g.mcu);
-			memcpy(g.avr->flash + a, rec + 4, (size_t)count);
+			if ((uint64_t)a + (uint32_t)count > (uint64_t)b->avr->flashend + 1)
+				die(EXIT_USAGE, "%s does not fit in the flash of the %s", path, b->mcu);
+			memcpy(b->avr->flash + a, rec + 4, (size_t)count);
 			if (count && a < lowest)
 				lowest = a;
 			break;
@@ -181,34 +182,34 @@ static uint32_t load_ihex(const char *path)
 	return lowest;
 }
 
-static void load_bootloader(void)
+static void load_bootloader(const char *path, struct vmcu_board *b)
 {
 	struct stat st;
-	if (stat(g.bootloader, &st) != 0)
-		die(EXIT_USAGE, "bootloader HEX not found: %s", g.bootloader);
-	uint32_t base = load_ihex(g.bootloader);
+	if (stat(path, &st) != 0)
+		die(EXIT_USAGE, "bootloader HEX not found: %s", path);
+	uint32_t base = load_ihex(b, path);
 	if (base == 0)
-		die(EXIT_USAGE, "%s does not look like a bootloader (it starts at 0)", g.bootloader);
+		die(EXIT_USAGE, "%s does not look like a bootloader (it starts at 0)", path);
 	/* BOOTRST programmed: the reset vector is the bootloader's start */
-	g.boot_base = base;
-	g.avr->reset_pc = base;
-	g.avr->pc = base;
-	g.avr->codeend = g.avr->flashend;
+	b->boot_base = base;
+	b->avr->reset_pc = base;
+	b->avr->pc = base;
+	b->avr->codeend = b->avr->flashend;
 }
 
-void write_flash_hex(const char *path)
+void write_flash_hex(const avr_t *avr, const char *path)
 {
 	FILE *f = fopen(path, "w");
 	if (!f) {
 		msg("warning: cannot write %s: %s", path, strerror(errno));
 		return;
 	}
-	uint32_t size = g.avr->flashend + 1, upper = 0;
+	uint32_t size = avr->flashend + 1, upper = 0;
 	for (uint32_t a = 0; a < size; a += 16) {
 		uint32_t len = size - a < 16 ? size - a : 16;
 		int used = 0;
 		for (uint32_t i = 0; i < len; i++)
-			used |= g.avr->flash[a + i] != 0xff;
+			used |= avr->flash[a + i] != 0xff;
 		if (!used)
 			continue;
 		if ((a >> 16) != upper) {
@@ -219,8 +220,8 @@ void write_flash_hex(const char *path)
 		uint8_t sum = (uint8_t)(len + ((a >> 8) & 0xff) + (a & 0xff));
 		fprintf(f, ":%02X%04X00", len, a & 0xffff);
 		for (uint32_t i = 0; i < len; i++) {
-			fprintf(f, "%02X", g.avr->flash[a + i]);
-			sum = (uint8_t)(sum + g.avr->flash[a + i]);
+			fprintf(f, "%02X", avr->flash[a + i]);
+			sum = (uint8_t)(sum + avr->flash[a + i]);
 		}
 		fprintf(f, "%02X\n", (uint8_t)(0x100 - sum));
 	}
@@ -229,16 +230,17 @@ void write_flash_hex(const char *path)
 }
 
 /* The firmware into a new AVR: the ELF (--elf), then the bootloader (--bootloader). */
-void load_firmware(void)
+void load_firmware(const struct vmcu_opts *o, struct vmcu_board *b)
 {
-	if (g.elf)
-		load_elf();
-	make_avr();
-	if (g.elf) {
-		check_elf_fits();
-		avr_load_firmware(g.avr, &fw);
+	*b = (struct vmcu_board){.mcu = o->mcu, .freq = o->freq};
+	if (o->elf)
+		load_elf(o, b);
+	make_avr(o, b);
+	if (o->elf) {
+		check_elf_fits(o->elf, b);
+		avr_load_firmware(b->avr, &fw);
 	}
-	g.avr->frequency = g.freq;
-	if (g.bootloader)
-		load_bootloader();
+	b->avr->frequency = b->freq;
+	if (o->bootloader)
+		load_bootloader(o->bootloader, b);
 }
