@@ -8,6 +8,8 @@
 CC      ?= cc
 CFLAGS  ?= -O2 -g
 WARN    := -Wall -Wextra -Werror -Wshadow
+# one program across its parts: the run loop calls into them at every instruction
+LTO     := -flto=auto
 SIMAVR_CFLAGS := $(shell pkg-config --cflags simavr 2>/dev/null || echo -I/usr/include/simavr)
 # simavr's headers are not warning-clean: include them as system headers
 SIMAVR_ISYSTEM := $(patsubst -I%,-isystem %,$(SIMAVR_CFLAGS))
@@ -57,11 +59,11 @@ VMCU_SRC := hil_vmcu.c vmcu_args.c vmcu_gdb.c vmcu_load.c vmcu_log.c vmcu_pace.c
 VMCU_OBJ := $(VMCU_SRC:%.c=$(B)/obj/%.o)
 
 $(B)/hil-vmcu: $(VMCU_OBJ)
-	$(CC) $(CFLAGS) $(LDFLAGS) -o $@.tmp $(VMCU_OBJ) $(LDLIBS) && mv -f $@.tmp $@
+	$(CC) $(CFLAGS) $(LTO) $(LDFLAGS) -o $@.tmp $(VMCU_OBJ) $(LDLIBS) && mv -f $@.tmp $@
 
 $(B)/obj/%.o: %.c Makefile
 	@mkdir -p $(@D)
-	$(CC) $(CFLAGS) $(WARN) -std=gnu11 $(SIMAVR_ISYSTEM) -MMD -MP -c -o $@ $<
+	$(CC) $(CFLAGS) $(LTO) $(WARN) -std=gnu11 $(SIMAVR_ISYSTEM) -MMD -MP -c -o $@ $<
 
 -include $(VMCU_OBJ:.o=.d)
 

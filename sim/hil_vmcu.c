@@ -98,7 +98,7 @@ static void external_reset(struct vmcu *v)
 		avr->state = cpu_Running;
 	if (avr->reset_flags.extrf.reg)
 		avr_regbit_set(avr, avr->reset_flags.extrf);
-	pty_uart_flags(v->pty);
+	pty_reset(v->pty);
 	v->resets++;
 	pace_reset(v->pace);
 	if (v->opts->verbose)
@@ -173,7 +173,8 @@ static void finish(struct vmcu *v, int code, const char *fmt, ...)
 
 /* With a GDB server, a crash stops the AVR for gdb to look at instead of ending the run
  * (simavr does the same for the crashes it detects itself). */
-static void halt_for_gdb(struct vmcu *v, const char *fmt, ...) __attribute__((format(printf, 2, 3)));
+static void halt_for_gdb(struct vmcu *v, const char *fmt, ...)
+	__attribute__((format(printf, 2, 3)));
 static void halt_for_gdb(struct vmcu *v, const char *fmt, ...)
 {
 	char line[300];
@@ -299,6 +300,8 @@ int main(int argc, char **argv)
 			if (v->parked || avr->state != cpu_Running)
 				continue;
 		}
+		if (avr->cycle >= v->pace->next_check)
+			pace_check(v->pace);
 		int state = avr_run(avr);
 		if (log_crash_pending() && v->opts->gdb_port) {
 			halt_for_gdb(v, "%s", log_simavr_error());
@@ -307,8 +310,7 @@ int main(int argc, char **argv)
 		}
 		if (state == cpu_Crashed || log_crash_pending())
 			finish(v, EXIT_CRASHED, "firmware crashed at PC 0x%04x after %" PRIu64 " cycles%s%s",
-			       pc, (uint64_t)avr->cycle, log_simavr_error()[0] ? ": " : "",
-			       log_simavr_error());
+			       pc, (uint64_t)avr->cycle, log_simavr_error()[0] ? ": " : "", log_simavr_error());
 		if (state == cpu_Done)
 			finish(v, EXIT_HALTED, "firmware stopped at PC 0x%04x after %" PRIu64 " cycles", pc,
 			       (uint64_t)avr->cycle);

@@ -25,12 +25,12 @@
 
 /* Exit status: X(NAME, STATUS, WHEN). SIGNAL is a base: 128 + n, stopped by signal n (130
  * SIGINT, 143 SIGTERM, 129 SIGHUP), as a shell reports a process killed by it. */
-#define VMCU_EXITS(X)                                                                      \
-	X(STOPPED, 0, "stopped by --cycles")                                                   \
-	X(RUNTIME, 1, "run-time failure (the pty)")                                            \
-	X(USAGE, 2, "bad usage, or the firmware cannot be loaded or runs at the wrong baud")   \
-	X(CRASHED, 3, "the firmware crashed")                                                  \
-	X(HALTED, 4, "the firmware halted (sleep with interrupts disabled)")                   \
+#define VMCU_EXITS(X)                                                                    \
+	X(STOPPED, 0, "stopped by --cycles")                                                 \
+	X(RUNTIME, 1, "run-time failure (the pty)")                                          \
+	X(USAGE, 2, "bad usage, or the firmware cannot be loaded or runs at the wrong baud") \
+	X(CRASHED, 3, "the firmware crashed")                                                \
+	X(HALTED, 4, "the firmware halted (sleep with interrupts disabled)")                 \
 	X(SIGNAL, 128, "128 + n: stopped by signal n")
 
 #define VMCU_EXIT_ENUM(name, status, when) EXIT_##name = status,
@@ -38,8 +38,8 @@ enum { VMCU_EXITS(VMCU_EXIT_ENUM) };
 #undef VMCU_EXIT_ENUM
 
 /* The time modes (--mode), in the order of hil_bench.runner.pacing.PACINGS: X(NAME, ARG) */
-#define VMCU_MODES(X)                                                                      \
-	X(REALTIME, "realtime")                                                                \
+#define VMCU_MODES(X)       \
+	X(REALTIME, "realtime") \
 	X(LOCKSTEP, "lockstep")
 
 #define VMCU_MODE_ENUM(name, arg) MODE_##name,
@@ -52,8 +52,8 @@ const char *mode_name(enum vmcu_mode mode);
 /* The command line, parsed once (vmcu_args.c) and read-only from then on. */
 struct vmcu_opts {
 	const char *elf, *bootloader, *link, *vcd_path, *flash_out, *profile_path;
-	const char *mcu;  /* --mcu, NULL: from the ELF (atmega328p with a bootloader alone) */
-	uint32_t freq;    /* --freq, 0: from the ELF */
+	const char *mcu; /* --mcu, NULL: from the ELF (atmega328p with a bootloader alone) */
+	uint32_t freq;   /* --freq, 0: from the ELF */
 	enum vmcu_mode mode;
 	int gdb_port;         /* 0: no GDB server */
 	const char *gdb_host; /* the GDB server's address: 127.0.0.1 unless --gdb-host */

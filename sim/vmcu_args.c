@@ -141,8 +141,7 @@ const struct vmcu_opts *parse_args(int argc, char **argv)
 			break;
 		}
 		case O_LINK: o.link = optarg; break;
-		case O_MODE:
-mode = (int)parse_mode(optarg); break;
+		case O_MODE: mode = (int)parse_mode(optarg); break;
 		case O_STEP:
 			o.step_ms = strtod(optarg, &end);
 			if (*end || o.step_ms < 0 || o.step_ms > 60000)

@@ -58,8 +58,8 @@ static void resolve_host(const char *host)
 	struct addrinfo hints = {.ai_family = AF_INET, .ai_socktype = SOCK_STREAM}, *res = NULL;
 	int err = getaddrinfo(host, NULL, &hints, &res);
 	if (err || !res)
-		die(EXIT_USAGE, "bad --gdb-host '%s': not an IPv4 address or the name of one (%s)",
-		    host, err ? gai_strerror(err) : "no address");
+		die(EXIT_USAGE, "bad --gdb-host '%s': not an IPv4 address or the name of one (%s)", host,
+		    err ? gai_strerror(err) : "no address");
 	gdb_addr.sin_addr = ((struct sockaddr_in *)res->ai_addr)->sin_addr;
 	freeaddrinfo(res);
 }

@@ -169,10 +169,10 @@ void status_event(const char *event, const char *fields, ...)
 void status_error(int code, const char *message)
 {
 	char m[1100];
-	const char *name = code >= 0 && code < (int)(sizeof(exit_names) / sizeof(exit_names[0])) &&
-	                           exit_names[code]
-	                       ? exit_names[code]
-	                       : "SIGNAL";
+	const char *name =
+		code >= 0 && code < (int)(sizeof(exit_names) / sizeof(exit_names[0])) && exit_names[code]
+			? exit_names[code]
+			: "SIGNAL";
 	status_event("error", ",\"code\":%d,\"name\":\"%s\",\"message\":%s", code, name,
 	             json_str(m, sizeof(m), message));
 }

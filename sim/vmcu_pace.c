@@ -1,15 +1,26 @@
 /*
  * vmcu_pace.c: emulated time against wall time.
  *
- * A cycle timer every IO_PERIOD_US of emulated time serves the pty and, in realtime mode,
- * waits whenever emulated time has run ahead of wall time; the AVR's sleep callback does
- * the same while the firmware sleeps. In lockstep mode nothing is paced: a burst of input
- * starts a step, and emulated time stops once the step is over and the AVR sleeps with
- * nothing in flight, until the next byte arrives (hil_vmcu.c's header comment says more).
+ * Realtime: emulated cycles are anchored to CLOCK_MONOTONIC, and the pty is served when
+ * something happens rather than on a period. While the AVR sleeps, the sleep callback waits
+ * in ppoll() on the pty until the wall time of the AVR's next event (the cycle timer that
+ * ends the sleep), then spins the last SPIN_NS to be on time; input that comes meanwhile
+ * ends the sleep at the emulated cycle of its arrival, so the firmware sees it as it would
+ * on a board. While the AVR is awake, the run loop calls pace_check() every CHECK_US of
+ * emulated time: a read of the pty and a wait if emulated time has run ahead. Output goes
+ * to the pty as the AVR writes it (vmcu_pty.c). Falling behind by more than LAG_LIMIT_NS
+ * re-anchors (no catch-up burst); each episode behind by more than LAG_REPORT_NS is
+ * reported, as a "lag" status line.
+ *
+ * Lockstep: nothing is paced. A cycle timer every IO_PERIOD_US serves the pty, a burst of
+ * input starts a step, and emulated time stops once the step is over and the AVR sleeps
+ * with nothing in flight, until the next byte arrives (hil_vmcu.c's header comment says
+ * more).
  */
 #include <stdint.h>
 #include <stdlib.h>
 #include <string.h>
+#include <sys/prctl.h>
 #include <time.h>
 
 #include "avr_extint.h"
@@ -23,14 +34,22 @@
 #include "vmcu_pty.h"
 #include "vmcu_sig.h"
 
-#define IO_PERIOD_US 100u        /* emulated time between two services of the pty */
-#define LAG_LIMIT_NS 250000000LL /* realtime: further behind than this, re-anchor */
-/* realtime: behind wall time by more than this is reported (a line when it is over), so
- * that a late reply can be laid at the emulator's door rather than the firmware's */
+#define IO_PERIOD_US 100u /* lockstep: emulated time between two services of the pty */
+/* realtime: further behind than this, re-anchor: catching up in a burst would bunch the
+ * firmware's replies together */
+#define LAG_LIMIT_NS 5000000LL
+/* realtime: behind wall time by more than this is reported (a status line when it is
+ * over), so that a late reply can be laid at the emulator's door rather than the firmware's */
 #define LAG_REPORT_NS 1000000LL
-/* realtime: wait only when this far ahead of wall time (each wait oversleeps by ~60 us;
- * PWM timers make the AVR's sleeps as short as 128 us) */
-#define PACE_SLACK_NS 500000LL
+/* realtime: ppoll() to this long before the AVR's next event, then spin (a wait wakes up to
+ * tens of us late on a busy machine, even with a timer slack of 1 ns) */
+#define SPIN_NS 25000LL
+/* realtime, AVR awake: the pty read and the pacing at most this far apart, emulated */
+#define CHECK_US 50u
+/* realtime, AVR awake: emulated time may run this far ahead of wall time before it waits
+ * (in ppoll(), no spin: busy firmware would have it spin most of the time). Its output
+ * still goes out on time: the pacer holds emulated time until it is due. */
+#define AWAKE_AHEAD_NS 200000LL
 
 /* ------------------------------------------------------------------ time */
 
@@ -50,6 +69,16 @@ static int64_t cycles_to_ns(const struct vmcu_pace *p, avr_cycle_count_t c)
 static int64_t ahead_ns(const struct vmcu_pace *p, avr_cycle_count_t c)
 {
 	return cycles_to_ns(p, c - p->anchor_cycle) - (now_ns() - p->anchor_wall_ns);
+}
+
+/* Realtime: the emulated cycle that is due at wall time t */
+static avr_cycle_count_t cycle_at(const struct vmcu_pace *p, int64_t t)
+{
+	int64_t ns = t - p->anchor_wall_ns;
+	if (ns <= 0)
+		return p->anchor_cycle;
+	return p->anchor_cycle +
+	       (avr_cycle_count_t)((unsigned __int128)ns * p->avr->frequency / 1000000000u);
 }
 
 void pace_reanchor(struct vmcu_pace *p)
@@ -74,9 +103,8 @@ static avr_cycle_count_t release_timer(avr_t *avr, avr_cycle_count_t when, void 
  * step, or now if that is over. Only emulated time decides, so runs are repeatable; the
  * price is that a host must write each frame with one write(): a frame written in pieces,
  * the next piece after the UART has taken in the last, would be split by a step. */
-static void lockstep_burst(void *pace)
+static void lockstep_burst(struct vmcu_pace *p)
 {
-	struct vmcu_pace *p = pace;
 	struct vmcu_pty *pty = p->pty;
 	avr_cycle_count_t now = p->avr->cycle;
 	avr_cycle_count_t byte =
@@ -101,6 +129,8 @@ static int lockstep_idle(const struct vmcu_pace *p)
 
 /* ------------------------------------------------------------------ realtime */
 
+static void extint_tune(struct vmcu_pace *p);
+
 /* Realtime: an episode of emulated time behind wall time by more than LAG_REPORT_NS gets
  * one line once it is over, with its wall times on CLOCK_MONOTONIC (the clock of the
  * bench's perf_counter): "behind real time by up to 3.2 ms from 12.345678 to 12.351234 s". */
@@ -121,27 +151,106 @@ static void track_lag(struct vmcu_pace *p, int64_t ahead)
 	}
 }
 
-static void pace_realtime(struct vmcu_pace *p, avr_cycle_count_t target, int wake_on_input)
+/* Realtime: further behind than LAG_LIMIT_NS, start again from now (counted). */
+static void check_lag(struct vmcu_pace *p, int64_t ahead)
+{
+	track_lag(p, ahead);
+	if (ahead >= -LAG_LIMIT_NS)
+		return;
+	p->lag_events++;
+	if (log_verbose())
+		msg("fell behind real time by %.1f ms at %.3f s emulated", -ahead / 1e6,
+		    (double)p->avr->cycle / p->avr->frequency);
+	pace_reanchor(p);
+}
+
+/* Realtime: serve the pty once. Asleep between cycles from and end, input goes into the
+ * UART at the emulated cycle its arrival is due at (from if that is earlier, end - 1 at
+ * most); returns the cycle it went in at, or 0 if none did. */
+static avr_cycle_count_t serve(struct vmcu_pace *p, int asleep, avr_cycle_count_t from,
+                               avr_cycle_count_t end)
+{
+	avr_t *avr = p->avr;
+	uint64_t rx = p->pty->rx_bytes;
+	if (asleep) {
+		avr_cycle_count_t c = cycle_at(p, now_ns());
+		avr->cycle = c < from ? from : c >= end ? end - 1 : c;
+	}
+	pty_pump(p->pty);
+	avr_cycle_count_t at = p->pty->rx_bytes != rx ? avr->cycle : 0;
+	if (asleep)
+		avr->cycle = from; /* sleep_realtime() sets the cycle the sleep ends at */
+	return at;
+}
+
+/* Realtime: wait until emulated cycle `until` is due, serving the pty meanwhile: ppoll()
+ * to SPIN_NS before it, then (spin) spin. Asleep (from: the cycle now), input ends the
+ * wait; the cycle it went in at is returned, 0 if none. */
+static avr_cycle_count_t wait_due(struct vmcu_pace *p, int asleep, avr_cycle_count_t from,
+                                  avr_cycle_count_t until, int spin)
 {
 	for (;;) {
-		int64_t a = ahead_ns(p, target);
-		track_lag(p, a);
-		if (a < -LAG_LIMIT_NS) { /* cannot keep up: do not try to catch up in a burst */
-			p->lag_events++;
-			if (log_verbose())
-				msg("fell behind real time by %.1f ms at %.3f s emulated", -a / 1e6,
-				    (double)p->avr->cycle / p->avr->frequency);
-			pace_reanchor(p);
-			return;
+		int64_t a = ahead_ns(p, until);
+		check_lag(p, a);
+		if (a <= 0 || sig_stop() || p->pty->reset_request)
+			return 0;
+		if (a > SPIN_NS || !spin) {
+			int64_t t = spin ? a - SPIN_NS : a;
+			pty_wait(p->pty, p->avr->gdb && t > 10000000 ? 10000000 : t);
 		}
-		if (a <= 0 || sig_stop())
-			return;
-		uint32_t before = pty_rx_count(p->pty);
-		pty_wait(p->pty, a);
-		pty_pump(p->pty);
-		if (p->pty->reset_request || (wake_on_input && pty_rx_count(p->pty) != before))
-			return;
+		if (p->avr->gdb)
+			avr_gdb_processor(p->avr, 0);
+		avr_cycle_count_t at = serve(p, asleep, from, until);
+		if (at && asleep)
+			return at;
 	}
+}
+
+/* Realtime, the AVR asleep from its cycle now until 1 + how_long later (simavr adds that
+ * when this returns): wait for then, or less if input comes. */
+static void sleep_realtime(struct vmcu_pace *p, avr_cycle_count_t how_long)
+{
+	avr_t *avr = p->avr;
+	avr_cycle_count_t from = avr->cycle, end = from + 1 + how_long;
+	/* bytes queued for the UART's FIFO (it was full), bytes for the host */
+	avr_cycle_count_t at = 0;
+	if (pty_rx_count(p->pty) || pty_tx_count(p->pty))
+		at = serve(p, 1, from, end);
+	/* with no cycle timer due at its end (simavr sleeps 1000 cycles at most), nothing
+	 * happens then that needs to be on time to the us: no spin */
+	const avr_cycle_timer_slot_p next = avr->cycle_timers.timer;
+	int spin = next && next->when <= end;
+	if (!at)
+		at = wait_due(p, 1, from, end, spin);
+	avr_cycle_count_t woke = at ? (at > from ? at : from + 1) : end;
+	p->sleep_cycles += woke - from;
+	avr->cycle = woke - 1 - how_long; /* simavr's 1 + how_long brings it to woke */
+	p->next_check = woke + p->check_period;
+}
+
+void pace_check(struct vmcu_pace *p)
+{
+	avr_t *avr = p->avr;
+	p->next_check = avr->cycle + p->check_period;
+	if (avr->gdb)
+		avr_gdb_processor(avr, 0);
+	extint_tune(p);
+	serve(p, 0, 0, 0);
+	int64_t a = ahead_ns(p, avr->cycle);
+	check_lag(p, a);
+	if (a > AWAKE_AHEAD_NS)
+		wait_due(p, 0, 0, avr->cycle, 0);
+}
+
+/* The pty bridge's callback. Lockstep: input may start a step. Realtime: output waits for
+ * the wall time of its emulated cycle, so that the host sees it no earlier than a board's. */
+static void on_pty_event(void *pace, enum pty_event event)
+{
+	struct vmcu_pace *p = pace;
+	if (p->mode == MODE_LOCKSTEP && event == PTY_INPUT)
+		lockstep_burst(p);
+	else if (p->mode == MODE_REALTIME && event == PTY_OUTPUT)
+		wait_due(p, 0, 0, p->avr->cycle, 1);
 }
 
 /* ------------------------------------------------------------------ INT0/INT1 */
@@ -181,12 +290,6 @@ static avr_cycle_count_t io_timer(avr_t *avr, avr_cycle_count_t when, void *para
 		avr_gdb_processor(avr, 0);
 	pty_pump(p->pty);
 	extint_tune(p);
-	if (p->mode == MODE_REALTIME) {
-		int64_t a = ahead_ns(p, avr->cycle);
-		track_lag(p, a);
-		if (a > PACE_SLACK_NS)
-			pace_realtime(p, avr->cycle, 1);
-	}
 	return when + p->io_period;
 }
 
@@ -194,7 +297,8 @@ static void io_reset(avr_io_t *port)
 {
 	struct vmcu_pace *p = (struct vmcu_pace *)port;
 	/* every reset (ours, the watchdog's) empties the cycle-timer pool */
-	avr_cycle_timer_register(p->avr, p->io_period, io_timer, p);
+	if (p->mode == MODE_LOCKSTEP)
+		avr_cycle_timer_register(p->avr, p->io_period, io_timer, p);
 }
 
 static void sleep_cb(avr_t *avr, avr_cycle_count_t how_long);
@@ -209,12 +313,13 @@ struct vmcu_pace *pace_setup(avr_t *avr, struct vmcu_pty *pty, const struct vmcu
 	p->mode = o->mode;
 	p->io_period = avr_usec_to_cycles(avr, IO_PERIOD_US);
 	p->step = (avr_cycle_count_t)(o->step_ms * 1e-3 * avr->frequency);
+	p->check_period = avr_usec_to_cycles(avr, CHECK_US);
+	p->next_check = p->mode == MODE_REALTIME ? 0 : UINT64_MAX;
 	p->io = (avr_io_t){.kind = "hil-vmcu", .reset = io_reset};
 	avr_register_io(avr, &p->io);
-	avr_cycle_timer_register(avr, p->io_period, io_timer, p);
+	io_reset(&p->io);
 	find_extint(p);
-	if (p->mode == MODE_LOCKSTEP)
-		pty->on_input = lockstep_burst;
+	pty->on_event = on_pty_event;
 	pty->ctx = p;
 	return p;
 }
@@ -223,6 +328,9 @@ void pace_start(struct vmcu_pace *p)
 {
 	p->avr->custom.data = p;
 	p->avr->sleep = sleep_cb;
+	/* realtime: the waits end when asked, not up to 50 us later (the default slack) */
+	if (p->mode == MODE_REALTIME)
+		prctl(PR_SET_TIMERSLACK, 1UL, 0UL, 0UL, 0UL);
 	pace_reanchor(p);
 }
 
@@ -237,16 +345,15 @@ void pace_reset(struct vmcu_pace *p)
 static void sleep_cb(avr_t *avr, avr_cycle_count_t how_long)
 {
 	struct vmcu_pace *p = avr->custom.data;
+	if (p->mode == MODE_REALTIME) {
+		sleep_realtime(p, how_long);
+		return;
+	}
 	p->sleep_cycles += how_long + 1;
 	/* This runs at every cycle timer while the AVR sleeps, which can be every few cycles:
 	 * no system call here unless there is something to do; io_timer reads the pty. */
 	if (pty_tx_count(p->pty))
 		pty_pump(p->pty);
-	if (p->mode == MODE_REALTIME) {
-		if (ahead_ns(p, avr->cycle + how_long) > PACE_SLACK_NS)
-			pace_realtime(p, avr->cycle + how_long, 1);
-		return;
-	}
 	/* Lockstep: while the AVR sleeps with nothing in flight and the step is over, emulated
 	 * time stands still until the next byte. */
 	if (!lockstep_idle(p))

@@ -20,6 +20,7 @@ struct vmcu_pace {
 	struct vmcu_pty *pty;
 	enum vmcu_mode mode;
 	avr_cycle_count_t io_period, step;
+	avr_cycle_count_t check_period, next_check; /* realtime: pace_check() */
 	avr_extint_t *extint;
 	int extint_strict[2];
 	/* realtime: the wall time at which emulated time was anchor_cycle */
@@ -44,6 +45,9 @@ struct vmcu_pace *pace_setup(avr_t *avr, struct vmcu_pty *pty, const struct vmcu
 void pace_start(struct vmcu_pace *p);
 /* after an external reset: a new step, a new anchor */
 void pace_reset(struct vmcu_pace *p);
+/* realtime, the AVR awake: the run loop calls this when the cycle reaches p->next_check
+ * (never in lockstep): the pty read, emulated time held to wall time */
+void pace_check(struct vmcu_pace *p);
 /* realtime: emulated time now is wall time now */
 void pace_reanchor(struct vmcu_pace *p);
 

@@ -33,6 +33,8 @@
 
 DEFINE_FIFO(uint16_t, uart_fifo);
 
+#define TX_FLUSH_BYTES 256 /* written at once when this many wait, delimiter or not */
+
 static uint32_t q_count(const struct vmcu_pty_queue *q)
 {
 	return q->head - q->tail;
@@ -52,6 +54,7 @@ static void q_put(struct vmcu_pty_queue *q, uint8_t b)
 }
 
 static void check_uart_rate(struct vmcu_pty *p);
+static void write_out(struct vmcu_pty *p);
 
 uint32_t pty_rx_count(const struct vmcu_pty *p)
 {
@@ -60,7 +63,7 @@ uint32_t pty_rx_count(const struct vmcu_pty *p)
 
 uint32_t pty_tx_count(const struct vmcu_pty *p)
 {
-	return q_count(&p->txq);
+	return p->tx_release - p->txq.tail;
 }
 
 void pty_rx_discard(struct vmcu_pty *p)
@@ -158,7 +161,7 @@ static void client_event(struct vmcu_pty *p, int open)
 		p->reset_request = 1; /* the DTR pulse of a real board's auto-reset */
 	/* on close, what it has sent is still delivered; what it did not read is lost */
 	if (!open)
-		p->txq.tail = p->txq.head;
+		p->txq.tail = p->tx_release = p->txq.head;
 }
 
 /* Move bytes between the pty and the UART, without blocking. */
@@ -170,8 +173,8 @@ void pty_pump(struct vmcu_pty *p)
 		ssize_t n = read(p->master, buf, sizeof(buf));
 		if (n > 0) {
 			client_event(p, 1);
-			if (p->on_input)
-				p->on_input(p->ctx);
+			if (p->on_event)
+				p->on_event(p->ctx, PTY_INPUT);
 			for (ssize_t i = 0; i < n; i++)
 				q_put(&p->rxq, buf[i]);
 			continue;
@@ -198,15 +201,20 @@ void pty_pump(struct vmcu_pty *p)
 			p->last_rx_cycle = p->avr->cycle;
 		}
 	}
-	/* queue -> pty */
-	while (q_count(&p->txq)) {
+	write_out(p);
+}
+
+/* queue -> pty: what send() released, as much as the pty takes */
+static void write_out(struct vmcu_pty *p)
+{
+	while (p->tx_release != p->txq.tail) {
 		if (!p->client) { /* nobody listening: the bytes go nowhere, as on a board */
 			p->tx_dropped += q_count(&p->txq);
-			p->txq.tail = p->txq.head;
+			p->txq.tail = p->tx_release = p->txq.head;
 			break;
 		}
 		uint32_t start = p->txq.tail % PTY_QSIZE;
-		uint32_t len = q_count(&p->txq);
+		uint32_t len = p->tx_release - p->txq.tail;
 		if (len > PTY_QSIZE - start)
 			len = PTY_QSIZE - start;
 		ssize_t n = write(p->master, p->txq.buf + start, len);
@@ -232,7 +240,7 @@ void pty_wait(struct vmcu_pty *p, int64_t timeout_ns)
 		short ev = 0;
 		if (q_room(&p->rxq) >= 4096)
 			ev |= POLLIN;
-		if (q_count(&p->txq))
+		if (pty_tx_count(p))
 			ev |= POLLOUT;
 		fds[n++] = (struct pollfd){.fd = p->master, .events = ev};
 	} else if (timeout_ns < 0 || timeout_ns > 20000000) {
@@ -251,6 +259,37 @@ void pty_wait(struct vmcu_pty *p, int64_t timeout_ns)
 
 /* ------------------------------------------------------------------ UART0 */
 
+/* the UART's time for one byte, in cycles */
+static avr_cycle_count_t byte_cycles(const struct vmcu_pty *p)
+{
+	return p->uart->cycles_per_byte ? p->uart->cycles_per_byte : 160;
+}
+
+/* the AVR's output so far to the host, once the pacer says it is due */
+static void send(struct vmcu_pty *p)
+{
+	if (p->on_event)
+		p->on_event(p->ctx, PTY_OUTPUT);
+	p->tx_release = p->txq.head;
+	write_out(p);
+}
+
+static avr_cycle_count_t quiet_cycles(const struct vmcu_pty *p)
+{
+	return 2 * byte_cycles(p);
+}
+
+static avr_cycle_count_t flush_timer(avr_t *avr, avr_cycle_count_t when, void *param)
+{
+	struct vmcu_pty *p = param;
+	(void)when;
+	avr_cycle_count_t quiet = p->last_tx_cycle + quiet_cycles(p);
+	if (avr->cycle < quiet)
+		return quiet;
+	send(p);
+	return 0;
+}
+
 static void uart_out_hook(struct avr_irq_t *irq, uint32_t value, void *param)
 {
 	struct vmcu_pty *p = param;
@@ -262,6 +301,24 @@ static void uart_out_hook(struct avr_irq_t *irq, uint32_t value, void *param)
 		return;
 	}
 	q_put(&p->txq, (uint8_t)value);
+	p->last_tx_cycle = p->avr->cycle;
+	/* the host sees a frame when its 0x00 delimiter is written (firmware/core/hil_proto.h):
+	 * one write() a frame; other output (a bootloader's, a test's echo) once the UART has
+	 * been quiet for two bytes' time (a byte written on time follows its predecessor one
+	 * byte's time later: a stream goes out in one write) */
+	if (value == 0x00 || p->txq.head - p->tx_release >= TX_FLUSH_BYTES)
+		send(p);
+	else if (!avr_cycle_timer_status(p->avr, flush_timer, p))
+		avr_cycle_timer_register(p->avr, quiet_cycles(p), flush_timer, p);
+}
+
+void pty_reset(struct vmcu_pty *p)
+{
+	/* the frame a reset cut short, not yet written: the host would only see it as garbage
+	 * in front of the firmware's first frame after the reset */
+	p->tx_dropped += q_count(&p->txq);
+	p->txq.tail = p->tx_release = p->txq.head;
+	pty_uart_flags(p);
 }
 
 void pty_uart_flags(struct vmcu_pty *p)

@@ -14,6 +14,8 @@
 
 #define PTY_QSIZE 65536u /* power of two */
 
+enum pty_event { PTY_INPUT, PTY_OUTPUT };
+
 struct vmcu_pty_queue {
 	uint8_t buf[PTY_QSIZE];
 	uint32_t head, tail; /* free-running; count = head - tail */
@@ -28,16 +30,19 @@ struct vmcu_pty {
 	const char *link; /* ours to remove at exit; NULL once removed, or if not ours */
 	int client;       /* a client has the slave end open */
 	struct vmcu_pty_queue rxq, txq;
+	uint32_t tx_release; /* txq's bytes before this one may be written (a frame, or a pause) */
 	unsigned seen_ubrr, seen_u2x; /* the UART rate check_uart_rate() saw last */
 
-	/* the one callback to the pacer: bytes just came from the host */
-	void (*on_input)(void *ctx);
+	/* the one callback to the pacer: bytes just came from the host, or output is about to
+	 * be written to the pty (the pacer may hold emulated time until it is due) */
+	void (*on_event)(void *ctx, enum pty_event event);
 	void *ctx;
 
 	/* read by the others */
-	int reset_request;                /* a signal or a client opening the port asked for one */
-	avr_cycle_count_t rx_release;     /* no input into the UART before this cycle (lockstep) */
-	avr_cycle_count_t last_rx_cycle;  /* when the last byte went into the UART */
+	int reset_request;               /* a signal or a client opening the port asked for one */
+	avr_cycle_count_t rx_release;    /* no input into the UART before this cycle (lockstep) */
+	avr_cycle_count_t last_rx_cycle; /* when the last byte went into the UART */
+	avr_cycle_count_t last_tx_cycle; /* when the UART last took a byte from the AVR */
 	uint64_t rx_bytes, tx_bytes, tx_dropped;
 };
 
@@ -57,14 +62,17 @@ void pty_pump(struct vmcu_pty *p);
 /* wait up to timeout_ns (<0: forever) for pty input, room for output, or a signal */
 void pty_wait(struct vmcu_pty *p, int64_t timeout_ns);
 
-/* bytes from the host not yet given to the UART, bytes for the host not yet written */
+/* bytes from the host not yet given to the UART; bytes for the host released (a frame's
+ * end, a pause) but not yet written */
 uint32_t pty_rx_count(const struct vmcu_pty *p);
 uint32_t pty_tx_count(const struct vmcu_pty *p);
 /* forget the bytes from the host not yet given to the UART */
 void pty_rx_discard(struct vmcu_pty *p);
 
-/* simavr's UART flags as the bridge needs them; again after each reset */
+/* simavr's UART flags as the bridge needs them */
 void pty_uart_flags(struct vmcu_pty *p);
+/* after an external reset: the unwritten output dropped, the UART's flags set again */
+void pty_reset(struct vmcu_pty *p);
 /* nothing being sent; nothing received but not read by the firmware */
 int pty_uart_tx_idle(const struct vmcu_pty *p);
 int pty_uart_rx_idle(const struct vmcu_pty *p);
