@@ -10,9 +10,9 @@ from __future__ import annotations
 
 import collections
 import contextlib
+import json
 import math
 import os
-import re
 import shutil
 import signal
 import subprocess
@@ -23,7 +23,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
-from typing import IO
+from typing import IO, Any
 
 from hil_bench.boards import BOARDS, F_CPU, MCU, USART_TOLERANCE
 from hil_bench.build import VMCU_BIN, build_sim
@@ -34,23 +34,14 @@ from hil_bench.runner.stop import SIGNALS as STOP_SIGNALS
 
 DEFAULT_ELF = FIRMWARE_DIR / "build" / "avr" / "hil_fw.elf"
 
-# Exit status of hil-vmcu (sim/hil_vmcu.c); EXIT_SIGNAL + n: stopped by signal n.
-EXIT_STOPPED, EXIT_RUNTIME, EXIT_USAGE, EXIT_CRASHED, EXIT_HALTED = 0, 1, 2, 3, 4
-EXIT_SIGNAL = 128
+# Exit status of hil-vmcu: sim/vmcu.h's VMCU_EXITS, name -> status (tests/test_vmcu_contract.py
+# holds the two tables together); SIGNAL + n: stopped by signal n.
+EXIT_CODES = {"STOPPED": 0, "RUNTIME": 1, "USAGE": 2, "CRASHED": 3, "HALTED": 4, "SIGNAL": 128}
+EXIT_STOPPED = EXIT_CODES["STOPPED"]
+EXIT_USAGE = EXIT_CODES["USAGE"]
+EXIT_SIGNAL = EXIT_CODES["SIGNAL"]
 
-
-_REPORT_RE = re.compile(
-    r"ran (?P<cycles>\d+) cycles \((?P<emu>[\d.]+) s emulated\) in (?P<wall>[\d.]+) s: "
-    r"(?P<speed>[\d.]+)x real time"
-)
-_READY_RE = re.compile(r"UART0 on (?P<pty>/\S+)")
-_GDB_RE = re.compile(r"GDB server on (?P<address>\S+):")
-# realtime: an episode of emulated time behind wall time (sim/vmcu_pace.c, track_lag), its
-# wall times on CLOCK_MONOTONIC: time.perf_counter's clock on Linux
-_BEHIND_RE = re.compile(r"behind real time by up to (?P<ms>[\d.]+) ms from (?P<t0>[\d.]+) "
-                        r"to (?P<t1>[\d.]+) s")
-BEHIND_KEEP = 10_000  # episodes kept (the oldest dropped)
-_ERROR_PREFIX = "hil-vmcu: error: "
+BEHIND_KEEP = 10_000  # lag episodes kept (the oldest dropped)
 
 
 @dataclass(frozen=True)
@@ -78,7 +69,8 @@ def read_profile(path: str | os.PathLike[str]) -> list[StepProfile]:
 
 @dataclass(frozen=True)
 class VmcuReport:
-    """The exit report of hil-vmcu: emulated cycles and speed relative to real time."""
+    """The exit report of hil-vmcu (its "report" status line): emulated cycles and speed
+    relative to real time, and the same as one line for people."""
 
     cycles: int
     emulated_s: float
@@ -87,16 +79,13 @@ class VmcuReport:
     line: str
 
     @classmethod
-    def parse(cls, line: str) -> VmcuReport | None:
-        m = _REPORT_RE.search(line)
-        if not m:
-            return None
+    def from_event(cls, event: dict[str, Any]) -> VmcuReport:
         return cls(
-            cycles=int(m["cycles"]),
-            emulated_s=float(m["emu"]),
-            wall_s=float(m["wall"]),
-            speed=float(m["speed"]),
-            line=line.removeprefix("hil-vmcu: "),
+            cycles=int(event["cycles"]),
+            emulated_s=float(event["emulated_s"]),
+            wall_s=float(event["wall_s"]),
+            speed=float(event["speed"]),
+            line=str(event["line"]),
         )
 
 
@@ -183,7 +172,7 @@ class VirtualMCU:
         start_timeout: float = 10.0,
     ) -> None:
         if pacing is not None and pacing not in PACINGS:
-            raise UserError(f"unknown pacing {pacing!r} (realtime or lockstep)")
+            raise UserError(f"unknown pacing {pacing!r} ({' or '.join(PACINGS)})")
         if step_ms is not None and not (math.isfinite(step_ms) and step_ms >= 0):
             # 0 is meaningful: every burst of input at once (docs/vmcu.md)
             raise UserError(f"--step-ms {step_ms:g}: must be a number of milliseconds >= 0")
@@ -215,11 +204,13 @@ class VirtualMCU:
         self.returncode: int | None = None
         self._proc: subprocess.Popen[str] | None = None
         self._lines: collections.deque[str] = collections.deque(maxlen=400)
-        self._reader: threading.Thread | None = None
+        self._readers: list[threading.Thread] = []
         self._ready = threading.Event()
+        self._error: str | None = None  # the message of hil-vmcu's "error" status line
         # realtime: (from, to [perf_counter s], by up to [ms]) when the emulator fell behind
         self.behind: collections.deque[tuple[float, float, float]] = collections.deque(
-            maxlen=BEHIND_KEEP)
+            maxlen=BEHIND_KEEP
+        )
 
     # -- public -------------------------------------------------------------------------
 
@@ -243,9 +234,12 @@ class VirtualMCU:
         """What hil-vmcu wrote on stderr (the last few hundred lines)."""
         return "\n".join(self._lines)
 
-    def command(self) -> list[str]:
-        """The argument list hil-vmcu is started with (paths checked, no shell)."""
+    def command(self, status_fd: int | None = None) -> list[str]:
+        """The argument list hil-vmcu is started with (paths checked, no shell); its status
+        lines on ``status_fd`` (first, so that what is wrong with the rest goes there)."""
         args = [str(VMCU_BIN)]
+        if status_fd is not None:
+            args += ["--status-fd", str(status_fd)]
         if self.elf is not None:
             _check_elf(self.elf)
             args += ["--elf", str(self.elf), "--mcu", self.mcu, "--freq", str(self.freq)]
@@ -292,22 +286,9 @@ class VirtualMCU:
             if self.elf is not None:
                 _check_elf(self.elf)  # before building anything
             build_sim()
-            args = [*self.command(), "--exit-with-parent"]
             if self.link.is_symlink():
                 self.link.unlink()  # stale, from a run that was killed
-            self._proc = subprocess.Popen(
-                args,
-                stdin=subprocess.DEVNULL,
-                stdout=subprocess.DEVNULL,
-                stderr=subprocess.PIPE,
-                text=True,
-                errors="replace",
-                start_new_session=True,  # Ctrl-C in a terminal is ours to pass on
-            )
-            self._reader = threading.Thread(
-                target=self._read_stderr, args=(self._proc.stderr,), daemon=True
-            )
-            self._reader.start()
+            self._spawn()
             self._wait_ready()
         except BaseException:
             self._kill()
@@ -415,32 +396,65 @@ class VirtualMCU:
 
     # -- internals ------------------------------------------------------------------------
 
+    def _spawn(self) -> None:
+        """hil-vmcu, its stderr (for people) and its status lines (for us) each read by a
+        thread of its own."""
+        status_r, status_w = os.pipe()
+        try:
+            self._proc = subprocess.Popen(
+                [*self.command(status_fd=status_w), "--exit-with-parent"],
+                stdin=subprocess.DEVNULL,
+                stdout=subprocess.DEVNULL,
+                stderr=subprocess.PIPE,
+                pass_fds=(status_w,),
+                text=True,
+                errors="replace",
+                start_new_session=True,  # Ctrl-C in a terminal is ours to pass on
+            )
+        except BaseException:
+            os.close(status_r)
+            raise
+        finally:
+            os.close(status_w)  # hil-vmcu's copy is the only writer: EOF when it exits
+        status = os.fdopen(status_r, encoding="utf-8", errors="replace")
+        self._readers = [
+            threading.Thread(target=self._read_stderr, args=(self._proc.stderr,), daemon=True),
+            threading.Thread(target=self._read_status, args=(status,), daemon=True),
+        ]
+        for t in self._readers:
+            t.start()
+
     def _read_stderr(self, stream: IO[str] | None) -> None:
         if stream is None:
             return
         with stream:
-            self._consume(stream)
+            for raw in stream:
+                line = raw.rstrip("\n")
+                if self.echo_stderr:
+                    print(line, file=sys.stderr, flush=True)
+                self._lines.append(line)
 
-    def _consume(self, stream: IO[str]) -> None:
-        for raw in stream:
-            line = raw.rstrip("\n")
-            if self.echo_stderr:
-                print(line, file=sys.stderr, flush=True)
-            b = _BEHIND_RE.search(line)
-            if b:  # kept apart: a loaded machine's many episodes would crowd out the rest
-                self.behind.append((float(b["t0"]), float(b["t1"]), float(b["ms"])))
-                continue
-            self._lines.append(line)
-            g = _GDB_RE.search(line)
-            if g and self.gdb_address is None:
-                self.gdb_address = g["address"]
-            m = _READY_RE.search(line)
-            if m and self.pty is None:
-                self.pty = m["pty"]
-                self._ready.set()
-            rep = VmcuReport.parse(line)
-            if rep is not None:
-                self.report = rep
+    def _read_status(self, stream: IO[str]) -> None:
+        with stream:
+            for raw in stream:
+                with contextlib.suppress(ValueError):
+                    self._on_event(json.loads(raw))
+
+    def _on_event(self, event: dict[str, Any]) -> None:
+        """One status line of hil-vmcu (docs/vmcu.md)."""
+        kind = event.get("event")
+        if kind == "lag":  # realtime: wall times on CLOCK_MONOTONIC, perf_counter's clock
+            span = (float(event["from_s"]), float(event["to_s"]), float(event["max_ms"]))
+            self.behind.append(span)
+        elif kind == "ready":
+            gdb = event.get("gdb")
+            self.gdb_address = str(gdb) if gdb else None
+            self.pty = str(event["port"])
+            self._ready.set()
+        elif kind == "report":
+            self.report = VmcuReport.from_event(event)
+        elif kind == "error":
+            self._error = str(event["message"])
 
     def _wait_ready(self) -> None:
         assert self._proc is not None and self.link is not None
@@ -467,13 +481,10 @@ class VirtualMCU:
         if self._proc is None:
             return
         self.returncode = self._proc.wait()
-        if self._reader is not None:
-            self._reader.join(timeout=2.0)
-        if self._proc.stderr is not None and not self._reader_alive():
+        for t in self._readers:
+            t.join(timeout=2.0)
+        if self._proc.stderr is not None and not self._readers[0].is_alive():
             self._proc.stderr.close()
-
-    def _reader_alive(self) -> bool:
-        return self._reader is not None and self._reader.is_alive()
 
     def _kill(self) -> None:
         if self._proc is not None and self._proc.poll() is None:
@@ -487,7 +498,8 @@ class VirtualMCU:
             self._tmpdir = None
 
     def _error_line(self) -> str:
-        for line in reversed(self._lines):
-            if line.startswith(_ERROR_PREFIX):
-                return line[len(_ERROR_PREFIX) :]
+        """hil-vmcu's error message; the last line it wrote if it died before it could say
+        (its usage, a crash of hil-vmcu itself)."""
+        if self._error is not None:
+            return self._error
         return _last_line(self.output).removeprefix("hil-vmcu: ")

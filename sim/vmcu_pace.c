@@ -132,8 +132,9 @@ static int lockstep_idle(const struct vmcu_pace *p)
 static void extint_tune(struct vmcu_pace *p);
 
 /* Realtime: an episode of emulated time behind wall time by more than LAG_REPORT_NS gets
- * one line once it is over, with its wall times on CLOCK_MONOTONIC (the clock of the
- * bench's perf_counter): "behind real time by up to 3.2 ms from 12.345678 to 12.351234 s". */
+ * one "lag" status line once it is over, with its wall times on CLOCK_MONOTONIC (the clock
+ * of the bench's perf_counter): {"event":"lag","from_s":12.345678,"to_s":12.351234,
+ * "max_ms":3.2}; with -v a line on stderr too. */
 static void track_lag(struct vmcu_pace *p, int64_t ahead)
 {
 	if (-ahead > LAG_REPORT_NS) {
@@ -144,11 +145,13 @@ static void track_lag(struct vmcu_pace *p, int64_t ahead)
 			p->lag_max_ns = -ahead;
 		return;
 	}
-	if (p->lag_from_ns) {
-		msg("behind real time by up to %.3f ms from %.6f to %.6f s", p->lag_max_ns / 1e6,
-		    p->lag_from_ns / 1e9, now_ns() / 1e9);
-		p->lag_from_ns = p->lag_max_ns = 0;
-	}
+	if (!p->lag_from_ns)
+		return;
+	double from = p->lag_from_ns / 1e9, to = now_ns() / 1e9, ms = p->lag_max_ns / 1e6;
+	status_event("lag", ",\"from_s\":%.6f,\"to_s\":%.6f,\"max_ms\":%.3f", from, to, ms);
+	if (log_verbose())
+		msg("behind real time by up to %.3f ms from %.6f to %.6f s", ms, from, to);
+	p->lag_from_ns = p->lag_max_ns = 0;
 }
 
 /* Realtime: further behind than LAG_LIMIT_NS, start again from now (counted). */
