@@ -13,7 +13,8 @@
  *   vmcu_gdb.c    simavr's GDB server, on the address of --gdb-host (--gdb)
  *
  * The pty bridge and the pacer meet at one callback: the bridge tells the pacer that bytes
- * came from the host (struct vmcu_pty's on_input); the pacer calls the bridge's functions.
+ * came from the host or that output is about to go to it (struct vmcu_pty's on_event); the
+ * pacer calls the bridge's functions.
  *
  * The two tables below are hil-vmcu's contract with hil_bench/vmcu.py (docs/vmcu.md):
  * tests/test_vmcu_contract.py reads them from this file and checks the Python side.

@@ -1,7 +1,7 @@
 /*
  * vmcu_pace.h: the pacer, emulated time against wall time (vmcu_pace.c), a part with its
  * own struct. It drives the pty bridge (struct vmcu_pty) and hears from it through one
- * callback, pty->on_input.
+ * callback, pty->on_event.
  */
 #ifndef VMCU_PACE_H
 #define VMCU_PACE_H
