@@ -75,6 +75,21 @@ class Result:
             raise AssertionError(f"{'; '.join(problems)}: {describe(self)}")
         return self
 
+    def to_parquet(self, path: str | Path, *, force: bool = False) -> Path:
+        """The arrays as Parquet, units and summary in the schema's metadata, as
+        ``hil-bench export --format parquet`` writes them (hil_bench/export.py). An existing
+        ``path`` is a UserError unless ``force``."""
+        from hil_bench.export import write
+
+        return write(self.arrays, self.summary, path, "parquet", force)
+
+    def to_csv(self, path: str | Path, *, force: bool = False) -> Path:
+        """The arrays as CSV, with ``PATH-metadata.json`` (units, summary) beside it, as
+        ``hil-bench export --format csv`` writes them."""
+        from hil_bench.export import write
+
+        return write(self.arrays, self.summary, path, "csv", force)
+
 
 def describe(res: Result) -> str:
     """One line of a run's figures and where its directory is."""

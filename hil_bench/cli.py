@@ -21,6 +21,7 @@ COMMAND_MODULES = [
     "hil_bench.commands.vmcu",
     "hil_bench.commands.flash",
     "hil_bench.commands.check_fw",
+    "hil_bench.commands.export",
 ]
 
 

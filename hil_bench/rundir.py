@@ -30,9 +30,14 @@ SUMMARY_FILE = "summary.json"
 RESERVE_FILE = ".hil-bench-reserve"
 NEW_PREFIX = ".new-"  # the arrays file's name until it has its header (records.ArrayRecorder)
 RESERVE_BYTES = 64 * 1024  # kept free for the summary of a run that filled the disk
+# hil-bench export's default files in a run directory (hil_bench/export.py): derived from
+# the run, so they are its files too (a --force run replaces them with the rest).
+EXPORT_FILES = {"parquet": "arrays.parquet", "csv": "arrays.csv"}
+CSV_METADATA_SUFFIX = "-metadata.json"  # a CSV's units beside it: arrays.csv-metadata.json
 RUN_FILES = ("arrays.npy", "recording.rrd", SUMMARY_FILE, "firmware.json", "scenario.toml",
              "vehicle.toml", "controller.toml", RESERVE_FILE, "recording.rrd.part",
-             f"{NEW_PREFIX}arrays.npy")
+             f"{NEW_PREFIX}arrays.npy", *EXPORT_FILES.values(),
+             EXPORT_FILES["csv"] + CSV_METADATA_SUFFIX)
 
 
 @dataclass(frozen=True)
