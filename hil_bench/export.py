@@ -8,11 +8,11 @@ One writer for ``hil-bench export RUN_DIR`` and ``Result.to_parquet``/``to_csv``
   the schema's metadata holds ``hil_bench.scenario``, ``hil_bench.target``,
   ``hil_bench.controller`` and ``hil_bench.summary`` (the whole summary as JSON).
 - CSV: a header row of the column names, then one row per sample; floats written as the
-  shortest text that reads back as the same float64 (float32 columns widened first, which is
-  exact), NaN as ``nan``. pandas and PlotJuggler read it without options. The units and the
-  run's identity go to a second file beside it, ``FILE-metadata.json`` (the name CSV on the
-  Web gives a CSV's metadata): ``columns`` (name, dtype, unit, meaning) and ``metadata`` (the
-  Parquet schema's).
+  shortest text that reads back as the same float64 (float32 columns widened first, which
+  is exact), NaN as an empty field. pandas and PlotJuggler read it without options. The
+  units and the run's identity go to a second file beside it, ``FILE-metadata.json`` (the
+  name CSV on the Web gives a CSV's metadata): ``columns`` (name, dtype, unit, meaning) and
+  ``metadata`` (the Parquet schema's).
 
 A file is written under a temporary name in its directory and then linked (or, with
 ``force``, renamed) into place, so an interrupted export never leaves half a file under the
@@ -116,16 +116,24 @@ def _write_parquet(t: Any, tmp: Path) -> None:
 
 
 def _write_csv(t: Any, tmp: Path) -> None:
-    """Header names unquoted (pyarrow would quote them), float32 widened to float64 so that
-    the shortest text of each value reads back as that value."""
+    """Header names unquoted (pyarrow would quote them); float32 widened to float64 so that
+    the shortest text of each value reads back as that value; NaN an empty field, which
+    pandas reads as NaN and PlotJuggler skips (its loader takes a column's type from its
+    first value, and would take "nan" for text)."""
     import pyarrow as pa
+    import pyarrow.compute as pac
     import pyarrow.csv as pc
 
-    cols = [c.cast(pa.float64()) if pa.types.is_float32(c.type) else c for c in t.columns]
-    plain = pa.Table.from_arrays(cols, names=t.column_names)
+    def plain(c: Any) -> Any:
+        if not pa.types.is_floating(c.type):
+            return c
+        c = c.cast(pa.float64())
+        return pac.if_else(pac.is_nan(c), pa.scalar(None, pa.float64()), c)
+
+    plain_t = pa.Table.from_arrays([plain(c) for c in t.columns], names=t.column_names)
     with tmp.open("wb") as fh:
         fh.write((",".join(t.column_names) + "\n").encode())
-        pc.write_csv(plain, fh, pc.WriteOptions(include_header=False, quoting_style="none"))
+        pc.write_csv(plain_t, fh, pc.WriteOptions(include_header=False, quoting_style="none"))
 
 
 def _csv_metadata(t: Any, path: Path) -> str:

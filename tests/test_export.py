@@ -92,7 +92,8 @@ def test_the_default_out_is_in_the_run_directory_and_a_forced_run_replaces_it(ru
 
 def test_csv_read_by_pandas_and_pyarrow_equals_arrays_npy_exactly(run_dir, run_cli, tmp_path):
     """Without options: floats read back as the float64 of each recorded value (float32
-    widened), integers as their values, NaN as NaN; units in FILE-metadata.json."""
+    widened), integers as their values, NaN as NaN (an empty field: PlotJuggler would take
+    a column whose first value is "nan" for text); units in FILE-metadata.json."""
     d, _ = run_dir
     out = tmp_path / "a.csv"
     r = run_cli("export", str(d), "--format", "csv", "--out", str(out))
@@ -100,6 +101,7 @@ def test_csv_read_by_pandas_and_pyarrow_equals_arrays_npy_exactly(run_dir, run_c
     arr = load_arrays(d)
     header = out.read_text().splitlines()[0]
     assert header == ",".join(arr.dtype.names)  # plain names: PlotJuggler's header row
+    assert "nan" not in out.read_text().lower()
     df = pd.read_csv(out)
     t = pc.read_csv(out)
     for name in arr.dtype.names:

@@ -1,5 +1,6 @@
-"""``hil-bench export``: a run directory's recording (arrays.npy) as Parquet or CSV, with its
-columns' units and the run's summary in the file's metadata (docs/bench.md, "Exporting")."""
+"""``hil-bench export``: a run directory's recording (arrays.npy) as Parquet or CSV, with
+its columns' units and the run's summary in the file's metadata (docs/bench.md, "Exporting a
+run")."""
 
 from __future__ import annotations
 
