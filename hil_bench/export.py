@@ -21,7 +21,6 @@ final name, and an existing file is never replaced without ``force``.
 
 from __future__ import annotations
 
-import contextlib
 import json
 import os
 import re
@@ -89,10 +88,10 @@ def write(arr: np.ndarray, summary: dict[str, Any] | None, path: Path | str, fmt
     create_parents(path)
     t = table(arr, summary)
     if fmt == "parquet":
-        _place(path, force, lambda tmp: _write_parquet(t, tmp))
-    else:  # the metadata first: a CSV under its final name always has its units beside it
-        _place(targets[1], force, lambda tmp: tmp.write_text(_csv_metadata(t, path)))
-        _place(path, force, lambda tmp: _write_csv(t, tmp))
+        _place([(path, lambda tmp: _write_parquet(t, tmp))], force)
+    else:  # the metadata named first: a CSV under its final name has its units beside it
+        _place([(targets[1], lambda tmp: tmp.write_text(_csv_metadata(t, path))),
+                (path, lambda tmp: _write_csv(t, tmp))], force)
     return path
 
 
@@ -106,7 +105,11 @@ def check_target(path: Path, force: bool) -> None:
     if path.is_dir():
         raise UserError(f"--out {path}: is a directory; give a file name")
     if path.exists() and not force:
-        raise UserError(f"--out {path}: exists; give a new file (or --force to replace it)")
+        raise _exists(path)
+
+
+def _exists(path: Path) -> UserError:
+    return UserError(f"--out {path}: exists; give a new file (or --force to replace it)")
 
 
 def _write_parquet(t: Any, tmp: Path) -> None:
@@ -145,30 +148,44 @@ def _csv_metadata(t: Any, path: Path) -> str:
     return json.dumps({"url": path.name, "columns": columns, "metadata": meta}, indent=2) + "\n"
 
 
-def _place(path: Path, force: bool, fill: Callable[[Path], Any]) -> None:
-    """``fill`` a temporary file beside ``path``, then give it the name: a hard link, which
+def _place(files: list[tuple[Path, Callable[[Path], Any]]], force: bool) -> None:
+    """Fill a temporary file beside each path, then give each its name: a hard link, which
     fails if the name is taken (no race with a file made meanwhile), or a rename with
-    ``force``. The temporary file goes in every case, Ctrl-C included."""
+    ``force``. The temporary files go in every case, Ctrl-C included, and so do the names
+    given before a failure: the files appear together or not at all."""
+    tmps: list[Path] = []
+    named: list[Path] = []
+    path = files[0][0]  # the file under way, for the error line
+    try:
+        for path, fill in files:
+            tmps.append(_temp(path))
+            fill(tmps[-1])
+        for (path, _), tmp in zip(files, tmps, strict=True):
+            if force:
+                os.replace(tmp, path)
+            else:
+                os.link(tmp, path)
+            named.append(path)
+    except BaseException as e:
+        for path in named:
+            path.unlink(missing_ok=True)
+        if isinstance(e, FileExistsError):
+            raise _exists(path) from None
+        if isinstance(e, OSError):
+            raise StorageError(f"{path}: {e.strerror or e}") from None
+        raise
+    finally:
+        for tmp in tmps:
+            tmp.unlink(missing_ok=True)
+
+
+def _temp(path: Path) -> Path:
     try:
         fd, name = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     except OSError as e:
         raise StorageError(f"{path}: {e.strerror}") from None
     os.close(fd)
-    tmp = Path(name)
-    try:
-        fill(tmp)
-        if force:
-            os.replace(tmp, path)
-        else:
-            os.link(tmp, path)
-    except FileExistsError:
-        raise UserError(f"--out {path}: exists; give a new file (or --force to replace it)"
-                        ) from None
-    except OSError as e:
-        raise StorageError(f"{path}: {e.strerror}") from None
-    finally:
-        with contextlib.suppress(FileNotFoundError):
-            tmp.unlink()
+    return Path(name)
 
 
 def load_run(run_dir: Path) -> tuple[np.ndarray, dict[str, Any] | None]:

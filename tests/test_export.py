@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import re
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -15,9 +16,10 @@ import pandas as pd
 import pyarrow.csv as pc
 import pyarrow.parquet as pq
 import pytest
+from waits import wait_for
 
 import hil_bench
-from hil_bench.records import ARRAYS_FILE, COLUMNS, load_arrays
+from hil_bench.records import ARRAYS_FILE, COLUMNS, DTYPE, load_arrays
 
 
 @pytest.fixture(scope="module")
@@ -223,3 +225,25 @@ def test_docs_sweeps_md_pandas_snippet_runs_on_a_real_sweeps_results(root, tmp_p
                        cwd=tmp_path, capture_output=True, text=True, timeout=60)
     assert r.returncode == 0, r.stderr
     assert r.stdout.split()[-3:] == ["2", "[0,", "2]"]
+
+
+def test_ctrl_c_during_an_export_leaves_no_file_under_either_name(tmp_path):
+    """SIGINT while the CSV is being written (a recording of 400,000 rows takes seconds):
+    exit 130, one line, neither the CSV nor its metadata file, no temporary file."""
+    d = tmp_path / "big"
+    d.mkdir()
+    arr = np.zeros(400_000, DTYPE)
+    arr["valid"], arr["t"] = 1, np.arange(len(arr)) * 1e-3
+    np.save(d / ARRAYS_FILE, arr)
+    proc = subprocess.Popen([sys.executable, "-m", "hil_bench", "export", str(d), "--format",
+                             "csv"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        wait_for(lambda: any(p.name.startswith(".arrays.csv.") for p in d.iterdir()),
+                 timeout=60, what="the CSV's temporary file", proc=proc)
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        proc.kill()
+        proc.wait()
+    assert proc.returncode == 130 and err.strip() == "hil-bench: interrupted", err
+    assert files(d) == {ARRAYS_FILE}
