@@ -386,6 +386,26 @@ unsigned long pty_uart_baud(const struct vmcu_pty *p)
 	return p->avr && uart0_setting(p->avr, &ubrr, &u2x) ? rate_of(p->avr, ubrr, u2x) : 0;
 }
 
+/* The byte time simavr 1.6 gives USART0 is wrong in two ways: it counts a parity bit that is
+ * not enabled (11 bits for 8N1: 10 % slow), and it computes the time only when UBRR0L is
+ * written, with U2X0 as it is then, so a firmware that sets U2X0 after UBRR (ours did, and
+ * avr-libc's setbaud.h example does) runs at half its rate. Set it from the registers as
+ * the hardware does: (UBRR0 + 1) x 16 (8 with U2X0) cycles a bit, and start, data, parity
+ * if enabled, and stop bits. Called for every byte; cheap unless a register changed. */
+static void fix_uart_timing(struct vmcu_pty *p)
+{
+	unsigned ubrr, u2x;
+	if (!p->uart || !uart0_setting(p->avr, &ubrr, &u2x))
+		return;
+	const uint8_t b = p->avr->data[0xC1], c = p->avr->data[0xC2];
+	const unsigned ucsz = ((b >> 2) & 1u) << 2 | ((c >> 1) & 3u);
+	static const uint8_t data_bits[8] = {5, 6, 7, 8, 8, 8, 8, 9};
+	const unsigned bits = 1u + data_bits[ucsz] + ((c & 0x20) ? 1u : 0u) + ((c & 0x08) ? 2u : 1u);
+	const avr_cycle_count_t cycles = (avr_cycle_count_t)(ubrr + 1u) * (u2x ? 8u : 16u) * bits;
+	if (p->uart->cycles_per_byte != cycles)
+		p->uart->cycles_per_byte = cycles;
+}
+
 /* --baud: the rate the host's end of the link runs at. The emulated UART moves bytes
  * whatever the two ends' rates, so a firmware built for another rate would run with no
  * word and wrong timing: refuse it when the rate it set for the byte that now moves
@@ -395,6 +415,7 @@ static void check_uart_rate(struct vmcu_pty *p)
 {
 	unsigned long baud = p->opts->baud;
 	unsigned ubrr, u2x;
+	fix_uart_timing(p);
 	if (!baud || !uart0_setting(p->avr, &ubrr, &u2x) ||
 	    (ubrr == p->seen_ubrr && u2x == p->seen_u2x))
 		return;
