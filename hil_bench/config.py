@@ -120,10 +120,27 @@ class Vehicle:
 # --- controller.toml ----------------------------------------------------------------------
 
 
+ESTIMATOR_KINDS = ("complementary", "kinematic")  # hil_bench.core.ESTIMATORS
+CURRENT_KINDS = ("commanded", "observed")  # hil_bench.core.CURRENTS
+
+
 @dataclass(frozen=True)
 class Estimator:
     comp_tau_s: float = pos(hi=1000.0)
     speed_alpha: float = p(lo=0.0, hi=1.0, lo_open=True)
+    # docs/controller.md: "complementary" compensates the accelerometer with the model's x'',
+    # "kinematic" with the measured motion, its innovation gated
+    kind: str = p("complementary", choices=ESTIMATOR_KINDS)
+    gate_deg: float = p(5.0, lo=0.0, hi=89.0, lo_open=True)  # kinematic: innovation gate
+    innovation_alpha: float = p(0.1, lo=0.0, hi=1.0, lo_open=True)  # kinematic: its low-pass
+    recover_s: float = p(1.0, lo=0.0, hi=600.0)  # kinematic: outside the gate before let in
+
+
+@dataclass(frozen=True)
+class Lower:
+    """The lower layer: which current the voltage (eq. 30) starts from."""
+
+    current: str = p("commanded", choices=CURRENT_KINDS)
 
 
 @dataclass(frozen=True)
@@ -180,6 +197,7 @@ class ControllerSettings:
     tdc: Tdc
     safety: Safety
     hmpc: Hmpc
+    lower: Lower = field(default_factory=Lower)
 
 
 # --- scenarios/*.toml ---------------------------------------------------------------------

@@ -20,6 +20,8 @@ from hil_bench.plant.sensors import SensorFrame
 
 MODES = MODE_CODES  # HIL_MODE_*
 MOTOR_SERIES, MOTOR_PM = 0, 1  # HIL_MOTOR_*
+ESTIMATORS = {"complementary": 0, "kinematic": 1}  # HIL_EST_*
+CURRENTS = {"commanded": 0, "observed": 1}  # HIL_CURRENT_*
 # HIL_STAGE_*: the stages of a control step, in the order it runs them, as the firmware
 # marks them for the cycle profile (docs/firmware.md); 0 ends the step.
 STAGES = {"end": 0, "tdc": 1, "estimator": 2, "predictor": 3, "upper": 4, "motor": 5,
@@ -71,6 +73,8 @@ class Params(C.Structure):
             "enc_cpr",
             "comp_tau",
             "speed_alpha",
+            "est_gate",
+            "innov_alpha",
             "k_pitch",
             "k_rate",
             "k_speed",
@@ -79,8 +83,9 @@ class Params(C.Structure):
             "h_max",
             "tilt_cutoff",
         ]
-    ] + [("qp", Qp)] + [
-        (name, C.c_uint8) for name in ("mode", "motor_type", "predict_delay", "tdc_delay")
+    ] + [("qp", Qp), ("est_recover", C.c_uint16)] + [
+        (name, C.c_uint8) for name in ("mode", "motor_type", "predict_delay", "tdc_delay",
+                                       "est_kind", "current_kind")
     ]
 
 
@@ -108,6 +113,7 @@ OUTPUT_FLOATS = [
     "tau_cmd",
     "i_cmd",
     "v_cmd",
+    "i_obs",
 ]
 
 
@@ -139,6 +145,8 @@ CONSTANTS = {
     "HIL_MOTOR_SERIES": MOTOR_SERIES,
     "HIL_MOTOR_PM": MOTOR_PM,
     "HIL_DUTY_FULL_SCALE": DUTY_FULL_SCALE,
+    **{f"HIL_EST_{k.upper()}": v for k, v in ESTIMATORS.items()},
+    **{f"HIL_CURRENT_{k.upper()}": v for k, v in CURRENTS.items()},
     **{f"HIL_FLAG_{f.name}": int(f) for f in Flag},
     **{f"HIL_STAGE_{k.upper()}": v for k, v in STAGES.items()},
 }

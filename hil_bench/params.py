@@ -14,8 +14,9 @@ import math
 from typing import TYPE_CHECKING
 
 from hil_bench.config import HORIZON_MODES, RunConfig
-from hil_bench.core import MODES, MOTOR_PM, MOTOR_SERIES, Params, Qp
+from hil_bench.core import CURRENTS, ESTIMATORS, MODES, MOTOR_PM, MOTOR_SERIES, Params, Qp
 from hil_bench.plant.plant import motor_params
+from hil_bench.schema import ConfigError
 
 if TYPE_CHECKING:
     from hil_bench.hmpc import QpDesign
@@ -39,6 +40,8 @@ def params_for_run(run: RunConfig) -> Params:
         enc_cpr=float(v.sensors.encoder.cpr),
         comp_tau=cs.estimator.comp_tau_s,
         speed_alpha=cs.estimator.speed_alpha,
+        est_gate=math.tan(math.radians(cs.estimator.gate_deg)),
+        innov_alpha=cs.estimator.innovation_alpha,
         k_pitch=cs.mpc.k_pitch, k_rate=cs.mpc.k_rate, k_speed=cs.mpc.k_speed,
         tdc_gain=cs.tdc.gain, tdc_alpha=cs.tdc.alpha, h_max=cs.tdc.h_max,
         tilt_cutoff=math.radians(cs.safety.tilt_cutoff_deg),
@@ -46,6 +49,9 @@ def params_for_run(run: RunConfig) -> Params:
         motor_type=MOTOR_SERIES if mot.series else MOTOR_PM,
         predict_delay=run.predict_delay,
         tdc_delay=run.tdc_delay,
+        est_kind=ESTIMATORS[cs.estimator.kind],
+        current_kind=CURRENTS[cs.lower.current],
+        est_recover=recover_samples(cs.estimator.recover_s, v.sampling.rate_hz),
     )  # fmt: skip
     if sc.controller.mode in HORIZON_MODES:
         # Here, not at the top: hmpc imports scipy.linalg and scipy.optimize (a quarter of
@@ -55,6 +61,15 @@ def params_for_run(run: RunConfig) -> Params:
 
         params.qp = qp_struct(hmpc.design(params, run.controller.hmpc))
     return params
+
+
+def recover_samples(recover_s: float, rate_hz: float) -> int:
+    """The kinematic estimator's recovery time in samples (the core's uint16)."""
+    n = round(recover_s * rate_hz)
+    if n > 0xFFFF:
+        raise ConfigError(f"estimator.recover_s = {recover_s:g} is {n} samples at "
+                          f"{rate_hz:g} Hz: at most 65535")
+    return n
 
 
 def qp_struct(d: QpDesign) -> Qp:

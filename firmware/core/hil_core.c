@@ -22,7 +22,7 @@
 /* hil_params_hash() hashes the raw bytes: there must be no padding (the uint8 fields
  * come last, after the floats). */
 typedef char hil_params_has_no_padding
-	[(sizeof(hil_params_t) == offsetof(hil_params_t, tdc_delay) + 1u) ? 1 : -1];
+	[(sizeof(hil_params_t) == offsetof(hil_params_t, current_kind) + 1u) ? 1 : -1];
 
 static float clampf(float v, float lo, float hi)
 {
@@ -88,6 +88,24 @@ static float atan2_(float y, float x)
 	return (y > 0.0f ? 0.5f * HIL_PI : -0.5f * HIL_PI) - atan_unit(x / y);
 }
 
+/* e^x from basic operations and an exact scaling by a power of two (ldexpf): the same bits
+ * on every target. x = n ln 2 + r with |r| <= ln 2 / 2 (ln 2 in two parts, so r is exact
+ * to float precision), the series to r^6 (error r^7 / 7! < 1e-7 relative). |x| is held to
+ * 30, far beyond what a motor's decay over a period reaches. */
+static float exp_(float x)
+{
+	const float xc = x > 30.0f ? 30.0f : (x < -30.0f ? -30.0f : x);
+	const float n = floorf(xc * 1.44269504f + 0.5f);
+	const float r = (xc - n * 0.693145752f) - n * 1.42860677e-6f;
+	const float poly =
+		1.0f +
+		r * (1.0f +
+	         r * 0.5f *
+	             (1.0f + r * (1.0f / 3.0f) *
+	                         (1.0f + r * 0.25f * (1.0f + r * 0.2f * (1.0f + r * (1.0f / 6.0f))))));
+	return ldexpf(poly, (int)n);
+}
+
 /* The predicted state: the axle position does not enter the dynamics, so it is left out. */
 enum { TH = 0, XD = 1, THD = 2, NS = 3 };
 
@@ -118,6 +136,10 @@ static void model_init(hil_model_t *k, const hil_params_t *p)
 	k->comp_b = 1.0f - comp_a;
 	k->comp_aT = comp_a * p->T;
 	k->L_T = p->L * k->inv_T;
+	k->T_L = p->T / p->L;
+	k->v_scale = p->v_bat / (float)HIL_DUTY_FULL_SCALE;
+	k->e_rl = exp_(-p->R * k->T_L);
+	k->g_rl = (1.0f - k->e_rl) / p->R;
 	predictor_init(k, p);
 }
 
@@ -278,8 +300,14 @@ void hil_ctrl_reset(hil_ctrl_t *c)
 	c->prev_b = 0.0f;
 	c->h_hat = 0.0f;
 	c->i_prev = 0.0f;
+	c->prev_ax = c->prev_az = c->prev_axle = 0.0f;
+	c->innov = 0.0f;
+	c->rejected = 0;
+	c->acc_sat = 0;
+	c->i_obs = 0.0f; /* a gap in the frames stops the motors (failsafe) */
+	c->w_meas = 0.0f;
 	for (i = 0; i < HIL_HIST_LEN; i++)
-		c->tau_hist[i] = 0.0f;
+		c->tau_hist[i] = c->v_hist[i] = 0.0f;
 	for (i = 0; i < HIL_QP_MAX_BLOCKS; i++)
 		c->plan[i] = 0;
 }
@@ -380,6 +408,76 @@ static float angle_from(float y, float x, float th, float sn, float cs)
 	return atan2_(y, x) - th;
 }
 
+/* The accelerometer's pitch at power-up, when the vehicle stands still but may already be
+ * falling: the kinematic estimator takes out the accelerations the model gives at that
+ * pitch with no motor torque (the motors start without current), twice. */
+static float initial_pitch(const hil_ctrl_t *c, float fx, float fz, float rate)
+{
+	const hil_params_t *p = c->p;
+	float pitch = atan2_(-fx, fz);
+	unsigned n;
+	if (p->est_kind != HIL_EST_KINEMATIC)
+		return pitch;
+	for (n = 0; n < 2u; n++) {
+		float sn, cs, xdd, bx, thdd, b;
+		const float st[NS] = {pitch, 0.0f, rate};
+		sincos_(pitch, &sn, &cs);
+		affine(&c->k, st, sn, cs, &xdd, &bx, &thdd, &b);
+		pitch = atan2_(xdd * cs + p->acc_height * thdd - fx,
+		               fz - xdd * sn + p->acc_height * rate * rate);
+	}
+	return pitch;
+}
+
+/* A raw accelerometer value at the part's full scale: its specific force is unknown. */
+static uint8_t acc_saturated(const hil_sensor_t *s)
+{
+	return s->acc_x >= INT16_MAX || s->acc_x <= INT16_MIN || s->acc_z >= INT16_MAX ||
+	       s->acc_z <= INT16_MIN;
+}
+
+/* The kinematic estimator's correction over [k-1, k] (docs/controller.md): the mean of the
+ * two samples' specific force against what the vehicle's measured motion gives there, the
+ * axle's acceleration from the encoders and gyro (x'' = the axle speed's difference), the
+ * body's h th'' and h th'^2 from the gyro, at the middle of the period. A push moves the
+ * axle, so the encoders see the acceleration the model cannot know. The per-sample
+ * innovation carries the encoders' quantisation (a count of the axle speed's difference is
+ * 3 m/s^2 at 100 Hz), which cancels over samples: it is used linearly (the tangent, no
+ * arctangent) and low-passed, and the low-passed innovation is gated; after est_recover
+ * samples outside the gate it is let in again until it is back inside, so a real tilt is
+ * never ignored for long. */
+static float kinematic_correction(hil_ctrl_t *c, const hil_sensor_t *s, float fx, float fz,
+                                  float mean_rate, float thdd, float axle)
+{
+	const hil_params_t *p = c->p;
+	const uint8_t sat = acc_saturated(s);
+	const uint8_t usable = c->started >= 2u && !sat && !c->acc_sat;
+	float correction = 0.0f;
+	if (usable) {
+		const float sn = c->sn, cs = c->cs, h = p->acc_height;
+		const float xdd = (axle - c->prev_axle) * c->k.inv_T;
+		const float ax = 0.5f * (fx + c->prev_ax), az = 0.5f * (fz + c->prev_az);
+		const float y = xdd * cs + h * thdd - ax;                  /* g sin of the period's pitch */
+		const float x = az - xdd * sn + h * mean_rate * mean_rate; /* g cos of it */
+		const float den = x * cs + y * sn;
+		if (den > 0.0f) {
+			const float nu = (y * cs - x * sn) / den - 0.5f * p->T * mean_rate;
+			c->innov += p->innov_alpha * (nu - c->innov);
+			if (fabsf(c->innov) <= p->est_gate) {
+				c->rejected = 0;
+				correction = c->k.comp_b * c->innov;
+			} else if (c->rejected >= p->est_recover) {
+				correction = c->k.comp_b * c->innov; /* recovering */
+			} else {
+				c->rejected++;
+			}
+		}
+	}
+	c->acc_sat = sat;
+	c->prev_axle = axle;
+	return correction;
+}
+
 static void estimate(hil_ctrl_t *c, const hil_sensor_t *s, float rate, float xdd, float thdd,
                      float sn, float cs)
 {
@@ -394,22 +492,96 @@ static void estimate(hil_ctrl_t *c, const hil_sensor_t *s, float rate, float xdd
 		 * After a reset (a gap in the frames) it may be moving, when one uncompensated
 		 * sample can be off by x''/g rad: the estimates carried over are better. */
 		if (!c->have_pitch)
-			c->pitch = atan2_(-fx, fz);
+			c->pitch = initial_pitch(c, fx, fz, rate);
 		c->have_pitch = 1;
+		c->w_meas = 0.0f;
+		c->acc_sat = acc_saturated(s);
 	} else {
-		const float h = p->acc_height;
-		/* the accelerometer's pitch minus the estimate */
-		const float innovation =
-			angle_from(xdd * cs + h * thdd - fx, fz - xdd * sn + h * rate * rate, c->pitch, sn, cs);
 		const float mean_rate = 0.5f * (rate + c->prev_rate);
 		const int32_t d_sum = (int32_t)(enc_sum - c->prev_enc_sum);
 		/* Encoders see the wheel relative to the body: wheel rate = relative + pitch rate. */
-		const float wheel_rate = (float)d_sum * k->enc_scale + mean_rate;
-		/* a (pitch + T rate) + (1 - a) (pitch + innovation) */
-		c->pitch += k->comp_aT * mean_rate + k->comp_b * innovation;
+		c->w_meas = (float)d_sum * k->enc_scale;
+		const float wheel_rate = c->w_meas + mean_rate;
+		if (p->est_kind == HIL_EST_KINEMATIC) {
+			c->pitch += p->T * mean_rate +
+			            kinematic_correction(c, s, fx, fz, mean_rate, thdd, p->r * wheel_rate);
+		} else {
+			const float h = p->acc_height;
+			/* the accelerometer's pitch minus the estimate */
+			const float innovation = angle_from(xdd * cs + h * thdd - fx,
+			                                    fz - xdd * sn + h * rate * rate, c->pitch, sn, cs);
+			/* a (pitch + T rate) + (1 - a) (pitch + innovation) */
+			c->pitch += k->comp_aT * mean_rate + k->comp_b * innovation;
+		}
 		c->speed += p->speed_alpha * (p->r * wheel_rate - c->speed);
 	}
 	c->prev_enc_sum = enc_sum;
+	c->prev_ax = fx;
+	c->prev_az = fz;
+}
+
+/* Motor-current observer (docs/controller.md). Over a period the voltage V and the motor
+ * speed w are held, so L di/dt = V - a i is linear with a = R + K w (series motor, i > 0),
+ * R - K w (i < 0; negative above w = R / K, where the current runs away: a generator), R
+ * (pm motor, V less the EMF Ke w): i(T) = e i(0) + g V, e = exp(-a T / L), g = (1 - e) / a.
+ * The coefficients of both branches at the speed of the last period, once a step. */
+typedef struct {
+	float e[2]; /* branch i > 0, i < 0 */
+	float g[2];
+	float u_pm; /* pm motor: the EMF to take from V */
+} motor_coef_t;
+
+static float phi_(float x, float e)
+{
+	return fabsf(x) > 1e-3f ? (1.0f - e) / x : 1.0f - 0.5f * x;
+}
+
+static void motor_coef(const hil_ctrl_t *c, float w, motor_coef_t *m)
+{
+	const hil_params_t *p = c->p;
+	const hil_model_t *k = &c->k;
+	if (p->motor_type == HIL_MOTOR_SERIES) {
+		const float kw = p->K * w;
+		const float x_pos = (p->R + kw) * k->T_L, x_neg = (p->R - kw) * k->T_L;
+		m->e[0] = exp_(-x_pos);
+		/* exp(-x_pos) exp(-x_neg) = exp(-2 R T / L) */
+		m->e[1] = k->e_rl * k->e_rl / m->e[0];
+		m->g[0] = phi_(x_pos, m->e[0]) * k->T_L;
+		m->g[1] = phi_(x_neg, m->e[1]) * k->T_L;
+		m->u_pm = 0.0f;
+	} else {
+		m->e[0] = m->e[1] = k->e_rl;
+		m->g[0] = m->g[1] = k->g_rl;
+		m->u_pm = p->Ke * w;
+	}
+}
+
+/* The current one period after i0 under the voltage v, within the driver's limit. A series
+ * motor's current that crosses zero goes on in the other branch from the crossing, taken
+ * where the first branch's solution, read linearly between its ends, meets zero. */
+static float motor_propagate(const hil_ctrl_t *c, const motor_coef_t *m, float i0, float v)
+{
+	const float i_max = c->p->i_max;
+	const float u = v - m->u_pm;
+	const unsigned b = i0 > 0.0f ? 0u : (i0 < 0.0f ? 1u : (u >= 0.0f ? 0u : 1u));
+	float i1 = m->e[b] * i0 + m->g[b] * u;
+	if (c->p->motor_type == HIL_MOTOR_SERIES && (b == 0u ? i1 < 0.0f : i1 > 0.0f))
+		i1 = m->g[1u - b] * u * (1.0f - i0 / (i0 - i1));
+	return clampf(i1, -i_max, i_max);
+}
+
+/* The voltage that takes the current from i0 to i1 over a period: the branch's solution
+ * inverted, in i0's branch when the current has to cross zero (which drives it across). */
+static float motor_voltage(const motor_coef_t *m, float i0, float i1)
+{
+	const unsigned b = i0 > 0.0f ? 0u : (i0 < 0.0f ? 1u : (i1 >= 0.0f ? 0u : 1u));
+	return (i1 - m->e[b] * i0) / m->g[b] + m->u_pm;
+}
+
+/* Voltage issued `age` samples before the newest entry (as hist_at). */
+static float v_hist_at(const hil_ctrl_t *c, unsigned age)
+{
+	return c->v_hist[(c->hist_head + HIL_HIST_LEN - (age % HIL_HIST_LEN)) % HIL_HIST_LEN];
 }
 
 void hil_ctrl_step(hil_ctrl_t *c, const hil_sensor_t *s, hil_output_t *out)
@@ -505,6 +677,13 @@ void hil_ctrl_step(hil_ctrl_t *c, const hil_sensor_t *s, hil_output_t *out)
 	out->h_hat = c->h_hat;
 
 	HIL_MARK(HIL_STAGE_MOTOR);
+	/* The current observer over [k-1, k]: the voltage issued 1 + tdc_delay samples before
+	 * k-1 acted then, at the motor speed the encoders measured. */
+	motor_coef_t mc;
+	motor_coef(c, c->w_meas, &mc);
+	if (c->started)
+		c->i_obs = motor_propagate(c, &mc, c->i_obs, v_hist_at(c, 1u + p->tdc_delay));
+	out->i_obs = c->i_obs;
 	if (fabsf(c->pitch) > p->tilt_cutoff) {
 		flags |= HIL_FLAG_TILT_CUTOFF;
 		tau = 0.0f;
@@ -520,9 +699,18 @@ void hil_ctrl_step(hil_ctrl_t *c, const hil_sensor_t *s, hil_output_t *out)
 			flags |= HIL_FLAG_SATURATED;
 		}
 		tau = torque_for_current(c, i_cmd);
-		w = st[XD] * k->inv_r - st[THD]; /* motor speed relative to the body where tau acts */
-		v = k->L_T * (i_cmd - c->i_prev) + p->R * i_cmd;
-		v += p->motor_type == HIL_MOTOR_SERIES ? p->K * fabsf(i_cmd) * w : p->Ke * w;
+		if (p->current_kind == HIL_CURRENT_OBSERVED) {
+			/* From the current the observer predicts when the new command starts acting,
+			 * after the voltages already issued, to i_cmd by its end. */
+			float i_start = c->i_obs;
+			for (j = 0; j <= p->tdc_delay; j++)
+				i_start = motor_propagate(c, &mc, i_start, v_hist_at(c, p->tdc_delay - j));
+			v = motor_voltage(&mc, i_start, i_cmd);
+		} else {
+			w = st[XD] * k->inv_r - st[THD]; /* motor speed relative to the body where tau acts */
+			v = k->L_T * (i_cmd - c->i_prev) + p->R * i_cmd;
+			v += p->motor_type == HIL_MOTOR_SERIES ? p->K * fabsf(i_cmd) * w : p->Ke * w;
+		}
 		duty = v * k->inv_v_bat;
 		if (fabsf(duty) > 1.0f) {
 			duty = clampf(duty, -1.0f, 1.0f);
@@ -532,6 +720,8 @@ void hil_ctrl_step(hil_ctrl_t *c, const hil_sensor_t *s, hil_output_t *out)
 	HIL_MARK(HIL_STAGE_OUTPUT);
 	c->i_prev = i_cmd;
 	hist_push(c, tau);
+	const int16_t duty_q = (int16_t)lroundf(duty * (float)HIL_DUTY_FULL_SCALE);
+	c->v_hist[c->hist_head] = (float)duty_q * k->v_scale; /* what the H-bridge will apply */
 	c->prev_fx = fx_now;
 	c->prev_bx = bx_now;
 	c->prev_f = f_now;
@@ -544,7 +734,7 @@ void hil_ctrl_step(hil_ctrl_t *c, const hil_sensor_t *s, hil_output_t *out)
 	out->i_cmd = i_cmd;
 	out->v_cmd = v;
 	out->flags = flags;
-	out->duty[0] = (int16_t)lroundf(duty * (float)HIL_DUTY_FULL_SCALE);
+	out->duty[0] = duty_q;
 	out->duty[1] = out->duty[0];
 	HIL_MARK(HIL_STAGE_END);
 }

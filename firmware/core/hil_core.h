@@ -39,6 +39,14 @@ extern "C" {
 #define HIL_MOTOR_SERIES 0u /* series-wound: tau = K i|i|, EMF = K |i| w (paper eq. 25-31) */
 #define HIL_MOTOR_PM     1u /* permanent magnet: tau = K i, EMF = Ke w */
 
+/* Pitch estimators (hil_params_t.est_kind; docs/controller.md). */
+#define HIL_EST_COMPLEMENTARY 0u /* accelerometer compensated by the model's x'' */
+#define HIL_EST_KINEMATIC     1u /* compensated by the measured kinematics, innovation gate */
+
+/* The current the lower layer's voltage starts from (hil_params_t.current_kind). */
+#define HIL_CURRENT_COMMANDED 0u /* the last commanded current flows (eq. 30 as is) */
+#define HIL_CURRENT_OBSERVED  1u /* the motor-current observer's prediction */
+
 /* Duty in Q15: +-HIL_DUTY_FULL_SCALE = +-100 % PWM (hil_output_t.duty, on the wire). */
 #define HIL_DUTY_FULL_SCALE 32767
 
@@ -116,6 +124,8 @@ typedef struct {
 	/* Estimator. */
 	float comp_tau;    /* complementary filter time constant [s] */
 	float speed_alpha; /* wheel-speed low-pass: weight of the newest sample (0, 1] */
+	float est_gate;    /* kinematic: the filtered innovation's gate, tangent of its angle */
+	float innov_alpha; /* kinematic: low-pass on the innovation: weight of the newest (0, 1] */
 	/* Upper layer: desired pitch acceleration at the predicted state,
 	 * theta''_des = -(k_pitch theta + k_rate theta' + k_speed x'). */
 	float k_pitch; /* [1/s^2] */
@@ -127,11 +137,14 @@ typedef struct {
 	float h_max;           /* clamp on |h_hat| [rad/s^2] */
 	float tilt_cutoff;     /* motors off beyond this |pitch estimate| [rad] */
 	hil_qp_t qp;           /* the horizon MPC (hmpc modes; blocks = 0 otherwise) */
+	uint16_t est_recover;  /* kinematic: samples outside the gate before it lets them in */
 	uint8_t mode;          /* HIL_MODE_* */
 	uint8_t motor_type;    /* HIL_MOTOR_* */
 	uint8_t predict_delay; /* motor delay the MPC predictor assumes [samples] (paper: 0) */
 	uint8_t tdc_delay;     /* motor delay [samples] that TDC and the accelerometer
 	                        * compensation align the torque history to */
+	uint8_t est_kind;      /* HIL_EST_* */
+	uint8_t current_kind;  /* HIL_CURRENT_* */
 } hil_params_t;
 
 /* Raw sensor values of one sample, as the real parts give them. */
@@ -161,6 +174,7 @@ typedef struct {
 	float tau_cmd;   /* total torque demand after TDC and limits [N m] */
 	float i_cmd;     /* current demand per wheel [A] */
 	float v_cmd;     /* voltage demand per wheel [V] */
+	float i_obs;     /* observed current per wheel at the sample [A] (the observer) */
 } hil_output_t;
 
 /* Constants derived from the parameters once, so a step divides as little as possible
@@ -187,6 +201,10 @@ typedef struct {
 	float comp_b;     /* complementary filter: 1 - a, a = comp_tau / (comp_tau + T) */
 	float comp_aT;    /* a T, the gyro path's weight times the period */
 	float L_T;        /* L / T */
+	float T_L;        /* T / L */
+	float v_scale;    /* Q15 duty -> volts */
+	float e_rl;       /* exp(-R T / L): the current's decay over a period without EMF */
+	float g_rl;       /* (1 - e_rl) / R: the voltage's share, pm motor */
 	/* The predictor (docs/controller.md): the state (theta, x', theta') where the new
 	 * command acts is s0 + psi ds/dt(s0) + sum_j gam[j-1] (tau_j - tau_0), from the model
 	 * linearised upright and discretised at T over 1 + predict_delay periods; ds/dt(s0) is
@@ -214,7 +232,17 @@ typedef struct {
 	float prev_f;
 	float prev_b;
 	float h_hat;
-	float i_prev;                    /* last current demand per wheel [A] */
+	float i_prev; /* last current demand per wheel [A] */
+	/* Kinematic estimator: the last sample's specific force and axle speed (unfiltered),
+	 * the innovation's low-pass and the samples it has been outside the gate. */
+	float prev_ax, prev_az, prev_axle, innov;
+	uint16_t rejected;
+	uint8_t acc_sat; /* the last sample's accelerometer was at full scale */
+	/* Motor-current observer: the current per wheel at the sample, the relative motor
+	 * speed over the last period, and the voltages issued (newest at hist_head). */
+	float i_obs;
+	float w_meas;
+	float v_hist[HIL_HIST_LEN];
 	float tau_hist[HIL_HIST_LEN];    /* commanded torques, newest at hist_head */
 	int16_t plan[HIL_QP_MAX_BLOCKS]; /* the horizon MPC's last solution (Q12), warm start */
 } hil_ctrl_t;

@@ -38,6 +38,8 @@ static const hil_field_t params_fields[] = {
 	FIELD(hil_params_t, enc_cpr),
 	FIELD(hil_params_t, comp_tau),
 	FIELD(hil_params_t, speed_alpha),
+	FIELD(hil_params_t, est_gate),
+	FIELD(hil_params_t, innov_alpha),
 	FIELD(hil_params_t, k_pitch),
 	FIELD(hil_params_t, k_rate),
 	FIELD(hil_params_t, k_speed),
@@ -46,10 +48,13 @@ static const hil_field_t params_fields[] = {
 	FIELD(hil_params_t, h_max),
 	FIELD(hil_params_t, tilt_cutoff),
 	FIELD(hil_params_t, qp),
+	FIELD(hil_params_t, est_recover),
 	FIELD(hil_params_t, mode),
 	FIELD(hil_params_t, motor_type),
 	FIELD(hil_params_t, predict_delay),
 	FIELD(hil_params_t, tdc_delay),
+	FIELD(hil_params_t, est_kind),
+	FIELD(hil_params_t, current_kind),
 };
 
 static const hil_field_t qp_fields[] = {
@@ -71,7 +76,7 @@ static const hil_field_t output_fields[] = {
 	FIELD(hil_output_t, pred_speed), FIELD(hil_output_t, accel_des),
 	FIELD(hil_output_t, tau_mpc),    FIELD(hil_output_t, h_hat),
 	FIELD(hil_output_t, tau_cmd),    FIELD(hil_output_t, i_cmd),
-	FIELD(hil_output_t, v_cmd),
+	FIELD(hil_output_t, v_cmd),      FIELD(hil_output_t, i_obs),
 };
 
 const hil_field_t *hil_core_fields(uint8_t which, uint8_t *count)
@@ -86,14 +91,16 @@ const hil_field_t *hil_core_fields(uint8_t which, uint8_t *count)
 }
 
 static const hil_const_t constants[] = {
-	CONST(HIL_MAX_DELAY),        CONST(HIL_MODE_NONE),       CONST(HIL_MODE_MPC),
-	CONST(HIL_MODE_MPC_TDC),     CONST(HIL_MOTOR_SERIES),    CONST(HIL_MOTOR_PM),
-	CONST(HIL_DUTY_FULL_SCALE),  CONST(HIL_FLAG_BALANCING),  CONST(HIL_FLAG_SATURATED),
-	CONST(HIL_FLAG_TILT_CUTOFF), CONST(HIL_FLAG_FAILSAFE),   CONST(HIL_STAGE_END),
-	CONST(HIL_STAGE_TDC),        CONST(HIL_STAGE_ESTIMATOR), CONST(HIL_STAGE_PREDICTOR),
-	CONST(HIL_STAGE_UPPER),      CONST(HIL_STAGE_MOTOR),     CONST(HIL_STAGE_OUTPUT),
-	CONST(HIL_STAGE_QP),         CONST(HIL_MODE_HMPC),       CONST(HIL_MODE_HMPC_TDC),
-	CONST(HIL_QP_MAX_BLOCKS),    CONST(HIL_QP_ONE),          CONST(HIL_STAGE_FGM),
+	CONST(HIL_MAX_DELAY),         CONST(HIL_MODE_NONE),       CONST(HIL_MODE_MPC),
+	CONST(HIL_MODE_MPC_TDC),      CONST(HIL_MOTOR_SERIES),    CONST(HIL_MOTOR_PM),
+	CONST(HIL_DUTY_FULL_SCALE),   CONST(HIL_FLAG_BALANCING),  CONST(HIL_FLAG_SATURATED),
+	CONST(HIL_FLAG_TILT_CUTOFF),  CONST(HIL_FLAG_FAILSAFE),   CONST(HIL_STAGE_END),
+	CONST(HIL_STAGE_TDC),         CONST(HIL_STAGE_ESTIMATOR), CONST(HIL_STAGE_PREDICTOR),
+	CONST(HIL_STAGE_UPPER),       CONST(HIL_STAGE_MOTOR),     CONST(HIL_STAGE_OUTPUT),
+	CONST(HIL_STAGE_QP),          CONST(HIL_MODE_HMPC),       CONST(HIL_MODE_HMPC_TDC),
+	CONST(HIL_QP_MAX_BLOCKS),     CONST(HIL_QP_ONE),          CONST(HIL_STAGE_FGM),
+	CONST(HIL_EST_COMPLEMENTARY), CONST(HIL_EST_KINEMATIC),   CONST(HIL_CURRENT_COMMANDED),
+	CONST(HIL_CURRENT_OBSERVED),
 };
 
 const hil_const_t *hil_core_constants(uint8_t *count)

@@ -93,7 +93,7 @@ class CoreEndpoint:
             "duty_l": o.duty[0], "duty_r": o.duty[1], "flags": o.flags,
             "est_pitch": o.pitch, "est_rate": o.pitch_rate, "est_speed": o.speed,
             "accel_des": o.accel_des, "tau_mpc": o.tau_mpc, "h_hat": o.h_hat,
-            "tau_cmd": o.tau_cmd, "i_cmd": o.i_cmd, "v_cmd": o.v_cmd,
+            "tau_cmd": o.tau_cmd, "i_cmd": o.i_cmd, "v_cmd": o.v_cmd, "i_obs": o.i_obs,
             "fw_cycles": 0, "rtt_ms": NAN,
         }  # fmt: skip
 
@@ -340,7 +340,7 @@ class SerialEndpoint:
 # What a missed sample records besides the held duty: no answer, so no diagnostics.
 _MISSED: dict[str, Any] = {
     "flags": 0, "est_pitch": NAN, "est_rate": NAN, "est_speed": NAN, "accel_des": NAN,
-    "tau_mpc": NAN, "h_hat": NAN, "tau_cmd": NAN, "i_cmd": NAN, "v_cmd": NAN,
+    "tau_mpc": NAN, "h_hat": NAN, "tau_cmd": NAN, "i_cmd": NAN, "v_cmd": NAN, "i_obs": NAN,
     "fw_cycles": 0, "rtt_ms": NAN,
 }  # fmt: skip
 
