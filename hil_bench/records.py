@@ -64,8 +64,8 @@ COLUMNS: list[tuple[str, str, str]] = [
     ("tau_cmd", "f4", "torque demand after TDC and limits [N m]"),
     ("i_cmd", "f4", "current demand per wheel [A]"),
     ("v_cmd", "f4", "voltage demand per wheel [V]"),
-    ("i_obs", "f4", "controller's observed current per wheel at t_k [A] (NaN in HIL: ACTUATE "
-     "does not carry it)"),
+    ("i_obs", "f4", "controller's observed current per wheel at t_k [A] (NaN unless [lower] "
+     "current = 'observed'; NaN in HIL: ACTUATE does not carry it)"),
     ("fw_cycles", "u4", "control-step cycles on the MCU (0 in SIL)"),
     ("rtt_ms", "f4", "SENSOR -> ACTUATE round trip [ms] (NaN in SIL)"),
     ("lateness_us", "f4", "step start after its deadline [us] (NaN in SIL)"),

@@ -88,22 +88,33 @@ static float atan2_(float y, float x)
 	return (y > 0.0f ? 0.5f * HIL_PI : -0.5f * HIL_PI) - atan_unit(x / y);
 }
 
-/* e^x from basic operations and an exact scaling by a power of two (ldexpf): the same bits
- * on every target. x = n ln 2 + r with |r| <= ln 2 / 2 (ln 2 in two parts, so r is exact
- * to float precision), the series to r^6 (error r^7 / 7! < 1e-7 relative). |x| is held to
- * 30, far beyond what a motor's decay over a period reaches. */
-static float exp_(float x)
+/* e^-x for x >= -8 from basic operations, the same bits on every target: the (2, 2) Pade
+ * approximant of e^(-x/4), squared twice (relative error 0.6 % at x = 4, 5 % at 6, where
+ * e^-x is 0.0025 and the current's memory of its start negligible). Enough for a current
+ * observer, and half the cycles of a series. */
+static float exp_neg(float x)
 {
-	const float xc = x > 30.0f ? 30.0f : (x < -30.0f ? -30.0f : x);
-	const float n = floorf(xc * 1.44269504f + 0.5f);
-	const float r = (xc - n * 0.693145752f) - n * 1.42860677e-6f;
-	const float poly =
-		1.0f +
-		r * (1.0f +
-	         r * 0.5f *
-	             (1.0f + r * (1.0f / 3.0f) *
-	                         (1.0f + r * 0.25f * (1.0f + r * 0.2f * (1.0f + r * (1.0f / 6.0f))))));
-	return ldexpf(poly, (int)n);
+	const float q = 0.25f * x, q2 = q * q * (1.0f / 12.0f);
+	float e = (1.0f - 0.5f * q + q2) / (1.0f + 0.5f * q + q2);
+	e *= e;
+	return e * e;
+}
+
+/* ln y for y > 0 from basic operations and the exact split into mantissa and exponent
+ * (frexpf): y = m 2^n with m in [sqrt(1/2), sqrt(2)), ln m = 2 atanh z, z = (m-1)/(m+1),
+ * |z| < 0.172, the series to z^9 (error < 1e-8). */
+static float log_(float y)
+{
+	int n;
+	float m = frexpf(y, &n);
+	if (m < 0.70710678f) {
+		m *= 2.0f;
+		n--;
+	}
+	const float z = (m - 1.0f) / (m + 1.0f), z2 = z * z;
+	const float atanh =
+		z * (1.0f + z2 * (1.0f / 3.0f + z2 * (0.2f + z2 * (1.0f / 7.0f + z2 * (1.0f / 9.0f)))));
+	return (float)n * 0.693147181f + 2.0f * atanh;
 }
 
 /* The predicted state: the axle position does not enter the dynamics, so it is left out. */
@@ -138,7 +149,7 @@ static void model_init(hil_model_t *k, const hil_params_t *p)
 	k->L_T = p->L * k->inv_T;
 	k->T_L = p->T / p->L;
 	k->v_scale = p->v_bat / (float)HIL_DUTY_FULL_SCALE;
-	k->e_rl = exp_(-p->R * k->T_L);
+	k->e_rl = exp_neg(p->R * k->T_L);
 	k->g_rl = (1.0f - k->e_rl) / p->R;
 	predictor_init(k, p);
 }
@@ -203,6 +214,7 @@ static void predictor_init(hil_model_t *k, const hil_params_t *p)
 	psi_of(a, (float)(d + 1u) * p->T, k->psi);
 	for (i = 0; i < NS; i++)
 		k->df[i] = a[THD][i];
+	k->tilt_gain = p->g / (p->g - a[XD][TH] - p->acc_height * a[THD][TH]);
 	for (j = 0; j < HIL_MAX_DELAY; j++)
 		for (i = 0; i < NS; i++)
 			k->gam[j][i] = 0.0f;
@@ -409,24 +421,12 @@ static float angle_from(float y, float x, float th, float sn, float cs)
 }
 
 /* The accelerometer's pitch at power-up, when the vehicle stands still but may already be
- * falling: the kinematic estimator takes out the accelerations the model gives at that
- * pitch with no motor torque (the motors start without current), twice. */
-static float initial_pitch(const hil_ctrl_t *c, float fx, float fz, float rate)
+ * falling: the kinematic estimator scales it by the upright model's ratio of true to
+ * apparent tilt with no motor torque (the motors start without current). */
+static float initial_pitch(const hil_ctrl_t *c, float fx, float fz)
 {
-	const hil_params_t *p = c->p;
-	float pitch = atan2_(-fx, fz);
-	unsigned n;
-	if (p->est_kind != HIL_EST_KINEMATIC)
-		return pitch;
-	for (n = 0; n < 2u; n++) {
-		float sn, cs, xdd, bx, thdd, b;
-		const float st[NS] = {pitch, 0.0f, rate};
-		sincos_(pitch, &sn, &cs);
-		affine(&c->k, st, sn, cs, &xdd, &bx, &thdd, &b);
-		pitch = atan2_(xdd * cs + p->acc_height * thdd - fx,
-		               fz - xdd * sn + p->acc_height * rate * rate);
-	}
-	return pitch;
+	const float pitch = atan2_(-fx, fz);
+	return c->p->est_kind == HIL_EST_KINEMATIC ? pitch * c->k.tilt_gain : pitch;
 }
 
 /* A raw accelerometer value at the part's full scale: its specific force is unknown. */
@@ -492,7 +492,7 @@ static void estimate(hil_ctrl_t *c, const hil_sensor_t *s, float rate, float xdd
 		 * After a reset (a gap in the frames) it may be moving, when one uncompensated
 		 * sample can be off by x''/g rad: the estimates carried over are better. */
 		if (!c->have_pitch)
-			c->pitch = initial_pitch(c, fx, fz, rate);
+			c->pitch = initial_pitch(c, fx, fz);
 		c->have_pitch = 1;
 		c->w_meas = 0.0f;
 		c->acc_sat = acc_saturated(s);
@@ -528,6 +528,7 @@ static void estimate(hil_ctrl_t *c, const hil_sensor_t *s, float rate, float xdd
 typedef struct {
 	float e[2]; /* branch i > 0, i < 0 */
 	float g[2];
+	float a[2]; /* the branches' effective resistance [ohm] */
 	float u_pm; /* pm motor: the EMF to take from V */
 } motor_coef_t;
 
@@ -543,30 +544,54 @@ static void motor_coef(const hil_ctrl_t *c, float w, motor_coef_t *m)
 	if (p->motor_type == HIL_MOTOR_SERIES) {
 		const float kw = p->K * w;
 		const float x_pos = (p->R + kw) * k->T_L, x_neg = (p->R - kw) * k->T_L;
-		m->e[0] = exp_(-x_pos);
+		m->a[0] = p->R + kw;
+		m->a[1] = p->R - kw;
+		m->e[0] = exp_neg(x_pos);
 		/* exp(-x_pos) exp(-x_neg) = exp(-2 R T / L) */
 		m->e[1] = k->e_rl * k->e_rl / m->e[0];
-		m->g[0] = phi_(x_pos, m->e[0]) * k->T_L;
-		m->g[1] = phi_(x_neg, m->e[1]) * k->T_L;
+		if (fabsf(x_neg) > 1e-3f) {
+			/* g = (1 - e) / a for both branches with one division */
+			const float inv = 1.0f / (x_pos * x_neg);
+			m->g[0] = (1.0f - m->e[0]) * x_neg * inv * k->T_L;
+			m->g[1] = (1.0f - m->e[1]) * x_pos * inv * k->T_L;
+		} else {
+			m->g[0] = phi_(x_pos, m->e[0]) * k->T_L;
+			m->g[1] = (1.0f - 0.5f * x_neg) * k->T_L;
+		}
 		m->u_pm = 0.0f;
 	} else {
 		m->e[0] = m->e[1] = k->e_rl;
 		m->g[0] = m->g[1] = k->g_rl;
 		m->u_pm = p->Ke * w;
+		m->a[0] = m->a[1] = p->R;
 	}
 }
 
 /* The current one period after i0 under the voltage v, within the driver's limit. A series
- * motor's current that crosses zero goes on in the other branch from the crossing, taken
- * where the first branch's solution, read linearly between its ends, meets zero. */
-static float motor_propagate(const hil_ctrl_t *c, const motor_coef_t *m, float i0, float v)
+ * motor's current that crosses zero goes on in the other branch from the crossing, at the
+ * fraction f of the period: `exact`, exp(-x f) = u / (u - a i0) on the first branch
+ * (x = a T / L) and the rest from zero on the other, which above w = R / K runs away
+ * (a < 0: an error in f grows by exp(|x|) a period); else f where the first branch's
+ * solution, read linearly between its ends, meets zero and the rest as a share of the
+ * period's coefficient, for the prediction over the committed voltages (the cycles). */
+static float motor_propagate(const hil_ctrl_t *c, const motor_coef_t *m, float i0, float v,
+                             uint8_t exact)
 {
 	const float i_max = c->p->i_max;
 	const float u = v - m->u_pm;
 	const unsigned b = i0 > 0.0f ? 0u : (i0 < 0.0f ? 1u : (u >= 0.0f ? 0u : 1u));
 	float i1 = m->e[b] * i0 + m->g[b] * u;
-	if (c->p->motor_type == HIL_MOTOR_SERIES && (b == 0u ? i1 < 0.0f : i1 > 0.0f))
-		i1 = m->g[1u - b] * u * (1.0f - i0 / (i0 - i1));
+	if (c->p->motor_type == HIL_MOTOR_SERIES && (b == 0u ? i1 < 0.0f : i1 > 0.0f)) {
+		if (exact) {
+			const float x = m->a[b] * c->k.T_L;
+			float f = fabsf(x) > 1e-3f ? -log_(u / (u - m->a[b] * i0)) / x : -i0 / (u * c->k.T_L);
+			f = clampf(f, 0.0f, 1.0f);
+			const float x2 = m->a[1u - b] * c->k.T_L * (1.0f - f);
+			i1 = u * c->k.T_L * (1.0f - f) * phi_(x2, exp_neg(x2));
+		} else {
+			i1 = m->g[1u - b] * u * (1.0f - i0 / (i0 - i1));
+		}
+	}
 	return clampf(i1, -i_max, i_max);
 }
 
@@ -680,10 +705,13 @@ void hil_ctrl_step(hil_ctrl_t *c, const hil_sensor_t *s, hil_output_t *out)
 	/* The current observer over [k-1, k]: the voltage issued 1 + tdc_delay samples before
 	 * k-1 acted then, at the motor speed the encoders measured. */
 	motor_coef_t mc;
-	motor_coef(c, c->w_meas, &mc);
-	if (c->started)
-		c->i_obs = motor_propagate(c, &mc, c->i_obs, v_hist_at(c, 1u + p->tdc_delay));
-	out->i_obs = c->i_obs;
+	const uint8_t observe = p->current_kind == HIL_CURRENT_OBSERVED;
+	if (observe) { /* the observer's cycles only where it is used (the hmpc modes' budget) */
+		motor_coef(c, c->w_meas, &mc);
+		if (c->started)
+			c->i_obs = motor_propagate(c, &mc, c->i_obs, v_hist_at(c, 1u + p->tdc_delay), 1u);
+	}
+	out->i_obs = observe ? c->i_obs : NAN;
 	if (fabsf(c->pitch) > p->tilt_cutoff) {
 		flags |= HIL_FLAG_TILT_CUTOFF;
 		tau = 0.0f;
@@ -699,12 +727,12 @@ void hil_ctrl_step(hil_ctrl_t *c, const hil_sensor_t *s, hil_output_t *out)
 			flags |= HIL_FLAG_SATURATED;
 		}
 		tau = torque_for_current(c, i_cmd);
-		if (p->current_kind == HIL_CURRENT_OBSERVED) {
+		if (observe) {
 			/* From the current the observer predicts when the new command starts acting,
 			 * after the voltages already issued, to i_cmd by its end. */
 			float i_start = c->i_obs;
 			for (j = 0; j <= p->tdc_delay; j++)
-				i_start = motor_propagate(c, &mc, i_start, v_hist_at(c, p->tdc_delay - j));
+				i_start = motor_propagate(c, &mc, i_start, v_hist_at(c, p->tdc_delay - j), 0u);
 			v = motor_voltage(&mc, i_start, i_cmd);
 		} else {
 			w = st[XD] * k->inv_r - st[THD]; /* motor speed relative to the body where tau acts */

@@ -213,6 +213,8 @@ typedef struct {
 	float psi[3][3];
 	float gam[HIL_MAX_DELAY][3];
 	float df[3];
+	float tilt_gain; /* kinematic start: true over apparent tilt of a vehicle at rest, which
+	                  * already falls, g / (g - x''/theta - h theta''/theta) upright */
 } hil_model_t;
 
 /* Controller state: allocate statically (firmware) or with hil_core_abi() sizes (Python). */
