@@ -67,8 +67,9 @@ def recover_samples(recover_s: float, rate_hz: float) -> int:
     """The kinematic estimator's recovery time in samples (the core's uint16)."""
     n = round(recover_s * rate_hz)
     if n > 0xFFFF:
-        raise ConfigError(f"estimator.recover_s = {recover_s:g} is {n} samples at "
-                          f"{rate_hz:g} Hz: at most 65535")
+        raise ConfigError(
+            f"estimator.recover_s = {recover_s:g} is {n} samples at {rate_hz:g} Hz: at most 65535"
+        )
     return n
 
 
