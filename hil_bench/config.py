@@ -141,6 +141,8 @@ class Lower:
     """The lower layer: which current the voltage (eq. 30) starts from."""
 
     current: str = p("commanded", choices=CURRENT_KINDS)
+    # observed: share of the torque error the measured motion shows corrected a sample
+    observer_gain: float = p(0.3, lo=0.0, hi=1.0)
 
 
 @dataclass(frozen=True)

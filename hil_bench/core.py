@@ -75,6 +75,7 @@ class Params(C.Structure):
             "speed_alpha",
             "est_gate",
             "innov_alpha",
+            "obs_gain",
             "k_pitch",
             "k_rate",
             "k_speed",

@@ -42,6 +42,7 @@ def params_for_run(run: RunConfig) -> Params:
         speed_alpha=cs.estimator.speed_alpha,
         est_gate=math.tan(math.radians(cs.estimator.gate_deg)),
         innov_alpha=cs.estimator.innovation_alpha,
+        obs_gain=cs.lower.observer_gain,
         k_pitch=cs.mpc.k_pitch, k_rate=cs.mpc.k_rate, k_speed=cs.mpc.k_speed,
         tdc_gain=cs.tdc.gain, tdc_alpha=cs.tdc.alpha, h_max=cs.tdc.h_max,
         tilt_cutoff=math.radians(cs.safety.tilt_cutoff_deg),

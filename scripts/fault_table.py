@@ -39,7 +39,14 @@ import numpy as np
 import hil_bench
 from hil_bench.api import run_config
 from hil_bench.commands.common import exit_code
-from hil_bench.config import RunConfig, Vehicle, load_run
+from hil_bench.config import (
+    CURRENT_KINDS,
+    ESTIMATOR_KINDS,
+    RunConfig,
+    Vehicle,
+    apply_values,
+    load_run,
+)
 from hil_bench.errors import UserError
 from hil_bench.expect import line
 from hil_bench.paths import DOCS_DIR, ROOT
@@ -56,6 +63,17 @@ BASE = "paper-delay2"
 FAULT_T = 2.0  # every fault starts here: the controller has settled on the rider's lean
 BURSTS = (0.1, 0.5, 2.0)
 FREEZE = ("gyro_stuck", "accel_stuck", "encoder_dropout")
+# controller.toml values every run of the table gets (--estimator, --current): a comparison
+# with the defaults, which the page holds
+VALUES: dict[str, Any] = {}
+
+
+def base_run(**kw: Any) -> RunConfig:
+    """The base scenario with the command line's controller values."""
+    cfg = load_run(BASE, **kw)
+    return apply_values(cfg, VALUES, "command line") if VALUES else cfg
+
+
 REFINE = 5  # values put between a sweep's last survived and first fallen value
 FIGURE = "faults-traces.png"
 LATE_S = 5.0  # the fixed cases' late torque: over the run's last 5 s
@@ -207,7 +225,7 @@ class Stats:
 
 @functools.cache  # both rounds build every point again
 def config(case: Case, duration: float) -> RunConfig:
-    return load_run(BASE, duration_s=duration, events=case.events())
+    return base_run(duration_s=duration, events=case.events())
 
 
 def points_of(cases: Iterable[Case], duration: float, seeds: int) -> dict[Case, list[Point]]:
@@ -362,7 +380,7 @@ class Traces:
 
 def traces(duration: float) -> Traces:
     cases = (Case(), Case("gyro_bias", 2.0), *TRACES)
-    mpc = load_run(BASE, controller="mpc", duration_s=duration, events=RING.events())
+    mpc = base_run(controller="mpc", duration_s=duration, events=RING.events())
     return Traces({c: run_config(config(c, duration)).arrays for c in cases},
                   run_config(mpc).arrays)
 
@@ -461,7 +479,7 @@ def detail_tables(m: Measured, durations: list[float]) -> list[str]:
 
 
 def kinds_table() -> list[str]:
-    effect = effects(load_run(BASE).vehicle)
+    effect = effects(base_run().vehicle)
     lines = ["| kind | parameter [unit] | side | bit | what it does |", "|---" * 5 + "|"]
     for name, k in KINDS.items():
         param = f"`{k.param}` [{UNITS[k.param]}]" if k.param else "-"
@@ -668,7 +686,7 @@ def _lower(sw: Sweep, m: Measured, d: float, long: float) -> bool:
 
 
 def facts(m: Measured, args: argparse.Namespace, tr: Traces) -> Facts:
-    base = load_run(BASE)
+    base = base_run()
     rate = base.vehicle.sampling.rate_hz
     return Facts(m, args.duration, args.long, base.controller.estimator.comp_tau_s,
                  base.vehicle.driver.v_bat, base.vehicle.motor.series_K,
@@ -818,7 +836,15 @@ def main() -> int:
     ap.add_argument("--workers", type=int, default=os.cpu_count() or 1)
     ap.add_argument("--out", type=Path, default=ROOT / "runs" / "faults")
     ap.add_argument("--no-docs", action="store_true")
+    ap.add_argument("--estimator", choices=ESTIMATOR_KINDS, help="[estimator] kind for all")
+    ap.add_argument("--current", choices=CURRENT_KINDS, help="[lower] current for all")
     args = ap.parse_args()
+    if args.estimator:
+        VALUES["estimator.kind"] = args.estimator
+    if args.current:
+        VALUES["lower.current"] = args.current
+    if VALUES and not args.no_docs:
+        sys.exit("fault_table: --estimator and --current are for a comparison: give --no-docs")
     t0 = time.monotonic()
     try:
         check_markers(DOC.read_text(), BLOCKS, DOC)

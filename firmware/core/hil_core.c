@@ -312,7 +312,7 @@ void hil_ctrl_reset(hil_ctrl_t *c)
 	c->prev_b = 0.0f;
 	c->h_hat = 0.0f;
 	c->i_prev = 0.0f;
-	c->prev_ax = c->prev_az = c->prev_axle = 0.0f;
+	c->prev_ax = c->prev_az = c->axle = c->axle_prev = 0.0f;
 	c->innov = 0.0f;
 	c->rejected = 0;
 	c->acc_sat = 0;
@@ -447,7 +447,7 @@ static uint8_t acc_saturated(const hil_sensor_t *s)
  * samples outside the gate it is let in again until it is back inside, so a real tilt is
  * never ignored for long. */
 static float kinematic_correction(hil_ctrl_t *c, const hil_sensor_t *s, float fx, float fz,
-                                  float mean_rate, float thdd, float axle)
+                                  float mean_rate, float thdd)
 {
 	const hil_params_t *p = c->p;
 	const uint8_t sat = acc_saturated(s);
@@ -455,7 +455,7 @@ static float kinematic_correction(hil_ctrl_t *c, const hil_sensor_t *s, float fx
 	float correction = 0.0f;
 	if (usable) {
 		const float sn = c->sn, cs = c->cs, h = p->acc_height;
-		const float xdd = (axle - c->prev_axle) * c->k.inv_T;
+		const float xdd = (c->axle - c->axle_prev) * c->k.inv_T;
 		const float ax = 0.5f * (fx + c->prev_ax), az = 0.5f * (fz + c->prev_az);
 		const float y = xdd * cs + h * thdd - ax;                  /* g sin of the period's pitch */
 		const float x = az - xdd * sn + h * mean_rate * mean_rate; /* g cos of it */
@@ -474,7 +474,6 @@ static float kinematic_correction(hil_ctrl_t *c, const hil_sensor_t *s, float fx
 		}
 	}
 	c->acc_sat = sat;
-	c->prev_axle = axle;
 	return correction;
 }
 
@@ -502,9 +501,10 @@ static void estimate(hil_ctrl_t *c, const hil_sensor_t *s, float rate, float xdd
 		/* Encoders see the wheel relative to the body: wheel rate = relative + pitch rate. */
 		c->w_meas = (float)d_sum * k->enc_scale;
 		const float wheel_rate = c->w_meas + mean_rate;
+		c->axle_prev = c->axle;
+		c->axle = p->r * wheel_rate;
 		if (p->est_kind == HIL_EST_KINEMATIC) {
-			c->pitch += p->T * mean_rate +
-			            kinematic_correction(c, s, fx, fz, mean_rate, thdd, p->r * wheel_rate);
+			c->pitch += p->T * mean_rate + kinematic_correction(c, s, fx, fz, mean_rate, thdd);
 		} else {
 			const float h = p->acc_height;
 			/* the accelerometer's pitch minus the estimate */
@@ -593,6 +593,25 @@ static float motor_propagate(const hil_ctrl_t *c, const motor_coef_t *m, float i
 		}
 	}
 	return clampf(i1, -i_max, i_max);
+}
+
+/* The observer's correction from the measured motion: the vehicle's horizontal momentum
+ * m11 x' + M l cos(th) th' changes by (q1 + tau / r) T over a period (the x row of the
+ * equations of motion, docs/model.md; a torque on the body, such as the rider's lean, does
+ * not enter it), so r dp/T - r q1 is the motor torque that acted (and r F while a push acts).
+ * Its difference from the observer's (the mean of both ends) corrects the torque at the
+ * end by obs_gain of it. The encoders' quantisation makes that 32 N m a count. */
+static float observer_correct(const hil_ctrl_t *c, float i_last, float rate)
+{
+	const hil_params_t *p = c->p;
+	const hil_model_t *k = &c->k;
+	const float i1 = c->i_obs;
+	const float q1 = k->ml * c->sn * rate * rate - k->b_m_r * c->w_meas - k->b_w_r2 * c->axle;
+	const float dp = k->m11 * (c->axle - c->axle_prev) + k->ml * c->cs * (rate - c->prev_rate);
+	const float tau_obs = 0.5f * (torque_for_current(c, i_last) + torque_for_current(c, i1));
+	const float err = p->r * (dp * k->inv_T - q1) - tau_obs;
+	const float i = current_for_torque(c, torque_for_current(c, i1) + p->obs_gain * err);
+	return clampf(i, -p->i_max, p->i_max);
 }
 
 /* The voltage that takes the current from i0 to i1 over a period: the branch's solution
@@ -708,8 +727,15 @@ void hil_ctrl_step(hil_ctrl_t *c, const hil_sensor_t *s, hil_output_t *out)
 	const uint8_t observe = p->current_kind == HIL_CURRENT_OBSERVED;
 	if (observe) { /* the observer's cycles only where it is used (the hmpc modes' budget) */
 		motor_coef(c, c->w_meas, &mc);
-		if (c->started)
+		if (c->started) {
+			const float i_last = c->i_obs;
 			c->i_obs = motor_propagate(c, &mc, c->i_obs, v_hist_at(c, 1u + p->tdc_delay), 1u);
+			/* Only where the open-loop model diverges, braking above |w| = R / K (a < 0 in
+			 * the current's branch): elsewhere it converges by itself and the correction's
+			 * quantisation (32 N m a count) would only add noise to small torques. */
+			if (c->started >= 2u && c->i_obs != 0.0f && mc.a[c->i_obs > 0.0f ? 0 : 1] < 0.0f)
+				c->i_obs = observer_correct(c, i_last, rate);
+		}
 	}
 	out->i_obs = observe ? c->i_obs : NAN;
 	if (fabsf(c->pitch) > p->tilt_cutoff) {

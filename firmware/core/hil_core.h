@@ -126,6 +126,8 @@ typedef struct {
 	float speed_alpha; /* wheel-speed low-pass: weight of the newest sample (0, 1] */
 	float est_gate;    /* kinematic: the filtered innovation's gate, tangent of its angle */
 	float innov_alpha; /* kinematic: low-pass on the innovation: weight of the newest (0, 1] */
+	float obs_gain;    /* current observer: share of the measured torque error corrected a
+	                    * sample [0, 1] (0: open loop) */
 	/* Upper layer: desired pitch acceleration at the predicted state,
 	 * theta''_des = -(k_pitch theta + k_rate theta' + k_speed x'). */
 	float k_pitch; /* [1/s^2] */
@@ -235,9 +237,10 @@ typedef struct {
 	float prev_b;
 	float h_hat;
 	float i_prev; /* last current demand per wheel [A] */
-	/* Kinematic estimator: the last sample's specific force and axle speed (unfiltered),
-	 * the innovation's low-pass and the samples it has been outside the gate. */
-	float prev_ax, prev_az, prev_axle, innov;
+	/* Kinematic estimator: the last sample's specific force, the axle speed (unfiltered) at
+	 * this sample and the last, the innovation's low-pass and the samples it has been
+	 * outside the gate. */
+	float prev_ax, prev_az, axle, axle_prev, innov;
 	uint16_t rejected;
 	uint8_t acc_sat; /* the last sample's accelerometer was at full scale */
 	/* Motor-current observer: the current per wheel at the sample, the relative motor

@@ -40,6 +40,7 @@ static const hil_field_t params_fields[] = {
 	FIELD(hil_params_t, speed_alpha),
 	FIELD(hil_params_t, est_gate),
 	FIELD(hil_params_t, innov_alpha),
+	FIELD(hil_params_t, obs_gain),
 	FIELD(hil_params_t, k_pitch),
 	FIELD(hil_params_t, k_rate),
 	FIELD(hil_params_t, k_speed),
