@@ -16,11 +16,17 @@ from hil_bench.schema import ConfigError
 NEW = {"estimator.kind": "kinematic", "lower.current": "observed"}
 
 
-def pushed(controller: str, impulse_ns: float, duration: float, values: dict,
-           predict_delay: int | None = None) -> RunConfig:
+def pushed(
+    controller: str,
+    impulse_ns: float,
+    duration: float,
+    values: dict,
+    predict_delay: int | None = None,
+) -> RunConfig:
     """The push scenario (d = 2) with a 0.1 s push of ``impulse_ns`` at 1 s, seed 1."""
-    run = load_run("push", controller=controller, duration_s=duration, seed=1,
-                   predict_delay=predict_delay)
+    run = load_run(
+        "push", controller=controller, duration_s=duration, seed=1, predict_delay=predict_delay
+    )
     push = dataclasses.replace(run.scenario.push, force_n=impulse_ns / 0.1)
     run = dataclasses.replace(run, scenario=dataclasses.replace(run.scenario, push=push))
     return apply_values(run, values, "test") if values else run
@@ -44,8 +50,9 @@ def test_a_push_no_longer_tilts_the_estimate():
     the model's x'', is several degrees off; the kinematic estimator, compensated by the
     measured motion, stays within 1 deg of the true pitch."""
     old = run_config(pushed("mpc", 100.0, 4.0, {}, predict_delay=2), rerun=False)
-    new = run_config(pushed("mpc", 100.0, 4.0, {"estimator.kind": "kinematic"},
-                            predict_delay=2), rerun=False)
+    new = run_config(
+        pushed("mpc", 100.0, 4.0, {"estimator.kind": "kinematic"}, predict_delay=2), rerun=False
+    )
     assert not old.summary["fell"] and not new.summary["fell"]
     assert est_error_deg(old.arrays) > 3.0
     assert est_error_deg(new.arrays) < 1.0
@@ -81,8 +88,10 @@ def test_the_delay_aware_mpc_survives_twice_todays_limit_push():
 
 def test_an_unknown_estimator_kind_is_one_clear_line(tmp_path):
     (tmp_path / "c.toml").write_text(
-        (load_run("push").source.parent.parent / "controller.toml").read_text()
-        .replace('kind = "complementary"', 'kind = "kalman"'))
+        (load_run("push").source.parent.parent / "controller.toml")
+        .read_text()
+        .replace('kind = "complementary"', 'kind = "kalman"')
+    )
     sc = tmp_path / "s.toml"
     sc.write_text(f'controller_settings = "{tmp_path / "c.toml"}"\n')
     with pytest.raises(ConfigError) as e:
