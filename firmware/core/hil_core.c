@@ -19,6 +19,13 @@
 
 #define HIL_PI 3.14159265f
 
+/* Called from two places: one copy in the AVR's flash, not one inlined into each. */
+#if defined(__GNUC__)
+#define HIL_NOINLINE __attribute__((noinline))
+#else
+#define HIL_NOINLINE
+#endif
+
 /* hil_params_hash() hashes the raw bytes: there must be no padding (the uint8 fields
  * come last, after the floats). */
 typedef char hil_params_has_no_padding
@@ -574,8 +581,8 @@ static void motor_coef(const hil_ctrl_t *c, float w, motor_coef_t *m)
  * (a < 0: an error in f grows by exp(|x|) a period); else f where the first branch's
  * solution, read linearly between its ends, meets zero and the rest as a share of the
  * period's coefficient, for the prediction over the committed voltages (the cycles). */
-static float motor_propagate(const hil_ctrl_t *c, const motor_coef_t *m, float i0, float v,
-                             uint8_t exact)
+HIL_NOINLINE static float motor_propagate(const hil_ctrl_t *c, const motor_coef_t *m, float i0,
+                                          float v, uint8_t exact)
 {
 	const float i_max = c->p->i_max;
 	const float u = v - m->u_pm;
