@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 
 from hil_bench.api import check_steps
-from hil_bench.config import load_run
+from hil_bench.config import apply_values, load_run
 from hil_bench.records import write_json
 from hil_bench.rundir import check_out_dir, write_text
 from hil_bench.runner import stop
@@ -36,6 +36,12 @@ class Case:
     controller: str
     delay: int
     predict_delay: int | None = None  # None: the mode's default (0 for mpc, d for hmpc)
+    values: tuple[tuple[str, Any], ...] = ()  # controller.toml values set for this case
+
+
+# Issue 22's estimator and lower layer (docs/controller.md): the cases above stay today's
+NEW = (("estimator.kind", "kinematic"), ("lower.current", "observed"))
+NEW_LABEL = ", kinematic estimator + current observer (ours)"
 
 
 CASES = [
@@ -52,6 +58,17 @@ CASES = [
     Case("hmpc-tdc", "horizon MPC+TDC, d = 2 (ours)", "paper-delay2", "hmpc+tdc", 2),
     Case("mismatch-hmpc-tdc", "mismatch +20 %: horizon MPC+TDC, d = 2 (ours)", "mismatch",
          "hmpc+tdc", 2),
+    Case("fig10-new", "MPC, d = 0" + NEW_LABEL, "paper-nodelay", "mpc", 0, values=NEW),
+    Case("fig11-new", "MPC, d = 2" + NEW_LABEL, "paper-delay2", "mpc", 2, values=NEW),
+    Case("fig13-new", "MPC+TDC, d = 2" + NEW_LABEL, "paper-delay2", "mpc+tdc", 2, values=NEW),
+    Case("aware-mpc-new", "delay-aware MPC, d = 2" + NEW_LABEL, "paper-delay2", "mpc", 2, 2,
+         values=NEW),
+    Case("hmpc-d2-new", "horizon MPC, d = 2" + NEW_LABEL, "paper-delay2", "hmpc", 2,
+         values=NEW),
+    Case("hmpc-tdc-new", "horizon MPC+TDC, d = 2" + NEW_LABEL, "paper-delay2", "hmpc+tdc", 2,
+         values=NEW),
+    Case("mismatch-tdc-new", "mismatch +20 %: MPC+TDC, d = 2" + NEW_LABEL, "mismatch",
+         "mpc+tdc", 2, values=NEW),
 ]
 
 TDC_PAIRS = [("fig11", "fig13", "TDC at d = 2 (paper: Fig. 11 vs 13)"),
@@ -62,7 +79,13 @@ HMPC_PAIRS = [("fig10", "hmpc-d0", "horizon MPC vs MPC, d = 0"),
               ("aware-mpc", "hmpc-d2", "horizon MPC vs the delay-aware MPC, d = 2"),
               ("fig13", "hmpc-tdc", "horizon MPC+TDC vs MPC+TDC, d = 2"),
               ("aware-tdc", "hmpc-tdc", "horizon MPC+TDC vs delay-aware MPC+TDC, d = 2"),
-              ("mismatch-tdc", "mismatch-hmpc-tdc", "horizon MPC+TDC vs MPC+TDC, mismatch")]
+              ("mismatch-tdc", "mismatch-hmpc-tdc", "horizon MPC+TDC vs MPC+TDC, mismatch"),
+              ("aware-mpc-new", "hmpc-d2-new",
+               "horizon MPC vs the delay-aware MPC, d = 2, both on the new estimator")]
+NEW_PAIRS = [(old, f"{old}-new", label) for old, label in
+             (("fig10", "MPC, d = 0"), ("fig11", "MPC, d = 2"), ("fig13", "MPC+TDC, d = 2"),
+              ("aware-mpc", "delay-aware MPC, d = 2"), ("hmpc-d2", "horizon MPC, d = 2"),
+              ("hmpc-tdc", "horizon MPC+TDC, d = 2"), ("mismatch-tdc", "mismatch: MPC+TDC"))]
 
 
 def register(sub: Any) -> None:
@@ -97,6 +120,8 @@ def run_cases(duration: float | None = None) -> dict[str, tuple[np.ndarray, dict
             predict_delay=c.predict_delay,
             duration_s=duration,
         )
+        if c.values:
+            run = apply_values(run, dict(c.values), f"reproduce case {c.key}")
         res = run_config(run, target="sil")
         arr, summary = res.arrays, res.summary
         summary["case"] = c.key
@@ -154,6 +179,9 @@ def table_markdown(res: dict[str, tuple[np.ndarray, dict[str, Any]]]) -> str:
     lines += ["", "| what the horizon MPC changes | max \\|pitch\\| | max \\|pitch - mean\\| "
               "| max \\|torque\\| |", "|---|---|---|---|"]
     lines += _change_rows(comparisons(res, HMPC_PAIRS))
+    lines += ["", "| what the kinematic estimator + current observer change | max \\|pitch\\| "
+              "| max \\|pitch - mean\\| | max \\|torque\\| |", "|---|---|---|---|"]
+    lines += _change_rows(comparisons(res, NEW_PAIRS))
     return "\n".join(lines) + "\n"
 
 
@@ -230,6 +258,7 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
         "cases": [s for _, s in res.values()],
         "tdc_changes": comparisons(res),
         "hmpc_changes": comparisons(res, HMPC_PAIRS),
+        "new_estimator_changes": comparisons(res, NEW_PAIRS),
         "paper": {"max_pitch_change_pct": PAPER_PITCH_CHANGE,
                   "max_torque_change_pct": PAPER_TORQUE_CHANGE},
     })  # fmt: skip
