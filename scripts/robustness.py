@@ -32,6 +32,8 @@ MISMATCH = [0.6, 0.8, 1.0, 1.2, 1.4, 1.6]  # mass, pitch inertia and COG height 
 LEAN = {"0.5x": 0.5, "1x": 1.0, "1.5x": 1.5}  # x the vehicle's rider.lean_torque_nm
 FAMILIES = ("mpc", "mpc+tdc", "delay-aware mpc+tdc")
 PAPER = {"pitch_change_pct": -44.0, "torque_change_pct": -7.0}  # TDC at d = 2, paper section 3
+# issue 22's estimator and lower layer (docs/controller.md): the second map, beside the first
+NEW = {"estimator.kind": "kinematic", "lower.current": "observed"}
 
 
 def family_values(family: str, d: int) -> dict[str, object]:
@@ -40,8 +42,9 @@ def family_values(family: str, d: int) -> dict[str, object]:
     return {"controller": family, "predict_delay": 0}
 
 
-def make_points(seeds: int, duration: float) -> list[tuple[tuple, Point]]:
-    """((family, lean, d, m), point) for the whole map."""
+def make_points(seeds: int, duration: float,
+                extra: dict[str, object] | None = None) -> list[tuple[tuple, Point]]:
+    """((family, lean, d, m), point) for the whole map, with ``extra`` controller values."""
     base = load_run("paper-delay2", duration_s=duration)
     lean_nm = base.vehicle.rider.lean_torque_nm
     out = []
@@ -51,7 +54,7 @@ def make_points(seeds: int, duration: float) -> list[tuple[tuple, Point]]:
                 for m in MISMATCH:
                     values = {**family_values(family, d), "delay": d, "mismatch.mass": m,
                               "mismatch.pitch_inertia": m, "mismatch.cog_height": m,
-                              "rider.lean_torque_nm": factor * lean_nm}
+                              "rider.lean_torque_nm": factor * lean_nm, **(extra or {})}
                     cfg = apply_values(base, values, "robustness map")
                     out += [((family, lean, d, m), p)
                             for p in seeded(cfg, values, range(1, seeds + 1), "sil")]
@@ -140,8 +143,11 @@ def main() -> int:
     rows = resumed([p for _, p in keyed], "sil", args.out, workers=args.workers)
     wall = (dt.datetime.now() - t0).total_seconds()  # with the cluster's start; resumed: less
     agg = aggregate(keyed, rows)
+    keyed_new = make_points(args.seeds, args.duration, NEW)
+    agg_new = aggregate(keyed_new, resumed([p for _, p in keyed_new], "sil", args.out / "new",
+                                           workers=args.workers))
     same, compared = vmcu_check(args.out, 3.0, args.workers)
-    doc = report(agg, len(keyed), args, wall, same, compared)
+    doc = report(agg, len(keyed), args, wall, same, compared) + new_section(agg, agg_new)
     if args.no_docs:
         print(doc)
         return 0
@@ -174,13 +180,54 @@ def tdc_effect(agg: dict[tuple, dict]) -> tuple[int, int, int, int]:
     return helps, hurts, fewer, more
 
 
+def falls(agg: dict[tuple, dict]) -> dict[str, int]:
+    """Cells (lean, d, mismatch) per controller where some seed falls."""
+    return {f: sum(agg[(f, lean, d, m)]["up"] < 1.0 for lean in LEAN for d in DELAYS
+                   for m in MISMATCH) for f in FAMILIES}
+
+
+def worst_pitch(agg: dict[tuple, dict], family: str) -> float:
+    """The largest median max |pitch| [deg] over the lean-1x cells where every seed stays
+    up."""
+    return max(agg[(family, "1x", d, m)]["pitch"] for d in DELAYS for m in MISMATCH
+               if agg[(family, "1x", d, m)]["up"] == 1.0)
+
+
+def new_section(agg: dict[tuple, dict], new: dict[tuple, dict]) -> str:
+    """What issue 22's estimator and lower layer move: the same map run with them."""
+    old_f, new_f = falls(agg), falls(new)
+    lines = [
+        "",
+        "## With the kinematic estimator and the current observer",
+        "",
+        "The same grid and seeds with `[estimator] kind = \"kinematic\"` and "
+        "`[lower] current = \"observed\"` (docs/controller.md; the map above keeps the "
+        "defaults). What moved:",
+        "",
+        "- Cells (of 126 per controller) where some seed falls: "
+        + ", ".join(f"{f} {new_f[f]} (above: {old_f[f]})" for f in FAMILIES) + ".",
+        "- The largest median max |pitch| over the lean-1x cells where every seed stays up: "
+        + ", ".join(f"{f} {worst_pitch(new, f):.2f} deg (above: {worst_pitch(agg, f):.2f})"
+                    for f in FAMILIES) + ".",
+        f"- TDC at the paper's point (d = 2, nominal model, lean 1x): max |pitch| "
+        f"{change(new, 2, 1.0, 'pitch'):+.1f} %, max torque {change(new, 2, 1.0, 'torque'):+.1f} "
+        f"% (above: {change(agg, 2, 1.0, 'pitch'):+.1f} % and "
+        f"{change(agg, 2, 1.0, 'torque'):+.1f} %).",
+        "",
+        "| d \\ mismatch, lean 1x, share of seeds up: mpc+tdc | "
+        + " | ".join(f"{m:g}x" for m in MISMATCH) + " |",
+        "|---" * (len(MISMATCH) + 1) + "|",
+    ]
+    lines += table(grid(new, "mpc+tdc", "1x", "up"), ".2f")[2:]
+    return "\n".join(lines) + "\n"
+
+
 def report(agg: dict[tuple, dict], n: int, args: argparse.Namespace, wall: float,
            same: int, compared: int) -> str:
     """docs/robustness.md: the method, the maps as tables, what TDC changes."""
     cells = len(LEAN) * len(DELAYS) * len(MISMATCH)
     helps, hurts, fewer, more = tdc_effect(agg)
-    falls = {f: sum(agg[(f, lean, d, m)]["up"] < 1.0 for lean in LEAN for d in DELAYS
-                    for m in MISMATCH) for f in FAMILIES}
+    fall = falls(agg)
     p2, t2 = change(agg, 2, 1.0, "pitch"), change(agg, 2, 1.0, "torque")
     p6 = change(agg, 6, 1.0, "pitch")
     lean_nm = load_run("paper-delay2").vehicle.rider.lean_torque_nm
@@ -205,7 +252,7 @@ def report(agg: dict[tuple, dict], n: int, args: argparse.Namespace, wall: float
         "## What it shows",
         "",
         f"- Cells (of {cells} per controller) where some seed falls: "
-        + ", ".join(f"{f} {falls[f]}" for f in FAMILIES) + ".",
+        + ", ".join(f"{f} {fall[f]}" for f in FAMILIES) + ".",
         f"- TDC against the paper's MPC, over the {cells} cells: it keeps fewer seeds up in "
         f"{fewer} and more in {more}; where both keep every seed up, it lowers max |pitch| "
         f"by more than 5 % in {helps} cells and raises it by more than 5 % in {hurts}.",

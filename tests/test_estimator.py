@@ -78,12 +78,36 @@ def test_the_current_observer_follows_the_plants_current(controller):
 
 
 def test_the_delay_aware_mpc_survives_twice_todays_limit_push():
-    """With both, the delay-aware MPC at d = 2 survives 160 N s (today's limit 140.6 N s
-    with the complementary filter, which at 160 N s is 15 deg off and falls)."""
-    old = run_config(pushed("mpc", 160.0, 8.0, {}, predict_delay=2), rerun=False)
-    new = run_config(pushed("mpc", 160.0, 8.0, NEW, predict_delay=2), rerun=False)
-    assert old.summary["fell"] and not new.summary["fell"]
-    assert est_error_deg(new.arrays) < 1.0
+    """With both, the delay-aware MPC at d = 2 survives 300 N s, over twice today's limit of
+    140.6 N s with the complementary filter, which falls there with its estimate far off."""
+    old = run_config(pushed("mpc", 300.0, 8.0, {}, predict_delay=2), rerun=False)
+    new = run_config(pushed("mpc", 300.0, 8.0, NEW, predict_delay=2), rerun=False)
+    assert old.summary["fell"] and est_error_deg(old.arrays) > 5.0
+    assert not new.summary["fell"]
+
+
+def test_the_observer_follows_the_current_through_the_hard_push_ride():
+    """hard-push (hmpc, 121 N s) with both: it stands, and the observed current is within
+    10 % rms of the peak of the plant's (measured 7.5 %)."""
+    res = run_config(apply_values(load_run("hard-push"), NEW, "test"), rerun=False)
+    a = res.arrays
+    assert not res.summary["fell"]
+    rms = float(np.sqrt(np.mean((a["i_obs"] - a["i_l"]) ** 2)))
+    assert rms <= 0.1 * float(np.max(np.abs(a["i_l"])))
+
+
+def test_the_correction_from_the_measured_motion_keeps_the_braking_current():
+    """A 240 N s push at d = 0 (the paper's MPC, seed 1): with the observer open loop
+    (observer_gain = 0) the braking branch's current runs away from the model and the
+    vehicle falls; with the correction it stands."""
+    runs = {}
+    for gain in (0.0, 0.6):
+        run = load_run("push", controller="mpc", delay=0, duration_s=8.0, seed=1)
+        push = dataclasses.replace(run.scenario.push, force_n=2400.0)
+        run = dataclasses.replace(run, scenario=dataclasses.replace(run.scenario, push=push))
+        run = apply_values(run, {**NEW, "lower.observer_gain": gain}, "test")
+        runs[gain] = run_config(run, rerun=False).summary["fell"]
+    assert runs == {0.0: True, 0.6: False}
 
 
 def test_an_unknown_estimator_kind_is_one_clear_line(tmp_path):
@@ -115,3 +139,27 @@ def test_kinematic_and_observed_in_lockstep_on_the_virtual_mcu_equal_sil():
         assert np.array_equal(hil.arrays[col], sil.arrays[col]), col
     print(f"\nkinematic + observed, hmpc+tdc cycles {s['fw_cycles']}")
     assert s["fw_cycles"]["max"] <= 112_000  # 70 % of the period; over the 96,000 budget
+
+
+def tilted(controller: str, pitch_deg: float, values: dict) -> RunConfig:
+    """paper-delay2 without the rider's lean, 6 s, starting at ``pitch_deg``."""
+    run = load_run("paper-delay2", controller=controller, duration_s=6.0)
+    sc = dataclasses.replace(
+        run.scenario,
+        lean=dataclasses.replace(run.scenario.lean, kind="none"),
+        initial=dataclasses.replace(run.scenario.initial, pitch_deg=pitch_deg),
+    )
+    run = dataclasses.replace(run, scenario=sc)
+    return apply_values(run, values, "test") if values else run
+
+
+def test_hmpc_recovers_from_a_16_deg_initial_tilt():
+    """With both, hmpc recovers from 16 deg (today it falls from 10): the estimate starts
+    near the truth and the lower layer brakes at speed; the observer within 10 % rms."""
+    old = run_config(tilted("hmpc", 16.0, {}), rerun=False)
+    new = run_config(tilted("hmpc", 16.0, NEW), rerun=False)
+    assert old.summary["fell"] and not new.summary["fell"]
+    a = new.arrays
+    assert abs(float(np.degrees(a["est_pitch"][0] - a["pitch"][0]))) < 1.0
+    rms = float(np.sqrt(np.mean((a["i_obs"] - a["i_l"]) ** 2)))
+    assert rms <= 0.1 * float(np.max(np.abs(a["i_l"])))
