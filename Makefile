@@ -35,7 +35,8 @@ robustness: setup
 	QT_QPA_PLATFORM=offscreen $(PY) scripts/robustness.py
 
 # The fault table: every plant fault kind under the paper's controller, fixed cases and
-# threshold sweeps in 10 s and 30 s runs (a Dask sweep of ~1,800 SIL runs, about a minute
+# threshold sweeps in 10 s and 30 s runs, with the defaults and with issue 22's estimator and
+# lower layer (Dask sweeps of ~3,400 SIL runs, about 90 s
 # on 2 cores), then docs/faults.md and its figure. Results are kept in runs/faults (resumed).
 faults: setup
 	rm -rf runs/faults

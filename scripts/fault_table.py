@@ -20,6 +20,7 @@ leaves the rest as it is (--no-docs: prints the page instead).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import datetime as dt
 import functools
 import math
@@ -39,14 +40,7 @@ import numpy as np
 import hil_bench
 from hil_bench.api import run_config
 from hil_bench.commands.common import exit_code
-from hil_bench.config import (
-    CURRENT_KINDS,
-    ESTIMATOR_KINDS,
-    RunConfig,
-    Vehicle,
-    apply_values,
-    load_run,
-)
+from hil_bench.config import RunConfig, Vehicle, apply_values, load_run
 from hil_bench.errors import UserError
 from hil_bench.expect import line
 from hil_bench.paths import DOCS_DIR, ROOT
@@ -63,8 +57,9 @@ BASE = "paper-delay2"
 FAULT_T = 2.0  # every fault starts here: the controller has settled on the rider's lean
 BURSTS = (0.1, 0.5, 2.0)
 FREEZE = ("gyro_stuck", "accel_stuck", "encoder_dropout")
-# controller.toml values every run of the table gets (--estimator, --current): a comparison
-# with the defaults, which the page holds
+# controller.toml values every run gets while the second table is measured: issue 22's
+# estimator and lower layer (docs/controller.md), beside the defaults
+NEW = {"estimator.kind": "kinematic", "lower.current": "observed"}
 VALUES: dict[str, Any] = {}
 
 
@@ -824,7 +819,46 @@ def ci_runs() -> list[CiRun]:
 
 
 BLOCKS = ("kinds", "method", "fixed", "thresholds", "findings", "figure", "ci-scenario",
-          "ci-lines", "ci-torque", "detail")
+          "ci-lines", "ci-torque", "detail", "new-estimator")
+
+
+def measure_new(args: argparse.Namespace) -> Measured:
+    """The same fixed cases and sweeps with NEW (results kept in OUT/new)."""
+    VALUES.update(NEW)
+    config.cache_clear()  # its configurations are the defaults'
+    try:
+        return measure(argparse.Namespace(**{**vars(args), "out": args.out / "new"}))
+    finally:
+        VALUES.clear()
+        config.cache_clear()
+
+
+def new_estimator_block(m: Measured, new: Measured, args: argparse.Namespace) -> list[str]:
+    """Today's estimator and lower layer against NEW: seeds up and the estimate's error in
+    the fixed cases, the thresholds, and which faults one survives that the other does not."""
+    durations = [args.duration] + ([args.long] if args.long else [])
+    n = args.seeds
+    lines = ["| fault (from t = 2 s) | up, today | up, new | est. error today [deg] "
+             "| est. error new [deg] |", "|---" * 5 + "|"]
+    gained, lost = [], []
+    for c, s in m.fixed.items():
+        t = new.fixed[c]
+        lines.append(f"| {c.label()} | {s.up}/{s.n} | {t.up}/{t.n} | {num(s.est, '.2f')} | "
+                     f"{num(t.est, '.2f')} |")
+        if t.up == n > s.up:
+            gained.append(c.label())
+        if s.up == n > t.up:
+            lost.append(c.label())
+    lines += ["", "| fault | " + " | ".join(f"survives, {d:g} s, today | new" for d in durations)
+              + " |", "|---" * (1 + 2 * len(durations)) + "|"]
+    for sw in SWEEPS:
+        cells = [c for d in durations for c in (bound(sw, m.sweeps[(sw, d)])[0],
+                                                bound(sw, new.sweeps[(sw, d)])[0])]
+        lines.append(f"| {sw.what} (`{sw.kind}`) | " + " | ".join(cells) + " |")
+    lines += ["", "Every seed up with the new estimator and lower layer, not with today's: "
+              + (", ".join(gained) or "none") + ". The reverse: "
+              + (", ".join(lost) or "none") + "."]
+    return lines
 
 
 def main() -> int:
@@ -836,23 +870,19 @@ def main() -> int:
     ap.add_argument("--workers", type=int, default=os.cpu_count() or 1)
     ap.add_argument("--out", type=Path, default=ROOT / "runs" / "faults")
     ap.add_argument("--no-docs", action="store_true")
-    ap.add_argument("--estimator", choices=ESTIMATOR_KINDS, help="[estimator] kind for all")
-    ap.add_argument("--current", choices=CURRENT_KINDS, help="[lower] current for all")
     args = ap.parse_args()
-    if args.estimator:
-        VALUES["estimator.kind"] = args.estimator
-    if args.current:
-        VALUES["lower.current"] = args.current
-    if VALUES and not args.no_docs:
-        sys.exit("fault_table: --estimator and --current are for a comparison: give --no-docs")
     t0 = time.monotonic()
     try:
         check_markers(DOC.read_text(), BLOCKS, DOC)
         m = measure(args)
+        m_new = measure_new(args)
         tr, ci = traces(args.duration), ci_runs()
         if not args.no_docs:
             print(f"figure: {figure(DOCS_DIR / 'figures' / FIGURE, tr)}")
-        page = fill(DOC.read_text(), blocks(m, args, tr, ci, time.monotonic() - t0), DOC)
+        both = dataclasses.replace(m, runs=m.runs + m_new.runs)  # the method counts both
+        parts = blocks(both, args, tr, ci, time.monotonic() - t0)
+        parts["new-estimator"] = new_estimator_block(m, m_new, args)
+        page = fill(DOC.read_text(), parts, DOC)
         if args.no_docs:
             print(page, end="")
             return 0
