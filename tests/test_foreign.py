@@ -101,7 +101,7 @@ def test_our_firmware_on_a_port_is_checked_and_the_errors_say_what_to_do(tmp_pat
             "firmware controller mode 2 (mpc+tdc), the run's is 1 (mpc): give --controller "
             "mpc+tdc to run this firmware, or flash firmware built for mpc (or --foreign to "
             "run it with its own parameters)")
-        with pytest.raises(UserError, match=r"parameter hash 0xc80de408 differs from the "
+        with pytest.raises(UserError, match=r"parameter hash 0xcefcdcde differs from the "
                            r"run's 0x[0-9a-f]{8}: .*make -C firmware avr SCENARIO=.* --foreign"):
             hil_bench.run("paper-delay2", delay=3, out=tmp_path / "b", **kw)
         assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
