@@ -28,14 +28,15 @@ lint: setup
 reproduce: setup
 	QT_QPA_PLATFORM=offscreen $(PY) -m hil_bench reproduce --out docs/figures
 
-# The robustness map: a Dask sweep of ~3,000 SIL runs (about a minute on 2 cores), then
-# docs/robustness.md and its figures. Results are kept in runs/robustness (resumed).
+# The robustness map: Dask sweeps of ~6,000 SIL runs (today's estimator and issue 22's, about
+# 70 s on 2 cores), then docs/robustness.md and its figures. Results are kept in runs/robustness (resumed).
 robustness: setup
 	rm -rf runs/robustness
 	QT_QPA_PLATFORM=offscreen $(PY) scripts/robustness.py
 
 # The fault table: every plant fault kind under the paper's controller, fixed cases and
-# threshold sweeps in 10 s and 30 s runs (a Dask sweep of ~1,800 SIL runs, about a minute
+# threshold sweeps in 10 s and 30 s runs, with the defaults and with issue 22's estimator and
+# lower layer (Dask sweeps of ~3,400 SIL runs, about 90 s
 # on 2 cores), then docs/faults.md and its figure. Results are kept in runs/faults (resumed).
 faults: setup
 	rm -rf runs/faults
