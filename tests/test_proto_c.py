@@ -56,13 +56,14 @@ class Msg(C.Structure):
 
 class Decoder(C.Structure):
     _fields_ = [
-        ("buf", C.c_uint8 * p.MAX_RAW),
         ("len", C.c_uint8),
         ("enc_len", C.c_uint8),
         ("left", C.c_uint8),
         ("code", C.c_uint8),
         ("discard", C.c_uint8),
+        ("crc_inv", C.c_uint16),
         ("count", Counters),
+        ("buf", C.c_uint8 * p.MAX_RAW),
     ]
 
 

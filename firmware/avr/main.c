@@ -136,12 +136,26 @@ static void set_motors(int16_t left, int16_t right)
 		PORTD &= (uint8_t) ~(1u << PD7);
 }
 
+/* Encode tx_msg as a frame of the given type, send it and keep its bytes in buf (room for
+ * HIL_PROTO_MAX_WIRE); returns their number. The COBS bytes go out as they are made: the
+ * first once the raw frame and its CRC are ready, each next one while the USART sends the
+ * one before. The same bytes as hil_proto_encode's (the same encoder, a byte at a time). */
 static uint8_t send_into(uint8_t type, uint8_t *buf)
 {
+	uint8_t raw[HIL_PROTO_MAX_RAW];
+	hil_proto_cobs_t cobs;
+	uint8_t n = 0;
+	int b;
+
 	tx_msg.type = type;
 	tx_msg.seq = tx_seq++;
-	const uint8_t n = (uint8_t)hil_proto_encode(&tx_msg, buf, HIL_PROTO_MAX_WIRE);
-	uart_write(buf, n);
+	hil_proto_cobs_begin(&cobs, raw, hil_proto_raw_frame(&tx_msg, raw));
+	while ((b = hil_proto_cobs_next(&cobs)) >= 0) {
+		buf[n++] = (uint8_t)b;
+		uart_putc((uint8_t)b);
+	}
+	buf[n++] = 0;
+	uart_putc(0);
 	return n;
 }
 
@@ -223,6 +237,49 @@ static void check_failsafe(void)
 	}
 }
 
+static void on_frame(const hil_proto_msg_t *m)
+{
+	if (m->type == HIL_PROTO_SENSOR) {
+		on_sensor(m);
+	} else if (m->type == HIL_PROTO_HELLO_REQ) {
+		send_hello();
+	} else if (m->type == HIL_PROTO_STATUS_REQ) {
+		send_status();
+	} else if (m->type == HIL_PROTO_STOP) {
+		set_motors(0, 0);
+		failsafe = 1;
+		send_status();
+	}
+	wdt_reset();
+}
+
+/* Bytes have come: take them with the RX interrupt off (uart.h: at 2 Mbaud the interrupt
+ * alone takes most of the 80 cycles a byte lasts, and a pass of the main loop more), first
+ * what the ring holds, then, while a frame is in progress, each byte as the USART gets it.
+ * Ends after a valid frame (handled once the interrupt is back on); with the ring empty and
+ * no frame in progress; when no byte comes for two byte times (a frame cut short: the
+ * interrupt takes over again); or after the longest frame's worth of bytes, for the main
+ * loop's watchdog reset and failsafe check. */
+static void receive(void)
+{
+	hil_proto_result_t r = HIL_PROTO_NONE;
+	uint8_t n = HIL_PROTO_MAX_WIRE;
+	uint8_t b;
+
+	uart_rx_poll_begin();
+	while (r != HIL_PROTO_OK && n && uart_getc(&b)) {
+		r = hil_proto_decoder_push(&dec, b, &rx_msg);
+		n--;
+	}
+	while (r != HIL_PROTO_OK && n && hil_proto_decoder_in_frame(&dec) && uart_rx_wait(&b)) {
+		r = hil_proto_decoder_push(&dec, b, &rx_msg);
+		n--;
+	}
+	uart_rx_poll_end();
+	if (r == HIL_PROTO_OK)
+		on_frame(&rx_msg);
+}
+
 int main(void)
 {
 	if (mcusr_at_boot & (1u << WDRF))
@@ -238,24 +295,9 @@ int main(void)
 	send_hello();
 
 	for (;;) {
-		uint8_t b;
 		wdt_reset();
-		while (uart_getc(&b)) {
-			if (hil_proto_decoder_push(&dec, b, &rx_msg) != HIL_PROTO_OK)
-				continue;
-			if (rx_msg.type == HIL_PROTO_SENSOR) {
-				on_sensor(&rx_msg);
-			} else if (rx_msg.type == HIL_PROTO_HELLO_REQ) {
-				send_hello();
-			} else if (rx_msg.type == HIL_PROTO_STATUS_REQ) {
-				send_status();
-			} else if (rx_msg.type == HIL_PROTO_STOP) {
-				set_motors(0, 0);
-				failsafe = 1;
-				send_status();
-			}
-			wdt_reset();
-		}
+		if (uart_rx_pending())
+			receive();
 		if (uart_rx_overruns && error_code == HIL_PROTO_ERR_NONE) {
 			error_code = HIL_PROTO_ERR_RX_OVERRUN;
 		}

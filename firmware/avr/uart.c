@@ -1,27 +1,30 @@
 /*
- * uart.c - USART0 driver: RX ISR fills a ring the main loop drains; TX ring drained by the
- * data-register-empty ISR. The baud rate comes from BAUD (target_gen.h) at build time
- * (util/setbaud.h picks U2X): 16 MHz divides 250k, 500k and 1M exactly; 115,200 is 2.1 % off.
+ * uart.c - USART0 driver. RX: an interrupt fills a ring the main loop drains, and within a
+ * frame the main loop may read the USART itself (uart_rx_wait). TX: polled, each byte written
+ * as soon as the USART can take it. The baud rate comes from BAUD (target_gen.h) at build
+ * time (util/setbaud.h picks U2X): 16 MHz divides 250k, 500k, 1M and 2M exactly; 115,200 is
+ * 2.1 % off.
+ *
+ * Why TX is polled: a TX ring drained by the data-register-empty interrupt costs the
+ * interrupt's entry and exit (~60 cycles) a byte, near the 80 cycles a byte lasts at 2 Mbaud,
+ * and leaves the line idle for the interrupt's latency whenever the USART holds no second
+ * byte (so in the virtual MCU, which models no TX double buffer). The sender has nothing else
+ * to do meanwhile: it waits for its answer to go out, and received bytes still go into the
+ * RX ring.
  */
 #include "uart.h"
 
-#include "target_gen.h" /* F_CPU and BAUD of this build */
-
 #include <avr/interrupt.h>
 #include <avr/io.h>
-#include <avr/sleep.h>
 #include <util/atomic.h>
 
 #define BAUD_TOL 3
 #include <util/setbaud.h>
 
 #define RX_SIZE 128u /* power of two: a SENSOR frame is 25 bytes, a step ~3 ms */
-#define TX_SIZE 64u  /* an ACTUATE frame is 28 bytes, HELLO 19, STATUS 27 */
 
 static volatile uint8_t rx_buf[RX_SIZE];
 static volatile uint8_t rx_head, rx_tail;
-static volatile uint8_t tx_buf[TX_SIZE];
-static volatile uint8_t tx_head, tx_tail;
 volatile uint16_t uart_rx_overruns;
 
 void uart_init(void)
@@ -37,9 +40,10 @@ void uart_init(void)
 	UCSR0B = (uint8_t)((1u << RXEN0) | (1u << TXEN0) | (1u << RXCIE0));
 }
 
-ISR(USART_RX_vect)
+/* Into the ring, or counted lost if it is full. Inline: the interrupt calls no function
+ * (a call would make it save every call-clobbered register). */
+static inline __attribute__((always_inline)) void rx_store(uint8_t b)
 {
-	const uint8_t b = UDR0;
 	const uint8_t next = (uint8_t)((rx_head + 1u) & (RX_SIZE - 1u));
 	if (next == rx_tail) {
 		uart_rx_overruns++;
@@ -49,14 +53,9 @@ ISR(USART_RX_vect)
 	rx_head = next;
 }
 
-ISR(USART_UDRE_vect)
+ISR(USART_RX_vect)
 {
-	if (tx_head == tx_tail) {
-		UCSR0B &= (uint8_t) ~(1u << UDRIE0);
-		return;
-	}
-	UDR0 = tx_buf[tx_tail];
-	tx_tail = (uint8_t)((tx_tail + 1u) & (TX_SIZE - 1u));
+	rx_store(UDR0);
 }
 
 uint8_t uart_rx_pending(void)
@@ -73,25 +72,26 @@ uint8_t uart_getc(uint8_t *b)
 	return 1;
 }
 
+void uart_rx_poll_begin(void)
+{
+	UCSR0B &= (uint8_t) ~(1u << RXCIE0); /* no interrupt writes UCSR0B: no race */
+}
+
+void uart_rx_poll_end(void)
+{
+	ATOMIC_BLOCK(ATOMIC_RESTORESTATE)
+	{
+		UCSR0B |= (uint8_t)(1u << RXCIE0);
+		/* A byte that came meanwhile: the interrupt would take it once enabled (simavr
+		 * raises it only when a byte comes, so it would wait for the next). */
+		if (UCSR0A & (1u << RXC0))
+			rx_store(UDR0);
+	}
+}
+
 void uart_write(const uint8_t *data, uint8_t n)
 {
 	uint8_t i;
-	for (i = 0; i < n; i++) {
-		const uint8_t next = (uint8_t)((tx_head + 1u) & (TX_SIZE - 1u));
-		while (next == tx_tail) {
-			/* Ring full: idle until the UDRE interrupt has sent a byte. */
-			set_sleep_mode(SLEEP_MODE_IDLE);
-			cli();
-			if (next == tx_tail) {
-				sleep_enable();
-				sei();
-				sleep_cpu();
-				sleep_disable();
-			}
-			sei();
-		}
-		tx_buf[tx_head] = data[i];
-		tx_head = next;
-		UCSR0B |= (uint8_t)(1u << UDRIE0);
-	}
+	for (i = 0; i < n; i++)
+		uart_putc(data[i]);
 }

@@ -5,7 +5,15 @@
 
 #include <string.h>
 #ifdef __AVR__
-#include <util/crc16.h>
+#include <avr/pgmspace.h>
+/* Constant tables stay in flash (the AVR is a Harvard machine: read with lpm). */
+#define HIL_PROTO_ROM         PROGMEM
+#define HIL_PROTO_ROM_WORD(p) pgm_read_word(p)
+#define HIL_PROTO_NOINLINE    __attribute__((noinline))
+#else
+#define HIL_PROTO_ROM
+#define HIL_PROTO_ROM_WORD(p) (*(p))
+#define HIL_PROTO_NOINLINE
 #endif
 
 /* The float fields are sent as IEEE-754 binary32; avr-gcc's float (and double) is that. */
@@ -13,61 +21,85 @@ typedef char hil_proto_float_is_32_bits[(sizeof(float) == 4) ? 1 : -1];
 
 /* ---- CRC ---------------------------------------------------------------------------- */
 
+/* One bit of the CRC register, MSB first (polynomial 0x1021). */
+#define CRC_BIT(c) (((((c) << 1) & 0xFFFFu) ^ ((((c) >> 15) & 1u) * 0x1021u)))
+#define CRC_BYTE(i) \
+	CRC_BIT(CRC_BIT(CRC_BIT(CRC_BIT(CRC_BIT(CRC_BIT(CRC_BIT(CRC_BIT((unsigned)(i) << 8))))))))
+#define CRC_ROW4(i)  CRC_BYTE(i), CRC_BYTE((i) + 1), CRC_BYTE((i) + 2), CRC_BYTE((i) + 3)
+#define CRC_ROW16(i) CRC_ROW4(i), CRC_ROW4((i) + 4), CRC_ROW4((i) + 8), CRC_ROW4((i) + 12)
+#define CRC_ROW64(i) CRC_ROW16(i), CRC_ROW16((i) + 16), CRC_ROW16((i) + 32), CRC_ROW16((i) + 48)
+
+/* The CRC register after 8 bit steps from (i << 8), for each byte value i: computed by the
+ * compiler from CRC_BIT, the one definition of the step. A byte then costs one lookup, ~16
+ * cycles on the AVR against 26 for avr-libc's bit-parallel _crc_xmodem_update: the firmware
+ * runs it on every byte it receives (while the next one comes) and sends. 512 bytes of flash
+ * (PROGMEM: not copied to RAM). */
+static const uint16_t crc_table[256] HIL_PROTO_ROM = {CRC_ROW64(0), CRC_ROW64(64), CRC_ROW64(128),
+                                                      CRC_ROW64(192)};
+
+static inline uint16_t crc_step(uint16_t crc, uint8_t byte)
+{
+	const uint16_t t = HIL_PROTO_ROM_WORD(&crc_table[(uint8_t)(crc >> 8) ^ byte]);
+	return (uint16_t)((uint16_t)(crc << 8) ^ t);
+}
+
 uint16_t hil_proto_crc16(uint16_t crc, const uint8_t *data, size_t len)
 {
 	size_t i;
-#ifdef __AVR__
-	/* avr-libc's CRC-CCITT step (polynomial 0x1021, MSB first: the same CRC as the loop
-	 * below) in hand-written assembly, ~8x faster: a frame's CRC took 0.2 ms at 16 MHz. */
 	for (i = 0; i < len; i++)
-		crc = _crc_xmodem_update(crc, data[i]);
-#else
-	/* Bitwise, no table. */
-	uint8_t bit;
-	for (i = 0; i < len; i++) {
-		crc = (uint16_t)(crc ^ ((uint16_t)data[i] << 8));
-		for (bit = 0; bit < 8; bit++) {
-			if (crc & 0x8000u)
-				crc = (uint16_t)((uint16_t)(crc << 1) ^ 0x1021u);
-			else
-				crc = (uint16_t)(crc << 1);
-		}
-	}
-#endif
+		crc = crc_step(crc, data[i]);
 	return crc;
 }
 
 /* ---- COBS --------------------------------------------------------------------------- */
 
+/* Canonical COBS, block by block: a block is a code byte (1 + its data bytes) and up to
+ * 254 non-zero data bytes. A block shorter than 254 stands for its data and the zero after
+ * it (the last one for the data alone); a full one for its data alone, and it ends the
+ * output only if the input ends with it (no extra 0x01). */
+void hil_proto_cobs_begin(hil_proto_cobs_t *c, const uint8_t *src, size_t n)
+{
+	c->p = src;
+	c->end = src + n;
+	c->left = 0;
+	c->skip_zero = 0;
+	c->done = 0;
+}
+
+int hil_proto_cobs_next(hil_proto_cobs_t *c)
+{
+	const uint8_t *q;
+	uint8_t run = 0;
+
+	if (c->left != 0) {
+		c->left--;
+		return *c->p++;
+	}
+	if (c->done)
+		return -1;
+	if (c->skip_zero)
+		c->p++;
+	/* The next block: the non-zero bytes from here, at most 254. */
+	for (q = c->p; q < c->end && *q != 0 && run < 0xFEu; q++)
+		run++;
+	c->left = run;
+	c->skip_zero = (uint8_t)(run < 0xFEu && q < c->end); /* *q is the zero it stands for */
+	c->done = (uint8_t)(q == c->end);
+	return run + 1;
+}
+
 size_t hil_proto_cobs_encode(const uint8_t *src, size_t n, uint8_t *dst, size_t cap)
 {
-	size_t code_pos = 0; /* where the current block's code byte goes */
-	size_t out = 1;
-	uint8_t code = 1; /* 1 + data bytes in the current block */
-	size_t i;
+	hil_proto_cobs_t c;
+	size_t out = 0;
+	int b;
 
-	if (cap < 1)
-		return 0;
-	for (i = 0; i < n; i++) {
-		if (src[i] != 0) {
-			if (out >= cap)
-				return 0;
-			dst[out++] = src[i];
-			code++;
-		}
-		/* A zero closes the block; so does a full one (254 data bytes, which implies no
-		 * zero), but only if input follows, so a run ending the input needs no extra 0x01
-		 * (canonical). */
-		if (src[i] == 0 || (code == 0xFFu && i + 1 < n)) {
-			dst[code_pos] = code;
-			code_pos = out;
-			code = 1;
-			if (out >= cap)
-				return 0;
-			out++;
-		}
+	hil_proto_cobs_begin(&c, src, n);
+	while ((b = hil_proto_cobs_next(&c)) >= 0) {
+		if (out >= cap)
+			return 0;
+		dst[out++] = (uint8_t)b;
 	}
-	dst[code_pos] = code;
 	return out;
 }
 
@@ -130,12 +162,10 @@ static float get_f32(const uint8_t *p)
  * table (hil_bench/link/messages.py) with the helpers above. */
 #include "hil_proto_pack_gen.h"
 
-size_t hil_proto_encode(const hil_proto_msg_t *msg, uint8_t *out, size_t cap)
+size_t hil_proto_raw_frame(const hil_proto_msg_t *msg, uint8_t raw[HIL_PROTO_MAX_RAW])
 {
-	uint8_t raw[HIL_PROTO_MAX_RAW];
 	int plen = hil_proto_payload_len(msg->type);
-	size_t n, enc;
-	uint16_t crc;
+	size_t n;
 
 	if (plen < 0)
 		return 0;
@@ -143,11 +173,17 @@ size_t hil_proto_encode(const hil_proto_msg_t *msg, uint8_t *out, size_t cap)
 	put_u16(raw + 1, msg->seq);
 	pack_payload(msg, raw + HIL_PROTO_HEADER_LEN);
 	n = HIL_PROTO_HEADER_LEN + (size_t)plen;
-	crc = hil_proto_crc16(HIL_PROTO_CRC_INIT, raw, n);
-	put_u16(raw + n, crc);
-	n += HIL_PROTO_CRC_LEN;
+	put_u16(raw + n, hil_proto_crc16(HIL_PROTO_CRC_INIT, raw, n));
+	return n + HIL_PROTO_CRC_LEN;
+}
 
-	if (cap < 1)
+size_t hil_proto_encode(const hil_proto_msg_t *msg, uint8_t *out, size_t cap)
+{
+	uint8_t raw[HIL_PROTO_MAX_RAW];
+	size_t n = hil_proto_raw_frame(msg, raw);
+	size_t enc;
+
+	if (n == 0 || cap < 1)
 		return 0;
 	enc = hil_proto_cobs_encode(raw, n, out, cap - 1); /* keep room for the delimiter */
 	if (enc == 0)
@@ -165,6 +201,7 @@ static void start_frame(hil_proto_decoder_t *d)
 	d->left = 0;
 	d->code = 0;
 	d->discard = 0;
+	d->crc_inv = (uint16_t)~HIL_PROTO_CRC_INIT;
 }
 
 void hil_proto_decoder_init(hil_proto_decoder_t *d)
@@ -172,12 +209,18 @@ void hil_proto_decoder_init(hil_proto_decoder_t *d)
 	memset(d, 0, sizeof *d);
 }
 
-static void append(hil_proto_decoder_t *d, uint8_t v)
+static inline void append(hil_proto_decoder_t *d, uint8_t v)
 {
+	const uint8_t n = d->len;
 	/* Cannot overflow: each COBS byte yields at most one decoded byte and the first yields
 	 * none, so len < enc_len <= HIL_PROTO_MAX_ENC = sizeof buf + 1. Checked all the same. */
-	if (d->len < sizeof d->buf)
-		d->buf[d->len++] = v;
+	if (n >= sizeof d->buf)
+		return;
+	/* The byte two back cannot be the CRC field any more: into the CRC with it. */
+	if (n >= HIL_PROTO_CRC_LEN)
+		d->crc_inv = (uint16_t)~crc_step((uint16_t)~d->crc_inv, d->buf[n - 2u]);
+	d->buf[n] = v;
+	d->len = (uint8_t)(n + 1u);
 }
 
 /* A delimiter ended a frame whose COBS blocks were all complete: check and parse it. */
@@ -190,7 +233,7 @@ static hil_proto_result_t finish(hil_proto_decoder_t *d, hil_proto_msg_t *msg)
 	if (d->len < HIL_PROTO_MIN_RAW)
 		return HIL_PROTO_E_FRAMING;
 	body = (size_t)d->len - HIL_PROTO_CRC_LEN;
-	crc = hil_proto_crc16(HIL_PROTO_CRC_INIT, d->buf, body);
+	crc = (uint16_t)~d->crc_inv; /* of buf[0 .. body-1]: see append() */
 	if (crc != get_u16(d->buf + body))
 		return HIL_PROTO_E_CRC;
 	plen = hil_proto_payload_len(d->buf[0]);
@@ -217,37 +260,53 @@ static hil_proto_result_t count(hil_proto_decoder_t *d, hil_proto_result_t r)
 	return r;
 }
 
-hil_proto_result_t hil_proto_decoder_push(hil_proto_decoder_t *d, uint8_t byte,
-                                          hil_proto_msg_t *msg)
+/* The delimiter and an oversize frame are kept out of hil_proto_decoder_push's own code:
+ * on the AVR its per-byte path then needs no registers saved (at 2 Mbaud a byte lasts 80
+ * cycles, and the firmware decodes each as it comes). */
+static HIL_PROTO_NOINLINE hil_proto_result_t end_frame(hil_proto_decoder_t *d, hil_proto_msg_t *msg)
 {
 	hil_proto_result_t r;
 
-	if (byte == 0) { /* delimiter: the frame in progress ends here */
-		if (d->discard || d->enc_len == 0)
-			r = HIL_PROTO_NONE; /* oversize was counted already; or an idle delimiter */
-		else if (d->left != 0)
-			r = HIL_PROTO_E_FRAMING; /* the last COBS block was cut short */
-		else
-			r = finish(d, msg);
-		start_frame(d);
-		return count(d, r);
-	}
+	if (d->discard || d->enc_len == 0)
+		r = HIL_PROTO_NONE; /* oversize was counted already; or an idle delimiter */
+	else if (d->left != 0)
+		r = HIL_PROTO_E_FRAMING; /* the last COBS block was cut short */
+	else
+		r = finish(d, msg);
+	start_frame(d);
+	return count(d, r);
+}
+
+static HIL_PROTO_NOINLINE hil_proto_result_t oversize(hil_proto_decoder_t *d)
+{
+	d->discard = 1;
+	return count(d, HIL_PROTO_E_OVERSIZE);
+}
+
+hil_proto_result_t hil_proto_decoder_push(hil_proto_decoder_t *d, uint8_t byte,
+                                          hil_proto_msg_t *msg)
+{
+	const uint8_t enc_len = d->enc_len;
+	const uint8_t left = d->left;
+
+	if (byte == 0) /* delimiter: the frame in progress ends here */
+		return end_frame(d, msg);
 	if (d->discard)
 		return HIL_PROTO_NONE;
-	if (d->enc_len >= HIL_PROTO_MAX_ENC) {
-		d->discard = 1;
-		return count(d, HIL_PROTO_E_OVERSIZE);
-	}
-	d->enc_len++;
-	if (d->left == 0) { /* a code byte starts the next block */
-		if (d->code != 0 && d->code != 0xFFu)
-			append(d, 0); /* the zero that ended the previous block */
+	if (enc_len >= HIL_PROTO_MAX_ENC)
+		return oversize(d);
+	d->enc_len = (uint8_t)(enc_len + 1u);
+	if (left != 0) { /* a data byte */
+		d->left = (uint8_t)(left - 1u);
+	} else { /* a code byte starts the next block */
+		const uint8_t code = d->code;
 		d->code = byte;
 		d->left = (uint8_t)(byte - 1u);
-	} else {
-		append(d, byte);
-		d->left--;
+		if (code == 0 || code == 0xFFu)
+			return HIL_PROTO_NONE; /* the first block, or one after a full one: no zero */
+		byte = 0;                  /* the zero that ended the previous block */
 	}
+	append(d, byte);
 	return HIL_PROTO_NONE;
 }
 

@@ -48,14 +48,25 @@ typedef enum {
 
 /* Streaming decoder state. Zero-initialised (or hil_proto_decoder_init) = idle. */
 typedef struct {
-	uint8_t buf[HIL_PROTO_MAX_RAW]; /* decoded bytes of the frame in progress */
-	uint8_t len;                    /* bytes in buf */
-	uint8_t enc_len;                /* COBS bytes since the last delimiter */
-	uint8_t left;                   /* data bytes left in the current COBS block */
-	uint8_t code;                   /* current block's code byte, 0 before the first */
-	uint8_t discard;                /* oversize: drop bytes until the next delimiter */
+	/* The small fields first: the AVR reaches 63 bytes into a struct in one instruction. */
+	uint8_t len;     /* bytes in buf */
+	uint8_t enc_len; /* COBS bytes since the last delimiter */
+	uint8_t left;    /* data bytes left in the current COBS block */
+	uint8_t code;    /* current block's code byte, 0 before the first */
+	uint8_t discard; /* oversize: drop bytes until the next delimiter */
+	/* The CRC of buf[0 .. len-3] (all but the last two bytes: the CRC field, once the frame
+	 * is complete), kept as bytes arrive so that a delimiter needs only a compare. Stored
+	 * inverted so that a zeroed decoder starts from HIL_PROTO_CRC_INIT. */
+	uint16_t crc_inv;
 	hil_proto_counters_t count;
+	uint8_t buf[HIL_PROTO_MAX_RAW]; /* decoded bytes of the frame in progress */
 } hil_proto_decoder_t;
+
+/* In the middle of a frame: bytes have come since the last delimiter. */
+static inline int hil_proto_decoder_in_frame(const hil_proto_decoder_t *d)
+{
+	return d->enc_len != 0 || d->discard != 0;
+}
 
 /* CRC-16/CCITT-FALSE: poly 0x1021, init 0xFFFF, no reflection, no final xor.
  * hil_proto_crc16(HIL_PROTO_CRC_INIT, "123456789", 9) == 0x29B1. */
@@ -66,12 +77,30 @@ uint16_t hil_proto_crc16(uint16_t crc, const uint8_t *data, size_t len);
  * not fit in cap. Needs cap >= n + n / 254 + 1. */
 size_t hil_proto_cobs_encode(const uint8_t *src, size_t n, uint8_t *dst, size_t cap);
 
+/* The same encoding one output byte at a time, in order, so that a sender can put each byte
+ * on the wire as soon as it is known instead of after the whole frame (the firmware does).
+ * src must stay unchanged until the end. */
+typedef struct {
+	const uint8_t *p;   /* the next source byte */
+	const uint8_t *end; /* one past the last source byte */
+	uint8_t left;       /* data bytes of the current block still to give */
+	uint8_t skip_zero;  /* the current block ends at a zero: skip it before the next block */
+	uint8_t done;       /* the current block is the last */
+} hil_proto_cobs_t;
+void hil_proto_cobs_begin(hil_proto_cobs_t *c, const uint8_t *src, size_t n);
+/* The next encoded byte (1..255), or -1 after the last. */
+int hil_proto_cobs_next(hil_proto_cobs_t *c);
+
 /* Payload length of a known type, or -1. */
 int hil_proto_payload_len(uint8_t type);
 
 /* Encode msg as a complete wire frame (COBS + 0x00) into out. Returns the number of bytes
  * (at most HIL_PROTO_MAX_WIRE), 0 for an unknown type or if cap is too small. */
 size_t hil_proto_encode(const hil_proto_msg_t *msg, uint8_t *out, size_t cap);
+
+/* The raw frame of msg (type, seq, payload, CRC: what hil_proto_encode COBS-encodes) into
+ * raw. Returns its length (at most HIL_PROTO_MAX_RAW), 0 for an unknown type. */
+size_t hil_proto_raw_frame(const hil_proto_msg_t *msg, uint8_t raw[HIL_PROTO_MAX_RAW]);
 
 void hil_proto_decoder_init(hil_proto_decoder_t *d);
 
