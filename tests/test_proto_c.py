@@ -61,7 +61,6 @@ class Decoder(C.Structure):
         ("left", C.c_uint8),
         ("code", C.c_uint8),
         ("discard", C.c_uint8),
-        ("crc_inv", C.c_uint16),
         ("count", Counters),
         ("buf", C.c_uint8 * p.MAX_RAW),
     ]

@@ -201,7 +201,6 @@ static void start_frame(hil_proto_decoder_t *d)
 	d->left = 0;
 	d->code = 0;
 	d->discard = 0;
-	d->crc_inv = (uint16_t)~HIL_PROTO_CRC_INIT;
 }
 
 void hil_proto_decoder_init(hil_proto_decoder_t *d)
@@ -214,13 +213,10 @@ static inline void append(hil_proto_decoder_t *d, uint8_t v)
 	const uint8_t n = d->len;
 	/* Cannot overflow: each COBS byte yields at most one decoded byte and the first yields
 	 * none, so len < enc_len <= HIL_PROTO_MAX_ENC = sizeof buf + 1. Checked all the same. */
-	if (n >= sizeof d->buf)
-		return;
-	/* The byte two back cannot be the CRC field any more: into the CRC with it. */
-	if (n >= HIL_PROTO_CRC_LEN)
-		d->crc_inv = (uint16_t)~crc_step((uint16_t)~d->crc_inv, d->buf[n - 2u]);
-	d->buf[n] = v;
-	d->len = (uint8_t)(n + 1u);
+	if (n < sizeof d->buf) {
+		d->buf[n] = v;
+		d->len = (uint8_t)(n + 1u);
+	}
 }
 
 /* A delimiter ended a frame whose COBS blocks were all complete: check and parse it. */
@@ -233,7 +229,7 @@ static hil_proto_result_t finish(hil_proto_decoder_t *d, hil_proto_msg_t *msg)
 	if (d->len < HIL_PROTO_MIN_RAW)
 		return HIL_PROTO_E_FRAMING;
 	body = (size_t)d->len - HIL_PROTO_CRC_LEN;
-	crc = (uint16_t)~d->crc_inv; /* of buf[0 .. body-1]: see append() */
+	crc = hil_proto_crc16(HIL_PROTO_CRC_INIT, d->buf, body);
 	if (crc != get_u16(d->buf + body))
 		return HIL_PROTO_E_CRC;
 	plen = hil_proto_payload_len(d->buf[0]);

@@ -54,10 +54,6 @@ typedef struct {
 	uint8_t left;    /* data bytes left in the current COBS block */
 	uint8_t code;    /* current block's code byte, 0 before the first */
 	uint8_t discard; /* oversize: drop bytes until the next delimiter */
-	/* The CRC of buf[0 .. len-3] (all but the last two bytes: the CRC field, once the frame
-	 * is complete), kept as bytes arrive so that a delimiter needs only a compare. Stored
-	 * inverted so that a zeroed decoder starts from HIL_PROTO_CRC_INIT. */
-	uint16_t crc_inv;
 	hil_proto_counters_t count;
 	uint8_t buf[HIL_PROTO_MAX_RAW]; /* decoded bytes of the frame in progress */
 } hil_proto_decoder_t;
