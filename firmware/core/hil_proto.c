@@ -4,6 +4,11 @@
 #include "hil_proto.h"
 
 #include <string.h>
+#if defined(__GNUC__)
+#define HIL_PROTO_INLINE inline __attribute__((always_inline))
+#else
+#define HIL_PROTO_INLINE inline
+#endif
 #ifdef __AVR__
 #include <avr/pgmspace.h>
 /* Constant tables stay in flash (the AVR is a Harvard machine: read with lpm). */
@@ -30,10 +35,10 @@ typedef char hil_proto_float_is_32_bits[(sizeof(float) == 4) ? 1 : -1];
 #define CRC_ROW64(i) CRC_ROW16(i), CRC_ROW16((i) + 16), CRC_ROW16((i) + 32), CRC_ROW16((i) + 48)
 
 /* The CRC register after 8 bit steps from (i << 8), for each byte value i: computed by the
- * compiler from CRC_BIT, the one definition of the step. A byte then costs one lookup, ~16
- * cycles on the AVR against 26 for avr-libc's bit-parallel _crc_xmodem_update: the firmware
- * runs it on every byte it receives (while the next one comes) and sends. 512 bytes of flash
- * (PROGMEM: not copied to RAM). */
+ * compiler from CRC_BIT, the one definition of the step. A byte then costs one lookup: 24-26
+ * cycles on the AVR in hil_proto_crc16's loop, where avr-libc's _crc_xmodem_update alone is
+ * 26 instructions; each frame's CRC, received and sent, is on the round trip's critical path.
+ * 512 bytes of flash (PROGMEM: not copied to RAM). */
 static const uint16_t crc_table[256] HIL_PROTO_ROM = {CRC_ROW64(0), CRC_ROW64(64), CRC_ROW64(128),
                                                       CRC_ROW64(192)};
 
@@ -45,9 +50,9 @@ static inline uint16_t crc_step(uint16_t crc, uint8_t byte)
 
 uint16_t hil_proto_crc16(uint16_t crc, const uint8_t *data, size_t len)
 {
-	size_t i;
-	for (i = 0; i < len; i++)
-		crc = crc_step(crc, data[i]);
+	const uint8_t *const end = data + len;
+	while (data != end)
+		crc = crc_step(crc, *data++);
 	return crc;
 }
 
@@ -66,15 +71,12 @@ void hil_proto_cobs_begin(hil_proto_cobs_t *c, const uint8_t *src, size_t n)
 	c->done = 0;
 }
 
-int hil_proto_cobs_next(hil_proto_cobs_t *c)
+/* A block's code byte, or the end (hil_proto_cobs_next gives its data bytes). */
+int hil_proto_cobs_next_block(hil_proto_cobs_t *c)
 {
 	const uint8_t *q;
 	uint8_t run = 0;
 
-	if (c->left != 0) {
-		c->left--;
-		return *c->p++;
-	}
 	if (c->done)
 		return -1;
 	if (c->skip_zero)
@@ -105,50 +107,77 @@ size_t hil_proto_cobs_encode(const uint8_t *src, size_t n, uint8_t *dst, size_t 
 
 /* ---- little-endian fields ----------------------------------------------------------- */
 
-static void put_u16(uint8_t *p, uint16_t v)
+/* Inlined, and on a little-endian machine (the AVR, x86, ARM) a field's bytes in memory
+ * order (memcpy: plain loads and stores): a call and shifts per field made packing and
+ * unpacking a SENSOR or ACTUATE take ~40 us on the AVR, on the round trip's critical path. */
+#if defined(__BYTE_ORDER__) && __BYTE_ORDER__ == __ORDER_LITTLE_ENDIAN__
+#define LE_NATIVE 1
+#else
+#define LE_NATIVE 0
+#endif
+
+static HIL_PROTO_INLINE void put_u16(uint8_t *p, uint16_t v)
 {
+	if (LE_NATIVE) {
+		memcpy(p, &v, sizeof v);
+		return;
+	}
 	p[0] = (uint8_t)v;
 	p[1] = (uint8_t)(v >> 8);
 }
 
-static void put_u32(uint8_t *p, uint32_t v)
+static HIL_PROTO_INLINE void put_u32(uint8_t *p, uint32_t v)
 {
+	if (LE_NATIVE) {
+		memcpy(p, &v, sizeof v);
+		return;
+	}
 	p[0] = (uint8_t)v;
 	p[1] = (uint8_t)(v >> 8);
 	p[2] = (uint8_t)(v >> 16);
 	p[3] = (uint8_t)(v >> 24);
 }
 
-static void put_f32(uint8_t *p, float f)
+static HIL_PROTO_INLINE void put_f32(uint8_t *p, float f)
 {
 	uint32_t v;
 	memcpy(&v, &f, sizeof v);
 	put_u32(p, v);
 }
 
-static uint16_t get_u16(const uint8_t *p)
+static HIL_PROTO_INLINE uint16_t get_u16(const uint8_t *p)
 {
+	uint16_t v;
+	if (LE_NATIVE) {
+		memcpy(&v, p, sizeof v);
+		return v;
+	}
 	return (uint16_t)((uint16_t)p[0] | (uint16_t)((uint16_t)p[1] << 8));
 }
 
-static uint32_t get_u32(const uint8_t *p)
+static HIL_PROTO_INLINE uint32_t get_u32(const uint8_t *p)
 {
+	uint32_t v;
+	if (LE_NATIVE) {
+		memcpy(&v, p, sizeof v);
+		return v;
+	}
 	return (uint32_t)p[0] | ((uint32_t)p[1] << 8) | ((uint32_t)p[2] << 16) | ((uint32_t)p[3] << 24);
 }
 
 /* Two's complement on every target we build for (conversion is implementation-defined in
  * C99, modulo 2^N in gcc and clang). */
-static int16_t get_i16(const uint8_t *p)
+static HIL_PROTO_INLINE int16_t get_i16(const uint8_t *p)
 {
 	return (int16_t)get_u16(p);
 }
 
-static int32_t get_i32(const uint8_t *p)
+static HIL_PROTO_INLINE int32_t get_i32(const uint8_t *p)
 {
 	return (int32_t)get_u32(p);
 }
 
-static float get_f32(const uint8_t *p)
+static HIL_PROTO_INLINE float get_f32(const uint8_t *p)
 {
 	uint32_t v = get_u32(p);
 	float f;

@@ -85,7 +85,17 @@ typedef struct {
 } hil_proto_cobs_t;
 void hil_proto_cobs_begin(hil_proto_cobs_t *c, const uint8_t *src, size_t n);
 /* The next encoded byte (1..255), or -1 after the last. */
-int hil_proto_cobs_next(hil_proto_cobs_t *c);
+int hil_proto_cobs_next_block(hil_proto_cobs_t *c);
+static inline int hil_proto_cobs_next(hil_proto_cobs_t *c)
+{
+	/* A data byte of the current block, the common case, inline: on the AVR a call costs
+	 * as much again, and at 2 Mbaud a byte lasts 80 cycles. */
+	if (c->left != 0) {
+		c->left--;
+		return *c->p++;
+	}
+	return hil_proto_cobs_next_block(c);
+}
 
 /* Payload length of a known type, or -1. */
 int hil_proto_payload_len(uint8_t type);
