@@ -306,10 +306,13 @@ int main(void)
 		set_sleep_mode(SLEEP_MODE_IDLE);
 		cli();
 		if (!uart_rx_pending()) {
+			uart_rx_wake_arm(1);
 			sleep_enable();
 			sei();
 			sleep_cpu();
 			sleep_disable();
+			cli();
+			uart_rx_wake_arm(0);
 		}
 		sei();
 	}

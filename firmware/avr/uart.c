@@ -25,6 +25,7 @@
 
 static volatile uint8_t rx_buf[RX_SIZE];
 static volatile uint8_t rx_head, rx_tail;
+static volatile uint8_t rx_wake_armed;
 volatile uint16_t uart_rx_overruns;
 
 void uart_init(void)
@@ -56,6 +57,10 @@ static inline __attribute__((always_inline)) void rx_store(uint8_t b)
 ISR(USART_RX_vect)
 {
 	rx_store(UDR0);
+	if (rx_wake_armed) { /* the byte that ends a sleep: the main loop polls the rest */
+		UCSR0B &= (uint8_t) ~(1u << RXCIE0);
+		rx_wake_armed = 0;
+	}
 }
 
 uint8_t uart_rx_pending(void)
@@ -75,6 +80,11 @@ uint8_t uart_getc(uint8_t *b)
 void uart_rx_poll_begin(void)
 {
 	UCSR0B &= (uint8_t) ~(1u << RXCIE0); /* no interrupt writes UCSR0B: no race */
+}
+
+void uart_rx_wake_arm(uint8_t on)
+{
+	rx_wake_armed = on;
 }
 
 void uart_rx_poll_end(void)

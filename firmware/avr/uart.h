@@ -18,6 +18,11 @@ uint8_t uart_rx_pending(void);
  * the caller reads what the ring holds (uart_getc) and then the USART (uart_rx_wait). */
 void uart_rx_poll_begin(void);
 void uart_rx_poll_end(void);
+/* Armed (with interrupts off, just before sleeping), the RX interrupt turns itself off after
+ * the byte that wakes the CPU: else it would take every next byte too, each time before the
+ * main loop, which has woken to poll them, gets to turn it off. Disarm after the sleep; the
+ * main loop's polled receive turns the interrupt back on. */
+void uart_rx_wake_arm(uint8_t on);
 
 /* uart_rx_wait's limit, in turns of its loop (~7 cycles each): two byte times of 10 bits. */
 #define UART_RX_WAIT_SPINS ((uint16_t)(2ul * 10ul * F_CPU / BAUD / 7ul + 1ul))
