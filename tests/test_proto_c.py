@@ -56,13 +56,13 @@ class Msg(C.Structure):
 
 class Decoder(C.Structure):
     _fields_ = [
-        ("buf", C.c_uint8 * p.MAX_RAW),
         ("len", C.c_uint8),
         ("enc_len", C.c_uint8),
         ("left", C.c_uint8),
         ("code", C.c_uint8),
         ("discard", C.c_uint8),
         ("count", Counters),
+        ("buf", C.c_uint8 * p.MAX_RAW),
     ]
 
 
