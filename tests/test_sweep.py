@@ -577,7 +577,9 @@ def test_a_temporary_file_a_killed_sweep_left_does_not_block_its_resume(tmp_path
 def test_a_second_sweep_into_the_same_directory_is_refused_at_once(tmp_path):
     """Defect 9: one owner per sweep directory; the second is one line (exit 2), and no
     raw Dask warning reaches either's terminal."""
-    spec = write_spec(tmp_path, duration=200.0, name="long")
+    # points of 2000 s (about 4 s each here, 16 of them): the first sweep is still at work
+    # when the second starts, however loaded the machine (200 s points could all be done)
+    spec = write_spec(tmp_path, duration=2000.0, name="long")
     out = tmp_path / "out"
     first = Running(str(spec), "--workers", "2", "--out", str(out), cwd=tmp_path)
     try:

@@ -274,19 +274,18 @@ class SerialEndpoint:
     def skip(self, k: int, due: float) -> dict[str, Any]:
         """Sample k's period ended (``due``) before the bench could start it: a stall of
         the bench, so no SENSOR; the held command acts and the miss is the host's (it had
-        no time at all). It does not count towards a dead link: the MCU was not asked."""
+        no time at all). It counts towards DEAD_AFTER_S like any period without an answer
+        in time: a firmware whose every answer is late makes the bench late too, and must
+        still end the run."""
         now = self.link.clock()
         self.late.append(LateReply(k, -1, now, due, now))
-        return self._hold(count=False)
+        return self.held()
 
     def held(self) -> dict[str, Any]:
         """After a miss the last command stays (zero once the MCU said it went to failsafe);
         misses for DEAD_AFTER_S in a row end the run."""
-        return self._hold(count=True)
-
-    def _hold(self, count: bool) -> dict[str, Any]:
         ev = self.events
-        ev.missed_in_a_row += count
+        ev.missed_in_a_row += 1
         if ev.missed_in_a_row * self.period >= DEAD_AFTER_S:
             self.check_alive()
             raise RunError(self._dead_why())
