@@ -80,6 +80,10 @@ def test_status_lines_of_a_run_ready_then_report(testfw: Path, tmp_path: Path) -
         "160000",
     )
     assert code == vmcu.EXIT_STOPPED, err
+    # a loaded machine may hold the emulator back: its lag lines may come between the two
+    lags = [e for e in lines if e["event"] == "lag"]
+    assert all(e["max_ms"] > 0 for e in lags), lags
+    lines = [e for e in lines if e["event"] != "lag"]
     assert [e["event"] for e in lines] == ["ready", "report"], lines
     ready, report = lines
     assert str(ready["port"]).startswith("/dev/pts/") and ready["link"] == str(link)
