@@ -188,10 +188,7 @@ class FdTransport:
         return self.fd
 
     def write(self, data: bytes, /) -> int:
-        view = memoryview(data)
-        while view:
-            n = os.write(self.fd, view)
-            view = view[n:]
+        write_fd(self.fd, data)
         return len(data)
 
     def read_available(self, timeout: float) -> bytes:
