@@ -16,6 +16,9 @@
 
 CORE_SRC := $(wildcard core/*.c)
 CORE_HDR := $(wildcard core/*.h)
+# The float reference of the step (tests only): in the host library, never on the AVR.
+REF_SRC  := $(wildcard ref/*.c)
+REF_HDR  := $(wildcard ref/*.h)
 WARN     := -Wall -Wextra -Werror -Wshadow -Wdouble-promotion -Wconversion -Wno-sign-conversion
 HOST_CC  ?= cc
 HOST_CFLAGS := -std=c99 -O2 -fPIC $(WARN)
@@ -28,14 +31,15 @@ sanitize: build/sanitize/libhilcore.so
 
 # Each product is written under a temporary name and renamed into place: a process that
 # loads it meanwhile (a running SIL run, a virtual MCU) never sees half a file.
-build/host/libhilcore.so: $(CORE_SRC) $(CORE_HDR) Makefile
+build/host/libhilcore.so: $(CORE_SRC) $(CORE_HDR) $(REF_SRC) $(REF_HDR) Makefile
 	@mkdir -p $(@D)
-	$(HOST_CC) $(HOST_CFLAGS) -shared -o $@.tmp $(CORE_SRC) -lm && mv -f $@.tmp $@
+	$(HOST_CC) $(HOST_CFLAGS) -Icore -shared -o $@.tmp $(CORE_SRC) $(REF_SRC) -lm && mv -f $@.tmp $@
 
-build/sanitize/libhilcore.so: $(CORE_SRC) $(CORE_HDR) Makefile
+build/sanitize/libhilcore.so: $(CORE_SRC) $(CORE_HDR) $(REF_SRC) $(REF_HDR) Makefile
 	@mkdir -p $(@D)
 	$(HOST_CC) $(HOST_CFLAGS) -O1 -g -fno-omit-frame-pointer \
-	    -fsanitize=address,undefined -fno-sanitize-recover=all -shared -o $@ $(CORE_SRC) -lm
+	    -fsanitize=address,undefined -fno-sanitize-recover=all -Icore -shared -o $@ $(CORE_SRC) \
+	    $(REF_SRC) -lm
 
 # --- AVR firmware ---------------------------------------------------------------------
 SCENARIO  ?= paper-delay2
@@ -43,7 +47,7 @@ BAUD      ?=
 AVR_BUILD ?= build/avr
 # PY, MCU, FLASH_MAX, RAM_MAX: from hil_bench (see board.mk)
 include board.mk
-AVR_SRC   := $(CORE_SRC) $(wildcard avr/*.c)
+AVR_SRC   := $(CORE_SRC) $(wildcard avr/*.c) $(wildcard avr/*.S)
 AVR_HDR   := $(CORE_HDR) $(wildcard avr/*.h)
 # avr-gcc's double is float, and avr-libc's fabsf is fabs: -Wdouble-promotion is noise here.
 AVR_CFLAGS = -mmcu=$(MCU) -Os -std=gnu99 \

@@ -18,7 +18,7 @@ from typing import Any
 
 from hil_bench.boards import F_CPU, check_usart_baud
 from hil_bench.config import RunConfig, load_run
-from hil_bench.core import Params
+from hil_bench.core import Params, fixed_constants
 from hil_bench.link.protocol import DEFAULT_BAUD
 from hil_bench.params import params_for_run, params_hash
 from hil_bench.rundir import write_text
@@ -49,6 +49,11 @@ def params_header(params: Params, source: str) -> str:
     ]
     for name, ctype in Params._fields_:
         lines.append(f"    .{name} = {c_value(getattr(params, name), ctype)},")
+    values = fixed_constants(params)
+    lines += ["};", "/* hil_fxk_init(HIL_PARAMS) by the host library, in flash (main.c copies it) */",
+              f"static const int32_t HIL_FXK[{len(values)}] PROGMEM = {{"]
+    lines += ["    " + ", ".join(str(v) for v in values[i:i + 8]) + ","
+              for i in range(0, len(values), 8)]
     lines += ["};", "#endif", ""]
     return "\n".join(lines)
 

@@ -118,7 +118,22 @@ OUTPUT_FLOATS = [
 ]
 
 
+# HIL_Q_*: the fixed-point formats of the step's quantities (a value is int32 / 2^Q).
+Q_FORMATS = {"ANGLE": 28, "RATE": 24, "ACCEL": 20, "TORQUE": 16, "CURRENT": 16, "VOLTAGE": 16}
+I_OBS_OFF = -(2**31)  # HIL_I_OBS_OFF: hil_output_t.i_obs with the observer off
+
+
+class OutputQ(C.Structure):
+    """hil_output_t: the step's result in fixed point (HIL_Q_* formats)."""
+
+    _fields_ = [("duty", C.c_int16 * 2), ("flags", C.c_uint8), ("pad", C.c_uint8 * 3)] + [
+        (name, C.c_int32) for name in OUTPUT_FLOATS
+    ]
+
+
 class Output(C.Structure):
+    """hil_diag_t: the same in SI units (hil_output_diag), as SIL runs record it."""
+
     _fields_ = [("duty", C.c_int16 * 2), ("flags", C.c_uint8), ("pad", C.c_uint8 * 3)] + [
         (name, C.c_float) for name in OUTPUT_FLOATS
     ]
@@ -137,7 +152,7 @@ class Const(C.Structure):
 
 
 # The structs the core describes (HIL_STRUCT_*) and the constants Python shares with it.
-MIRRORS: dict[int, type[C.Structure]] = {0: Params, 1: Sensor, 2: Output, 3: Qp}
+MIRRORS: dict[int, type[C.Structure]] = {0: Params, 1: Sensor, 2: OutputQ, 3: Qp, 4: Output}
 CONSTANTS = {
     "HIL_MAX_DELAY": MAX_DELAY,
     "HIL_QP_MAX_BLOCKS": QP_MAX_BLOCKS,
@@ -150,6 +165,8 @@ CONSTANTS = {
     **{f"HIL_CURRENT_{k.upper()}": v for k, v in CURRENTS.items()},
     **{f"HIL_FLAG_{f.name}": int(f) for f in Flag},
     **{f"HIL_STAGE_{k.upper()}": v for k, v in STAGES.items()},
+    **{f"HIL_Q_{k}": v for k, v in Q_FORMATS.items()},
+    "HIL_I_OBS_OFF": I_OBS_OFF,
 }
 
 
@@ -196,7 +213,14 @@ def load_lib(path: Path | None = None) -> C.CDLL:
         lib = C.CDLL(str(path))
         lib.hil_ctrl_init.argtypes = [C.c_void_p, C.POINTER(Params)]
         lib.hil_ctrl_reset.argtypes = [C.c_void_p]
-        lib.hil_ctrl_step.argtypes = [C.c_void_p, C.POINTER(Sensor), C.POINTER(Output)]
+        lib.hil_ctrl_step.argtypes = [C.c_void_p, C.POINTER(Sensor), C.POINTER(OutputQ)]
+        lib.hil_output_diag.argtypes = [C.POINTER(OutputQ), C.POINTER(Output)]
+        lib.hil_ref_init.argtypes = [C.c_void_p, C.POINTER(Params)]
+        lib.hil_ref_reset.argtypes = [C.c_void_p]
+        lib.hil_ref_step.argtypes = [C.c_void_p, C.POINTER(Sensor), C.POINTER(Output)]
+        lib.hil_ref_size.restype = C.c_uint16
+        lib.hil_fxk_init.argtypes = [C.c_void_p, C.POINTER(Params)]
+        lib.hil_fxk_size.restype = C.c_uint16
         lib.hil_model_affine.argtypes = [C.POINTER(Params), C.POINTER(C.c_float)] + [
             C.POINTER(C.c_float)
         ] * 4
@@ -230,10 +254,11 @@ class Core:
         self.params = params  # kept alive: the C state points at it
         self._state = C.create_string_buffer(abi.ctrl)
         self._sensor = Sensor()
-        self.out = Output()
+        self.out_q, self.out = OutputQ(), Output()
         self.lib.hil_ctrl_init(self._state, C.byref(self.params))
-        self._step = self.lib.hil_ctrl_step
-        self._sp, self._op = C.byref(self._sensor), C.byref(self.out)
+        self._step, self._diag = self.lib.hil_ctrl_step, self.lib.hil_output_diag
+        self._sp, self._oq, self._op = (C.byref(self._sensor), C.byref(self.out_q),
+                                        C.byref(self.out))
 
     def reset(self) -> None:
         self.lib.hil_ctrl_reset(self._state)
@@ -242,7 +267,8 @@ class Core:
         sensor = self._sensor
         sensor.gyro, sensor.acc_x, sensor.acc_z = s.gyro, s.acc_x, s.acc_z
         sensor.enc_l, sensor.enc_r = s.enc_l, s.enc_r
-        self._step(self._state, self._sp, self._op)
+        self._step(self._state, self._sp, self._oq)
+        self._diag(self._oq, self._op)
         return self.out
 
     def model_affine(self, state: tuple[float, float, float, float]) -> tuple[float, ...]:
@@ -251,6 +277,40 @@ class Core:
         outs = [C.c_float() for _ in range(4)]
         self.lib.hil_model_affine(C.byref(self.params), s, *[C.byref(o) for o in outs])
         return tuple(o.value for o in outs)
+
+
+class RefCore(Core):
+    """The float reference of the step (firmware/ref/hil_ref.c): the controller as it was
+    before the step went to fixed point, for tests that bound the fixed-point step's
+    differences. Not used by any run."""
+
+    def __init__(self, params: Params, lib: C.CDLL | None = None) -> None:  # noqa: D107
+        self.lib = lib or load_lib()
+        self.params = params
+        self._state = C.create_string_buffer(self.lib.hil_ref_size())
+        self._sensor = Sensor()
+        self.out = Output()
+        self.lib.hil_ref_init(self._state, C.byref(self.params))
+        self._sp, self._op = C.byref(self._sensor), C.byref(self.out)
+
+    def reset(self) -> None:
+        self.lib.hil_ref_reset(self._state)
+
+    def step(self, s: SensorFrame) -> Output:
+        sensor = self._sensor
+        sensor.gyro, sensor.acc_x, sensor.acc_z = s.gyro, s.acc_x, s.acc_z
+        sensor.enc_l, sensor.enc_r = s.enc_l, s.enc_r
+        self.lib.hil_ref_step(self._state, self._sp, self._op)
+        return self.out
+
+
+def fixed_constants(params: Params) -> list[int]:
+    """hil_fxk_init(params): the step's constants in fixed point, as the int32 values of
+    hil_fxk_t in order (the firmware's build compiles them in)."""
+    lib = load_lib()
+    buf = (C.c_int32 * (lib.hil_fxk_size() // 4))()
+    lib.hil_fxk_init(C.byref(buf), C.byref(params))
+    return list(buf)
 
 
 def model_linear(params: Params) -> tuple[list[list[float]], list[float]]:

@@ -1,6 +1,7 @@
 /*
  * hil_fixed.h - the AVR's fixed-point multiply-accumulate for the controller core
- * (HIL_MAC16 in hil_qp.c), put in front of every firmware source by the Makefile (-include).
+ * (HIL_MAC16 in hil_qp.c) and its 32-bit products (HIL_MUL*, hil_fx.h), put in front of
+ * every firmware source by the Makefile (-include; the assembler sees none of it).
  *
  * acc += a * b, int16 x int16 -> int32, from the hardware multiplier's four 8x8 products
  * (muls for the high bytes, mul for the low ones, mulsu for the cross terms, the carry of
@@ -10,6 +11,7 @@
  */
 #ifndef HIL_FIXED_H
 #define HIL_FIXED_H
+#ifndef __ASSEMBLER__
 
 #include <stdint.h>
 
@@ -83,4 +85,13 @@ static inline int32_t hil_dot16(int32_t acc, const int16_t *a, const int16_t *b,
 }
 #define HIL_DOT16(acc, a, b, n) hil_dot16((acc), (a), (b), (n))
 
+/* The core's 32 x 32-bit fixed-point products (core/hil_fx.h): avr/hil_mul.S. */
+int32_t hil_mul16_avr(int32_t a, int32_t b);
+int32_t hil_mul24_avr(int32_t a, int32_t b);
+int32_t hil_mul32_avr(int32_t a, int32_t b);
+#define HIL_MUL16 hil_mul16_avr
+#define HIL_MUL24 hil_mul24_avr
+#define HIL_MUL32 hil_mul32_avr
+
+#endif /* __ASSEMBLER__ */
 #endif /* HIL_FIXED_H */

@@ -16,6 +16,7 @@
 
 #include <avr/interrupt.h>
 #include <avr/io.h>
+#include <avr/pgmspace.h>
 #include <avr/sleep.h>
 #include <avr/wdt.h>
 #include <util/atomic.h>
@@ -24,6 +25,9 @@
 #include "hil_proto.h"
 #include "params_gen.h"
 #include "uart.h"
+
+/* The build's fixed-point constants are hil_fxk_t's, field for field. */
+typedef char hil_fxk_matches[sizeof(HIL_FXK) == sizeof(hil_fxk_t) ? 1 : -1];
 
 #ifndef HIL_BUILD_ID
 #define HIL_BUILD_ID 0ul
@@ -219,9 +223,9 @@ static void on_sensor(const hil_proto_msg_t *m)
 	a->duty_r = out.duty[1];
 	a->flags = out.flags;
 	a->cycles = cycles;
-	a->pitch = out.pitch;
-	a->torque = out.tau_cmd;
-	a->h_hat = out.h_hat;
+	a->pitch = hil_q_float(out.pitch, HIL_Q_ANGLE);
+	a->torque = hil_q_float(out.tau_cmd, HIL_Q_TORQUE);
+	a->h_hat = hil_q_float(out.h_hat, HIL_Q_ACCEL);
 	last_act_len = send_into(HIL_PROTO_ACTUATE, last_act);
 }
 
@@ -286,7 +290,10 @@ int main(void)
 		error_code = HIL_PROTO_ERR_WATCHDOG;
 	if (hil_params_hash(&HIL_PARAMS) != HIL_PARAMS_HASH)
 		error_code = HIL_PROTO_ERR_PARAMS;
-	hil_ctrl_init(&ctrl, &HIL_PARAMS);
+	/* the constants in fixed point, computed from HIL_PARAMS by the host at build time: no
+	 * float arithmetic in this image but the diagnostics of ACTUATE */
+	memcpy_P(&ctrl.k, HIL_FXK, sizeof(ctrl.k));
+	hil_ctrl_start(&ctrl, &HIL_PARAMS);
 	hil_proto_decoder_init(&dec);
 	timers_init();
 	uart_init();

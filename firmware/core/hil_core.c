@@ -1,5 +1,6 @@
 /*
- * hil_core.c - the hierarchical TWPTR controller (see hil_core.h and docs/controller.md).
+ * hil_core.c - the hierarchical TWPTR controller (see hil_core.h and docs/controller.md),
+ * in fixed point (docs/firmware.md, "Fixed point").
  *
  * One step per sample k:
  *   1. estimator: pitch from gyro + accelerometer (complementary filter), axle speed from
@@ -11,298 +12,309 @@
  *      over the horizon by the model discretised at T), then choose the torque by inverse
  *      dynamics so that the pitch acceleration there follows the desired closed-loop law;
  *   4. motor inversion: torque -> current (eq. 28) -> voltage (eq. 30) -> PWM duty.
+ *
+ * The step is integer arithmetic only: the AVR has no floating point, and avr-libc's soft
+ * float costs ~130 cycles a multiplication and ~450 a division, against ~110 and ~600 for
+ * the 32-bit fixed-point ones here (hil_fx.h) and 4 for an addition. Each quantity has a
+ * format (Q, hil_core.h's HIL_Q_* and the Q* below); each constant is converted once, at
+ * init, from the float model (hil_model.c) into the format its products need, named in
+ * its comment. The same integer code runs on the host, so SIL and HIL give the same bits;
+ * ref/hil_ref.c is the float step it is tested against (host only).
  */
 #include "hil_core.h"
 
 #include <math.h>
 #include <string.h>
 
-#define HIL_PI 3.14159265f
-
-/* Called from two places: one copy in the AVR's flash, not one inlined into each. */
-#if defined(__GNUC__)
-#define HIL_NOINLINE __attribute__((noinline))
-#else
-#define HIL_NOINLINE
-#endif
+#include "hil_fx.h"
+#include "hil_model.h"
 
 /* hil_params_hash() hashes the raw bytes: there must be no padding (the uint8 fields
  * come last, after the floats). */
 typedef char hil_params_has_no_padding
 	[(sizeof(hil_params_t) == offsetof(hil_params_t, current_kind) + 1u) ? 1 : -1];
 
-static float clampf(float v, float lo, float hi)
+/* Formats (Q) of the step's quantities: hil_core.h's, and these. */
+#define QA   HIL_Q_ANGLE   /* pitch [rad] */
+#define QW   HIL_Q_RATE    /* rates [rad/s], speeds [m/s] */
+#define QACC HIL_Q_ACCEL   /* accelerations */
+#define QTQ  HIL_Q_TORQUE  /* torque [N m] */
+#define QI   HIL_Q_CURRENT /* current [A] */
+#define QU   HIL_Q_VOLTAGE /* voltage [V] */
+#define QTR  24            /* sine, cosine, tangents of small angles */
+#define QN   24            /* masses divided by S, lengths, gains, weights */
+#define QF   20            /* forces divided by S [1/s^2 m or 1/s^2] */
+#define QE   24            /* the observer's decay e and gain g [A/V] */
+#define ONE(q) ((int32_t)1 << (q))
+
+/* v in format q, rounded, within int32 (init only). */
+static int32_t q_of(float v, int q)
 {
-	return v < lo ? lo : (v > hi ? hi : v);
+	const float x = ldexpf(v, q);
+	if (x >= 2147483520.0f) /* the largest float below 2^31 */
+		return INT32_MAX;
+	if (x <= -2147483648.0f)
+		return INT32_MIN;
+	return (int32_t)lroundf(x);
 }
 
-/* sin and cos together, from basic float operations only: the host and the AVR give the
- * same bits (their libm sinf / cosf / atan2f differ in the last ones). Below 0.1 rad
- * (where the vehicle rides) Taylor series to x^5 / x^6, below 0.5 rad to x^7 / x^8, exact
- * to float precision; beyond, from the half angle (the tilt cutoff is 20 deg: only
- * start-up and a fallen vehicle get there). */
-static void sincos_(float x, float *sn, float *cs)
+/* num / den in format q, num and den in one format: both normalised (num to 31 bits, den
+ * to 16), one 32-bit division, the quotient (15-16 significant bits, relative error
+ * < 3.1e-5: enough for every ratio the step takes, whose models are coarser) shifted to q;
+ * saturated where it does not fit, and den = 0 gives the saturated sign of num. */
+static int32_t div_q(int32_t num, int32_t den, uint8_t q)
 {
-	const float x2 = x * x;
-	if (fabsf(x) < 0.1f) {
-		*sn = x * (1.0f - x2 * (1.0f / 6.0f) * (1.0f - x2 * (1.0f / 20.0f)));
-		*cs = 1.0f - x2 * 0.5f * (1.0f - x2 * (1.0f / 12.0f) * (1.0f - x2 * (1.0f / 30.0f)));
-	} else if (fabsf(x) < 0.5f) {
-		/* multiplications by constant reciprocals: a float division costs 3.5 of them */
-		*sn = x * (1.0f - x2 * (1.0f / 6.0f) *
-		                      (1.0f - x2 * (1.0f / 20.0f) * (1.0f - x2 * (1.0f / 42.0f))));
-		*cs = 1.0f - x2 * 0.5f *
-		                 (1.0f - x2 * (1.0f / 12.0f) *
-		                             (1.0f - x2 * (1.0f / 30.0f) * (1.0f - x2 * (1.0f / 56.0f))));
+	const uint8_t neg = (uint8_t)((num < 0) != (den < 0));
+	uint32_t n = num < 0 ? -(uint32_t)num : (uint32_t)num;
+	uint32_t d = den < 0 ? -(uint32_t)den : (uint32_t)den;
+	int8_t e = (int8_t)q; /* the result is n / d 2^e */
+	if (n == 0u)
+		return 0;
+	if (d == 0u)
+		return neg ? INT32_MIN : INT32_MAX;
+	while (n < (1ul << 23)) { /* bytes first: avr-gcc shifts a long by 8 as a move */
+		n <<= 8;
+		e -= 8;
+	}
+	while (n < (1ul << 30)) {
+		n <<= 1;
+		e--;
+	}
+	while (d >= (1ul << 24)) {
+		d >>= 8;
+		e -= 8;
+	}
+	while (d >= (1ul << 16)) {
+		d >>= 1;
+		e--;
+	}
+	while (d < (1ul << 15)) {
+		d <<= 1;
+		e++;
+	}
+	uint32_t r = n / d; /* in [2^14, 2^16) */
+	if (e > 0) {
+		if (e > 15 || r >= (1ul << (31 - e)))
+			return neg ? INT32_MIN : INT32_MAX;
+		r <<= e;
 	} else {
-		float s2, c2;
-		sincos_(0.5f * x, &s2, &c2);
-		*sn = 2.0f * s2 * c2;
-		*cs = (c2 - s2) * (c2 + s2);
+		r = e < -31 ? 0u : r >> -e;
+	}
+	return neg ? -(int32_t)r : (int32_t)r;
+}
+
+/* floor(sqrt(x)). */
+static uint16_t isqrt32(uint32_t x)
+{
+	uint32_t res = 0, bit = 1ul << 30;
+	while (bit > x)
+		bit >>= 2;
+	while (bit) {
+		if (x >= res + bit) {
+			x -= res + bit;
+			res = (res >> 1) + bit;
+		} else {
+			res >>= 1;
+		}
+		bit >>= 2;
+	}
+	return (uint16_t)res;
+}
+
+/* sqrt(x) of x in format q (even) in format q, x >= 0: x shifted up by an even count
+ * first, so small values keep their bits. */
+static int32_t sqrt_q(int32_t x, uint8_t q)
+{
+	uint32_t u = (uint32_t)x;
+	uint8_t up = 0; /* pairs of bits x was shifted up */
+	while (u < (1ul << 30) && up < q / 2u) {
+		u <<= 2;
+		up++;
+	}
+	int32_t r = isqrt32(u); /* format q/2 + up */
+	const int8_t shift = (int8_t)(q / 2u) - (int8_t)up;
+	return shift >= 0 ? r << shift : r >> -shift;
+}
+
+/* sin and cos (QTR) of x (QA): below 0.5 rad the Taylor series to x^5 and x^6 (error
+ * < 2e-6 at 0.5 rad, 1.3e-7 at the 20 deg tilt cutoff, where the vehicle rides < 1e-9);
+ * beyond, from the half angle (start-up and a fallen vehicle only). */
+static void sincos_q(int32_t x, int32_t *sn, int32_t *cs)
+{
+	if (hil_abs32(x) < ONE(QA - 1)) {
+		const int32_t x2 = FMUL(x, QA, x, QA, QTR);
+		const int32_t s_in = ONE(QTR) / 6 - FMUL(x2, QTR, ONE(QTR) / 120, QTR, QTR);
+		const int32_t c_in = ONE(QTR) / 24 - FMUL(x2, QTR, ONE(QTR) / 720, QTR, QTR);
+		*sn = FMUL(x, QA, ONE(QTR) - FMUL(x2, QTR, s_in, QTR, QTR), QTR, QTR);
+		*cs = ONE(QTR) - FMUL(x2, QTR, ONE(QTR) / 2 - FMUL(x2, QTR, c_in, QTR, QTR), QTR, QTR);
+	} else {
+		int32_t s2, c2;
+		sincos_q(x / 2, &s2, &c2);
+		*sn = 2 * FMUL(s2, QTR, c2, QTR, QTR);
+		*cs = FMUL(c2 - s2, QTR, c2 + s2, QTR, QTR);
 	}
 }
 
-/* atan(t) for |t| <= 1, from basic operations: past tan(pi/8) by atan(t) = pi/4 +
- * atan((t - 1)/(t + 1)), then halved once more (atan r = 2 atan(r / (1 + sqrt(1 + r^2))))
- * to |r| < 0.2, where the series to r^11 is exact to float precision. */
-static float atan_unit(float t)
+/* atan2(y, x) in QA, y and x in one format: the quotient's arctangent by a 9th-order
+ * minimax polynomial on [-1, 1] (error < 1.1e-5 rad). Start-up and a tilted estimate's
+ * fallback only: the estimator's innovation is a tangent while it is small. */
+static int32_t atan_unit(int32_t t) /* t in QTR, |t| <= 1; result QA */
 {
-	const float a = fabsf(t);
-	float r = a, base = 0.0f;
-	if (a > 0.41421356f) {
-		r = (a - 1.0f) / (a + 1.0f);
-		base = 0.25f * HIL_PI;
+	static const int32_t c[5] = {16774972, -5541456, 3022301, -1428306, 349556}; /* QTR */
+	const int32_t t2 = FMUL(t, QTR, t, QTR, QTR);
+	int32_t p = c[4];
+	int8_t i;
+	for (i = 3; i >= 0; i--)
+		p = c[i] + FMUL(p, QTR, t2, QTR, QTR);
+	return FMUL(p, QTR, t, QTR, QTR) * ONE(QA - QTR);
+}
+
+#define PI_QA ((int32_t)843314857) /* pi in QA */
+
+static int32_t atan2_q(int32_t y, int32_t x)
+{
+	if (hil_abs32(y) <= hil_abs32(x)) {
+		if (x == 0)
+			return 0; /* y = x = 0 */
+		const int32_t v = atan_unit(div_q(y, x, QTR));
+		return x > 0 ? v : (y < 0 ? v - PI_QA : v + PI_QA);
 	}
-	r = r / (1.0f + sqrtf(1.0f + r * r));
-	const float r2 = r * r;
-	const float series =
-		r *
-		(1.0f - r2 * (1.0f / 3.0f -
-	                  r2 * (0.2f - r2 * (1.0f / 7.0f - r2 * (1.0f / 9.0f - r2 * (1.0f / 11.0f))))));
-	const float v = base + 2.0f * series;
-	return t < 0.0f ? -v : v;
+	return (y > 0 ? PI_QA / 2 : -PI_QA / 2) - atan_unit(div_q(x, y, QTR));
 }
 
-/* atan2(y, x) from atan_unit: the same bits on every target. */
-static float atan2_(float y, float x)
+/* e^-x (QE) of x (QTR): the (2, 2) Pade approximant of e^(-x/4), squared twice, as the
+ * float model's (relative error 0.6 % at x = 4); x >= -4.8 (e^4.8 = 121 < 128, and 121 times
+ * the current limit fits QI): the current observer's generator branch beyond that is a
+ * motor braking above 6 times R / K, whose current runs to the limit within a period. */
+static int32_t exp_neg_q(int32_t x)
 {
-	if (fabsf(y) <= fabsf(x)) {
-		if (x == 0.0f)
-			return 0.0f; /* y = x = 0 */
-		const float v = atan_unit(y / x);
-		return x > 0.0f ? v : (y < 0.0f ? v - HIL_PI : v + HIL_PI);
+	if (x < -(ONE(QTR) / 5) * 24)
+		x = -(ONE(QTR) / 5) * 24;
+	const int32_t q = x / 8; /* x/4 / 2 */
+	const int32_t q2 = FMUL(x / 4, QTR, x / 4, QTR, QTR) / 12;
+	int32_t e = div_q(ONE(QTR) - q + q2, ONE(QTR) + q + q2, QE);
+	e = FMUL(e, QE, e, QE, QE);
+	return FMUL(e, QE, e, QE, QE);
+}
+
+/* ln y (QTR) of y > 0 (QTR): y = m 2^n with m in [sqrt(1/2), sqrt(2)), ln m = 2 atanh z,
+ * z = (m - 1) / (m + 1), the series to z^7 (error < 3e-8). */
+static int32_t log_q(int32_t y)
+{
+	int8_t n = 0;
+	while (y >= (int32_t)23726566) { /* sqrt(2) in QTR */
+		y >>= 1;
+		n++;
 	}
-	return (y > 0.0f ? 0.5f * HIL_PI : -0.5f * HIL_PI) - atan_unit(x / y);
-}
-
-/* e^-x for x >= -8 from basic operations, the same bits on every target: the (2, 2) Pade
- * approximant of e^(-x/4), squared twice (relative error 0.6 % at x = 4, 5 % at 6, where
- * e^-x is 0.0025 and the current's memory of its start negligible). Enough for a current
- * observer, and half the cycles of a series. */
-static float exp_neg(float x)
-{
-	const float q = 0.25f * x, q2 = q * q * (1.0f / 12.0f);
-	float e = (1.0f - 0.5f * q + q2) / (1.0f + 0.5f * q + q2);
-	e *= e;
-	return e * e;
-}
-
-/* ln y for y > 0 from basic operations and the exact split into mantissa and exponent
- * (frexpf): y = m 2^n with m in [sqrt(1/2), sqrt(2)), ln m = 2 atanh z, z = (m-1)/(m+1),
- * |z| < 0.172, the series to z^9 (error < 1e-8). */
-static float log_(float y)
-{
-	int n;
-	float m = frexpf(y, &n);
-	if (m < 0.70710678f) {
-		m *= 2.0f;
+	while (y < (int32_t)11863283) { /* sqrt(1/2) */
+		y *= 2;
 		n--;
 	}
-	const float z = (m - 1.0f) / (m + 1.0f), z2 = z * z;
-	const float atanh =
-		z * (1.0f + z2 * (1.0f / 3.0f + z2 * (0.2f + z2 * (1.0f / 7.0f + z2 * (1.0f / 9.0f)))));
-	return (float)n * 0.693147181f + 2.0f * atanh;
+	const int32_t z = div_q(y - ONE(QTR), y + ONE(QTR), QTR);
+	const int32_t z2 = FMUL(z, QTR, z, QTR, QTR);
+	int32_t s = ONE(QTR) / 7;
+	s = ONE(QTR) / 5 + FMUL(s, QTR, z2, QTR, QTR);
+	s = ONE(QTR) / 3 + FMUL(s, QTR, z2, QTR, QTR);
+	s = ONE(QTR) + FMUL(s, QTR, z2, QTR, QTR);
+	return n * (int32_t)11629080 + 2 * FMUL(z, QTR, s, QTR, QTR); /* ln 2 in QTR */
 }
 
-/* The predicted state: the axle position does not enter the dynamics, so it is left out. */
-enum { TH = 0, XD = 1, THD = 2, NS = 3 };
-
-static void linear_model(const hil_model_t *k, float a[NS][NS], float b[NS]);
-static void predictor_init(hil_model_t *k, const hil_params_t *p);
-
-static void model_init(hil_model_t *k, const hil_params_t *p)
+void hil_fxk_init(hil_fxk_t *q, const hil_params_t *p)
 {
-	k->inv_r = 1.0f / p->r;
-	k->m11 = p->M + 2.0f * p->m + 2.0f * p->Iw * k->inv_r * k->inv_r;
-	k->m22 = p->Ip + p->M * p->l * p->l;
-	k->ml = p->M * p->l;
-	k->mgl = p->M * p->g * p->l;
-	k->m11m22 = k->m11 * k->m22;
-	k->m22_r = k->m22 * k->inv_r;
-	k->b_m = p->b_m;
-	k->b_m_r = p->b_m * k->inv_r;
-	k->b_w_r2 = p->b_w * k->inv_r * k->inv_r;
-	k->inv_2K = 0.5f / p->K;
-	k->K2 = 2.0f * p->K;
-	k->inv_v_bat = 1.0f / p->v_bat;
-	k->inv_T = 1.0f / p->T;
-	k->gyro_scale = (HIL_PI / 180.0f) / p->gyro_lsb_per_dps;
-	k->acc_scale = 9.80665f / p->acc_lsb_per_g;
-	k->enc_scale = 0.5f * (2.0f * HIL_PI / p->enc_cpr) * k->inv_T;
-	k->ml_m11 = k->ml / k->m11;
-	const float comp_a = p->comp_tau / (p->comp_tau + p->T); /* weight of the gyro path */
-	k->comp_b = 1.0f - comp_a;
-	k->comp_aT = comp_a * p->T;
-	k->L_T = p->L * k->inv_T;
-	k->T_L = p->T / p->L;
-	k->v_scale = p->v_bat / (float)HIL_DUTY_FULL_SCALE;
-	k->e_rl = exp_neg(p->R * k->T_L);
-	k->g_rl = (1.0f - k->e_rl) / p->R;
-	predictor_init(k, p);
-}
-
-/* The model linearised upright at rest, in (theta, x', theta'):
- * ds/dt = A s + B tau (+ h in theta''). From forces() below: w = x'/r - theta',
- * q1 = -b_m_r w - b_w_r2 x', q2 = mgl theta + b_m w, m12 = M l. */
-static void linear_model(const hil_model_t *k, float a[NS][NS], float b[NS])
-{
-	const float inv_det = 1.0f / (k->m11m22 - k->ml * k->ml);
-	const float q1[NS] = {0.0f, -k->b_m_r * k->inv_r - k->b_w_r2, k->b_m_r};
-	const float q2[NS] = {k->mgl, k->b_m * k->inv_r, -k->b_m};
-	int i;
-	for (i = 0; i < NS; i++) {
-		a[TH][i] = i == THD ? 1.0f : 0.0f;
-		a[XD][i] = (k->m22 * q1[i] - k->ml * q2[i]) * inv_det;
-		a[THD][i] = (k->m11 * q2[i] - k->ml * q1[i]) * inv_det;
-	}
-	b[TH] = 0.0f;
-	b[XD] = (k->m22_r + k->ml) * inv_det;
-	b[THD] = -(k->ml * k->inv_r + k->m11) * inv_det;
-}
-
-/* psi(t) = sum_n A^n t^(n+1) / (n+1)!, so that the linear model gives
- * s(t) = s0 + psi(t) ds/dt(s0) under a constant torque. The series' terms shrink fast for
- * the horizons here (|A| t < 1); it stops when they are below float precision. */
-static void psi_of(const float a[NS][NS], float t, float psi[NS][NS])
-{
-	float term[NS][NS], next[NS][NS];
-	int n, i, j, m;
+	hil_model_t k;
+	int i, j;
+	hil_model_init(&k, p);
+	const float inv_S = 1.0f / k.m22;
+	static const int8_t q_st[NS] = {QA, QW, QW}, q_d[NS] = {QW, QACC, QACC};
+	q->gyro = q_of(k.gyro_scale, 32);          /* x (gyro << 8) >> 16 -> QW */
+	q->acc = q_of(k.acc_scale, 28);            /* x (acc << 8) >> 16 -> QACC */
+	q->enc = q_of(k.enc_scale, 28);            /* x (counts << 12) >> 16 -> QW */
+	q->inv_T = q_of(k.inv_T, 12);              /* QW -> QACC */
+	q->dr_max = q_of(ldexpf(1.0f, 30) / (float)q->inv_T, 16); /* keeps x inv_T < 2^30 */
+	q->r = q_of(p->r, QN);
+	q->inv_r = q_of(k.inv_r, QN);
+	q->h = q_of(p->acc_height, QN);
+	q->h_sq = q_of(p->acc_height, 20); /* with a Q16 rate^2 */
+	q->comp_b = q_of(k.comp_b, 32);    /* QF innovation -> QA */
+	q->comp_aT = q_of(k.comp_aT, 36);  /* QW -> QA */
+	q->T = q_of(p->T, 36);
+	q->half_T = q_of(0.5f * p->T, 28); /* QW -> QACC-format tangent */
+	q->speed_alpha = q_of(p->speed_alpha, QN);
+	q->tdc_alpha = q_of(p->tdc_alpha, QN);
+	q->tdc_gain = q_of(p->tdc_gain, QN);
+	q->innov_alpha = q_of(p->innov_alpha, QN);
+	q->obs_gain = q_of(p->obs_gain, QN);
+	q->h_max = q_of(p->h_max, QACC);
+	q->tilt = q_of(p->tilt_cutoff, QA);
+	q->gate = q_of(p->est_gate, 20);
+	q->tilt_gain = q_of(k.tilt_gain, QN);
+	q->m11 = q_of(k.m11 * inv_S, QN);
+	q->m22 = q_of(k.m22 * inv_S, QN);
+	q->m22_r = q_of(k.m22_r * inv_S, QN);
+	q->ml = q_of(k.ml * inv_S, QN);
+	q->ml_r = q_of(k.ml * k.inv_r * inv_S, QN);
+	q->mgl = q_of(k.mgl * inv_S, QN);
+	q->b_m = q_of(k.b_m * inv_S, QN);
+	q->b_m_r = q_of(k.b_m_r * inv_S, QN);
+	q->b_w_r2 = q_of(k.b_w_r2 * inv_S, QN);
+	q->m11m22 = q_of(k.m11m22 * inv_S * inv_S, QN);
+	q->ml_m11 = q_of(k.ml_m11, QN);
+	q->inv_S = q_of(inv_S, 28); /* QN per N m -> Q24 per N m */
+	q->S = q_of(k.m22, 12);
 	for (i = 0; i < NS; i++)
-		for (j = 0; j < NS; j++)
-			psi[i][j] = term[i][j] = i == j ? t : 0.0f;
-	for (n = 2; n < 40; n++) {
-		float biggest = 0.0f;
-		for (i = 0; i < NS; i++)
-			for (j = 0; j < NS; j++) {
-				float sum = 0.0f;
-				for (m = 0; m < NS; m++)
-					sum += term[i][m] * a[m][j];
-				next[i][j] = sum * (t / (float)n);
-				if (fabsf(next[i][j]) > biggest)
-					biggest = fabsf(next[i][j]);
-			}
-		for (i = 0; i < NS; i++)
-			for (j = 0; j < NS; j++)
-				psi[i][j] += term[i][j] = next[i][j];
-		if (biggest <= 1e-9f * t)
-			break;
-	}
-}
-
-/* psi over the horizon of 1 + predict_delay periods, and gam[j-1]: what the torque acting
- * over period j adds beyond tau_0, (psi((d+1-j) T) - psi((d-j) T)) B. Once, at init. */
-static void predictor_init(hil_model_t *k, const hil_params_t *p)
-{
-	float a[NS][NS], b[NS], hi[NS][NS], lo[NS][NS];
-	const unsigned d = p->predict_delay;
-	unsigned j;
-	int i, m;
-	linear_model(k, a, b);
-	psi_of(a, (float)(d + 1u) * p->T, k->psi);
-	for (i = 0; i < NS; i++)
-		k->df[i] = a[THD][i];
-	k->tilt_gain = p->g / (p->g - a[XD][TH] - p->acc_height * a[THD][TH]);
+		for (j = 0; j < NS; j++) /* QW or QACC derivative -> the state's format, >> 24 */
+			q->psi[i][j] = q_of(k.psi[i][j], q_st[i] + 24 - q_d[j]);
 	for (j = 0; j < HIL_MAX_DELAY; j++)
-		for (i = 0; i < NS; i++)
-			k->gam[j][i] = 0.0f;
-	for (j = 1; j <= d && j <= HIL_MAX_DELAY; j++) {
-		psi_of(a, (float)(d + 1u - j) * p->T, hi);
-		psi_of(a, (float)(d - j) * p->T, lo);
-		for (i = 0; i < NS; i++) {
-			float sum = 0.0f;
-			for (m = 0; m < NS; m++)
-				sum += (hi[i][m] - lo[i][m]) * b[m];
-			k->gam[j - 1u][i] = sum;
-		}
-	}
-}
-
-/* Generalised forces without the motor torque (centripetal, friction, gravity) and the
- * mass matrix's off-diagonal term and inverse determinant at state s.
- * Mass matrix and forces: docs/model.md. */
-static void forces(const hil_model_t *k, const float s[NS], float sn, float cs, float *q1,
-                   float *q2, float *m12, float *inv_det)
-{
-	const float w_rel = s[XD] * k->inv_r - s[THD]; /* wheel speed relative to the body */
-	*m12 = k->ml * cs;
-	*inv_det = 1.0f / (k->m11m22 - *m12 * *m12);
-	*q1 = k->ml * sn * (s[THD] * s[THD]) - k->b_m_r * w_rel - k->b_w_r2 * s[XD];
-	*q2 = k->mgl * sn + k->b_m * w_rel;
-}
-
-/* theta'' = f + b tau and x'' = fx + bx tau at s. The motor torque enters as B tau with
- * B = [1/r, -1]. */
-static void affine(const hil_model_t *k, const float s[NS], float sn, float cs, float *fx,
-                   float *bx, float *f, float *b)
-{
-	float q1, q2, m12, inv_det;
-	forces(k, s, sn, cs, &q1, &q2, &m12, &inv_det);
-	*fx = (k->m22 * q1 - m12 * q2) * inv_det;
-	*f = (k->m11 * q2 - m12 * q1) * inv_det;
-	*bx = (k->m22_r + m12) * inv_det;
-	*b = -(m12 * k->inv_r + k->m11) * inv_det;
-}
-
-void hil_model_linear(const hil_params_t *p, float a[3][3], float b[3])
-{
-	hil_model_t k;
-	model_init(&k, p);
-	linear_model(&k, a, b);
-}
-
-void hil_model_affine(const hil_params_t *p, const float s[4], float *fx, float *bx, float *f,
-                      float *b)
-{
-	hil_model_t k;
-	float sn, cs;
-	const float st[NS] = {s[1], s[2], s[3]};
-	model_init(&k, p);
-	sincos_(s[1], &sn, &cs);
-	affine(&k, st, sn, cs, fx, bx, f, b);
+		for (i = 0; i < NS; i++) /* QTQ -> the state's format */
+			q->gam[j][i] = q_of(k.gam[j][i], q_st[i] + 24 - QTQ);
+	q->df[TH] = q_of(k.df[TH], 16); /* QA -> QACC */
+	q->df[XD] = q_of(k.df[XD], 20); /* QW -> QACC */
+	q->df[THD] = q_of(k.df[THD], 20);
+	q->k_pitch = q_of(p->k_pitch, 16);
+	q->k_rate = q_of(p->k_rate, 20);
+	q->k_speed = q_of(p->k_speed, 20);
+	q->inv_2K = q_of(k.inv_2K, QN); /* QTQ -> A^2 (series) or A (pm), Q16 */
+	q->K2 = q_of(k.K2, QN);
+	q->K = q_of(p->K, QN);
+	q->Ke = q_of(p->Ke, 16); /* QW -> QU */
+	q->R = q_of(p->R, QN);
+	q->L_T = q_of(k.L_T, QN);
+	q->T_L = q_of(k.T_L, 24); /* ohm (QN) -> the exponent (QTR) */
+	q->duty_per_v = q_of((float)HIL_DUTY_FULL_SCALE * k.inv_v_bat, 16); /* QU -> Q8 duty */
+	q->v_per_duty = q_of(k.v_scale, 32); /* (duty << 16) -> QU */
+	q->i_max = q_of(p->i_max, QI);
+	q->sq_max = q_of(4.0f * p->i_max * p->i_max, 16); /* twice the limit's current, squared */
+	q->e_rl = q_of(k.e_rl, QE);
+	q->g_rl = q_of(k.g_rl, QE);
 }
 
 /* Torque commanded `age` samples before the newest entry (age 0 = command of sample k-1). */
-static float hist_at(const hil_ctrl_t *c, unsigned age)
+static int32_t hist_at(const hil_ctrl_t *c, unsigned age)
 {
 	unsigned idx = (c->hist_head + HIL_HIST_LEN - (age % HIL_HIST_LEN)) % HIL_HIST_LEN;
 	return c->tau_hist[idx];
 }
 
-static void hist_push(hil_ctrl_t *c, float tau)
+/* Voltage issued `age` samples before the newest entry (as hist_at). */
+static int32_t v_hist_at(const hil_ctrl_t *c, unsigned age)
 {
-	c->hist_head = (uint8_t)((c->hist_head + 1u) % HIL_HIST_LEN);
-	c->tau_hist[c->hist_head] = tau;
+	return c->v_hist[(c->hist_head + HIL_HIST_LEN - (age % HIL_HIST_LEN)) % HIL_HIST_LEN];
 }
 
 void hil_ctrl_init(hil_ctrl_t *c, const hil_params_t *p)
 {
+	hil_fxk_init(&c->k, p);
+	hil_ctrl_start(c, p);
+}
+
+void hil_ctrl_start(hil_ctrl_t *c, const hil_params_t *p)
+{
 	c->p = p;
-	model_init(&c->k, p);
 	c->have_pitch = 0;
-	c->pitch = 0.0f;
-	c->speed = 0.0f;
-	c->sn = 0.0f;
-	c->cs = 1.0f;
+	c->pitch = 0;
+	c->speed = 0;
+	c->sn = 0;
+	c->cs = ONE(QTR);
 	hil_ctrl_reset(c);
 }
 
@@ -311,102 +323,72 @@ void hil_ctrl_reset(hil_ctrl_t *c)
 	unsigned i;
 	c->started = 0;
 	c->hist_head = 0;
-	c->prev_rate = 0.0f;
+	c->prev_rate = 0;
 	c->prev_enc_sum = 0;
-	c->prev_fx = 0.0f;
-	c->prev_bx = 0.0f;
-	c->prev_f = 0.0f;
-	c->prev_b = 0.0f;
-	c->h_hat = 0.0f;
-	c->i_prev = 0.0f;
-	c->prev_ax = c->prev_az = c->axle = c->axle_prev = 0.0f;
-	c->innov = 0.0f;
+	c->prev_fx = c->prev_bx = c->prev_f = c->prev_b = 0;
+	c->h_hat = 0;
+	c->i_prev = 0;
+	c->prev_ax = c->prev_az = c->axle = c->axle_prev = 0;
+	c->innov = 0;
 	c->rejected = 0;
 	c->acc_sat = 0;
-	c->i_obs = 0.0f; /* a gap in the frames stops the motors (failsafe) */
-	c->w_meas = 0.0f;
+	c->i_obs = 0; /* a gap in the frames stops the motors (failsafe) */
+	c->w_meas = 0;
 	for (i = 0; i < HIL_HIST_LEN; i++)
-		c->tau_hist[i] = c->v_hist[i] = 0.0f;
+		c->tau_hist[i] = c->v_hist[i] = 0;
 	for (i = 0; i < HIL_QP_MAX_BLOCKS; i++)
 		c->plan[i] = 0;
 }
 
-/* Summed torque of both wheels -> current demand per wheel (the caller clips it). */
-static float current_for_torque(const hil_ctrl_t *c, float tau)
+/* The model at the estimate (theta'' = f + b tau, x'' = fx + bx tau; docs/model.md), from
+ * the mass matrix and forces divided by S, so that they are of order one. */
+typedef struct {
+	int32_t fx, f; /* QACC */
+	int32_t bx, b; /* Q24 per N m */
+} model_t;
+
+static void model_at(const hil_fxk_t *k, int32_t speed, int32_t rate, int32_t rate2, int32_t sn,
+                     int32_t cs, model_t *m)
 {
-	float i;
+	const int32_t w_rel = FMUL(speed, QW, k->inv_r, QN, QW) - rate; /* wheel rel. to body */
+	const int32_t m12 = FMUL(k->ml, QN, cs, QTR, QN);
+	const int32_t det = k->m11m22 - FMUL(m12, QN, m12, QN, QN);
+	const int32_t inv_det = div_q(ONE(QN), det > 0 ? det : 1, QN);
+	const int32_t q1 = FMUL(FMUL(k->ml, QN, sn, QTR, QN), QN, rate2, 16, QF) -
+	                   FMUL(k->b_m_r, QN, w_rel, QW, QF) - FMUL(k->b_w_r2, QN, speed, QW, QF);
+	const int32_t q2 = FMUL(k->mgl, QN, sn, QTR, QF) + FMUL(k->b_m, QN, w_rel, QW, QF);
+	m->fx = FMUL(FMUL(k->m22, QN, q1, QF, QF) - FMUL(m12, QN, q2, QF, QF), QF, inv_det, QN, QACC);
+	m->f = FMUL(FMUL(k->m11, QN, q2, QF, QF) - FMUL(m12, QN, q1, QF, QF), QF, inv_det, QN, QACC);
+	m->bx = FMUL(FMUL(k->m22_r + m12, QN, inv_det, QN, QN), QN, k->inv_S, 28, 24);
+	m->b = -FMUL(FMUL(FMUL(k->ml_r, QN, cs, QTR, QN) + k->m11, QN, inv_det, QN, QN), QN,
+	             k->inv_S, 28, 24);
+}
+
+/* Summed torque of both wheels -> current demand per wheel (the caller clips it). */
+static int32_t current_for_torque(const hil_ctrl_t *c, int32_t tau)
+{
+	const hil_fxk_t *k = &c->k;
 	if (c->p->motor_type == HIL_MOTOR_SERIES) {
-		i = sqrtf(fabsf(tau) * c->k.inv_2K); /* eq. 28: tau_w = K i^2, sign by field reversal */
-		if (tau < 0.0f)
-			i = -i;
-	} else {
-		i = tau * c->k.inv_2K;
+		/* eq. 28: tau_w = K i^2, sign by field reversal; beyond 4 i_max^2 the current is
+		 * clipped anyway, and the square stays in its format */
+		int32_t sq = FMUL(hil_abs32(tau), QTQ, k->inv_2K, QN, 16);
+		if (sq > k->sq_max || sq < 0)
+			sq = k->sq_max;
+		const int32_t i = sqrt_q(sq, 16);
+		return tau < 0 ? -i : i;
 	}
-	return i;
+	return FMUL(tau, QTQ, k->inv_2K, QN, QI);
 }
 
 /* Current per wheel -> summed torque of both wheels. */
-static float torque_for_current(const hil_ctrl_t *c, float i)
+static int32_t torque_for_current(const hil_ctrl_t *c, int32_t i)
 {
-	return c->p->motor_type == HIL_MOTOR_SERIES ? c->k.K2 * i * fabsf(i) : c->k.K2 * i;
+	const int32_t x = c->p->motor_type == HIL_MOTOR_SERIES ? FMUL(i, QI, hil_abs32(i), QI, QI) : i;
+	return FMUL(c->k.K2, QN, x, QI, QTQ);
 }
 
-/* The summed torque the motors can give at motor speed w (relative to the body), both
- * signs: the current limit, and the duty limit |V| <= v_bat of the steady voltage equation
- * (series: V = i (R + K w) for i > 0 and i (R - K w) for i < 0; pm: V = R i + Ke w). The
- * inductance's L di/dt is left to the lower layer's clip: it is one period's transient. */
-static void torque_box(const hil_ctrl_t *c, float w, float *lo, float *hi)
-{
-	const hil_params_t *p = c->p;
-	float i_lo = -p->i_max, i_hi = p->i_max;
-	if (p->motor_type == HIL_MOTOR_SERIES) {
-		const float up = fabsf(p->R + p->K * w), down = fabsf(p->R - p->K * w);
-		if (up * p->i_max > p->v_bat)
-			i_hi = p->v_bat / up;
-		if (down * p->i_max > p->v_bat)
-			i_lo = -p->v_bat / down;
-	} else {
-		i_hi = clampf((p->v_bat - p->Ke * w) / p->R, -p->i_max, p->i_max);
-		i_lo = clampf((-p->v_bat - p->Ke * w) / p->R, -p->i_max, i_hi);
-	}
-	*lo = torque_for_current(c, i_lo);
-	*hi = torque_for_current(c, i_hi);
-}
-
-/* torque_box in the QP's units (Q12 of qp.u_scale), rounded inwards: the plan never
- * leaves the box. */
-static void qp_box(const hil_ctrl_t *c, float w, int16_t *lo_q, int16_t *hi_q)
-{
-	const float scale = c->p->qp.inv_u_scale * (float)HIL_QP_ONE;
-	float lo, hi;
-	torque_box(c, w, &lo, &hi);
-	*lo_q = (int16_t)ceilf(lo * scale);
-	*hi_q = (int16_t)floorf(hi * scale);
-}
-
-void hil_qp_box(const hil_params_t *p, float w, int16_t *lo, int16_t *hi)
-{
-	hil_ctrl_t c;
-	c.p = p;
-	model_init(&c.k, p);
-	qp_box(&c, w, lo, hi);
-}
-
-/* The horizon MPC (upper layer of the hmpc modes): the plan of total summed torques (the
- * upper layer's plus TDC's share tdc [N m]) over the horizon from the predicted state st,
- * within the motors' limits at the predicted motor speed; the upper layer's torque is the
- * first block's minus TDC's share. Warm-started from the last plan, shifted by a sample. */
-static float horizon_mpc(hil_ctrl_t *c, const float st[NS], float tdc)
-{
-	const hil_qp_t *qp = &c->p->qp;
-	int16_t lo_q, hi_q;
-	if (qp->blocks == 0u)
-		return 0.0f;
-	qp_box(c, st[XD] * c->k.inv_r - st[THD], &lo_q, &hi_q);
-	hil_qp_warm_start(qp, c->plan);
-	hil_qp_solve(qp, st, tdc * qp->inv_u_scale, lo_q, hi_q, qp->iterations, c->plan);
-	return (float)c->plan[0] * (1.0f / (float)HIL_QP_ONE) * qp->u_scale - tdc;
-}
+/* The horizon MPC (hmpc modes): see hil_qp.c. */
+static int32_t horizon_mpc(hil_ctrl_t *c, const int32_t st[NS], int32_t tdc);
 
 /* Estimator. The accelerometer reads specific force in body axes,
  *   f_x = x'' cos th + h th'' - g sin th,   f_z = x'' sin th - h th'^2 + g cos th,
@@ -414,26 +396,25 @@ static float horizon_mpc(hil_ctrl_t *c, const float st[NS], float tdc)
  * th'' from the gyro, x'' from the model and the torque that acted over the last period.
  * Without that, every wheel acceleration tilts the estimate (x''/g rad) and closes a loop
  * through the controller. */
-/* How far the angle of (x, y) is from th (sine sn, cosine cs): the atan of the tangent of
- * the difference, which is the tangent itself while |t| < 0.125 (error t^3 / 3, of which
- * the complementary filter keeps T / comp_tau, 1 %: 6e-6 rad a sample at the bound, 4e-10
- * for the usual |t| < 0.005); atan2_ beyond, which only a start-up transient needs. */
-static float angle_from(float y, float x, float th, float sn, float cs)
+/* How far the angle of (x, y) is from th (sine sn, cosine cs), QACC-format radians: the
+ * tangent of the difference while |t| < 0.125 (error t^3 / 3, of which the filter keeps
+ * T / comp_tau); the arctangent beyond, which only a start-up transient needs. */
+static int32_t angle_from(int32_t y, int32_t x, int32_t th, int32_t sn, int32_t cs)
 {
-	const float num = y * cs - x * sn;
-	const float den = x * cs + y * sn;
-	if (den > 0.0f && fabsf(num) < 0.125f * den)
-		return num / den;
-	return atan2_(y, x) - th;
+	const int32_t num = FMUL(y, QACC, cs, QTR, QACC) - FMUL(x, QACC, sn, QTR, QACC);
+	const int32_t den = FMUL(x, QACC, cs, QTR, QACC) + FMUL(y, QACC, sn, QTR, QACC);
+	if (den > 0 && hil_abs32(num) < den / 8)
+		return div_q(num, den, 20);
+	return (atan2_q(y, x) - th) >> (QA - 20);
 }
 
 /* The accelerometer's pitch at power-up, when the vehicle stands still but may already be
  * falling: the kinematic estimator scales it by the upright model's ratio of true to
  * apparent tilt with no motor torque (the motors start without current). */
-static float initial_pitch(const hil_ctrl_t *c, float fx, float fz)
+static int32_t initial_pitch(const hil_ctrl_t *c, int32_t fx, int32_t fz)
 {
-	const float pitch = atan2_(-fx, fz);
-	return c->p->est_kind == HIL_EST_KINEMATIC ? pitch * c->k.tilt_gain : pitch;
+	const int32_t pitch = atan2_q(-fx, fz);
+	return c->p->est_kind == HIL_EST_KINEMATIC ? FMUL(pitch, QA, c->k.tilt_gain, QN, QA) : pitch;
 }
 
 /* A raw accelerometer value at the part's full scale: its specific force is unknown. */
@@ -446,35 +427,36 @@ static uint8_t acc_saturated(const hil_sensor_t *s)
 /* The kinematic estimator's correction over [k-1, k] (docs/controller.md): the mean of the
  * two samples' specific force against what the vehicle's measured motion gives there, the
  * axle's acceleration from the encoders and gyro (x'' = the axle speed's difference), the
- * body's h th'' and h th'^2 from the gyro, at the middle of the period. A push moves the
- * axle, so the encoders see the acceleration the model cannot know. The per-sample
- * innovation carries the encoders' quantisation (a count of the axle speed's difference is
- * 3 m/s^2 at 100 Hz), which cancels over samples: it is used linearly (the tangent, no
- * arctangent) and low-passed, and the low-passed innovation is gated; after est_recover
- * samples outside the gate it is let in again until it is back inside, so a real tilt is
- * never ignored for long. */
-static float kinematic_correction(hil_ctrl_t *c, const hil_sensor_t *s, float fx, float fz,
-                                  float mean_rate, float thdd)
+ * body's h th'' and h th'^2 from the gyro, at the middle of the period. The per-sample
+ * innovation carries the encoders' quantisation, which cancels over samples: it is used
+ * linearly (the tangent) and low-passed, and the low-passed innovation is gated; after
+ * est_recover samples outside the gate it is let in again until it is back inside. */
+static int32_t kinematic_correction(hil_ctrl_t *c, const hil_sensor_t *s, int32_t fx, int32_t fz,
+                                    int32_t mean_rate, int32_t thdd)
 {
-	const hil_params_t *p = c->p;
+	const hil_fxk_t *k = &c->k;
 	const uint8_t sat = acc_saturated(s);
 	const uint8_t usable = c->started >= 2u && !sat && !c->acc_sat;
-	float correction = 0.0f;
+	int32_t correction = 0;
 	if (usable) {
-		const float sn = c->sn, cs = c->cs, h = p->acc_height;
-		const float xdd = (c->axle - c->axle_prev) * c->k.inv_T;
-		const float ax = 0.5f * (fx + c->prev_ax), az = 0.5f * (fz + c->prev_az);
-		const float y = xdd * cs + h * thdd - ax;                  /* g sin of the period's pitch */
-		const float x = az - xdd * sn + h * mean_rate * mean_rate; /* g cos of it */
-		const float den = x * cs + y * sn;
-		if (den > 0.0f) {
-			const float nu = (y * cs - x * sn) / den - 0.5f * p->T * mean_rate;
-			c->innov += p->innov_alpha * (nu - c->innov);
-			if (fabsf(c->innov) <= p->est_gate) {
+		const int32_t sn = c->sn, cs = c->cs;
+		const int32_t d_axle = hil_clamp32(c->axle - c->axle_prev, -k->dr_max, k->dr_max);
+		const int32_t xdd = FMUL(d_axle, QW, k->inv_T, 12, QACC);
+		const int32_t ax = (fx + c->prev_ax) / 2, az = (fz + c->prev_az) / 2;
+		const int32_t mr2 = FMUL(mean_rate, QW, mean_rate, QW, 16);
+		/* g sin and g cos of the period's pitch */
+		const int32_t y = FMUL(xdd, QACC, cs, QTR, QACC) + FMUL(k->h, QN, thdd, QACC, QACC) - ax;
+		const int32_t x = az - FMUL(xdd, QACC, sn, QTR, QACC) + FMUL(k->h_sq, 20, mr2, 16, QACC);
+		const int32_t den = FMUL(x, QACC, cs, QTR, QACC) + FMUL(y, QACC, sn, QTR, QACC);
+		if (den > 0) {
+			const int32_t num = FMUL(y, QACC, cs, QTR, QACC) - FMUL(x, QACC, sn, QTR, QACC);
+			const int32_t nu = div_q(num, den, 20) - FMUL(k->half_T, 28, mean_rate, QW, 20);
+			c->innov += FMUL(k->innov_alpha, QN, nu - c->innov, 20, 20);
+			if (hil_abs32(c->innov) <= k->gate) {
 				c->rejected = 0;
-				correction = c->k.comp_b * c->innov;
-			} else if (c->rejected >= p->est_recover) {
-				correction = c->k.comp_b * c->innov; /* recovering */
+				correction = FMUL(c->innov, 20, k->comp_b, 32, QA);
+			} else if (c->rejected >= c->p->est_recover) {
+				correction = FMUL(c->innov, 20, k->comp_b, 32, QA); /* recovering */
 			} else {
 				c->rejected++;
 			}
@@ -484,13 +466,13 @@ static float kinematic_correction(hil_ctrl_t *c, const hil_sensor_t *s, float fx
 	return correction;
 }
 
-static void estimate(hil_ctrl_t *c, const hil_sensor_t *s, float rate, float xdd, float thdd,
-                     float sn, float cs)
+static void estimate(hil_ctrl_t *c, const hil_sensor_t *s, int32_t rate, int32_t rate2,
+                     int32_t xdd, int32_t thdd)
 {
 	const hil_params_t *p = c->p;
-	const hil_model_t *k = &c->k;
-	const float fx = (float)s->acc_x * k->acc_scale;
-	const float fz = (float)s->acc_z * k->acc_scale;
+	const hil_fxk_t *k = &c->k;
+	const int32_t fx = FMUL((int32_t)s->acc_x * 256, 8, k->acc, 28, QACC);
+	const int32_t fz = FMUL((int32_t)s->acc_z * 256, 8, k->acc, 28, QACC);
 	/* Sum of both encoders in wrapping arithmetic, so the counters may overflow freely. */
 	const uint32_t enc_sum = (uint32_t)s->enc_l + (uint32_t)s->enc_r;
 	if (!c->started) {
@@ -500,27 +482,29 @@ static void estimate(hil_ctrl_t *c, const hil_sensor_t *s, float rate, float xdd
 		if (!c->have_pitch)
 			c->pitch = initial_pitch(c, fx, fz);
 		c->have_pitch = 1;
-		c->w_meas = 0.0f;
+		c->w_meas = 0;
 		c->acc_sat = acc_saturated(s);
 	} else {
-		const float mean_rate = 0.5f * (rate + c->prev_rate);
+		const int32_t mean_rate = (rate + c->prev_rate) / 2;
 		const int32_t d_sum = (int32_t)(enc_sum - c->prev_enc_sum);
-		/* Encoders see the wheel relative to the body: wheel rate = relative + pitch rate. */
-		c->w_meas = (float)d_sum * k->enc_scale;
-		const float wheel_rate = c->w_meas + mean_rate;
+		/* Encoders see the wheel relative to the body: wheel rate = relative + pitch rate.
+		 * A sum beyond 2^19 counts a period is not a wheel (it would be 100 rev/period). */
+		c->w_meas = FMUL(hil_clamp32(d_sum, -ONE(19), ONE(19)) * 4096, 12, k->enc, 28, QW);
+		const int32_t wheel_rate = c->w_meas + mean_rate;
 		c->axle_prev = c->axle;
-		c->axle = p->r * wheel_rate;
+		c->axle = FMUL(k->r, QN, wheel_rate, QW, QW);
 		if (p->est_kind == HIL_EST_KINEMATIC) {
-			c->pitch += p->T * mean_rate + kinematic_correction(c, s, fx, fz, mean_rate, thdd);
+			c->pitch += FMUL(mean_rate, QW, k->T, 36, QA) +
+			            kinematic_correction(c, s, fx, fz, mean_rate, thdd);
 		} else {
-			const float h = p->acc_height;
-			/* the accelerometer's pitch minus the estimate */
-			const float innovation = angle_from(xdd * cs + h * thdd - fx,
-			                                    fz - xdd * sn + h * rate * rate, c->pitch, sn, cs);
+			const int32_t sn = c->sn, cs = c->cs;
+			const int32_t y = FMUL(xdd, QACC, cs, QTR, QACC) + FMUL(k->h, QN, thdd, QACC, QACC) - fx;
+			const int32_t x = fz - FMUL(xdd, QACC, sn, QTR, QACC) + FMUL(k->h_sq, 20, rate2, 16, QACC);
 			/* a (pitch + T rate) + (1 - a) (pitch + innovation) */
-			c->pitch += k->comp_aT * mean_rate + k->comp_b * innovation;
+			c->pitch += FMUL(mean_rate, QW, k->comp_aT, 36, QA) +
+			            FMUL(angle_from(y, x, c->pitch, sn, cs), 20, k->comp_b, 32, QA);
 		}
-		c->speed += p->speed_alpha * (p->r * wheel_rate - c->speed);
+		c->speed += FMUL(k->speed_alpha, QN, c->axle - c->speed, QW, QW);
 	}
 	c->prev_enc_sum = enc_sum;
 	c->prev_ax = fx;
@@ -533,73 +517,76 @@ static void estimate(hil_ctrl_t *c, const hil_sensor_t *s, float rate, float xdd
  * (pm motor, V less the EMF Ke w): i(T) = e i(0) + g V, e = exp(-a T / L), g = (1 - e) / a.
  * The coefficients of both branches at the speed of the last period, once a step. */
 typedef struct {
-	float e[2]; /* branch i > 0, i < 0 */
-	float g[2];
-	float a[2]; /* the branches' effective resistance [ohm] */
-	float u_pm; /* pm motor: the EMF to take from V */
+	int32_t e[2]; /* branch i > 0, i < 0; QE */
+	int32_t g[2]; /* A / V, QE */
+	int32_t a[2]; /* the branches' effective resistance [ohm], QN */
+	int32_t u_pm; /* pm motor: the EMF to take from V, QU */
 } motor_coef_t;
 
-static float phi_(float x, float e)
+/* (1 - e) / x, x (QTR) the exponent and e = exp(-x) (QE), in QE; its limit 1 - x / 2 near 0. */
+static int32_t phi_q(int32_t x, int32_t e)
 {
-	return fabsf(x) > 1e-3f ? (1.0f - e) / x : 1.0f - 0.5f * x;
+	if (hil_abs32(x) > ONE(QTR) / 1000)
+		return div_q(ONE(QE) - e, x >> (QTR - QE), QE);
+	return ONE(QE) - (x >> (QTR - QE + 1));
 }
 
-static void motor_coef(const hil_ctrl_t *c, float w, motor_coef_t *m)
+static void motor_coef(const hil_ctrl_t *c, int32_t w, motor_coef_t *m)
 {
-	const hil_params_t *p = c->p;
-	const hil_model_t *k = &c->k;
-	if (p->motor_type == HIL_MOTOR_SERIES) {
-		const float kw = p->K * w;
-		const float x_pos = (p->R + kw) * k->T_L, x_neg = (p->R - kw) * k->T_L;
-		m->a[0] = p->R + kw;
-		m->a[1] = p->R - kw;
-		m->e[0] = exp_neg(x_pos);
-		/* exp(-x_pos) exp(-x_neg) = exp(-2 R T / L) */
-		m->e[1] = k->e_rl * k->e_rl / m->e[0];
-		if (fabsf(x_neg) > 1e-3f) {
-			/* g = (1 - e) / a for both branches with one division */
-			const float inv = 1.0f / (x_pos * x_neg);
-			m->g[0] = (1.0f - m->e[0]) * x_neg * inv * k->T_L;
-			m->g[1] = (1.0f - m->e[1]) * x_pos * inv * k->T_L;
-		} else {
-			m->g[0] = phi_(x_pos, m->e[0]) * k->T_L;
-			m->g[1] = (1.0f - 0.5f * x_neg) * k->T_L;
+	const hil_fxk_t *k = &c->k;
+	uint8_t b;
+	if (c->p->motor_type == HIL_MOTOR_SERIES) {
+		const int32_t kw = FMUL(k->K, QN, w, QW, QN);
+		m->a[0] = k->R + kw;
+		m->a[1] = k->R - kw;
+		for (b = 0; b < 2u; b++) {
+			const int32_t x = FMUL(m->a[b], QN, k->T_L, 24, QTR);
+			m->e[b] = exp_neg_q(x);
+			m->g[b] = FMUL(phi_q(x, m->e[b]), QE, k->T_L, 24, QE);
 		}
-		m->u_pm = 0.0f;
+		m->u_pm = 0;
 	} else {
 		m->e[0] = m->e[1] = k->e_rl;
 		m->g[0] = m->g[1] = k->g_rl;
-		m->u_pm = p->Ke * w;
-		m->a[0] = m->a[1] = p->R;
+		m->u_pm = FMUL(k->Ke, 16, w, QW, QU);
+		m->a[0] = m->a[1] = k->R;
 	}
 }
 
 /* The current one period after i0 under the voltage v, within the driver's limit. A series
  * motor's current that crosses zero goes on in the other branch from the crossing, at the
  * fraction f of the period: `exact`, exp(-x f) = u / (u - a i0) on the first branch
- * (x = a T / L) and the rest from zero on the other, which above w = R / K runs away
- * (a < 0: an error in f grows by exp(|x|) a period); else f where the first branch's
+ * (x = a T / L) and the rest from zero on the other; else f where the first branch's
  * solution, read linearly between its ends, meets zero and the rest as a share of the
  * period's coefficient, for the prediction over the committed voltages (the cycles). */
-HIL_NOINLINE static float motor_propagate(const hil_ctrl_t *c, const motor_coef_t *m, float i0,
-                                          float v, uint8_t exact)
+static int32_t motor_propagate(const hil_ctrl_t *c, const motor_coef_t *m, int32_t i0, int32_t v,
+                               uint8_t exact)
 {
-	const float i_max = c->p->i_max;
-	const float u = v - m->u_pm;
-	const unsigned b = i0 > 0.0f ? 0u : (i0 < 0.0f ? 1u : (u >= 0.0f ? 0u : 1u));
-	float i1 = m->e[b] * i0 + m->g[b] * u;
-	if (c->p->motor_type == HIL_MOTOR_SERIES && (b == 0u ? i1 < 0.0f : i1 > 0.0f)) {
+	const hil_fxk_t *k = &c->k;
+	const int32_t u = v - m->u_pm;
+	const uint8_t b = i0 > 0 ? 0u : (i0 < 0 ? 1u : (u >= 0 ? 0u : 1u));
+	int32_t i1 = FMUL(m->e[b], QE, i0, QI, QI) + FMUL(m->g[b], QE, u, QU, QI);
+	if (c->p->motor_type == HIL_MOTOR_SERIES && (b == 0u ? i1 < 0 : i1 > 0)) {
 		if (exact) {
-			const float x = m->a[b] * c->k.T_L;
-			float f = fabsf(x) > 1e-3f ? -log_(u / (u - m->a[b] * i0)) / x : -i0 / (u * c->k.T_L);
-			f = clampf(f, 0.0f, 1.0f);
-			const float x2 = m->a[1u - b] * c->k.T_L * (1.0f - f);
-			i1 = u * c->k.T_L * (1.0f - f) * phi_(x2, exp_neg(x2));
+			const int32_t x = FMUL(m->a[b], QN, k->T_L, 24, QTR);
+			const int32_t uTL = FMUL(u, QU, k->T_L, 24, QI); /* u T / L, A */
+			int32_t f;
+			if (hil_abs32(x) > ONE(QTR) / 1000) {
+				const int32_t ratio = div_q(u, u - FMUL(m->a[b], QN, i0, QI, QU), QTR);
+				f = ratio > 0 ? div_q(-log_q(ratio), x, QTR) : ONE(QTR);
+			} else {
+				f = uTL != 0 ? div_q(-i0, uTL, QTR) : ONE(QTR);
+			}
+			f = hil_clamp32(f, 0, ONE(QTR));
+			const int32_t rest = ONE(QTR) - f;
+			const int32_t x2 = FMUL(FMUL(m->a[1u - b], QN, k->T_L, 24, QTR), QTR, rest, QTR, QTR);
+			i1 = FMUL(FMUL(uTL, QI, rest, QTR, QI), QI, phi_q(x2, exp_neg_q(x2)), QE, QI);
 		} else {
-			i1 = m->g[1u - b] * u * (1.0f - i0 / (i0 - i1));
+			i1 = FMUL(FMUL(m->g[1u - b], QE, u, QU, QI), QI,
+			          ONE(QTR) - div_q(i0, i0 - i1, QTR), QTR, QI);
 		}
 	}
-	return clampf(i1, -i_max, i_max);
+	return hil_clamp32(i1, -k->i_max, k->i_max);
 }
 
 /* The observer's correction from the measured motion: the vehicle's horizontal momentum
@@ -607,32 +594,56 @@ HIL_NOINLINE static float motor_propagate(const hil_ctrl_t *c, const motor_coef_
  * equations of motion, docs/model.md; a torque on the body, such as the rider's lean, does
  * not enter it), so r dp/T - r q1 is the motor torque that acted (and r F while a push acts).
  * Its difference from the observer's (the mean of both ends) corrects the torque at the
- * end by obs_gain of it. The encoders' quantisation makes that 32 N m a count. */
-static float observer_correct(const hil_ctrl_t *c, float i_last, float rate)
+ * end by obs_gain of it. The encoders' quantisation makes that 32 N m a count. In units
+ * divided by S, as the model. */
+static int32_t observer_correct(const hil_ctrl_t *c, int32_t i_last, int32_t rate, int32_t rate2)
 {
-	const hil_params_t *p = c->p;
-	const hil_model_t *k = &c->k;
-	const float i1 = c->i_obs;
-	const float q1 = k->ml * c->sn * rate * rate - k->b_m_r * c->w_meas - k->b_w_r2 * c->axle;
-	const float dp = k->m11 * (c->axle - c->axle_prev) + k->ml * c->cs * (rate - c->prev_rate);
-	const float tau_obs = 0.5f * (torque_for_current(c, i_last) + torque_for_current(c, i1));
-	const float err = p->r * (dp * k->inv_T - q1) - tau_obs;
-	const float i = current_for_torque(c, torque_for_current(c, i1) + p->obs_gain * err);
-	return clampf(i, -p->i_max, p->i_max);
+	const hil_fxk_t *k = &c->k;
+	const int32_t i1 = c->i_obs;
+	const int32_t q1 = FMUL(FMUL(k->ml, QN, c->sn, QTR, QN), QN, rate2, 16, QF) -
+	                   FMUL(k->b_m_r, QN, c->w_meas, QW, QF) - FMUL(k->b_w_r2, QN, c->axle, QW, QF);
+	const int32_t d_axle = hil_clamp32(c->axle - c->axle_prev, -k->dr_max, k->dr_max);
+	const int32_t d_rate = hil_clamp32(rate - c->prev_rate, -k->dr_max, k->dr_max);
+	const int32_t dp_T = FMUL(k->m11, QN, FMUL(d_axle, QW, k->inv_T, 12, QF), QF, QF) +
+	                     FMUL(FMUL(k->ml, QN, c->cs, QTR, QN), QN,
+	                          FMUL(d_rate, QW, k->inv_T, 12, QF), QF, QF);
+	const int32_t tau_last = torque_for_current(c, i_last), tau1 = torque_for_current(c, i1);
+	const int32_t tau_obs = tau_last / 2 + tau1 / 2;
+	/* r (dp/T - q1) in N m: S r times the normalised force */
+	const int32_t tau_meas = FMUL(FMUL(k->r, QN, dp_T - q1, QF, QF), QF, k->S, 12, QTQ);
+	const int32_t err = tau_meas - tau_obs;
+	const int32_t i = current_for_torque(c, tau1 + FMUL(k->obs_gain, QN, err, QTQ, QTQ));
+	return hil_clamp32(i, -k->i_max, k->i_max);
 }
 
 /* The voltage that takes the current from i0 to i1 over a period: the branch's solution
  * inverted, in i0's branch when the current has to cross zero (which drives it across). */
-static float motor_voltage(const motor_coef_t *m, float i0, float i1)
+static int32_t motor_voltage(const motor_coef_t *m, int32_t i0, int32_t i1)
 {
-	const unsigned b = i0 > 0.0f ? 0u : (i0 < 0.0f ? 1u : (i1 >= 0.0f ? 0u : 1u));
-	return (i1 - m->e[b] * i0) / m->g[b] + m->u_pm;
+	const uint8_t b = i0 > 0 ? 0u : (i0 < 0 ? 1u : (i1 >= 0 ? 0u : 1u));
+	return div_q(i1 - FMUL(m->e[b], QE, i0, QI, QI), m->g[b], QE) + m->u_pm;
 }
 
-/* Voltage issued `age` samples before the newest entry (as hist_at). */
-static float v_hist_at(const hil_ctrl_t *c, unsigned age)
+/* The current the new command starts from and the voltage that takes it to i_cmd: the
+ * observer's prediction over the voltages already issued, or eq. 30 from the last command
+ * (w: the motor speed where tau acts). */
+static int32_t lower_voltage(hil_ctrl_t *c, const motor_coef_t *mc, uint8_t observe, int32_t i_cmd,
+                             int32_t w)
 {
-	return c->v_hist[(c->hist_head + HIL_HIST_LEN - (age % HIL_HIST_LEN)) % HIL_HIST_LEN];
+	const hil_fxk_t *k = &c->k;
+	unsigned j;
+	if (observe) {
+		int32_t i_start = c->i_obs;
+		for (j = 0; j <= c->p->tdc_delay; j++)
+			i_start = motor_propagate(c, mc, i_start, v_hist_at(c, c->p->tdc_delay - j), 0u);
+		return motor_voltage(mc, i_start, i_cmd);
+	}
+	int32_t v = FMUL(k->L_T, QN, i_cmd - c->i_prev, QI, QU) + FMUL(k->R, QN, i_cmd, QI, QU);
+	if (c->p->motor_type == HIL_MOTOR_SERIES)
+		v += FMUL(k->K, QN, FMUL(hil_abs32(i_cmd), QI, w, QW, QU), QU, QU);
+	else
+		v += FMUL(k->Ke, 16, w, QW, QU);
+	return v;
 }
 
 void hil_ctrl_step(hil_ctrl_t *c, const hil_sensor_t *s, hil_output_t *out)
@@ -641,43 +652,50 @@ void hil_ctrl_step(hil_ctrl_t *c, const hil_sensor_t *s, hil_output_t *out)
 		/* No control, and no computing: duty 0 at once. The firmware built so answers as
 		 * fast as the link allows, which is how the bench's own ceiling is measured. */
 		memset(out, 0, sizeof(*out));
+		out->i_obs = HIL_I_OBS_OFF;
 		return;
 	}
 	HIL_MARK(HIL_STAGE_TDC);
 	const hil_params_t *p = c->p;
-	const hil_model_t *k = &c->k;
-	const float rate = (float)s->gyro * k->gyro_scale;
-	float st[NS], s0[NS], d0[NS], fx_now, bx_now, f_now, b_now, f;
-	float tau, i_cmd, v, duty, w;
+	const hil_fxk_t *k = &c->k;
+	const int32_t rate = FMUL((int32_t)s->gyro * 256, 8, k->gyro, 32, QW);
+	int32_t st[NS], s0[NS], d0[NS], f, tau, i_cmd, v, duty8;
+	model_t mod;
 	unsigned j;
 	int i;
 	uint8_t flags = 0;
 	const uint8_t use_tdc = p->mode == HIL_MODE_MPC_TDC || p->mode == HIL_MODE_HMPC_TDC;
 	/* Over [k-1, k]: the torque that really acted (issued 1 + tdc_delay samples before k-1)
-	 * and the pitch acceleration the gyro saw. */
-	const float tau_acting = hist_at(c, 1u + p->tdc_delay);
-	const float thdd_meas = c->started ? (rate - c->prev_rate) * k->inv_T : 0.0f;
+	 * and the pitch acceleration the gyro saw (within +-2^30 of its format). */
+	const int32_t tau_acting = hist_at(c, 1u + p->tdc_delay);
+	const int32_t thdd_meas =
+		c->started ? FMUL(hil_clamp32(rate - c->prev_rate, -k->dr_max, k->dr_max), QW, k->inv_T,
+	                      12, QACC)
+				   : 0;
+	const int32_t rate2 = FMUL(rate, QW, rate, QW, 16); /* rate^2, Q16 */
 
 	/* TDC estimate of the unknown pitch dynamics: measured pitch acceleration minus the
 	 * model's answer to that torque. Kept in both modes (the estimator uses it); fed back
 	 * into the torque only in mpc+tdc. */
 	if (c->started >= 2u) {
-		const float h_raw = thdd_meas - c->prev_f - c->prev_b * tau_acting;
-		c->h_hat += p->tdc_alpha * (h_raw - c->h_hat);
-		c->h_hat = clampf(c->h_hat, -p->h_max, p->h_max);
+		const int32_t h_raw = thdd_meas - c->prev_f - FMUL(c->prev_b, 24, tau_acting, QTQ, QACC);
+		c->h_hat += FMUL(k->tdc_alpha, QN, h_raw - c->h_hat, QACC, QACC);
+		c->h_hat = hil_clamp32(c->h_hat, -k->h_max, k->h_max);
 	}
 	HIL_MARK(HIL_STAGE_ESTIMATOR);
 	/* Axle acceleration over [k-1, k] from the model, with h_hat read as a torque on the body
 	 * (which moves the axle by -m12/m11 of what it does to the pitch). The sine and cosine
 	 * are the previous estimate's, from the last step. */
-	const float xdd_model =
-		c->started ? c->prev_fx + c->prev_bx * tau_acting - k->ml_m11 * c->cs * c->h_hat : 0.0f;
+	const int32_t xdd_model =
+		c->started ? c->prev_fx + FMUL(c->prev_bx, 24, tau_acting, QTQ, QACC) -
+	                     FMUL(FMUL(k->ml_m11, QN, c->cs, QTR, QN), QN, c->h_hat, QACC, QACC)
+				   : 0;
 
-	estimate(c, s, rate, xdd_model, thdd_meas, c->sn, c->cs);
+	estimate(c, s, rate, rate2, xdd_model, thdd_meas);
 	out->pitch = c->pitch;
 	out->pitch_rate = rate;
 	out->speed = c->speed;
-	const float h = use_tdc ? p->tdc_gain * c->h_hat : 0.0f;
+	const int32_t h = use_tdc ? FMUL(k->tdc_gain, QN, c->h_hat, QACC, QACC) : 0;
 
 	HIL_MARK(HIL_STAGE_PREDICTOR);
 	/* MPC: the state where the new command acts, 1 + predict_delay periods ahead, under the
@@ -688,37 +706,40 @@ void hil_ctrl_step(hil_ctrl_t *c, const hil_sensor_t *s, hil_output_t *out)
 	st[TH] = s0[TH] = c->pitch;
 	st[XD] = s0[XD] = c->speed;
 	st[THD] = s0[THD] = rate;
-	sincos_(c->pitch, &c->sn, &c->cs);
-	affine(k, s0, c->sn, c->cs, &fx_now, &bx_now, &f_now, &b_now);
-	const float tau_0 = hist_at(c, p->predict_delay);
+	sincos_q(c->pitch, &c->sn, &c->cs);
+	model_at(k, c->speed, rate, rate2, c->sn, c->cs, &mod);
+	const int32_t tau_0 = hist_at(c, p->predict_delay);
 	d0[TH] = rate;
-	d0[XD] = fx_now + bx_now * tau_0;
-	d0[THD] = f_now + b_now * tau_0 + h;
+	d0[XD] = mod.fx + FMUL(mod.bx, 24, tau_0, QTQ, QACC);
+	d0[THD] = mod.f + FMUL(mod.b, 24, tau_0, QTQ, QACC) + h;
 	for (i = 0; i < NS; i++)
-		st[i] += k->psi[i][TH] * d0[TH] + k->psi[i][XD] * d0[XD] + k->psi[i][THD] * d0[THD];
+		st[i] += FMUL_S(k->psi[i][TH], d0[TH], 24) + FMUL_S(k->psi[i][XD], d0[XD], 24) +
+		         FMUL_S(k->psi[i][THD], d0[THD], 24);
 	for (j = 1; j <= p->predict_delay; j++) {
-		const float dtau = hist_at(c, p->predict_delay - j) - tau_0;
+		const int32_t dtau = hist_at(c, p->predict_delay - j) - tau_0;
 		for (i = 0; i < NS; i++)
-			st[i] += k->gam[j - 1u][i] * dtau;
+			st[i] += FMUL_S(k->gam[j - 1u][i], dtau, 24);
 	}
 	HIL_MARK(HIL_STAGE_UPPER);
 	/* theta'' = f + b tau at the predicted state: f carried from the estimate by the upright
 	 * gradient (the state moves little in a horizon), b as at the estimate (it changes with
-	 * cos theta only). */
-	f = f_now + k->df[TH] * (st[TH] - s0[TH]) + k->df[XD] * (st[XD] - s0[XD]) +
-	    k->df[THD] * (st[THD] - s0[THD]);
-	const float inv_b = 1.0f / b_now;
-	float tau_mpc, accel_des;
+	 * cos theta only). -1/b in Q12, N m per rad/s^2. */
+	f = mod.f + FMUL(k->df[TH], 16, st[TH] - s0[TH], QA, QACC) +
+	    FMUL(k->df[XD], 20, st[XD] - s0[XD], QW, QACC) +
+	    FMUL(k->df[THD], 20, st[THD] - s0[THD], QW, QACC);
+	const int32_t neg_inv_b = div_q(-ONE(24), mod.b < 0 ? mod.b : -1, 12); /* -1/b */
+	int32_t tau_mpc, accel_des;
 	if (p->mode == HIL_MODE_HMPC || p->mode == HIL_MODE_HMPC_TDC) {
 		HIL_MARK(HIL_STAGE_QP);
-		tau_mpc = horizon_mpc(c, st, -h * inv_b);
-		accel_des = f + b_now * tau_mpc;
+		tau_mpc = horizon_mpc(c, st, FMUL(h, QACC, neg_inv_b, 12, QTQ));
+		accel_des = f + FMUL(mod.b, 24, tau_mpc, QTQ, QACC);
 	} else {
 		/* inverse dynamics: the torque that gives the desired pitch acceleration there */
-		accel_des = -(p->k_pitch * st[TH] + p->k_rate * st[THD] + p->k_speed * st[XD]);
-		tau_mpc = (accel_des - f) * inv_b;
+		accel_des = -(FMUL(k->k_pitch, 16, st[TH], QA, QACC) + FMUL(k->k_rate, 20, st[THD], QW, QACC) +
+		              FMUL(k->k_speed, 20, st[XD], QW, QACC));
+		tau_mpc = FMUL(f - accel_des, QACC, neg_inv_b, 12, QTQ);
 	}
-	tau = tau_mpc - h * inv_b;
+	tau = tau_mpc + FMUL(h, QACC, neg_inv_b, 12, QTQ);
 
 	out->pred_pitch = st[TH];
 	out->pred_rate = st[THD];
@@ -732,61 +753,56 @@ void hil_ctrl_step(hil_ctrl_t *c, const hil_sensor_t *s, hil_output_t *out)
 	 * k-1 acted then, at the motor speed the encoders measured. */
 	motor_coef_t mc;
 	const uint8_t observe = p->current_kind == HIL_CURRENT_OBSERVED;
-	if (observe) { /* the observer's cycles only where it is used (the hmpc modes' budget) */
+	if (observe) { /* the observer's cycles only where it is used */
 		motor_coef(c, c->w_meas, &mc);
 		if (c->started) {
-			const float i_last = c->i_obs;
+			const int32_t i_last = c->i_obs;
 			c->i_obs = motor_propagate(c, &mc, c->i_obs, v_hist_at(c, 1u + p->tdc_delay), 1u);
 			/* Only where the open-loop model diverges, braking above |w| = R / K (a < 0 in
 			 * the current's branch): elsewhere it converges by itself and the correction's
 			 * quantisation (32 N m a count) would only add noise to small torques. */
-			if (c->started >= 2u && c->i_obs != 0.0f && mc.a[c->i_obs > 0.0f ? 0 : 1] < 0.0f)
-				c->i_obs = observer_correct(c, i_last, rate);
+			if (c->started >= 2u && c->i_obs != 0 && mc.a[c->i_obs > 0 ? 0 : 1] < 0)
+				c->i_obs = observer_correct(c, i_last, rate, rate2);
 		}
 	}
-	out->i_obs = observe ? c->i_obs : NAN;
-	if (fabsf(c->pitch) > p->tilt_cutoff) {
+	out->i_obs = observe ? c->i_obs : HIL_I_OBS_OFF;
+	if (hil_abs32(c->pitch) > k->tilt) {
 		flags |= HIL_FLAG_TILT_CUTOFF;
-		tau = 0.0f;
-		i_cmd = 0.0f;
-		v = 0.0f;
-		duty = 0.0f;
+		tau = 0;
+		i_cmd = 0;
+		v = 0;
+		duty8 = 0;
 	} else {
 		flags |= HIL_FLAG_BALANCING;
 		/* Lower layer: torque -> current (limit) -> voltage (eq. 30) -> duty. */
 		i_cmd = current_for_torque(c, tau);
-		if (fabsf(i_cmd) > p->i_max) {
-			i_cmd = clampf(i_cmd, -p->i_max, p->i_max);
+		if (hil_abs32(i_cmd) > k->i_max) {
+			i_cmd = hil_clamp32(i_cmd, -k->i_max, k->i_max);
 			flags |= HIL_FLAG_SATURATED;
 		}
 		tau = torque_for_current(c, i_cmd);
-		if (observe) {
-			/* From the current the observer predicts when the new command starts acting,
-			 * after the voltages already issued, to i_cmd by its end. */
-			float i_start = c->i_obs;
-			for (j = 0; j <= p->tdc_delay; j++)
-				i_start = motor_propagate(c, &mc, i_start, v_hist_at(c, p->tdc_delay - j), 0u);
-			v = motor_voltage(&mc, i_start, i_cmd);
-		} else {
-			w = st[XD] * k->inv_r - st[THD]; /* motor speed relative to the body where tau acts */
-			v = k->L_T * (i_cmd - c->i_prev) + p->R * i_cmd;
-			v += p->motor_type == HIL_MOTOR_SERIES ? p->K * fabsf(i_cmd) * w : p->Ke * w;
-		}
-		duty = v * k->inv_v_bat;
-		if (fabsf(duty) > 1.0f) {
-			duty = clampf(duty, -1.0f, 1.0f);
+		/* motor speed relative to the body where tau acts */
+		const int32_t w = FMUL(st[XD], QW, k->inv_r, QN, QW) - st[THD];
+		v = lower_voltage(c, &mc, observe, i_cmd, w);
+		/* the duty, Q8 of HIL_DUTY_FULL_SCALE: within +-4 v_bat first, so it fits */
+		const int32_t v_lim = 4 * FMUL(HIL_DUTY_FULL_SCALE * (int32_t)256, 8, k->v_per_duty, 32, QU);
+		duty8 = FMUL(hil_clamp32(v, -v_lim, v_lim), QU, k->duty_per_v, 16, 8);
+		if (hil_abs32(duty8) > HIL_DUTY_FULL_SCALE * (int32_t)256) {
+			duty8 = hil_clamp32(duty8, -HIL_DUTY_FULL_SCALE * (int32_t)256, HIL_DUTY_FULL_SCALE * (int32_t)256);
 			flags |= HIL_FLAG_SATURATED;
 		}
 	}
 	HIL_MARK(HIL_STAGE_OUTPUT);
 	c->i_prev = i_cmd;
-	hist_push(c, tau);
-	const int16_t duty_q = (int16_t)lroundf(duty * (float)HIL_DUTY_FULL_SCALE);
-	c->v_hist[c->hist_head] = (float)duty_q * k->v_scale; /* what the H-bridge will apply */
-	c->prev_fx = fx_now;
-	c->prev_bx = bx_now;
-	c->prev_f = f_now;
-	c->prev_b = b_now;
+	c->hist_head = (uint8_t)((c->hist_head + 1u) % HIL_HIST_LEN);
+	c->tau_hist[c->hist_head] = tau;
+	const int16_t duty_q = (int16_t)((duty8 + 128) >> 8);
+	/* what the H-bridge will apply */
+	c->v_hist[c->hist_head] = FMUL((int32_t)duty_q * (int32_t)65536, 16, k->v_per_duty, 32, QU);
+	c->prev_fx = mod.fx;
+	c->prev_bx = mod.bx;
+	c->prev_f = mod.f;
+	c->prev_b = mod.b;
 	c->prev_rate = rate;
 	if (c->started < 2u)
 		c->started++;
@@ -796,8 +812,28 @@ void hil_ctrl_step(hil_ctrl_t *c, const hil_sensor_t *s, hil_output_t *out)
 	out->v_cmd = v;
 	out->flags = flags;
 	out->duty[0] = duty_q;
-	out->duty[1] = out->duty[0];
+	out->duty[1] = duty_q;
 	HIL_MARK(HIL_STAGE_END);
+}
+
+/* The horizon MPC (upper layer of the hmpc modes): the plan of total summed torques (the
+ * upper layer's plus TDC's share tdc) over the horizon from the predicted state st, within
+ * the motors' limits at the predicted motor speed; the upper layer's torque is the first
+ * block's minus TDC's share. Warm-started from the last plan, shifted by a sample. */
+static int32_t horizon_mpc(hil_ctrl_t *c, const int32_t st[NS], int32_t tdc)
+{
+	const hil_qp_t *qp = &c->p->qp;
+	int16_t lo_q, hi_q;
+	if (qp->blocks == 0u)
+		return 0;
+	const float sf[NS] = {hil_q_float(st[TH], QA), hil_q_float(st[XD], QW),
+	                      hil_q_float(st[THD], QW)};
+	const float w = hil_q_float(FMUL(st[XD], QW, c->k.inv_r, QN, QW) - st[THD], QW);
+	hil_qp_box(c->p, w, &lo_q, &hi_q);
+	hil_qp_warm_start(qp, c->plan);
+	hil_qp_solve(qp, sf, hil_q_float(tdc, QTQ) * qp->inv_u_scale, lo_q, hi_q, qp->iterations,
+	             c->plan);
+	return q_of((float)c->plan[0] * (1.0f / (float)HIL_QP_ONE) * qp->u_scale, QTQ) - tdc;
 }
 
 uint32_t hil_params_hash(const hil_params_t *p)

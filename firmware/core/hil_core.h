@@ -2,7 +2,8 @@
  * hil_core.h - the TWPTR controller core: estimator, one-step nonlinear MPC (upper layer),
  * time-delay control and motor inversion (lower layer).
  *
- * Portable C99: no AVR headers, no malloc, float only. The same sources are built for the
+ * Portable C99: no AVR headers, no malloc; the step in fixed point (integers only), float
+ * at init. The same sources are built for the
  * host (a shared library that Python loads for software-in-the-loop runs) and for the
  * ATmega328P firmware. Python mirrors hil_params_t, hil_sensor_t and hil_output_t with
  * ctypes (hil_bench/core.py); hil_core_fields() and hil_core_constants() (hil_layout.c) let
@@ -159,100 +160,120 @@ typedef struct {
 	int32_t enc_r;
 } hil_sensor_t;
 
-/* Result of one control step: the duty to apply and diagnostics. */
+/* The step's fixed-point formats: a quantity is its int32 value / 2^Q (docs/firmware.md,
+ * "Fixed point"). hil_output_t carries them; hil_output_diag() turns them into SI floats. */
+#define HIL_Q_ANGLE   28 /* pitch [rad]: +-8 rad */
+#define HIL_Q_RATE    24 /* pitch rate, motor speed [rad/s], axle speed [m/s]: +-128 */
+#define HIL_Q_ACCEL   20 /* pitch [rad/s^2] and axle [m/s^2] acceleration: +-2048 */
+#define HIL_Q_TORQUE  16 /* torque [N m]: +-32768 */
+#define HIL_Q_CURRENT 16 /* current [A]: +-32768 */
+#define HIL_Q_VOLTAGE 16 /* voltage [V]: +-32768 */
+/* hil_output_t.i_obs when the observer is off (NaN in hil_diag_t). */
+#define HIL_I_OBS_OFF INT32_MIN
+
+/* Result of one control step: the duty to apply and diagnostics in fixed point. */
 typedef struct {
 	int16_t duty[2]; /* left, right; Q15 (HIL_DUTY_FULL_SCALE) */
 	uint8_t flags;   /* HIL_FLAG_* */
 	uint8_t pad[3];
-	float pitch;      /* estimated pitch [rad] */
-	float pitch_rate; /* estimated pitch rate [rad/s] */
-	float speed;      /* estimated axle speed x' [m/s] */
-	float pred_pitch; /* predicted state where the new command will act */
-	float pred_rate;
-	float pred_speed;
-	float accel_des; /* desired pitch acceleration at that state [rad/s^2] */
-	float tau_mpc;   /* upper layer torque, both wheels [N m] */
-	float h_hat;     /* TDC estimate of the unknown pitch dynamics [rad/s^2] */
-	float tau_cmd;   /* total torque demand after TDC and limits [N m] */
-	float i_cmd;     /* current demand per wheel [A] */
-	float v_cmd;     /* voltage demand per wheel [V] */
-	float i_obs;     /* observed current per wheel at the sample [A] (the observer) */
+	int32_t pitch;      /* estimated pitch, HIL_Q_ANGLE */
+	int32_t pitch_rate; /* estimated pitch rate, HIL_Q_RATE */
+	int32_t speed;      /* estimated axle speed x', HIL_Q_RATE */
+	int32_t pred_pitch; /* predicted state where the new command will act (as above) */
+	int32_t pred_rate;
+	int32_t pred_speed;
+	int32_t accel_des; /* desired pitch acceleration at that state, HIL_Q_ACCEL */
+	int32_t tau_mpc;   /* upper layer torque, both wheels, HIL_Q_TORQUE */
+	int32_t h_hat;     /* TDC estimate of the unknown pitch dynamics, HIL_Q_ACCEL */
+	int32_t tau_cmd;   /* total torque demand after TDC and limits, HIL_Q_TORQUE */
+	int32_t i_cmd;     /* current demand per wheel, HIL_Q_CURRENT */
+	int32_t v_cmd;     /* voltage demand per wheel, HIL_Q_VOLTAGE */
+	int32_t i_obs;     /* observed current per wheel at the sample, HIL_Q_CURRENT
+	                    * (HIL_I_OBS_OFF unless [lower] current = "observed") */
 } hil_output_t;
 
-/* Constants derived from the parameters once, so a step divides as little as possible
- * (a float division costs ~450 cycles on the AVR, a multiplication ~130). */
+/* The same in SI units, float (hil_output_diag; the float reference step gives it too). */
 typedef struct {
-	float m11;        /* M + 2m + 2 Iw / r^2 */
-	float m22;        /* Ip + M l^2 */
-	float m11m22;     /* m11 m22 */
-	float m22_r;      /* m22 / r */
-	float ml;         /* M l */
-	float mgl;        /* M g l */
-	float inv_r;      /* 1 / r */
-	float b_m;        /* body-wheel friction */
-	float b_m_r;      /* b_m / r */
-	float b_w_r2;     /* b_w / r^2 */
-	float inv_T;      /* 1 / T */
-	float gyro_scale; /* LSB -> rad/s */
-	float acc_scale;  /* LSB -> m/s^2 */
-	float enc_scale;  /* encoder-sum counts per period -> rad/s of one wheel */
-	float inv_2K;     /* 1 / (2 K): both wheels' torque -> one wheel's current */
-	float K2;         /* 2 K */
-	float inv_v_bat;  /* 1 / v_bat */
-	float ml_m11;     /* M l / m11: an extra pitch acceleration's share of the axle's */
-	float comp_b;     /* complementary filter: 1 - a, a = comp_tau / (comp_tau + T) */
-	float comp_aT;    /* a T, the gyro path's weight times the period */
-	float L_T;        /* L / T */
-	float T_L;        /* T / L */
-	float v_scale;    /* Q15 duty -> volts */
-	float e_rl;       /* exp(-R T / L): the current's decay over a period without EMF */
-	float g_rl;       /* (1 - e_rl) / R: the voltage's share, pm motor */
-	/* The predictor (docs/controller.md): the state (theta, x', theta') where the new
-	 * command acts is s0 + psi ds/dt(s0) + sum_j gam[j-1] (tau_j - tau_0), from the model
-	 * linearised upright and discretised at T over 1 + predict_delay periods; ds/dt(s0) is
-	 * the nonlinear model's. df: d theta''/d(theta, x', theta') upright, which carries the
-	 * model's theta'' from s0 to the predicted state. */
-	float psi[3][3];
-	float gam[HIL_MAX_DELAY][3];
-	float df[3];
-	float tilt_gain; /* kinematic start: true over apparent tilt of a vehicle at rest, which
-	                  * already falls, g / (g - x''/theta - h theta''/theta) upright */
-} hil_model_t;
+	int16_t duty[2];
+	uint8_t flags;
+	uint8_t pad[3];
+	float pitch;      /* [rad] */
+	float pitch_rate; /* [rad/s] */
+	float speed;      /* [m/s] */
+	float pred_pitch;
+	float pred_rate;
+	float pred_speed;
+	float accel_des; /* [rad/s^2] */
+	float tau_mpc;   /* [N m] */
+	float h_hat;     /* [rad/s^2] */
+	float tau_cmd;   /* [N m] */
+	float i_cmd;     /* [A] */
+	float v_cmd;     /* [V] */
+	float i_obs;     /* [A], NaN when the observer is off */
+} hil_diag_t;
 
-/* Controller state: allocate statically (firmware) or with hil_core_abi() sizes (Python). */
+/* A fixed-point value in float: v / 2^q. */
+float hil_q_float(int32_t v, uint8_t q);
+/* hil_output_t in SI units (host bindings; the firmware converts what it sends itself). */
+void hil_output_diag(const hil_output_t *o, hil_diag_t *d);
+/* sizeof(hil_fxk_t) (hil_bench.codegen). */
+uint16_t hil_fxk_size(void);
+
+/* The model's constants in the step's formats, from the parameters at init (hil_fxk_init;
+ * each field's format is given there). Mass-like constants are divided by S = Ip + M l^2
+ * (kg m^2) so that they are of order one for any vehicle's size. int32 only, no padding:
+ * the firmware's build gets them from the host library as a flat list (hil_bench.codegen). */
+typedef struct {
+	int32_t gyro, acc, enc, inv_T, dr_max, r, inv_r, h, h_sq;
+	int32_t comp_b, comp_aT, T, half_T, speed_alpha, tdc_alpha, tdc_gain, innov_alpha;
+	int32_t obs_gain, h_max, tilt, gate, tilt_gain;
+	int32_t m11, m22, m22_r, ml, ml_r, mgl, b_m, b_m_r, b_w_r2, m11m22, ml_m11, inv_S, S;
+	int32_t psi[3][3], gam[HIL_MAX_DELAY][3], df[3];
+	int32_t k_pitch, k_rate, k_speed;
+	int32_t inv_2K, K2, K, Ke, R, L_T, T_L, duty_per_v, v_per_duty, i_max, sq_max, e_rl, g_rl;
+} hil_fxk_t;
+
+/* Controller state: allocate statically (firmware) or with hil_core_abi() sizes (Python).
+ * Fixed point, formats as hil_output_t's. */
 typedef struct {
 	const hil_params_t *p;
-	hil_model_t k;
+	hil_fxk_t k;
 	uint8_t started;    /* samples seen since init or reset, saturating at 2 */
 	uint8_t have_pitch; /* the pitch estimate is initialised (kept by reset) */
 	uint8_t hist_head;
-	float pitch;           /* complementary-filter pitch [rad] */
-	float speed;           /* filtered axle speed [m/s] */
-	float prev_rate;       /* last gyro rate [rad/s] */
-	float sn, cs;          /* sine and cosine of the last pitch estimate */
+	uint8_t acc_sat;       /* the last sample's accelerometer was at full scale */
+	int32_t pitch;         /* pitch estimate, HIL_Q_ANGLE */
+	int32_t speed;         /* filtered axle speed, HIL_Q_RATE */
+	int32_t prev_rate;     /* last gyro rate, HIL_Q_RATE */
+	int32_t sn, cs;        /* sine and cosine of the last pitch estimate, Q30 */
 	uint32_t prev_enc_sum; /* last sum of both encoder counts (wrapping) */
-	float prev_fx;         /* model coefficients at the previous sample (TDC, estimator) */
-	float prev_bx;
-	float prev_f;
-	float prev_b;
-	float h_hat;
-	float i_prev; /* last current demand per wheel [A] */
-	/* Kinematic estimator: the last sample's specific force, the axle speed (unfiltered) at
-	 * this sample and the last, the innovation's low-pass and the samples it has been
-	 * outside the gate. */
-	float prev_ax, prev_az, axle, axle_prev, innov;
+	int32_t prev_fx;       /* model at the previous sample (TDC, estimator): HIL_Q_ACCEL */
+	int32_t prev_bx;       /* x'' per N m, Q20 */
+	int32_t prev_f;        /* HIL_Q_ACCEL */
+	int32_t prev_b;        /* theta'' per N m, Q20 */
+	int32_t h_hat;         /* HIL_Q_ACCEL */
+	int32_t i_prev;        /* last current demand per wheel, HIL_Q_CURRENT */
+	/* Kinematic estimator: the last sample's specific force (Q20), the axle speed
+	 * (unfiltered, HIL_Q_RATE) at this sample and the last, the innovation's low-pass (Q20)
+	 * and the samples it has been outside the gate. */
+	int32_t prev_ax, prev_az, axle, axle_prev, innov;
 	uint16_t rejected;
-	uint8_t acc_sat; /* the last sample's accelerometer was at full scale */
 	/* Motor-current observer: the current per wheel at the sample, the relative motor
-	 * speed over the last period, and the voltages issued (newest at hist_head). */
-	float i_obs;
-	float w_meas;
-	float v_hist[HIL_HIST_LEN];
-	float tau_hist[HIL_HIST_LEN];    /* commanded torques, newest at hist_head */
+	 * speed over the last period (HIL_Q_RATE), and the voltages issued (newest at
+	 * hist_head, HIL_Q_VOLTAGE). */
+	int32_t i_obs;
+	int32_t w_meas;
+	int32_t v_hist[HIL_HIST_LEN];
+	int32_t tau_hist[HIL_HIST_LEN];  /* commanded torques, newest at hist_head, HIL_Q_TORQUE */
 	int16_t plan[HIL_QP_MAX_BLOCKS]; /* the horizon MPC's last solution (Q12), warm start */
 } hil_ctrl_t;
 
 void hil_ctrl_init(hil_ctrl_t *c, const hil_params_t *p);
+/* hil_ctrl_init in two halves: the constants in fixed point from the parameters (float
+ * arithmetic; the firmware has them from its build, hil_bench.codegen), and the start with
+ * c->k already filled. */
+void hil_fxk_init(hil_fxk_t *k, const hil_params_t *p);
+void hil_ctrl_start(hil_ctrl_t *c, const hil_params_t *p);
 /* After a gap in the frames (failsafe): forget the controller's history (torques, TDC,
  * last samples), keep the pitch and speed estimates, which describe the vehicle. */
 void hil_ctrl_reset(hil_ctrl_t *c);
@@ -303,6 +324,7 @@ typedef struct {
 #define HIL_STRUCT_SENSOR 1u
 #define HIL_STRUCT_OUTPUT 2u
 #define HIL_STRUCT_QP     3u
+#define HIL_STRUCT_DIAG   4u
 /* The fields of one public struct in declaration order (NULL for an unknown struct). */
 const hil_field_t *hil_core_fields(uint8_t which, uint8_t *count);
 

@@ -3,6 +3,7 @@
  * ctypes mirror in hil_bench/core.py) can compare every field and constant it declares
  * with the compiled ones: a size check alone misses two fields of one type swapped.
  */
+#include <math.h>
 #include <stddef.h>
 
 #include "hil_core.h"
@@ -69,16 +70,14 @@ static const hil_field_t sensor_fields[] = {
 	FIELD(hil_sensor_t, pad),  FIELD(hil_sensor_t, enc_l), FIELD(hil_sensor_t, enc_r),
 };
 
-static const hil_field_t output_fields[] = {
-	FIELD(hil_output_t, duty),       FIELD(hil_output_t, flags),
-	FIELD(hil_output_t, pad),        FIELD(hil_output_t, pitch),
-	FIELD(hil_output_t, pitch_rate), FIELD(hil_output_t, speed),
-	FIELD(hil_output_t, pred_pitch), FIELD(hil_output_t, pred_rate),
-	FIELD(hil_output_t, pred_speed), FIELD(hil_output_t, accel_des),
-	FIELD(hil_output_t, tau_mpc),    FIELD(hil_output_t, h_hat),
-	FIELD(hil_output_t, tau_cmd),    FIELD(hil_output_t, i_cmd),
-	FIELD(hil_output_t, v_cmd),      FIELD(hil_output_t, i_obs),
-};
+#define OUTPUT_FIELDS(type)                                                                   \
+	FIELD(type, duty), FIELD(type, flags), FIELD(type, pad), FIELD(type, pitch),               \
+		FIELD(type, pitch_rate), FIELD(type, speed), FIELD(type, pred_pitch),                  \
+		FIELD(type, pred_rate), FIELD(type, pred_speed), FIELD(type, accel_des),               \
+		FIELD(type, tau_mpc), FIELD(type, h_hat), FIELD(type, tau_cmd), FIELD(type, i_cmd),    \
+		FIELD(type, v_cmd), FIELD(type, i_obs)
+static const hil_field_t output_fields[] = {OUTPUT_FIELDS(hil_output_t)};
+static const hil_field_t diag_fields[] = {OUTPUT_FIELDS(hil_diag_t)};
 
 const hil_field_t *hil_core_fields(uint8_t which, uint8_t *count)
 {
@@ -87,6 +86,7 @@ const hil_field_t *hil_core_fields(uint8_t which, uint8_t *count)
 	case HIL_STRUCT_SENSOR: *count = COUNT(sensor_fields); return sensor_fields;
 	case HIL_STRUCT_OUTPUT: *count = COUNT(output_fields); return output_fields;
 	case HIL_STRUCT_QP: *count = COUNT(qp_fields); return qp_fields;
+	case HIL_STRUCT_DIAG: *count = COUNT(diag_fields); return diag_fields;
 	default: *count = 0; return NULL;
 	}
 }
@@ -101,11 +101,44 @@ static const hil_const_t constants[] = {
 	CONST(HIL_STAGE_QP),          CONST(HIL_MODE_HMPC),       CONST(HIL_MODE_HMPC_TDC),
 	CONST(HIL_QP_MAX_BLOCKS),     CONST(HIL_QP_ONE),          CONST(HIL_STAGE_FGM),
 	CONST(HIL_EST_COMPLEMENTARY), CONST(HIL_EST_KINEMATIC),   CONST(HIL_CURRENT_COMMANDED),
-	CONST(HIL_CURRENT_OBSERVED),
+	CONST(HIL_CURRENT_OBSERVED),  CONST(HIL_Q_ANGLE),         CONST(HIL_Q_RATE),
+	CONST(HIL_Q_ACCEL),           CONST(HIL_Q_TORQUE),        CONST(HIL_Q_CURRENT),
+	CONST(HIL_Q_VOLTAGE),         CONST(HIL_I_OBS_OFF),
 };
 
 const hil_const_t *hil_core_constants(uint8_t *count)
 {
 	*count = COUNT(constants);
 	return constants;
+}
+
+float hil_q_float(int32_t v, uint8_t q)
+{
+	return ldexpf((float)v, -(int)q);
+}
+
+void hil_output_diag(const hil_output_t *o, hil_diag_t *d)
+{
+	d->duty[0] = o->duty[0];
+	d->duty[1] = o->duty[1];
+	d->flags = o->flags;
+	d->pad[0] = d->pad[1] = d->pad[2] = 0;
+	d->pitch = hil_q_float(o->pitch, HIL_Q_ANGLE);
+	d->pitch_rate = hil_q_float(o->pitch_rate, HIL_Q_RATE);
+	d->speed = hil_q_float(o->speed, HIL_Q_RATE);
+	d->pred_pitch = hil_q_float(o->pred_pitch, HIL_Q_ANGLE);
+	d->pred_rate = hil_q_float(o->pred_rate, HIL_Q_RATE);
+	d->pred_speed = hil_q_float(o->pred_speed, HIL_Q_RATE);
+	d->accel_des = hil_q_float(o->accel_des, HIL_Q_ACCEL);
+	d->tau_mpc = hil_q_float(o->tau_mpc, HIL_Q_TORQUE);
+	d->h_hat = hil_q_float(o->h_hat, HIL_Q_ACCEL);
+	d->tau_cmd = hil_q_float(o->tau_cmd, HIL_Q_TORQUE);
+	d->i_cmd = hil_q_float(o->i_cmd, HIL_Q_CURRENT);
+	d->v_cmd = hil_q_float(o->v_cmd, HIL_Q_VOLTAGE);
+	d->i_obs = o->i_obs == HIL_I_OBS_OFF ? NAN : hil_q_float(o->i_obs, HIL_Q_CURRENT);
+}
+
+uint16_t hil_fxk_size(void)
+{
+	return (uint16_t)sizeof(hil_fxk_t);
 }

@@ -64,6 +64,35 @@ static void gradient_offset(const hil_qp_t *qp, const float s[3], float c, int32
 	}
 }
 
+/* The summed torque the motors can give at motor speed w (relative to the body), both
+ * signs: the current limit, and the duty limit |V| <= v_bat of the steady voltage equation
+ * (series: V = i (R + K w) for i > 0 and i (R - K w) for i < 0; pm: V = R i + Ke w), in the
+ * QP's units (Q12 of qp.u_scale), rounded inwards: the plan never leaves the box. The
+ * inductance's L di/dt is left to the lower layer's clip: it is one period's transient. */
+void hil_qp_box(const hil_params_t *p, float w, int16_t *lo_q, int16_t *hi_q)
+{
+	const float scale = p->qp.inv_u_scale * (float)HIL_QP_ONE;
+	float i_lo = -p->i_max, i_hi = p->i_max, lo, hi;
+	if (p->motor_type == HIL_MOTOR_SERIES) {
+		const float up = fabsf(p->R + p->K * w), down = fabsf(p->R - p->K * w);
+		if (up * p->i_max > p->v_bat)
+			i_hi = p->v_bat / up;
+		if (down * p->i_max > p->v_bat)
+			i_lo = -p->v_bat / down;
+		lo = -2.0f * p->K * i_lo * i_lo;
+		hi = 2.0f * p->K * i_hi * i_hi;
+	} else {
+		i_hi = (p->v_bat - p->Ke * w) / p->R;
+		i_hi = i_hi > p->i_max ? p->i_max : (i_hi < -p->i_max ? -p->i_max : i_hi);
+		i_lo = (-p->v_bat - p->Ke * w) / p->R;
+		i_lo = i_lo > i_hi ? i_hi : (i_lo < -p->i_max ? -p->i_max : i_lo);
+		lo = 2.0f * p->K * i_lo;
+		hi = 2.0f * p->K * i_hi;
+	}
+	*lo_q = (int16_t)ceilf(lo * scale);
+	*hi_q = (int16_t)floorf(hi * scale);
+}
+
 void hil_qp_warm_start(const hil_qp_t *qp, int16_t w[HIL_QP_MAX_BLOCKS])
 {
 	uint8_t i;

@@ -1,0 +1,145 @@
+/*
+ * hil_mul.S - the controller core's 32 x 32-bit fixed-point products on the AVR
+ * (HIL_MUL16/24/32 in core/hil_fx.h, declared in avr/hil_fixed.h).
+ *
+ * int32_t hil_mulN_avr(int32_t a, int32_t b) = floor(a b / 2^N), N = 16, 24, 32: bytes N/8
+ * to N/8 + 3 of the signed 64-bit product, exact, as the host's int64 arithmetic gives
+ * them. avr-gcc's own code for the C expression calls __mulsidi3 and a 64-bit shift loop
+ * (~400 cycles); this is ~110. The unsigned product is summed column by column (byte
+ * position k = i + j of a_i b_j): a product adds its low byte at k, its high byte at k + 1
+ * and the carry at k + 2, which cannot overflow there (it holds at most the carries of
+ * column k), so every carry is kept. The sign: a b = ua ub - 2^32 (a < 0 ? ub : 0)
+ * - 2^32 (b < 0 ? ua : 0) mod 2^64.
+ *
+ * avr-gcc's convention: a in r25:r22, b in r21:r18, the result in r25:r22; r18-r27, r30,
+ * r31 and r0 are the callee's, r1 must be zero on return, r2-r17 and r28-r29 are saved.
+ * Accumulator: P1 r26, P2 r27, P3 r30, P4 r31, P5 r16, P6 r17, P7 r28; r29 holds zero.
+ */
+#define A0 r22
+#define A1 r23
+#define A2 r24
+#define A3 r25
+#define B0 r18
+#define B1 r19
+#define B2 r20
+#define B3 r21
+#define P1 r26
+#define P2 r27
+#define P3 r30
+#define P4 r31
+#define P5 r16
+#define P6 r17
+#define P7 r28
+#define ZERO r29
+
+.macro MACC ra, rb, lo, hi, carry
+	mul \ra, \rb
+	add \lo, r0
+	adc \hi, r1
+	adc \carry, ZERO
+.endm
+
+/* The columns 0-5 (P1..P7), all but a3 b3 (column 6: P6 and P7 only). */
+.macro COLUMNS
+	push P5
+	push P6
+	push P7
+	push ZERO
+	clr ZERO
+	clr P2
+	clr P3
+	clr P4
+	clr P5
+	clr P6
+	clr P7
+	mul A0, B0
+	mov P1, r1
+	MACC A0, B1, P1, P2, P3
+	MACC A1, B0, P1, P2, P3
+	MACC A0, B2, P2, P3, P4
+	MACC A1, B1, P2, P3, P4
+	MACC A2, B0, P2, P3, P4
+	MACC A0, B3, P3, P4, P5
+	MACC A1, B2, P3, P4, P5
+	MACC A2, B1, P3, P4, P5
+	MACC A3, B0, P3, P4, P5
+	MACC A1, B3, P4, P5, P6
+	MACC A2, B2, P4, P5, P6
+	MACC A3, B1, P4, P5, P6
+	MACC A2, B3, P5, P6, P7
+	MACC A3, B2, P5, P6, P7
+.endm
+
+/* Column 6 and the signs over P4..P7. */
+.macro TOP
+	mul A3, B3
+	add P6, r0
+	adc P7, r1
+	sbrs A3, 7
+	rjmp 1f
+	sub P4, B0
+	sbc P5, B1
+	sbc P6, B2
+	sbc P7, B3
+1:	sbrs B3, 7
+	rjmp 2f
+	sub P4, A0
+	sbc P5, A1
+	sbc P6, A2
+	sbc P7, A3
+2:
+.endm
+
+.macro DONE
+	clr r1
+	pop ZERO
+	pop P7
+	pop P6
+	pop P5
+	ret
+.endm
+
+	.section .text.hil_mul16_avr, "ax", @progbits
+	.global hil_mul16_avr
+	.type hil_mul16_avr, @function
+hil_mul16_avr:
+	COLUMNS
+	/* only P4 and P5 of the sign correction reach bits 16..47 */
+	sbrs A3, 7
+	rjmp 1f
+	sub P4, B0
+	sbc P5, B1
+1:	sbrs B3, 7
+	rjmp 2f
+	sub P4, A0
+	sbc P5, A1
+2:	mov A0, P2
+	mov A1, P3
+	mov A2, P4
+	mov A3, P5
+	DONE
+	.size hil_mul16_avr, . - hil_mul16_avr
+
+	.section .text.hil_mul24_avr, "ax", @progbits
+	.global hil_mul24_avr
+	.type hil_mul24_avr, @function
+hil_mul24_avr:
+	COLUMNS
+	TOP
+	movw A0, P3 /* P3, P4 */
+	movw A2, P5 /* P5, P6 */
+	DONE
+	.size hil_mul24_avr, . - hil_mul24_avr
+
+	.section .text.hil_mul32_avr, "ax", @progbits
+	.global hil_mul32_avr
+	.type hil_mul32_avr, @function
+hil_mul32_avr:
+	COLUMNS
+	TOP
+	mov A0, P4
+	mov A1, P5
+	mov A2, P6
+	mov A3, P7
+	DONE
+	.size hil_mul32_avr, . - hil_mul32_avr
