@@ -149,7 +149,8 @@ def test_reset_forgets_history_but_keeps_the_vehicle_estimates():
     assert out.speed == speed_before  # no speed spike from the encoder counts of the gap
     assert out.pitch == pitch_before  # not re-initialised from one raw sample
     fresh = Core(params_for_run(run)).step(jumped)
-    assert fresh.pitch == pytest.approx(math.atan2(3000, 8000), abs=1e-6)  # power-up
+    # power-up; the fixed-point arctangent is good to 1e-5 rad (its division has 15 bits)
+    assert fresh.pitch == pytest.approx(math.atan2(3000, 8000), abs=1e-5)
 
 
 def test_sanitizer_build_runs_every_scenario_clean(root):

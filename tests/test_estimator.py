@@ -97,13 +97,14 @@ def test_the_observer_follows_the_current_through_the_hard_push_ride():
 
 
 def test_the_correction_from_the_measured_motion_keeps_the_braking_current():
-    """A 240 N s push at d = 0 (the paper's MPC, seed 1): with the observer open loop
+    """A 280 N s push at d = 0 (the paper's MPC, seed 1): with the observer open loop
     (observer_gain = 0) the braking branch's current runs away from the model and the
-    vehicle falls; with the correction it stands."""
+    vehicle falls; with the correction it stands. (The float step fell at 240 N s already;
+    the fixed-point one, whose exponential saturates, stands there and falls from 260.)"""
     runs = {}
     for gain in (0.0, 0.6):
         run = load_run("push", controller="mpc", delay=0, duration_s=8.0, seed=1)
-        push = dataclasses.replace(run.scenario.push, force_n=2400.0)
+        push = dataclasses.replace(run.scenario.push, force_n=2800.0)
         run = dataclasses.replace(run, scenario=dataclasses.replace(run.scenario, push=push))
         run = apply_values(run, {**NEW, "lower.observer_gain": gain}, "test")
         runs[gain] = run_config(run, rerun=False).summary["fell"]

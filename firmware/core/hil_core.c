@@ -44,7 +44,7 @@ typedef char hil_params_has_no_padding
 #define QTR  24            /* sine, cosine, tangents of small angles */
 #define QN   24            /* masses divided by S, lengths, gains, weights */
 #define QF   20            /* forces divided by S [1/s^2 m or 1/s^2] */
-#define QE   24            /* the observer's decay e and gain g [A/V] */
+#define QE   20            /* the observer's decay e and gain g [A/V] */
 #define ONE(q) ((int32_t)1 << (q))
 
 /* v in format q, rounded, within int32 (init only). */
@@ -155,20 +155,25 @@ static void sincos_q(int32_t x, int32_t *sn, int32_t *cs)
 	}
 }
 
-/* atan2(y, x) in QA, y and x in one format: the quotient's arctangent by a 9th-order
- * minimax polynomial on [-1, 1] (error < 1.1e-5 rad). Start-up and a tilted estimate's
- * fallback only: the estimator's innovation is a tangent while it is small. */
-static int32_t atan_unit(int32_t t) /* t in QTR, |t| <= 1; result QA */
+/* atan(t) in QTR for |t| <= 1 (QTR): past tan(pi/8) by atan(t) = pi/4 + atan((t - 1)/(t + 1)),
+ * then the series to r^13 on |r| <= tan(pi/8) (error < 1.3e-7 rad). Start-up and a tilted
+ * estimate's fallback only: the estimator's innovation is a tangent while it is small. */
+static int32_t atan_unit(int32_t t)
 {
-	static const int32_t c[5] = {16774972, -5541456, 3022301, -1428306, 349556}; /* QTR */
-	const int32_t t2 = FMUL(t, QTR, t, QTR, QTR);
-	int32_t p = c[4];
-	int8_t i;
-	for (i = 3; i >= 0; i--)
-		p = c[i] + FMUL(p, QTR, t2, QTR, QTR);
-	return FMUL(p, QTR, t, QTR, QTR) * ONE(QA - QTR);
+	int32_t r = hil_abs32(t), base = 0, p = ONE(QTR) / 13;
+	int8_t n;
+	if (r > 6949350L) { /* tan(pi/8) */
+		r = div_q(r - ONE(QTR), r + ONE(QTR), QTR);
+		base = 13176795L; /* pi/4 */
+	}
+	const int32_t r2 = FMUL(r, QTR, r, QTR, QTR);
+	for (n = 11; n >= 1; n -= 2) /* 1/n - r^2 (1/(n + 2) - ...) */
+		p = ONE(QTR) / n - FMUL(p, QTR, r2, QTR, QTR);
+	const int32_t v = base + FMUL(p, QTR, r, QTR, QTR);
+	return t < 0 ? -v : v;
 }
 
+/* atan2(y, x) in QA, y and x in one format. */
 #define PI_QA ((int32_t)843314857) /* pi in QA */
 
 static int32_t atan2_q(int32_t y, int32_t x)
@@ -176,20 +181,20 @@ static int32_t atan2_q(int32_t y, int32_t x)
 	if (hil_abs32(y) <= hil_abs32(x)) {
 		if (x == 0)
 			return 0; /* y = x = 0 */
-		const int32_t v = atan_unit(div_q(y, x, QTR));
+		const int32_t v = atan_unit(div_q(y, x, QTR)) * ONE(QA - QTR);
 		return x > 0 ? v : (y < 0 ? v - PI_QA : v + PI_QA);
 	}
-	return (y > 0 ? PI_QA / 2 : -PI_QA / 2) - atan_unit(div_q(x, y, QTR));
+	return (y > 0 ? PI_QA / 2 : -PI_QA / 2) - atan_unit(div_q(x, y, QTR)) * ONE(QA - QTR);
 }
 
 /* e^-x (QE) of x (QTR): the (2, 2) Pade approximant of e^(-x/4), squared twice, as the
- * float model's (relative error 0.6 % at x = 4); x >= -4.8 (e^4.8 = 121 < 128, and 121 times
- * the current limit fits QI): the current observer's generator branch beyond that is a
- * motor braking above 6 times R / K, whose current runs to the limit within a period. */
+ * float model's (relative error 0.6 % at x = 4); x >= -7.5 (e^7.5 = 1808 < 2048): the
+ * current observer's generator branch beyond that is a motor braking above 12 times R / K,
+ * whose current runs to the limit within a period. */
 static int32_t exp_neg_q(int32_t x)
 {
-	if (x < -(ONE(QTR) / 5) * 24)
-		x = -(ONE(QTR) / 5) * 24;
+	if (x < -(ONE(QTR) / 2) * 15)
+		x = -(ONE(QTR) / 2) * 15;
 	const int32_t q = x / 8; /* x/4 / 2 */
 	const int32_t q2 = FMUL(x / 4, QTR, x / 4, QTR, QTR) / 12;
 	int32_t e = div_q(ONE(QTR) - q + q2, ONE(QTR) + q + q2, QE);
@@ -565,7 +570,9 @@ static int32_t motor_propagate(const hil_ctrl_t *c, const motor_coef_t *m, int32
 	const hil_fxk_t *k = &c->k;
 	const int32_t u = v - m->u_pm;
 	const uint8_t b = i0 > 0 ? 0u : (i0 < 0 ? 1u : (u >= 0 ? 0u : 1u));
-	int32_t i1 = FMUL(m->e[b], QE, i0, QI, QI) + FMUL(m->g[b], QE, u, QU, QI);
+	/* e i0 up to 1808 times the current limit: the high product, then clipped */
+	int32_t i1 = FMULH(m->e[b], QE, hil_clamp32(i0, -k->i_max, k->i_max), QI, QI) +
+	             FMUL(m->g[b], QE, u, QU, QI);
 	if (c->p->motor_type == HIL_MOTOR_SERIES && (b == 0u ? i1 < 0 : i1 > 0)) {
 		if (exact) {
 			const int32_t x = FMUL(m->a[b], QN, k->T_L, 24, QTR);
@@ -621,7 +628,7 @@ static int32_t observer_correct(const hil_ctrl_t *c, int32_t i_last, int32_t rat
 static int32_t motor_voltage(const motor_coef_t *m, int32_t i0, int32_t i1)
 {
 	const uint8_t b = i0 > 0 ? 0u : (i0 < 0 ? 1u : (i1 >= 0 ? 0u : 1u));
-	return div_q(i1 - FMUL(m->e[b], QE, i0, QI, QI), m->g[b], QE) + m->u_pm;
+	return div_q(i1 - FMULH(m->e[b], QE, i0, QI, QI), m->g[b], QU + QE - QI) + m->u_pm;
 }
 
 /* The current the new command starts from and the voltage that takes it to i_cmd: the
