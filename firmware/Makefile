@@ -38,7 +38,7 @@ build/host/libhilcore.so: $(CORE_SRC) $(CORE_HDR) $(REF_SRC) $(REF_HDR) Makefile
 build/sanitize/libhilcore.so: $(CORE_SRC) $(CORE_HDR) $(REF_SRC) $(REF_HDR) Makefile
 	@mkdir -p $(@D)
 	$(HOST_CC) $(HOST_CFLAGS) -O1 -g -fno-omit-frame-pointer \
-	    -fsanitize=address,undefined -fno-sanitize-recover=all -Icore -shared -o $@ $(CORE_SRC) \
+	    -fsanitize=address,undefined -fno-sanitize-recover=all -DHIL_FX_CHECK -Icore -shared -o $@ $(CORE_SRC) \
 	    $(REF_SRC) -lm
 
 # --- AVR firmware ---------------------------------------------------------------------

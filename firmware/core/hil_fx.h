@@ -15,17 +15,32 @@
 #include <stdint.h>
 
 #ifndef HIL_MUL16
+#ifdef HIL_FX_CHECK
+/* The sanitizer build (tests): a product outside int32 stops the process, which names it. */
+#include <stdio.h>
+#include <stdlib.h>
+static inline int32_t hil_fx_fit(int64_t v, const char *where)
+{
+	if (v != (int32_t)v) {
+		fprintf(stderr, "hil_fx: product out of int32 range in %s: %lld\n", where, (long long)v);
+		abort();
+	}
+	return (int32_t)v;
+}
+#else
+#define hil_fx_fit(v, where) ((int32_t)(v))
+#endif
 static inline int32_t hil_mul16(int32_t a, int32_t b)
 {
-	return (int32_t)(((int64_t)a * b) >> 16);
+	return hil_fx_fit(((int64_t)a * b) >> 16, "mul16");
 }
 static inline int32_t hil_mul24(int32_t a, int32_t b)
 {
-	return (int32_t)(((int64_t)a * b) >> 24);
+	return hil_fx_fit(((int64_t)a * b) >> 24, "mul24");
 }
 static inline int32_t hil_mul32(int32_t a, int32_t b)
 {
-	return (int32_t)(((int64_t)a * b) >> 32);
+	return hil_fx_fit(((int64_t)a * b) >> 32, "mul32");
 }
 #define HIL_MUL16 hil_mul16
 #define HIL_MUL24 hil_mul24
