@@ -1,5 +1,6 @@
-"""The 500 Hz scenario (fast-500): its rate, plant step and gains come from [set]; its
-firmware is built for 2 ms; the plant keeps its accuracy; lockstep HIL equals SIL."""
+"""The fast scenarios (fast-500, 500 Hz; fast-1000, 1 kHz): their rate, plant step and gains
+come from [set]; their firmware is built for the period; the plant keeps its accuracy; SIL
+stays up; lockstep HIL equals SIL."""
 
 from __future__ import annotations
 
@@ -31,26 +32,36 @@ def design_gains():
     return mod
 
 
-@pytest.fixture(scope="module")
-def fast():
-    return load_run("fast-500")
+FAST = {"fast-500": 500.0, "fast-1000": 1000.0}  # the scenario and the rate it says
 
 
-def test_fast_500_runs_at_500_hz_with_the_delay_it_says(fast):
-    assert fast.vehicle.sampling.rate_hz == 500.0 and fast.vehicle.sampling.substeps == 1
-    assert fast.scenario.delay == 6 and fast.tdc_delay == 6  # 12 ms
+@pytest.fixture(scope="module", params=list(FAST))
+def fast(request):
+    return load_run(request.param)
+
+
+def period_cycles(rate_hz: float) -> str:
+    """The firmware's HIL_PERIOD_CYCLES line for ``rate_hz`` at 16 MHz."""
+    return f"#define HIL_PERIOD_CYCLES {16_000_000 // int(rate_hz)}ul"
+
+
+def test_fast_runs_at_its_rate_with_the_delay_it_says(fast):
+    rate = FAST[fast.name]
+    assert fast.vehicle.sampling.rate_hz == rate and fast.vehicle.sampling.substeps == 1
+    assert fast.scenario.delay == 6 and fast.tdc_delay == 6  # 12 ms / 6 ms: HIL_MAX_DELAY
     assert fast.scenario.lean.kind == "eq32" and fast.scenario.controller.mode == "mpc+tdc"
-    assert fast.steps == 5000
-    assert "#define HIL_PERIOD_CYCLES 32000ul" in target_header(fast, 500_000, "test")
+    assert fast.steps == 10 * rate
+    assert period_cycles(rate) in target_header(fast, 500_000, "test")
 
 
-def test_fast_500_gains_are_design_gains_for_its_rate(fast):
-    """The [set] values are what scripts/design_gains.py gives for 500 Hz (4 digits), and
+def test_fast_gains_are_design_gains_for_its_rate(fast):
+    """The [set] values are what scripts/design_gains.py gives for its rate (4 digits), and
     the filter weights keep controller.toml's time constants."""
     dg = design_gains()
     base = load_run("paper-nodelay")
-    k, _, _ = dg.design(np.radians(2.0), 0.2, 0.5, 5.0, period=1.0 / 500.0)
-    want = dg.set_values(500.0, k, base)
+    rate = FAST[fast.name]
+    k, _, _ = dg.design(np.radians(2.0), 0.2, 0.5, 5.0, period=1.0 / rate)
+    want = dg.set_values(rate, k, base)
     got = {"sampling.rate_hz": fast.vehicle.sampling.rate_hz,
            "mpc.k_pitch": fast.controller.mpc.k_pitch, "mpc.k_rate": fast.controller.mpc.k_rate,
            "mpc.k_speed": fast.controller.mpc.k_speed,
@@ -60,7 +71,7 @@ def test_fast_500_gains_are_design_gains_for_its_rate(fast):
         assert got[key] == pytest.approx(value, rel=1e-3), key
     # (1 - a)^(samples per second) is the same: the same time constant at either rate
     for key, a100 in (("estimator.speed_alpha", 0.3), ("tdc.alpha", 0.2)):
-        assert (1 - got[key]) ** 500 == pytest.approx((1 - a100) ** 100, rel=1e-2), key
+        assert (1 - got[key]) ** rate == pytest.approx((1 - a100) ** 100, rel=1e-2), key
 
 
 def test_design_gains_writes_the_set_table(tmp_path, capsys):
@@ -92,10 +103,10 @@ def test_design_gains_puts_back_a_file_it_would_break(tmp_path):
     assert sc.read_text() == '[set]\n"mpc.k_pich" = 1.0\n'
 
 
-def test_the_plant_keeps_its_accuracy_at_fast_500s_step(fast):
+def test_the_plant_keeps_its_accuracy_at_the_fast_step(fast):
     """tests/test_dynamics.py's standard (energy drift < 1e-6 of the motion's energy range
-    over 10 s, frictionless, no torque) at fast-500's RK4 step; it is not longer than the
-    100 Hz scenarios' one."""
+    over 10 s, frictionless, no torque) at the scenario's RK4 step; it is not longer than
+    the 100 Hz scenarios' one."""
     pp = PlantParams.from_run(fast)
     h = pp.period / pp.substeps
     base = PlantParams.from_run(load_run("paper-delay2"))
@@ -110,10 +121,21 @@ def test_the_plant_keeps_its_accuracy_at_fast_500s_step(fast):
     assert worst / scale < 1e-6
 
 
-def test_fast_500_in_lockstep_on_the_virtual_mcu_equals_sil(fast):
-    """2 s of fast-500 against the firmware built for 500 Hz, in lockstep: it stays up and
-    the bits equal a SIL run's. The lockstep bench waits for every answer, so a control
-    step longer than the 2 ms period shows only as the firmware's STEP_OVERRUN in STATUS."""
+def test_fast_stays_up_in_sil_for_its_duration(fast):
+    """The whole scenario (10 s of the eq. 32 lean) in SIL, the gains and weights of its
+    rate: every step ran and the vehicle stayed up, within a few degrees."""
+    from hil_bench.api import run_config
+
+    s = run_config(fast, rerun=False).summary
+    assert s["completed"] and not s["fell"] and s["steps"] == 10 * FAST[fast.name]
+    assert s["max_abs_pitch_deg"] < 3.0, s["max_abs_pitch_deg"]
+
+
+def test_fast_in_lockstep_on_the_virtual_mcu_equals_sil(fast):
+    """2 s of the scenario against the firmware built for its rate, in lockstep: it stays
+    up and the bits equal a SIL run's. The lockstep bench waits for every answer, so a
+    control step longer than the period shows only as the firmware's STEP_OVERRUN in
+    STATUS."""
     if shutil.which("avr-gcc") is None:
         pytest.skip("avr-gcc not installed")
     from hil_bench.api import run_config
@@ -122,14 +144,15 @@ def test_fast_500_in_lockstep_on_the_virtual_mcu_equals_sil(fast):
     hil = run_config(cfg, target="vmcu", pacing="lockstep", rerun=False)
     sil = run_config(cfg)
     s = hil.summary
-    assert s["completed"] and not s["fell"] and s["steps"] == 1000
-    assert s["deadline_misses"] == 0 and s["rate_hz"] == 500.0
+    rate = FAST[fast.name]
+    assert s["completed"] and not s["fell"] and s["steps"] == 2 * rate
+    assert s["deadline_misses"] == 0 and s["rate_hz"] == rate
     for col in ("pitch", "duty_l", "duty_r", "tau_cmd"):
         assert np.array_equal(hil.arrays[col], sil.arrays[col]), col
-    overran = s["fw_cycles"]["max"] > 16_000_000 / 500
+    overran = s["fw_cycles"]["max"] > 16_000_000 / rate
     assert (s["mcu_status"]["error"] == ErrorCode.STEP_OVERRUN) == overran, s["mcu_status"]
     built = Path(s["firmware"]["elf"]).parent / "target_gen.h"  # the ELF that ran
-    assert "#define HIL_PERIOD_CYCLES 32000ul" in built.read_text()
+    assert period_cycles(rate) in built.read_text()
 
 
 def test_a_step_too_long_for_the_period_in_real_time_says_so(tmp_path, run_cli):
