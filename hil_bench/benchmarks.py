@@ -251,6 +251,7 @@ def _timing(s: dict[str, Any]) -> dict[str, Any]:
     keys = ("deadline_misses", "steps", "fell", "rtt_ms", "rtt_limit_ms", "lateness_us",
             "logging_share", "cpu_s", "wall_s", "fw_cycles", "completed", "error",
             "skipped_periods", "host_stages_us",  # the bench's own time, by stage
+            "late_replies",  # whose lateness each miss was (docs/bench.md)
             "vmcu")  # its exit report: how often it fell behind real time
     return {**{k: s.get(k) for k in keys}, "f_cpu": (s.get("firmware") or {}).get("f_cpu")}
 
@@ -273,18 +274,27 @@ FAST_BAUD = 2_000_000  # exact at 16 MHz with U2X (UBRR 0): half of 1 Mbaud's wi
 class RateFirmware:
     """A firmware of the rate sweep: one of our controllers (``mode``) built for each rate,
     or the light example firmware (``mode`` None: firmware/examples/pd_fw.c, a float PD
-    whose step is ~0.7 ms), at ``baud``."""
+    whose step is ~0.7 ms), at ``baud``. With a ``scenario`` (one written for its rate, its
+    gains designed for it: fast-500, fast-1000) it runs that scenario at its own rate only,
+    its controller built for that rate and ``baud``."""
 
     mode: str | None
     baud: int
     label: str
+    scenario: str | None = None
 
 
-# The firmwares of the rate sweep: the paper's controller; the same firmware built with
-# controller "none" (duty 0), whose step is all the core then does: the bench's own
-# ceiling, at 1 and 2 Mbaud; and a light firmware of its own, as users' balancing loops are.
+# The firmwares of the rate sweep: the paper's controller; the same at 500 Hz and 1 kHz
+# with the gains of those rates (fast-500 at 1 Mbaud, fast-1000 at 2 Mbaud: issue 23's
+# goals); the same firmware built with controller "none" (duty 0), whose step is all the
+# core then does: the bench's own ceiling, at 1 and 2 Mbaud; and a light firmware of its
+# own, as users' balancing loops are.
 RATE_FIRMWARES = {
     "mpc+tdc": RateFirmware("mpc+tdc", RATE_BAUD, "the paper's controller (paper-delay2)"),
+    "fast-500": RateFirmware("mpc+tdc", RATE_BAUD, "the paper's controller (fast-500)",
+                             "fast-500"),
+    "fast-1000": RateFirmware("mpc+tdc", FAST_BAUD, "the paper's controller (fast-1000)",
+                              "fast-1000"),
     "none": RateFirmware("none", RATE_BAUD, "controller none (paper-delay2, --controller none)"),
     "none-2M": RateFirmware("none", FAST_BAUD, "controller none at 2 Mbaud"),
     "pd": RateFirmware(None, RATE_BAUD, "light firmware (firmware/examples/pd_fw.c)"),
@@ -339,13 +349,27 @@ def rate_sweep(run: RunConfig, duration: float, rates: tuple[float, ...] = RATES
     return out
 
 
+def _firmware_sweep(fw: RateFirmware, duration: float, rates: tuple[float, ...],
+                    more: tuple[float, ...], tmp: Path) -> dict[str, Any]:
+    """``rate_sweep`` of one of RATE_FIRMWARES: paper-delay2 at ``rates`` (then ``more``),
+    or its scenario at the one rate it is written for."""
+    if fw.scenario is not None:
+        run = load_run(fw.scenario, controller=fw.mode)
+        return rate_sweep(run, duration, (run.vehicle.sampling.rate_hz,), (), fw.baud)
+    elf_for = None
+    if fw.mode is None:
+        elf_for = functools.partial(pd_example.build, tmp, fw.baud)
+    return rate_sweep(load_run("paper-delay2", controller=fw.mode or "none"), duration,
+                      rates, more, fw.baud, elf_for)
+
+
 def bench_rates(duration: float = 60.0, rates: tuple[float, ...] = RATES,
                 more: tuple[float, ...] = CEILING_RATES) -> dict[str, Any]:
     """The rate sweep (``rate_sweep``) for each of RATE_FIRMWARES: deadline misses, round
-    trip against its floor, lateness and the bench's time by stage, at each rate; the
-    highest rate without a miss. With controller none the vehicle falls (at about 1.3 s):
-    the plant then lies still and the run goes on to its end, the bench's work per step
-    unchanged (docs/bench.md)."""
+    trip against its floor, lateness and the bench's time by stage, at each rate (a fast
+    scenario's: at its own); the highest rate without a miss. With controller none the
+    vehicle falls (at about 1.3 s): the plant then lies still and the run goes on to its
+    end, the bench's work per step unchanged (docs/bench.md)."""
     from hil_bench.runner import stop
 
     out: dict[str, Any] = {"duration_s": duration, "firmwares": {}}
@@ -353,12 +377,8 @@ def bench_rates(duration: float = 60.0, rates: tuple[float, ...] = RATES,
         for key, fw in RATE_FIRMWARES.items():
             if stop.requested():
                 break
-            elf_for = None
-            if fw.mode is None:
-                elf_for = functools.partial(pd_example.build, Path(tmp), fw.baud)
-            sweep = rate_sweep(load_run("paper-delay2", controller=fw.mode or "none"),
-                               duration, rates, more, fw.baud, elf_for)
-            out["firmwares"][key] = {"label": fw.label, "baud": fw.baud, **sweep}
+            out["firmwares"][key] = {"label": fw.label, "baud": fw.baud,
+                                     **_firmware_sweep(fw, duration, rates, more, Path(tmp))}
     return out
 
 

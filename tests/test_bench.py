@@ -251,23 +251,29 @@ def test_at_rate_scales_the_plant_step():
 
 def test_bench_rates_runs_every_firmware_and_a_fall_does_not_end_a_run(tmp_path, run_cli):
     """The bench entry with tiny runs (no timing asserted: speed targets are the
-    benchmarks'): each firmware at its baud at 100 and 200 Hz against the virtual MCU, the
-    bench's stages timed; controller none falls at about 1.3 s and its run still goes on
-    to the end."""
+    benchmarks'): each firmware at its baud at 100 and 200 Hz against the virtual MCU (the
+    fast scenarios at their own rate), the bench's stages timed; controller none falls at
+    about 1.3 s and its run still goes on to the end."""
     res = run_cli("bench", "--only", "rates", "--quick", "--rate-seconds", "1.6", "--out",
                   str(tmp_path), timeout=600)
     assert res.returncode == 0, res.stderr
     data = json.loads((tmp_path / "bench.json").read_text())["rates"]
-    assert set(data["firmwares"]) == {"mpc+tdc", "none", "none-2M", "pd"}
     assert {k: fw["baud"] for k, fw in data["firmwares"].items()} == {
-        "mpc+tdc": 1_000_000, "none": 1_000_000, "none-2M": 2_000_000, "pd": 1_000_000}
+        "mpc+tdc": 1_000_000, "fast-500": 1_000_000, "fast-1000": 2_000_000,
+        "none": 1_000_000, "none-2M": 2_000_000, "pd": 1_000_000}
+    own = {"fast-500": (("500", 800),), "fast-1000": (("1000", 1600),)}
     for mode, fw in data["firmwares"].items():
         wire_ms = 0.55 * 1_000_000 / fw["baud"]
-        for rate, steps in (("100", 160), ("200", 320)):
+        rates = own.get(mode, (("100", 160), ("200", 320)))
+        assert list(fw["by_rate"]) == [r for r, _ in rates], (mode, fw["by_rate"])
+        for rate, steps in rates:
             v = fw["by_rate"][rate]
             assert v["completed"] and v["steps"] == steps, (mode, rate, v)
-            assert isinstance(v["deadline_misses"], int) and v["rtt_limit_ms"] > wire_ms
-            assert v["fw_cycles"]["p50"] > 0
+            assert isinstance(v["deadline_misses"], int)
+            # today's fast steps do not fit their period: they may answer nothing in time,
+            # and then there is no step measured to add to the floor
+            if mode not in own or v["deadline_misses"] < v["steps"]:
+                assert v["rtt_limit_ms"] > wire_ms and v["fw_cycles"]["p50"] > 0
             assert set(v["host_stages_us"]) == set(STAGES), v["host_stages_us"]
     assert data["firmwares"]["none"]["by_rate"]["100"]["fell"]
     assert not data["firmwares"]["mpc+tdc"]["by_rate"]["100"]["fell"]
@@ -275,6 +281,8 @@ def test_bench_rates_runs_every_firmware_and_a_fall_does_not_end_a_run(tmp_path,
     assert "Rate sweep: real time against the virtual MCU, 1.6 s a rate" in table
     assert "| controller none (paper-delay2, --controller none) | 1,000,000 | 200 |" in table
     assert "| controller none at 2 Mbaud | 2,000,000 | 200 |" in table
+    assert "| the paper's controller (fast-500) | 1,000,000 | 500 |" in table
+    assert "| the paper's controller (fast-1000) | 2,000,000 | 1000 |" in table
     assert "The bench's time per step by stage" in table
     bad = run_cli("bench", "--only", "rates", "--rate-seconds", "0", "--out",
                   str(tmp_path / "x"))

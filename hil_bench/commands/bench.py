@@ -118,7 +118,17 @@ def table(r: dict[str, Any]) -> str:
     return "\n".join(lines) + "\n"
 
 
-CEILING_TARGETS = {"mpc+tdc": ">= 200", "none-2M": ">= 1,000", "pd": ">= 500"}
+CEILING_TARGETS = {"mpc+tdc": ">= 200", "fast-500": ">= 500", "fast-1000": ">= 1,000",
+                   "none-2M": ">= 1,000", "pd": ">= 500"}
+
+
+def _step_floor(v: dict[str, Any]) -> tuple[float | None, float | None]:
+    """A rate's median control step [ms] and its round trip's floor [ms]; None for both when
+    no answer came in time: no step was measured, and the floor would be the wire alone."""
+    cycles = v["fw_cycles"]["p50"]
+    if not (cycles and v.get("f_cpu")):
+        return None, None
+    return 1e3 * cycles / v["f_cpu"], v["rtt_limit_ms"]
 
 
 def _rate_cell(v: dict[str, Any]) -> str:
@@ -129,9 +139,9 @@ def _rate_cell(v: dict[str, Any]) -> str:
     if v.get("steps") is None:
         return f"failed: {v.get('error')}"
     rtt = v["rtt_ms"]
-    got = (f"{v['deadline_misses']} misses of {v['steps']:,}, RTT p50 / p99 "
+    got = (f"{v['deadline_misses']:,} misses of {v['steps']:,}, RTT p50 / p99 "
            f"{_f(rtt['p50'], '.2f')} / {_f(rtt['p99'], '.2f')} ms (floor "
-           f"{_f(v['rtt_limit_ms'], '.2f')})")
+           f"{_f(_step_floor(v)[1], '.2f')})")
     return got if v.get("completed") else f"{got}; stopped: {v.get('error')}"
 
 
@@ -168,15 +178,18 @@ def rate_table(rates: dict[str, Any]) -> str:
             if v.get("steps") is None:
                 lines.append(f"{head}| {rate} | {_rate_cell(v)} | | | | |")
                 continue
-            rtt, late, cyc = v["rtt_ms"], v["lateness_us"], v["fw_cycles"]
-            step = 1e3 * cyc["p50"] / v["f_cpu"] if v.get("f_cpu") else None
-            misses = f"{v['deadline_misses']} of {v['steps']:,}"
+            rtt, late = v["rtt_ms"], v["lateness_us"]
+            step, floor = _step_floor(v)
+            misses = f"{v['deadline_misses']:,} of {v['steps']:,}"
             if v.get("skipped_periods"):
                 misses += f" ({v['skipped_periods']} skipped)"
+            causes = [f"{n} {c}" for n, c in (v.get("late_replies") or {}).items() if c]
+            if v["deadline_misses"] and causes:
+                misses += f" (late: {', '.join(causes)})"
             if not v.get("completed"):
                 misses += f" (stopped: {v.get('error')})"
             lines.append(f"{head}| {rate} | {misses} | {_f(rtt['p50'], '.2f')} / "
-                         f"{_f(rtt['p99'], '.2f')} | {_f(v['rtt_limit_ms'], '.2f')} | "
+                         f"{_f(rtt['p99'], '.2f')} | {_f(floor, '.2f')} | "
                          f"{_f(late['p99'])} | {_f(step, '.2f')} |")
             st = v.get("host_stages_us") or {}
             cells = [f"{_f(st[n]['p50'], '.1f')} / {_f(st[n]['p99'], '.1f')}" if n in st
