@@ -3,7 +3,6 @@ its formats at their range limits (docs/firmware.md, "Fixed point")."""
 
 from __future__ import annotations
 
-import dataclasses
 import os
 import subprocess
 import sys
@@ -118,14 +117,15 @@ def test_every_input_at_its_range_limits_stays_in_range(root):
 
 
 def test_the_duty_saturates_instead_of_wrapping():
-    """A demand far beyond the battery gives the full duty and the SATURATED flag."""
-    run = load_run("paper-delay2", controller="mpc+tdc")
-    p = params_for_run(dataclasses.replace(run))
-    core = Core(p)
+    """A demand far beyond what the motors give (tilted 7 deg and falling at 1.5 rad/s)
+    gives the current limit, a duty within full scale and the SATURATED flag."""
     from hil_bench.plant.sensors import SensorFrame
 
-    for k in range(10):  # a fast tilt: the controller asks for the current limit
-        out = core.step(SensorFrame(gyro=-9000, acc_x=1500, acc_z=8000, enc_l=0, enc_r=0))
-    assert abs(out.duty[0]) <= 32767
-    assert out.flags & 0x02
+    p = params_for_run(load_run("paper-delay2", controller="mpc+tdc"))
+    core = Core(p)
+    for _ in range(3):
+        out = core.step(SensorFrame(gyro=-5600, acc_x=1000, acc_z=8130, enc_l=0, enc_r=0))
+        assert out.flags & 0x01, out.flags  # still balancing
+    assert abs(out.duty[0]) <= 32767 and out.flags & 0x02
+    assert abs(out.i_cmd) == pytest.approx(p.i_max)
     assert np.isfinite(out.v_cmd)

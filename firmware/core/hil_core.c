@@ -234,6 +234,7 @@ void hil_fxk_init(hil_fxk_t *q, const hil_params_t *p)
 	q->gyro = q_of(k.gyro_scale, 32);          /* x (gyro << 8) >> 16 -> QW */
 	q->acc = q_of(k.acc_scale, 28);            /* x (acc << 8) >> 16 -> QACC */
 	q->enc = q_of(k.enc_scale, 28);            /* x (counts << 12) >> 16 -> QW */
+	q->d_max = q_of(100.0f / k.enc_scale, 0);  /* counts a period: 100 rad/s */
 	q->inv_T = q_of(k.inv_T, 12);              /* QW -> QACC */
 	q->dr_max = q_of(ldexpf(1.0f, 30) / (float)q->inv_T, 16); /* keeps x inv_T < 2^30 */
 	q->r = q_of(p->r, QN);
@@ -288,7 +289,8 @@ void hil_fxk_init(hil_fxk_t *q, const hil_params_t *p)
 	q->duty_per_v = q_of((float)HIL_DUTY_FULL_SCALE * k.inv_v_bat, 16); /* QU -> Q8 duty */
 	q->v_per_duty = q_of(k.v_scale, 32); /* (duty << 16) -> QU */
 	q->i_max = q_of(p->i_max, QI);
-	q->sq_max = q_of(4.0f * p->i_max * p->i_max, 16); /* twice the limit's current, squared */
+	q->tau_sat = q_of(4.0f * k.K2 * p->i_max * p->i_max, QTQ); /* twice the limit's current */
+	q->u_max = q_of(2.0f * p->v_bat, QU);
 	q->e_rl = q_of(k.e_rl, QE);
 	q->g_rl = q_of(k.g_rl, QE);
 }
@@ -376,9 +378,7 @@ static int32_t current_for_torque(const hil_ctrl_t *c, int32_t tau)
 	if (c->p->motor_type == HIL_MOTOR_SERIES) {
 		/* eq. 28: tau_w = K i^2, sign by field reversal; beyond 4 i_max^2 the current is
 		 * clipped anyway, and the square stays in its format */
-		int32_t sq = FMUL(hil_abs32(tau), QTQ, k->inv_2K, QN, 16);
-		if (sq > k->sq_max || sq < 0)
-			sq = k->sq_max;
+		const int32_t sq = FMUL(hil_min32(hil_abs32(tau), k->tau_sat), QTQ, k->inv_2K, QN, 16);
 		const int32_t i = sqrt_q(sq, 16);
 		return tau < 0 ? -i : i;
 	}
@@ -492,9 +492,9 @@ static void estimate(hil_ctrl_t *c, const hil_sensor_t *s, int32_t rate, int32_t
 	} else {
 		const int32_t mean_rate = (rate + c->prev_rate) / 2;
 		const int32_t d_sum = (int32_t)(enc_sum - c->prev_enc_sum);
-		/* Encoders see the wheel relative to the body: wheel rate = relative + pitch rate.
-		 * A sum beyond 2^19 counts a period is not a wheel (it would be 100 rev/period). */
-		c->w_meas = FMUL(hil_clamp32(d_sum, -ONE(19), ONE(19)) * 4096, 12, k->enc, 28, QW);
+		/* Encoders see the wheel relative to the body: wheel rate = relative + pitch rate,
+		 * within +-100 rad/s (20 m/s on a 0.2 m wheel), which QW holds. */
+		c->w_meas = FMUL(hil_clamp32(d_sum, -k->d_max, k->d_max) * 4096, 12, k->enc, 28, QW);
 		const int32_t wheel_rate = c->w_meas + mean_rate;
 		c->axle_prev = c->axle;
 		c->axle = FMUL(k->r, QN, wheel_rate, QW, QW);
@@ -564,15 +564,23 @@ static void motor_coef(const hil_ctrl_t *c, int32_t w, motor_coef_t *m)
  * (x = a T / L) and the rest from zero on the other; else f where the first branch's
  * solution, read linearly between its ends, meets zero and the rest as a share of the
  * period's coefficient, for the prediction over the committed voltages (the cycles). */
+/* e i0 + g u in Q8 [A]: in the generator branch e reaches 1808 and g thousands of A/V, so
+ * the products take a coarser format (4 mA) than QI, with i0 within the current limit and
+ * u within twice the battery's voltage (the H-bridge gives at most v_bat). */
+static int32_t branch_q8(const motor_coef_t *m, uint8_t b, int32_t i0, int32_t u, const hil_fxk_t *k)
+{
+	return FMUL(m->e[b], QE, hil_clamp32(i0, -k->i_max, k->i_max), QI, 8) +
+	       FMUL(m->g[b], QE, hil_clamp32(u, -k->u_max, k->u_max), QU, 8);
+}
+
 static int32_t motor_propagate(const hil_ctrl_t *c, const motor_coef_t *m, int32_t i0, int32_t v,
                                uint8_t exact)
 {
 	const hil_fxk_t *k = &c->k;
-	const int32_t u = v - m->u_pm;
+	const int32_t u = hil_clamp32(v - m->u_pm, -k->u_max, k->u_max);
+	const int32_t lim = k->i_max / 256; /* Q8 */
 	const uint8_t b = i0 > 0 ? 0u : (i0 < 0 ? 1u : (u >= 0 ? 0u : 1u));
-	/* e i0 up to 1808 times the current limit: the high product, then clipped */
-	int32_t i1 = FMULH(m->e[b], QE, hil_clamp32(i0, -k->i_max, k->i_max), QI, QI) +
-	             FMUL(m->g[b], QE, u, QU, QI);
+	int32_t i1 = hil_clamp32(branch_q8(m, b, i0, u, k), -lim, lim) * 256;
 	if (c->p->motor_type == HIL_MOTOR_SERIES && (b == 0u ? i1 < 0 : i1 > 0)) {
 		if (exact) {
 			const int32_t x = FMUL(m->a[b], QN, k->T_L, 24, QTR);
@@ -587,11 +595,12 @@ static int32_t motor_propagate(const hil_ctrl_t *c, const motor_coef_t *m, int32
 			f = hil_clamp32(f, 0, ONE(QTR));
 			const int32_t rest = ONE(QTR) - f;
 			const int32_t x2 = FMUL(FMUL(m->a[1u - b], QN, k->T_L, 24, QTR), QTR, rest, QTR, QTR);
-			i1 = FMUL(FMUL(uTL, QI, rest, QTR, QI), QI, phi_q(x2, exp_neg_q(x2)), QE, QI);
-		} else {
-			i1 = FMUL(FMUL(m->g[1u - b], QE, u, QU, QI), QI,
-			          ONE(QTR) - div_q(i0, i0 - i1, QTR), QTR, QI);
+			i1 = FMUL(FMUL(uTL, QI, rest, QTR, QI), QI, phi_q(x2, exp_neg_q(x2)), QE, 8);
+		} else { /* Q8 as in branch_q8 */
+			i1 = FMUL(FMUL(m->g[1u - b], QE, u, QU, 8), 8, ONE(QTR) - div_q(i0, i0 - i1, QTR),
+			          QTR, 8);
 		}
+		i1 = hil_clamp32(i1, -lim, lim) * 256;
 	}
 	return hil_clamp32(i1, -k->i_max, k->i_max);
 }
@@ -625,10 +634,11 @@ static int32_t observer_correct(const hil_ctrl_t *c, int32_t i_last, int32_t rat
 
 /* The voltage that takes the current from i0 to i1 over a period: the branch's solution
  * inverted, in i0's branch when the current has to cross zero (which drives it across). */
-static int32_t motor_voltage(const motor_coef_t *m, int32_t i0, int32_t i1)
+static int32_t motor_voltage(const motor_coef_t *m, int32_t i0, int32_t i1, const hil_fxk_t *k)
 {
 	const uint8_t b = i0 > 0 ? 0u : (i0 < 0 ? 1u : (i1 >= 0 ? 0u : 1u));
-	return div_q(i1 - FMULH(m->e[b], QE, i0, QI, QI), m->g[b], QU + QE - QI) + m->u_pm;
+	const int32_t rest = i1 / 256 - branch_q8(m, b, i0, 0, k); /* Q8 */
+	return hil_clamp32(div_q(rest, m->g[b], QU + QE - 8), -k->u_max, k->u_max) + m->u_pm;
 }
 
 /* The current the new command starts from and the voltage that takes it to i_cmd: the
@@ -643,7 +653,7 @@ static int32_t lower_voltage(hil_ctrl_t *c, const motor_coef_t *mc, uint8_t obse
 		int32_t i_start = c->i_obs;
 		for (j = 0; j <= c->p->tdc_delay; j++)
 			i_start = motor_propagate(c, mc, i_start, v_hist_at(c, c->p->tdc_delay - j), 0u);
-		return motor_voltage(mc, i_start, i_cmd);
+		return motor_voltage(mc, i_start, i_cmd, k);
 	}
 	int32_t v = FMUL(k->L_T, QN, i_cmd - c->i_prev, QI, QU) + FMUL(k->R, QN, i_cmd, QI, QU);
 	if (c->p->motor_type == HIL_MOTOR_SERIES)

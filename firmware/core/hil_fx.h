@@ -16,35 +16,26 @@
 
 #ifndef HIL_MUL16
 #ifdef HIL_FX_CHECK
-/* The sanitizer build (tests): a product outside int32 stops the process, which names it. */
+/* The sanitizer build (tests): a product outside int32 stops the process, naming the line. */
 #include <stdio.h>
 #include <stdlib.h>
-static inline int32_t hil_fx_fit(int64_t v, const char *where)
+static inline int32_t hil_fx_fit(int64_t v, int line)
 {
 	if (v != (int32_t)v) {
-		fprintf(stderr, "hil_fx: product out of int32 range in %s: %lld\n", where, (long long)v);
+		fprintf(stderr, "hil_fx: product out of int32 range at line %d: %lld\n", line,
+		        (long long)v);
 		abort();
 	}
 	return (int32_t)v;
 }
+#define HIL_MUL16(a, b) hil_fx_fit(((int64_t)(a) * (b)) >> 16, __LINE__)
+#define HIL_MUL24(a, b) hil_fx_fit(((int64_t)(a) * (b)) >> 24, __LINE__)
+#define HIL_MUL32(a, b) hil_fx_fit(((int64_t)(a) * (b)) >> 32, __LINE__)
 #else
-#define hil_fx_fit(v, where) ((int32_t)(v))
+#define HIL_MUL16(a, b) ((int32_t)(((int64_t)(a) * (b)) >> 16))
+#define HIL_MUL24(a, b) ((int32_t)(((int64_t)(a) * (b)) >> 24))
+#define HIL_MUL32(a, b) ((int32_t)(((int64_t)(a) * (b)) >> 32))
 #endif
-static inline int32_t hil_mul16(int32_t a, int32_t b)
-{
-	return hil_fx_fit(((int64_t)a * b) >> 16, "mul16");
-}
-static inline int32_t hil_mul24(int32_t a, int32_t b)
-{
-	return hil_fx_fit(((int64_t)a * b) >> 24, "mul24");
-}
-static inline int32_t hil_mul32(int32_t a, int32_t b)
-{
-	return hil_fx_fit(((int64_t)a * b) >> 32, "mul32");
-}
-#define HIL_MUL16 hil_mul16
-#define HIL_MUL24 hil_mul24
-#define HIL_MUL32 hil_mul32
 #endif
 
 /* a b / 2^s for a constant s: the routine with the largest shift <= s, then the rest
@@ -70,6 +61,11 @@ static inline int32_t hil_mul32(int32_t a, int32_t b)
 static inline int32_t hil_clamp32(int32_t v, int32_t lo, int32_t hi)
 {
 	return v < lo ? lo : (v > hi ? hi : v);
+}
+
+static inline int32_t hil_min32(int32_t a, int32_t b)
+{
+	return a < b ? a : b;
 }
 
 static inline int32_t hil_abs32(int32_t v)
