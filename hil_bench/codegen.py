@@ -50,7 +50,7 @@ def params_header(params: Params, source: str) -> str:
     for name, ctype in Params._fields_:
         lines.append(f"    .{name} = {c_value(getattr(params, name), ctype)},")
     values = fixed_constants(params)
-    lines += ["};", "/* hil_fxk_init(HIL_PARAMS) by the host library; in flash, main.c copies it */",
+    lines += ["};", "/* hil_fxk_init(HIL_PARAMS) by the host library; main.c copies it */",
               f"static const int32_t HIL_FXK[{len(values)}] PROGMEM = {{"]
     lines += ["    " + ", ".join(str(v) for v in values[i:i + 8]) + ","
               for i in range(0, len(values), 8)]
