@@ -156,9 +156,9 @@ def test_fast_in_lockstep_on_the_virtual_mcu_equals_sil(fast):
 
 
 def test_a_step_too_long_for_the_period_in_real_time_says_so(tmp_path, run_cli):
-    """fast-500 in real time: the paper's step (1.5 ms) and the frames do not fit 2 ms, so
-    every answer comes late; after 2 s the run ends (exit 1) saying that, not that the link
-    is dead."""
+    """fast-500 in real time at the default 500,000 baud: the paper's step (1.2 ms in fixed
+    point) and the frames (1.1 ms) do not fit 2 ms, so every answer comes late; after 2 s the
+    run ends (exit 1) saying that, not that the link is dead."""
     if shutil.which("avr-gcc") is None:
         pytest.skip("avr-gcc not installed")
     r = run_cli("run", "--scenario", "fast-500", "--duration", "3", "--quiet",
