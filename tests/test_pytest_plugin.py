@@ -79,8 +79,9 @@ def test_a_failing_expectation_shows_plain_numbers_and_no_bench_frames(tmp_path,
     out = res.stdout
     assert res.returncode == 1 and "2 failed" in out, out
     assert "np.float64" not in out, out
-    assert "'measured': 0.83" in out and "assert 0.83 < 0.01" in out, out
-    assert "FAIL recovered_within_s = 0.83 (want <= 0.01)" in out, out
+    # the run's recovery time (1.26 s since the step went to fixed point), plainly printed
+    assert "'measured': 1.26" in out and "assert 1.26 < 0.01" in out, out
+    assert "FAIL recovered_within_s = 1.26 (want <= 0.01)" in out, out
     # assert_ok's frame is hidden: the traceback ends at the test's own line
     assert "hil_bench/api.py" not in out and "def assert_ok" not in out, out
 

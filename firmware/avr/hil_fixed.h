@@ -92,6 +92,10 @@ int32_t hil_mul32_avr(int32_t a, int32_t b);
 #define HIL_MUL16 hil_mul16_avr
 #define HIL_MUL24 hil_mul24_avr
 #define HIL_MUL32 hil_mul32_avr
+uint16_t hil_udiv31_16_avr(uint32_t n, uint16_t d);
+#define HIL_UDIV31_16 hil_udiv31_16_avr
+uint16_t hil_isqrt32_avr(uint32_t x);
+#define HIL_ISQRT32 hil_isqrt32_avr
 
 #endif /* __ASSEMBLER__ */
 #endif /* HIL_FIXED_H */

@@ -143,3 +143,87 @@ hil_mul32_avr:
 	mov A3, P7
 	DONE
 	.size hil_mul32_avr, . - hil_mul32_avr
+
+/*
+ * uint16_t hil_udiv31_16_avr(uint32_t n, uint16_t d) = n / d for n >> 16 < d (the quotient
+ * fits 16 bits; core/hil_core.c's div_q normalises to n < 2^31, d in [2^15, 2^16)): a
+ * restoring division of 16 steps, ~180 cycles against ~600 for avr-gcc's 32-bit one. The
+ * remainder R is n's high half, n's low half L shifts into it a bit a step and takes the
+ * quotient's bits from the right; a bit shifted out of R (R >= 2^16 > d) always subtracts.
+ * n in r25:r22, d in r21:r20, the quotient in r25:r24.
+ */
+	.section .text.hil_udiv31_16_avr, "ax", @progbits
+	.global hil_udiv31_16_avr
+	.type hil_udiv31_16_avr, @function
+hil_udiv31_16_avr:
+	ldi r18, 16
+1:	lsl r22
+	rol r23
+	rol r24
+	rol r25
+	brcs 2f
+	cp r24, r20
+	cpc r25, r21
+	brlo 3f
+2:	sub r24, r20
+	sbc r25, r21
+	inc r22
+3:	dec r18
+	brne 1b
+	movw r24, r22
+	ret
+	.size hil_udiv31_16_avr, . - hil_udiv31_16_avr
+
+/*
+ * uint16_t hil_isqrt32_avr(uint32_t x) = floor(sqrt(x)): the digit-by-digit square root,
+ * two bits of x a step into the remainder (24 bits: < 2^19), ~470 cycles against ~900 for
+ * the C loop. x in r25:r22, the root in r25:r24.
+ */
+	.section .text.hil_isqrt32_avr, "ax", @progbits
+	.global hil_isqrt32_avr
+	.type hil_isqrt32_avr, @function
+hil_isqrt32_avr:
+	clr r18 /* remainder r20:r19:r18 */
+	clr r19
+	clr r20
+	clr r26 /* root r27:r26 */
+	clr r27
+	ldi r21, 16
+1:	lsl r22
+	rol r23
+	rol r24
+	rol r25
+	rol r18
+	rol r19
+	rol r20
+	lsl r22
+	rol r23
+	rol r24
+	rol r25
+	rol r18
+	rol r19
+	rol r20
+	movw r30, r26 /* trial = 4 root + 1 in r0:r31:r30 */
+	clr r0
+	lsl r30
+	rol r31
+	rol r0
+	lsl r30
+	rol r31
+	rol r0
+	ori r30, 1
+	lsl r26
+	rol r27
+	cp r18, r30
+	cpc r19, r31
+	cpc r20, r0
+	brlo 2f
+	sub r18, r30
+	sbc r19, r31
+	sbc r20, r0
+	ori r26, 1
+2:	dec r21
+	brne 1b
+	movw r24, r26
+	ret
+	.size hil_isqrt32_avr, . - hil_isqrt32_avr

@@ -43,7 +43,7 @@ typedef char hil_params_has_no_padding
 #define QU   HIL_Q_VOLTAGE /* voltage [V] */
 #define QTR  24            /* sine, cosine, tangents of small angles */
 #define QN   24            /* masses divided by S, lengths, gains, weights */
-#define QF   20            /* forces divided by S [1/s^2 m or 1/s^2] */
+#define QF   24            /* forces divided by S [1/s^2 m or 1/s^2] */
 #define QE   20            /* the observer's decay e and gain g [A/V] */
 #define ONE(q) ((int32_t)1 << (q))
 
@@ -59,7 +59,7 @@ static int32_t q_of(float v, int q)
 }
 
 /* num / den in format q, num and den in one format: both normalised (num to 31 bits, den
- * to 16), one 32-bit division, the quotient (15-16 significant bits, relative error
+ * to 16), one 32 / 16-bit division (HIL_UDIV31_16), the quotient (15-16 significant bits, relative error
  * < 3.1e-5: enough for every ratio the step takes, whose models are coarser) shifted to q;
  * saturated where it does not fit, and den = 0 gives the saturated sign of num. */
 static int32_t div_q(int32_t num, int32_t den, uint8_t q)
@@ -92,7 +92,7 @@ static int32_t div_q(int32_t num, int32_t den, uint8_t q)
 		d <<= 1;
 		e++;
 	}
-	uint32_t r = n / d; /* in [2^14, 2^16) */
+	uint32_t r = HIL_UDIV31_16(n, (uint16_t)d); /* in [2^14, 2^16) */
 	if (e > 0) {
 		if (e > 15 || r >= (1ul << (31 - e)))
 			return neg ? INT32_MIN : INT32_MAX;
@@ -103,7 +103,10 @@ static int32_t div_q(int32_t num, int32_t den, uint8_t q)
 	return neg ? -(int32_t)r : (int32_t)r;
 }
 
-/* floor(sqrt(x)). */
+/* floor(sqrt(x)) (the AVR build's is avr/hil_mul.S: the same digit-by-digit root). */
+#ifdef HIL_ISQRT32
+#define isqrt32 HIL_ISQRT32
+#else
 static uint16_t isqrt32(uint32_t x)
 {
 	uint32_t res = 0, bit = 1ul << 30;
@@ -120,6 +123,7 @@ static uint16_t isqrt32(uint32_t x)
 	}
 	return (uint16_t)res;
 }
+#endif
 
 /* sqrt(x) of x in format q (even) in format q, x >= 0: x shifted up by an even count
  * first, so small values keep their bits. */
@@ -241,7 +245,7 @@ void hil_fxk_init(hil_fxk_t *q, const hil_params_t *p)
 	q->inv_r = q_of(k.inv_r, QN);
 	q->h = q_of(p->acc_height, QN);
 	q->h_sq = q_of(p->acc_height, 20); /* with a Q16 rate^2 */
-	q->comp_b = q_of(k.comp_b, 32);    /* QF innovation -> QA */
+	q->comp_b = q_of(k.comp_b, 32);    /* Q20 innovation -> QA */
 	q->comp_aT = q_of(k.comp_aT, 36);  /* QW -> QA */
 	q->T = q_of(p->T, 36);
 	q->half_T = q_of(0.5f * p->T, 28); /* QW -> QACC-format tangent */
@@ -255,7 +259,6 @@ void hil_fxk_init(hil_fxk_t *q, const hil_params_t *p)
 	q->gate = q_of(p->est_gate, 20);
 	q->tilt_gain = q_of(k.tilt_gain, QN);
 	q->m11 = q_of(k.m11 * inv_S, QN);
-	q->m22 = q_of(k.m22 * inv_S, QN);
 	q->m22_r = q_of(k.m22_r * inv_S, QN);
 	q->ml = q_of(k.ml * inv_S, QN);
 	q->ml_r = q_of(k.ml * k.inv_r * inv_S, QN);
@@ -351,7 +354,7 @@ void hil_ctrl_reset(hil_ctrl_t *c)
  * the mass matrix and forces divided by S, so that they are of order one. */
 typedef struct {
 	int32_t fx, f; /* QACC */
-	int32_t bx, b; /* Q24 per N m */
+	int32_t bx, b; /* per N m, Q20 */
 } model_t;
 
 static void model_at(const hil_fxk_t *k, int32_t speed, int32_t rate, int32_t rate2, int32_t sn,
@@ -364,11 +367,13 @@ static void model_at(const hil_fxk_t *k, int32_t speed, int32_t rate, int32_t ra
 	const int32_t q1 = FMUL(FMUL(k->ml, QN, sn, QTR, QN), QN, rate2, 16, QF) -
 	                   FMUL(k->b_m_r, QN, w_rel, QW, QF) - FMUL(k->b_w_r2, QN, speed, QW, QF);
 	const int32_t q2 = FMUL(k->mgl, QN, sn, QTR, QF) + FMUL(k->b_m, QN, w_rel, QW, QF);
-	m->fx = FMUL(FMUL(k->m22, QN, q1, QF, QF) - FMUL(m12, QN, q2, QF, QF), QF, inv_det, QN, QACC);
-	m->f = FMUL(FMUL(k->m11, QN, q2, QF, QF) - FMUL(m12, QN, q1, QF, QF), QF, inv_det, QN, QACC);
-	m->bx = FMUL(FMUL(k->m22_r + m12, QN, inv_det, QN, QN), QN, k->inv_S, 28, 24);
-	m->b = -FMUL(FMUL(FMUL(k->ml_r, QN, cs, QTR, QN) + k->m11, QN, inv_det, QN, QN), QN,
-	             k->inv_S, 28, 24);
+	/* the forces over det first; m22 / S = 1 */
+	const int32_t p1 = FMUL(q1, QF, inv_det, QN, QACC), p2 = FMUL(q2, QF, inv_det, QN, QACC);
+	const int32_t ids = FMUL(inv_det, QN, k->inv_S, 28, 24); /* 1 / (det S) per N m */
+	m->fx = p1 - FMUL(m12, QN, p2, QACC, QACC);
+	m->f = FMUL(k->m11, QN, p2, QACC, QACC) - FMUL(m12, QN, p1, QACC, QACC);
+	m->bx = FMUL(k->m22_r + m12, QN, ids, 24, 20);
+	m->b = -FMUL(FMUL(k->ml_r, QN, cs, QTR, QN) + k->m11, QN, ids, 24, 20);
 }
 
 /* Summed torque of both wheels -> current demand per wheel (the caller clips it). */
@@ -620,13 +625,14 @@ static int32_t observer_correct(const hil_ctrl_t *c, int32_t i_last, int32_t rat
 	                   FMUL(k->b_m_r, QN, c->w_meas, QW, QF) - FMUL(k->b_w_r2, QN, c->axle, QW, QF);
 	const int32_t d_axle = hil_clamp32(c->axle - c->axle_prev, -k->dr_max, k->dr_max);
 	const int32_t d_rate = hil_clamp32(rate - c->prev_rate, -k->dr_max, k->dr_max);
-	const int32_t dp_T = FMUL(k->m11, QN, FMUL(d_axle, QW, k->inv_T, 12, QF), QF, QF) +
+	const int32_t dp_T = FMUL(k->m11, QN, FMUL(d_axle, QW, k->inv_T, 12, QACC), QACC, QACC) +
 	                     FMUL(FMUL(k->ml, QN, c->cs, QTR, QN), QN,
-	                          FMUL(d_rate, QW, k->inv_T, 12, QF), QF, QF);
+	                          FMUL(d_rate, QW, k->inv_T, 12, QACC), QACC, QACC);
 	const int32_t tau_last = torque_for_current(c, i_last), tau1 = torque_for_current(c, i1);
 	const int32_t tau_obs = tau_last / 2 + tau1 / 2;
-	/* r (dp/T - q1) in N m: S r times the normalised force */
-	const int32_t tau_meas = FMUL(FMUL(k->r, QN, dp_T - q1, QF, QF), QF, k->S, 12, QTQ);
+	/* r (dp/T - q1) in N m: S r times the normalised force (in QACC) */
+	const int32_t tau_meas =
+		FMUL(FMUL(k->r, QN, dp_T - (q1 >> (QF - QACC)), QACC, QACC), QACC, k->S, 12, QTQ);
 	const int32_t err = tau_meas - tau_obs;
 	const int32_t i = current_for_torque(c, tau1 + FMUL(k->obs_gain, QN, err, QTQ, QTQ));
 	return hil_clamp32(i, -k->i_max, k->i_max);
@@ -695,7 +701,7 @@ void hil_ctrl_step(hil_ctrl_t *c, const hil_sensor_t *s, hil_output_t *out)
 	 * model's answer to that torque. Kept in both modes (the estimator uses it); fed back
 	 * into the torque only in mpc+tdc. */
 	if (c->started >= 2u) {
-		const int32_t h_raw = thdd_meas - c->prev_f - FMUL(c->prev_b, 24, tau_acting, QTQ, QACC);
+		const int32_t h_raw = thdd_meas - c->prev_f - FMUL(c->prev_b, 20, tau_acting, QTQ, QACC);
 		c->h_hat += FMUL(k->tdc_alpha, QN, h_raw - c->h_hat, QACC, QACC);
 		c->h_hat = hil_clamp32(c->h_hat, -k->h_max, k->h_max);
 	}
@@ -704,7 +710,7 @@ void hil_ctrl_step(hil_ctrl_t *c, const hil_sensor_t *s, hil_output_t *out)
 	 * (which moves the axle by -m12/m11 of what it does to the pitch). The sine and cosine
 	 * are the previous estimate's, from the last step. */
 	const int32_t xdd_model =
-		c->started ? c->prev_fx + FMUL(c->prev_bx, 24, tau_acting, QTQ, QACC) -
+		c->started ? c->prev_fx + FMUL(c->prev_bx, 20, tau_acting, QTQ, QACC) -
 	                     FMUL(FMUL(k->ml_m11, QN, c->cs, QTR, QN), QN, c->h_hat, QACC, QACC)
 				   : 0;
 
@@ -727,8 +733,8 @@ void hil_ctrl_step(hil_ctrl_t *c, const hil_sensor_t *s, hil_output_t *out)
 	model_at(k, c->speed, rate, rate2, c->sn, c->cs, &mod);
 	const int32_t tau_0 = hist_at(c, p->predict_delay);
 	d0[TH] = rate;
-	d0[XD] = mod.fx + FMUL(mod.bx, 24, tau_0, QTQ, QACC);
-	d0[THD] = mod.f + FMUL(mod.b, 24, tau_0, QTQ, QACC) + h;
+	d0[XD] = mod.fx + FMUL(mod.bx, 20, tau_0, QTQ, QACC);
+	d0[THD] = mod.f + FMUL(mod.b, 20, tau_0, QTQ, QACC) + h;
 	for (i = 0; i < NS; i++)
 		st[i] += FMUL_S(k->psi[i][TH], d0[TH], 24) + FMUL_S(k->psi[i][XD], d0[XD], 24) +
 		         FMUL_S(k->psi[i][THD], d0[THD], 24);
@@ -744,12 +750,12 @@ void hil_ctrl_step(hil_ctrl_t *c, const hil_sensor_t *s, hil_output_t *out)
 	f = mod.f + FMUL(k->df[TH], 16, st[TH] - s0[TH], QA, QACC) +
 	    FMUL(k->df[XD], 20, st[XD] - s0[XD], QW, QACC) +
 	    FMUL(k->df[THD], 20, st[THD] - s0[THD], QW, QACC);
-	const int32_t neg_inv_b = div_q(-ONE(24), mod.b < 0 ? mod.b : -1, 12); /* -1/b */
+	const int32_t neg_inv_b = div_q(-ONE(20), mod.b < 0 ? mod.b : -1, 12); /* -1/b */
 	int32_t tau_mpc, accel_des;
 	if (p->mode == HIL_MODE_HMPC || p->mode == HIL_MODE_HMPC_TDC) {
 		HIL_MARK(HIL_STAGE_QP);
 		tau_mpc = horizon_mpc(c, st, FMUL(h, QACC, neg_inv_b, 12, QTQ));
-		accel_des = f + FMUL(mod.b, 24, tau_mpc, QTQ, QACC);
+		accel_des = f + FMUL(mod.b, 20, tau_mpc, QTQ, QACC);
 	} else {
 		/* inverse dynamics: the torque that gives the desired pitch acceleration there */
 		accel_des = -(FMUL(k->k_pitch, 16, st[TH], QA, QACC) + FMUL(k->k_rate, 20, st[THD], QW, QACC) +
@@ -796,14 +802,13 @@ void hil_ctrl_step(hil_ctrl_t *c, const hil_sensor_t *s, hil_output_t *out)
 		if (hil_abs32(i_cmd) > k->i_max) {
 			i_cmd = hil_clamp32(i_cmd, -k->i_max, k->i_max);
 			flags |= HIL_FLAG_SATURATED;
+			tau = torque_for_current(c, i_cmd); /* else the current gives tau, to rounding */
 		}
-		tau = torque_for_current(c, i_cmd);
 		/* motor speed relative to the body where tau acts */
 		const int32_t w = FMUL(st[XD], QW, k->inv_r, QN, QW) - st[THD];
 		v = lower_voltage(c, &mc, observe, i_cmd, w);
-		/* the duty, Q8 of HIL_DUTY_FULL_SCALE: within +-4 v_bat first, so it fits */
-		const int32_t v_lim = 4 * FMUL(HIL_DUTY_FULL_SCALE * (int32_t)256, 8, k->v_per_duty, 32, QU);
-		duty8 = FMUL(hil_clamp32(v, -v_lim, v_lim), QU, k->duty_per_v, 16, 8);
+		/* the duty, Q8 of HIL_DUTY_FULL_SCALE: within +-2 v_bat first, so it fits */
+		duty8 = FMUL(hil_clamp32(v, -k->u_max, k->u_max), QU, k->duty_per_v, 16, 8);
 		if (hil_abs32(duty8) > HIL_DUTY_FULL_SCALE * (int32_t)256) {
 			duty8 = hil_clamp32(duty8, -HIL_DUTY_FULL_SCALE * (int32_t)256, HIL_DUTY_FULL_SCALE * (int32_t)256);
 			flags |= HIL_FLAG_SATURATED;

@@ -227,7 +227,7 @@ typedef struct {
 	int32_t gyro, acc, enc, d_max, inv_T, dr_max, r, inv_r, h, h_sq;
 	int32_t comp_b, comp_aT, T, half_T, speed_alpha, tdc_alpha, tdc_gain, innov_alpha;
 	int32_t obs_gain, h_max, tilt, gate, tilt_gain;
-	int32_t m11, m22, m22_r, ml, ml_r, mgl, b_m, b_m_r, b_w_r2, m11m22, ml_m11, inv_S, S;
+	int32_t m11, m22_r, ml, ml_r, mgl, b_m, b_m_r, b_w_r2, m11m22, ml_m11, inv_S, S;
 	int32_t psi[3][3], gam[HIL_MAX_DELAY][3], df[3];
 	int32_t k_pitch, k_rate, k_speed;
 	int32_t inv_2K, K2, K, Ke, R, L_T, T_L, duty_per_v, v_per_duty, i_max, tau_sat, u_max, e_rl, g_rl;

@@ -38,6 +38,11 @@ static inline int32_t hil_fx_fit(int64_t v, int line)
 #endif
 #endif
 
+/* n / d for n >> 16 < d: the quotient fits 16 bits (the AVR's is avr/hil_mul.S). */
+#ifndef HIL_UDIV31_16
+#define HIL_UDIV31_16(n, d) ((uint16_t)((uint32_t)(n) / (uint16_t)(d)))
+#endif
+
 /* a b / 2^s for a constant s: the routine with the largest shift <= s, then the rest
  * (< 8 bits: the routine's result is at most 2^7 times the value, which the formats leave
  * room for); below 16, the 16-bit routine's result times 2^(16 - s). */
