@@ -39,19 +39,13 @@
 	adc \carry, ZERO
 .endm
 
-/* The columns 0-5 (P1..P7), all but a3 b3 (column 6: P6 and P7 only). */
-.macro COLUMNS
-	push P5
-	push P6
-	push P7
-	push ZERO
+/* Columns 0-3 (P1..P5), the ones every routine needs, P2..P5 cleared first. */
+.macro LOW_COLUMNS
 	clr ZERO
 	clr P2
 	clr P3
 	clr P4
 	clr P5
-	clr P6
-	clr P7
 	mul A0, B0
 	mov P1, r1
 	MACC A0, B1, P1, P2, P3
@@ -63,85 +57,123 @@
 	MACC A1, B2, P3, P4, P5
 	MACC A2, B1, P3, P4, P5
 	MACC A3, B0, P3, P4, P5
+.endm
+
+/* a product's low byte at k and high byte at k + 1, no carry beyond (a routine's top) */
+.macro MADD ra, rb, lo, hi
+	mul \ra, \rb
+	add \lo, r0
+	adc \hi, r1
+.endm
+
+/* The sign: subtract b (a < 0) and a (b < 0) from the bytes from P4 up, as far as the
+ * routine keeps them (n = 2, 3 or 4 bytes). */
+.macro SIGN n
+	sbrs A3, 7
+	rjmp 1f
+	sub P4, B0
+	sbc P5, B1
+	.if \n > 2
+	sbc P6, B2
+	.endif
+	.if \n > 3
+	sbc P7, B3
+	.endif
+1:	sbrs B3, 7
+	rjmp 2f
+	sub P4, A0
+	sbc P5, A1
+	.if \n > 2
+	sbc P6, A2
+	.endif
+	.if \n > 3
+	sbc P7, A3
+	.endif
+2:
+.endm
+
+/* bits 16..47: P2..P5; columns 4 and 5 only as far as P5. P5 and ZERO are saved. */
+	.section .text.hil_mul16_avr, "ax", @progbits
+	.global hil_mul16_avr
+	.type hil_mul16_avr, @function
+hil_mul16_avr:
+	push P5
+	push ZERO
+	LOW_COLUMNS
+	MADD A1, B3, P4, P5
+	MADD A2, B2, P4, P5
+	MADD A3, B1, P4, P5
+	mul A2, B3
+	add P5, r0
+	mul A3, B2
+	add P5, r0
+	SIGN 2
+	mov A0, P2
+	mov A1, P3
+	mov A2, P4
+	mov A3, P5
+	clr r1
+	pop ZERO
+	pop P5
+	ret
+	.size hil_mul16_avr, . - hil_mul16_avr
+
+/* bits 24..55: P3..P6. */
+	.section .text.hil_mul24_avr, "ax", @progbits
+	.global hil_mul24_avr
+	.type hil_mul24_avr, @function
+hil_mul24_avr:
+	push P5
+	push P6
+	push ZERO
+	clr P6
+	LOW_COLUMNS
+	MACC A1, B3, P4, P5, P6
+	MACC A2, B2, P4, P5, P6
+	MACC A3, B1, P4, P5, P6
+	MADD A2, B3, P5, P6
+	MADD A3, B2, P5, P6
+	mul A3, B3
+	add P6, r0
+	SIGN 3
+	movw A0, P3 /* P3, P4 */
+	movw A2, P5 /* P5, P6 */
+	clr r1
+	pop ZERO
+	pop P6
+	pop P5
+	ret
+	.size hil_mul24_avr, . - hil_mul24_avr
+
+/* bits 32..63: P4..P7. */
+	.section .text.hil_mul32_avr, "ax", @progbits
+	.global hil_mul32_avr
+	.type hil_mul32_avr, @function
+hil_mul32_avr:
+	push P5
+	push P6
+	push P7
+	push ZERO
+	clr P6
+	clr P7
+	LOW_COLUMNS
 	MACC A1, B3, P4, P5, P6
 	MACC A2, B2, P4, P5, P6
 	MACC A3, B1, P4, P5, P6
 	MACC A2, B3, P5, P6, P7
 	MACC A3, B2, P5, P6, P7
-.endm
-
-/* Column 6 and the signs over P4..P7. */
-.macro TOP
-	mul A3, B3
-	add P6, r0
-	adc P7, r1
-	sbrs A3, 7
-	rjmp 1f
-	sub P4, B0
-	sbc P5, B1
-	sbc P6, B2
-	sbc P7, B3
-1:	sbrs B3, 7
-	rjmp 2f
-	sub P4, A0
-	sbc P5, A1
-	sbc P6, A2
-	sbc P7, A3
-2:
-.endm
-
-.macro DONE
+	MADD A3, B3, P6, P7
+	SIGN 4
+	mov A0, P4
+	mov A1, P5
+	mov A2, P6
+	mov A3, P7
 	clr r1
 	pop ZERO
 	pop P7
 	pop P6
 	pop P5
 	ret
-.endm
-
-	.section .text.hil_mul16_avr, "ax", @progbits
-	.global hil_mul16_avr
-	.type hil_mul16_avr, @function
-hil_mul16_avr:
-	COLUMNS
-	/* only P4 and P5 of the sign correction reach bits 16..47 */
-	sbrs A3, 7
-	rjmp 1f
-	sub P4, B0
-	sbc P5, B1
-1:	sbrs B3, 7
-	rjmp 2f
-	sub P4, A0
-	sbc P5, A1
-2:	mov A0, P2
-	mov A1, P3
-	mov A2, P4
-	mov A3, P5
-	DONE
-	.size hil_mul16_avr, . - hil_mul16_avr
-
-	.section .text.hil_mul24_avr, "ax", @progbits
-	.global hil_mul24_avr
-	.type hil_mul24_avr, @function
-hil_mul24_avr:
-	COLUMNS
-	TOP
-	movw A0, P3 /* P3, P4 */
-	movw A2, P5 /* P5, P6 */
-	DONE
-	.size hil_mul24_avr, . - hil_mul24_avr
-
-	.section .text.hil_mul32_avr, "ax", @progbits
-	.global hil_mul32_avr
-	.type hil_mul32_avr, @function
-hil_mul32_avr:
-	COLUMNS
-	TOP
-	mov A0, P4
-	mov A1, P5
-	mov A2, P6
-	mov A3, P7
-	DONE
 	.size hil_mul32_avr, . - hil_mul32_avr
 
 /*

@@ -35,16 +35,16 @@ typedef char hil_params_has_no_padding
 	[(sizeof(hil_params_t) == offsetof(hil_params_t, current_kind) + 1u) ? 1 : -1];
 
 /* Formats (Q) of the step's quantities: hil_core.h's, and these. */
-#define QA   HIL_Q_ANGLE   /* pitch [rad] */
-#define QW   HIL_Q_RATE    /* rates [rad/s], speeds [m/s] */
-#define QACC HIL_Q_ACCEL   /* accelerations */
-#define QTQ  HIL_Q_TORQUE  /* torque [N m] */
-#define QI   HIL_Q_CURRENT /* current [A] */
-#define QU   HIL_Q_VOLTAGE /* voltage [V] */
-#define QTR  24            /* sine, cosine, tangents of small angles */
-#define QN   24            /* masses divided by S, lengths, gains, weights */
-#define QF   24            /* forces divided by S [1/s^2 m or 1/s^2] */
-#define QE   20            /* the observer's decay e and gain g [A/V] */
+#define QA     HIL_Q_ANGLE   /* pitch [rad] */
+#define QW     HIL_Q_RATE    /* rates [rad/s], speeds [m/s] */
+#define QACC   HIL_Q_ACCEL   /* accelerations */
+#define QTQ    HIL_Q_TORQUE  /* torque [N m] */
+#define QI     HIL_Q_CURRENT /* current [A] */
+#define QU     HIL_Q_VOLTAGE /* voltage [V] */
+#define QTR    24            /* sine, cosine, tangents of small angles */
+#define QN     24            /* masses divided by S, lengths, gains, weights */
+#define QF     24            /* forces divided by S [1/s^2 m or 1/s^2] */
+#define QE     20            /* the observer's decay e and gain g [A/V] */
 #define ONE(q) ((int32_t)1 << (q))
 
 /* v in format q, rounded, within int32 (init only). */
@@ -59,8 +59,8 @@ static int32_t q_of(float v, int q)
 }
 
 /* num / den in format q, num and den in one format: both normalised (num to 31 bits, den
- * to 16), one 32 / 16-bit division (HIL_UDIV31_16), the quotient (15-16 significant bits, relative error
- * < 3.1e-5: enough for every ratio the step takes, whose models are coarser) shifted to q;
+ * to 16), one 32 / 16-bit division (HIL_UDIV31_16), the quotient (15-16 significant bits, relative
+ * error < 3.1e-5: enough for every ratio the step takes, whose models are coarser) shifted to q;
  * saturated where it does not fit, and den = 0 gives the saturated sign of num. */
 static int32_t div_q(int32_t num, int32_t den, uint8_t q)
 {
@@ -140,12 +140,17 @@ static int32_t sqrt_q(int32_t x, uint8_t q)
 	return shift >= 0 ? r << shift : r >> -shift;
 }
 
-/* sin and cos (QTR) of x (QA): below 0.5 rad the Taylor series to x^5 and x^6 (error
- * < 2e-6 at 0.5 rad, 1.3e-7 at the 20 deg tilt cutoff, where the vehicle rides < 1e-9);
- * beyond, from the half angle (start-up and a fallen vehicle only). */
+/* sin and cos (QTR) of x (QA): below 0.1 rad the Taylor series to x^3 and x^4 (error
+ * < 1e-7), below 0.5 rad to x^5 and x^6 (error < 2e-6 at 0.5 rad, 1.3e-7 at the 20 deg tilt
+ * cutoff); beyond, from the half angle (start-up and a fallen vehicle only). */
 static void sincos_q(int32_t x, int32_t *sn, int32_t *cs)
 {
-	if (hil_abs32(x) < ONE(QA - 1)) {
+	if (hil_abs32(x) < ONE(QA) / 10) { /* where the vehicle rides: to x^3 and x^4 (< 1e-7) */
+		const int32_t x2 = FMUL(x, QA, x, QA, QTR);
+		*sn = FMUL(x, QA, ONE(QTR) - FMUL(x2, QTR, ONE(QTR) / 6, QTR, QTR), QTR, QTR);
+		*cs = ONE(QTR) -
+		      FMUL(x2, QTR, ONE(QTR) / 2 - FMUL(x2, QTR, ONE(QTR) / 24, QTR, QTR), QTR, QTR);
+	} else if (hil_abs32(x) < ONE(QA - 1)) {
 		const int32_t x2 = FMUL(x, QA, x, QA, QTR);
 		const int32_t s_in = ONE(QTR) / 6 - FMUL(x2, QTR, ONE(QTR) / 120, QTR, QTR);
 		const int32_t c_in = ONE(QTR) / 24 - FMUL(x2, QTR, ONE(QTR) / 720, QTR, QTR);
@@ -153,7 +158,7 @@ static void sincos_q(int32_t x, int32_t *sn, int32_t *cs)
 		*cs = ONE(QTR) - FMUL(x2, QTR, ONE(QTR) / 2 - FMUL(x2, QTR, c_in, QTR, QTR), QTR, QTR);
 	} else {
 		int32_t s2, c2;
-		sincos_q(x / 2, &s2, &c2);
+		sincos_q(x >> 1, &s2, &c2);
 		*sn = 2 * FMUL(s2, QTR, c2, QTR, QTR);
 		*cs = FMUL(c2 - s2, QTR, c2 + s2, QTR, QTR);
 	}
@@ -199,8 +204,9 @@ static int32_t exp_neg_q(int32_t x)
 {
 	if (x < -(ONE(QTR) / 2) * 15)
 		x = -(ONE(QTR) / 2) * 15;
-	const int32_t q = x / 8; /* x/4 / 2 */
-	const int32_t q2 = FMUL(x / 4, QTR, x / 4, QTR, QTR) / 12;
+	/* shifts, not divisions: avr-gcc -Os calls its 32-bit division for a constant */
+	const int32_t q = x >> 3; /* x/4 / 2 */
+	const int32_t q2 = FMUL(FMUL(x >> 2, QTR, x >> 2, QTR, QTR), QTR, ONE(QTR) / 12, QTR, QTR);
 	int32_t e = div_q(ONE(QTR) - q + q2, ONE(QTR) + q + q2, QE);
 	e = FMUL(e, QE, e, QE, QE);
 	return FMUL(e, QE, e, QE, QE);
@@ -235,11 +241,11 @@ void hil_fxk_init(hil_fxk_t *q, const hil_params_t *p)
 	hil_model_init(&k, p);
 	const float inv_S = 1.0f / k.m22;
 	static const int8_t q_st[NS] = {QA, QW, QW}, q_d[NS] = {QW, QACC, QACC};
-	q->gyro = q_of(k.gyro_scale, 32);          /* x (gyro << 8) >> 16 -> QW */
-	q->acc = q_of(k.acc_scale, 28);            /* x (acc << 8) >> 16 -> QACC */
-	q->enc = q_of(k.enc_scale, 28);            /* x (counts << 12) >> 16 -> QW */
-	q->d_max = q_of(100.0f / k.enc_scale, 0);  /* counts a period: 100 rad/s */
-	q->inv_T = q_of(k.inv_T, 12);              /* QW -> QACC */
+	q->gyro = q_of(k.gyro_scale, 32);                         /* x (gyro << 8) >> 16 -> QW */
+	q->acc = q_of(k.acc_scale, 28);                           /* x (acc << 8) >> 16 -> QACC */
+	q->enc = q_of(k.enc_scale, 28);                           /* x (counts << 12) >> 16 -> QW */
+	q->d_max = q_of(100.0f / k.enc_scale, 0);                 /* counts a period: 100 rad/s */
+	q->inv_T = q_of(k.inv_T, 12);                             /* QW -> QACC */
 	q->dr_max = q_of(ldexpf(1.0f, 30) / (float)q->inv_T, 16); /* keeps x inv_T < 2^30 */
 	q->r = q_of(p->r, QN);
 	q->inv_r = q_of(k.inv_r, QN);
@@ -290,7 +296,7 @@ void hil_fxk_init(hil_fxk_t *q, const hil_params_t *p)
 	q->L_T = q_of(k.L_T, QN);
 	q->T_L = q_of(k.T_L, 24); /* ohm (QN) -> the exponent (QTR) */
 	q->duty_per_v = q_of((float)HIL_DUTY_FULL_SCALE * k.inv_v_bat, 16); /* QU -> Q8 duty */
-	q->v_per_duty = q_of(k.v_scale, 32); /* (duty << 16) -> QU */
+	q->v_per_duty = q_of(k.v_scale, 32);                                /* (duty << 16) -> QU */
 	q->i_max = q_of(p->i_max, QI);
 	q->tau_sat = q_of(4.0f * k.K2 * p->i_max * p->i_max, QTQ); /* twice the limit's current */
 	q->u_max = q_of(2.0f * p->v_bat, QU);
@@ -413,7 +419,7 @@ static int32_t angle_from(int32_t y, int32_t x, int32_t th, int32_t sn, int32_t 
 {
 	const int32_t num = FMUL(y, QACC, cs, QTR, QACC) - FMUL(x, QACC, sn, QTR, QACC);
 	const int32_t den = FMUL(x, QACC, cs, QTR, QACC) + FMUL(y, QACC, sn, QTR, QACC);
-	if (den > 0 && hil_abs32(num) < den / 8)
+	if (den > 0 && hil_abs32(num) < den >> 3)
 		return div_q(num, den, 20);
 	return (atan2_q(y, x) - th) >> (QA - 20);
 }
@@ -452,7 +458,7 @@ static int32_t kinematic_correction(hil_ctrl_t *c, const hil_sensor_t *s, int32_
 		const int32_t sn = c->sn, cs = c->cs;
 		const int32_t d_axle = hil_clamp32(c->axle - c->axle_prev, -k->dr_max, k->dr_max);
 		const int32_t xdd = FMUL(d_axle, QW, k->inv_T, 12, QACC);
-		const int32_t ax = (fx + c->prev_ax) / 2, az = (fz + c->prev_az) / 2;
+		const int32_t ax = (fx + c->prev_ax) >> 1, az = (fz + c->prev_az) >> 1;
 		const int32_t mr2 = FMUL(mean_rate, QW, mean_rate, QW, 16);
 		/* g sin and g cos of the period's pitch */
 		const int32_t y = FMUL(xdd, QACC, cs, QTR, QACC) + FMUL(k->h, QN, thdd, QACC, QACC) - ax;
@@ -476,8 +482,8 @@ static int32_t kinematic_correction(hil_ctrl_t *c, const hil_sensor_t *s, int32_
 	return correction;
 }
 
-static void estimate(hil_ctrl_t *c, const hil_sensor_t *s, int32_t rate, int32_t rate2,
-                     int32_t xdd, int32_t thdd)
+static void estimate(hil_ctrl_t *c, const hil_sensor_t *s, int32_t rate, int32_t rate2, int32_t xdd,
+                     int32_t thdd)
 {
 	const hil_params_t *p = c->p;
 	const hil_fxk_t *k = &c->k;
@@ -495,7 +501,8 @@ static void estimate(hil_ctrl_t *c, const hil_sensor_t *s, int32_t rate, int32_t
 		c->w_meas = 0;
 		c->acc_sat = acc_saturated(s);
 	} else {
-		const int32_t mean_rate = (rate + c->prev_rate) / 2;
+		/* >> 1, not / 2: avr-gcc -Os calls its 32-bit division (~600 cycles) for that */
+		const int32_t mean_rate = (rate + c->prev_rate) >> 1;
 		const int32_t d_sum = (int32_t)(enc_sum - c->prev_enc_sum);
 		/* Encoders see the wheel relative to the body: wheel rate = relative + pitch rate,
 		 * within +-100 rad/s (20 m/s on a 0.2 m wheel), which QW holds. */
@@ -508,8 +515,10 @@ static void estimate(hil_ctrl_t *c, const hil_sensor_t *s, int32_t rate, int32_t
 			            kinematic_correction(c, s, fx, fz, mean_rate, thdd);
 		} else {
 			const int32_t sn = c->sn, cs = c->cs;
-			const int32_t y = FMUL(xdd, QACC, cs, QTR, QACC) + FMUL(k->h, QN, thdd, QACC, QACC) - fx;
-			const int32_t x = fz - FMUL(xdd, QACC, sn, QTR, QACC) + FMUL(k->h_sq, 20, rate2, 16, QACC);
+			const int32_t y =
+				FMUL(xdd, QACC, cs, QTR, QACC) + FMUL(k->h, QN, thdd, QACC, QACC) - fx;
+			const int32_t x =
+				fz - FMUL(xdd, QACC, sn, QTR, QACC) + FMUL(k->h_sq, 20, rate2, 16, QACC);
 			/* a (pitch + T rate) + (1 - a) (pitch + innovation) */
 			c->pitch += FMUL(mean_rate, QW, k->comp_aT, 36, QA) +
 			            FMUL(angle_from(y, x, c->pitch, sn, cs), 20, k->comp_b, 32, QA);
@@ -572,7 +581,8 @@ static void motor_coef(const hil_ctrl_t *c, int32_t w, motor_coef_t *m)
 /* e i0 + g u in Q8 [A]: in the generator branch e reaches 1808 and g thousands of A/V, so
  * the products take a coarser format (4 mA) than QI, with i0 within the current limit and
  * u within twice the battery's voltage (the H-bridge gives at most v_bat). */
-static int32_t branch_q8(const motor_coef_t *m, uint8_t b, int32_t i0, int32_t u, const hil_fxk_t *k)
+static int32_t branch_q8(const motor_coef_t *m, uint8_t b, int32_t i0, int32_t u,
+                         const hil_fxk_t *k)
 {
 	return FMUL(m->e[b], QE, hil_clamp32(i0, -k->i_max, k->i_max), QI, 8) +
 	       FMUL(m->g[b], QE, hil_clamp32(u, -k->u_max, k->u_max), QU, 8);
@@ -583,7 +593,7 @@ static int32_t motor_propagate(const hil_ctrl_t *c, const motor_coef_t *m, int32
 {
 	const hil_fxk_t *k = &c->k;
 	const int32_t u = hil_clamp32(v - m->u_pm, -k->u_max, k->u_max);
-	const int32_t lim = k->i_max / 256; /* Q8 */
+	const int32_t lim = k->i_max >> 8; /* Q8 */
 	const uint8_t b = i0 > 0 ? 0u : (i0 < 0 ? 1u : (u >= 0 ? 0u : 1u));
 	int32_t i1 = hil_clamp32(branch_q8(m, b, i0, u, k), -lim, lim) * 256;
 	if (c->p->motor_type == HIL_MOTOR_SERIES && (b == 0u ? i1 < 0 : i1 > 0)) {
@@ -602,8 +612,8 @@ static int32_t motor_propagate(const hil_ctrl_t *c, const motor_coef_t *m, int32
 			const int32_t x2 = FMUL(FMUL(m->a[1u - b], QN, k->T_L, 24, QTR), QTR, rest, QTR, QTR);
 			i1 = FMUL(FMUL(uTL, QI, rest, QTR, QI), QI, phi_q(x2, exp_neg_q(x2)), QE, 8);
 		} else { /* Q8 as in branch_q8 */
-			i1 = FMUL(FMUL(m->g[1u - b], QE, u, QU, 8), 8, ONE(QTR) - div_q(i0, i0 - i1, QTR),
-			          QTR, 8);
+			i1 = FMUL(FMUL(m->g[1u - b], QE, u, QU, 8), 8, ONE(QTR) - div_q(i0, i0 - i1, QTR), QTR,
+			          8);
 		}
 		i1 = hil_clamp32(i1, -lim, lim) * 256;
 	}
@@ -625,11 +635,11 @@ static int32_t observer_correct(const hil_ctrl_t *c, int32_t i_last, int32_t rat
 	                   FMUL(k->b_m_r, QN, c->w_meas, QW, QF) - FMUL(k->b_w_r2, QN, c->axle, QW, QF);
 	const int32_t d_axle = hil_clamp32(c->axle - c->axle_prev, -k->dr_max, k->dr_max);
 	const int32_t d_rate = hil_clamp32(rate - c->prev_rate, -k->dr_max, k->dr_max);
-	const int32_t dp_T = FMUL(k->m11, QN, FMUL(d_axle, QW, k->inv_T, 12, QACC), QACC, QACC) +
-	                     FMUL(FMUL(k->ml, QN, c->cs, QTR, QN), QN,
-	                          FMUL(d_rate, QW, k->inv_T, 12, QACC), QACC, QACC);
+	const int32_t dp_T =
+		FMUL(k->m11, QN, FMUL(d_axle, QW, k->inv_T, 12, QACC), QACC, QACC) +
+		FMUL(FMUL(k->ml, QN, c->cs, QTR, QN), QN, FMUL(d_rate, QW, k->inv_T, 12, QACC), QACC, QACC);
 	const int32_t tau_last = torque_for_current(c, i_last), tau1 = torque_for_current(c, i1);
-	const int32_t tau_obs = tau_last / 2 + tau1 / 2;
+	const int32_t tau_obs = (tau_last >> 1) + (tau1 >> 1);
 	/* r (dp/T - q1) in N m: S r times the normalised force (in QACC) */
 	const int32_t tau_meas =
 		FMUL(FMUL(k->r, QN, dp_T - (q1 >> (QF - QACC)), QACC, QACC), QACC, k->S, 12, QTQ);
@@ -643,7 +653,7 @@ static int32_t observer_correct(const hil_ctrl_t *c, int32_t i_last, int32_t rat
 static int32_t motor_voltage(const motor_coef_t *m, int32_t i0, int32_t i1, const hil_fxk_t *k)
 {
 	const uint8_t b = i0 > 0 ? 0u : (i0 < 0 ? 1u : (i1 >= 0 ? 0u : 1u));
-	const int32_t rest = i1 / 256 - branch_q8(m, b, i0, 0, k); /* Q8 */
+	const int32_t rest = (i1 >> 8) - branch_q8(m, b, i0, 0, k); /* Q8 */
 	return hil_clamp32(div_q(rest, m->g[b], QU + QE - 8), -k->u_max, k->u_max) + m->u_pm;
 }
 
@@ -692,9 +702,9 @@ void hil_ctrl_step(hil_ctrl_t *c, const hil_sensor_t *s, hil_output_t *out)
 	 * and the pitch acceleration the gyro saw (within +-2^30 of its format). */
 	const int32_t tau_acting = hist_at(c, 1u + p->tdc_delay);
 	const int32_t thdd_meas =
-		c->started ? FMUL(hil_clamp32(rate - c->prev_rate, -k->dr_max, k->dr_max), QW, k->inv_T,
-	                      12, QACC)
-				   : 0;
+		c->started
+			? FMUL(hil_clamp32(rate - c->prev_rate, -k->dr_max, k->dr_max), QW, k->inv_T, 12, QACC)
+			: 0;
 	const int32_t rate2 = FMUL(rate, QW, rate, QW, 16); /* rate^2, Q16 */
 
 	/* TDC estimate of the unknown pitch dynamics: measured pitch acceleration minus the
@@ -711,7 +721,7 @@ void hil_ctrl_step(hil_ctrl_t *c, const hil_sensor_t *s, hil_output_t *out)
 	 * are the previous estimate's, from the last step. */
 	const int32_t xdd_model =
 		c->started ? c->prev_fx + FMUL(c->prev_bx, 20, tau_acting, QTQ, QACC) -
-	                     FMUL(FMUL(k->ml_m11, QN, c->cs, QTR, QN), QN, c->h_hat, QACC, QACC)
+						 FMUL(FMUL(k->ml_m11, QN, c->cs, QTR, QN), QN, c->h_hat, QACC, QACC)
 				   : 0;
 
 	estimate(c, s, rate, rate2, xdd_model, thdd_meas);
@@ -758,8 +768,9 @@ void hil_ctrl_step(hil_ctrl_t *c, const hil_sensor_t *s, hil_output_t *out)
 		accel_des = f + FMUL(mod.b, 20, tau_mpc, QTQ, QACC);
 	} else {
 		/* inverse dynamics: the torque that gives the desired pitch acceleration there */
-		accel_des = -(FMUL(k->k_pitch, 16, st[TH], QA, QACC) + FMUL(k->k_rate, 20, st[THD], QW, QACC) +
-		              FMUL(k->k_speed, 20, st[XD], QW, QACC));
+		accel_des =
+			-(FMUL(k->k_pitch, 16, st[TH], QA, QACC) + FMUL(k->k_rate, 20, st[THD], QW, QACC) +
+		      FMUL(k->k_speed, 20, st[XD], QW, QACC));
 		tau_mpc = FMUL(f - accel_des, QACC, neg_inv_b, 12, QTQ);
 	}
 	tau = tau_mpc + FMUL(h, QACC, neg_inv_b, 12, QTQ);
@@ -810,7 +821,8 @@ void hil_ctrl_step(hil_ctrl_t *c, const hil_sensor_t *s, hil_output_t *out)
 		/* the duty, Q8 of HIL_DUTY_FULL_SCALE: within +-2 v_bat first, so it fits */
 		duty8 = FMUL(hil_clamp32(v, -k->u_max, k->u_max), QU, k->duty_per_v, 16, 8);
 		if (hil_abs32(duty8) > HIL_DUTY_FULL_SCALE * (int32_t)256) {
-			duty8 = hil_clamp32(duty8, -HIL_DUTY_FULL_SCALE * (int32_t)256, HIL_DUTY_FULL_SCALE * (int32_t)256);
+			duty8 = hil_clamp32(duty8, -HIL_DUTY_FULL_SCALE * (int32_t)256,
+			                    HIL_DUTY_FULL_SCALE * (int32_t)256);
 			flags |= HIL_FLAG_SATURATED;
 		}
 	}

@@ -230,7 +230,8 @@ typedef struct {
 	int32_t m11, m22_r, ml, ml_r, mgl, b_m, b_m_r, b_w_r2, m11m22, ml_m11, inv_S, S;
 	int32_t psi[3][3], gam[HIL_MAX_DELAY][3], df[3];
 	int32_t k_pitch, k_rate, k_speed;
-	int32_t inv_2K, K2, K, Ke, R, L_T, T_L, duty_per_v, v_per_duty, i_max, tau_sat, u_max, e_rl, g_rl;
+	int32_t inv_2K, K2, K, Ke, R, L_T, T_L, duty_per_v, v_per_duty, i_max, tau_sat, u_max, e_rl,
+		g_rl;
 } hil_fxk_t;
 
 /* Controller state: allocate statically (firmware) or with hil_core_abi() sizes (Python).

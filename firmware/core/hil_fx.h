@@ -46,19 +46,19 @@ static inline int32_t hil_fx_fit(int64_t v, int line)
 /* a b / 2^s for a constant s: the routine with the largest shift <= s, then the rest
  * (< 8 bits: the routine's result is at most 2^7 times the value, which the formats leave
  * room for); below 16, the 16-bit routine's result times 2^(16 - s). */
-#define FMUL_S(a, b, s)                                                                     \
-	((s) >= 32   ? HIL_MUL32((a), (b)) >> ((s) >= 32 ? (s)-32 : 0)                          \
-	 : (s) >= 24 ? HIL_MUL24((a), (b)) >> ((s) >= 24 ? (s)-24 : 0)                          \
-	 : (s) >= 16 ? HIL_MUL16((a), (b)) >> ((s) >= 16 ? (s)-16 : 0)                          \
+#define FMUL_S(a, b, s)                                            \
+	((s) >= 32   ? HIL_MUL32((a), (b)) >> ((s) >= 32 ? (s)-32 : 0) \
+	 : (s) >= 24 ? HIL_MUL24((a), (b)) >> ((s) >= 24 ? (s)-24 : 0) \
+	 : (s) >= 16 ? HIL_MUL16((a), (b)) >> ((s) >= 16 ? (s)-16 : 0) \
 	             : HIL_MUL16((a), (b)) * ((int32_t)1 << ((s) < 16 ? 16 - (s) : 0)))
 /* a (format qa) times b (qb) in format qo. */
 #define FMUL(a, qa, b, qb, qo) ((int32_t)FMUL_S((a), (b), (qa) + (qb) - (qo)))
 
 /* The same from the routine with the smallest shift >= s, times 2^(that shift - s): for a
  * result near its format's limit (the low bits are lost, not the high ones). */
-#define FMULH_S(a, b, s)                                                                    \
-	((s) <= 16   ? HIL_MUL16((a), (b)) * ((int32_t)1 << ((s) <= 16 ? 16 - (s) : 0))         \
-	 : (s) <= 24 ? HIL_MUL24((a), (b)) * ((int32_t)1 << ((s) <= 24 ? 24 - (s) : 0))         \
+#define FMULH_S(a, b, s)                                                            \
+	((s) <= 16   ? HIL_MUL16((a), (b)) * ((int32_t)1 << ((s) <= 16 ? 16 - (s) : 0)) \
+	 : (s) <= 24 ? HIL_MUL24((a), (b)) * ((int32_t)1 << ((s) <= 24 ? 24 - (s) : 0)) \
 	             : HIL_MUL32((a), (b)) * ((int32_t)1 << ((s) <= 32 ? 32 - (s) : 0)))
 #define FMULH(a, qa, b, qb, qo) ((int32_t)FMULH_S((a), (b), (qa) + (qb) - (qo)))
 

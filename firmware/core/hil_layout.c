@@ -70,11 +70,11 @@ static const hil_field_t sensor_fields[] = {
 	FIELD(hil_sensor_t, pad),  FIELD(hil_sensor_t, enc_l), FIELD(hil_sensor_t, enc_r),
 };
 
-#define OUTPUT_FIELDS(type)                                                                   \
-	FIELD(type, duty), FIELD(type, flags), FIELD(type, pad), FIELD(type, pitch),               \
-		FIELD(type, pitch_rate), FIELD(type, speed), FIELD(type, pred_pitch),                  \
-		FIELD(type, pred_rate), FIELD(type, pred_speed), FIELD(type, accel_des),               \
-		FIELD(type, tau_mpc), FIELD(type, h_hat), FIELD(type, tau_cmd), FIELD(type, i_cmd),    \
+#define OUTPUT_FIELDS(type)                                                                 \
+	FIELD(type, duty), FIELD(type, flags), FIELD(type, pad), FIELD(type, pitch),            \
+		FIELD(type, pitch_rate), FIELD(type, speed), FIELD(type, pred_pitch),               \
+		FIELD(type, pred_rate), FIELD(type, pred_speed), FIELD(type, accel_des),            \
+		FIELD(type, tau_mpc), FIELD(type, h_hat), FIELD(type, tau_cmd), FIELD(type, i_cmd), \
 		FIELD(type, v_cmd), FIELD(type, i_obs)
 static const hil_field_t output_fields[] = {OUTPUT_FIELDS(hil_output_t)};
 static const hil_field_t diag_fields[] = {OUTPUT_FIELDS(hil_diag_t)};

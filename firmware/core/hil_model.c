@@ -35,7 +35,6 @@ void hil_sincos_f(float x, float *sn, float *cs)
 	}
 }
 
-
 /* e^-x for x >= -8 from basic operations, the same bits on every target: the (2, 2) Pade
  * approximant of e^(-x/4), squared twice (relative error 0.6 % at x = 4, 5 % at 6, where
  * e^-x is 0.0025 and the current's memory of its start negligible). Enough for a current
@@ -173,8 +172,8 @@ static void forces(const hil_model_t *k, const float s[NS], float sn, float cs, 
 
 /* theta'' = f + b tau and x'' = fx + bx tau at s. The motor torque enters as B tau with
  * B = [1/r, -1]. */
-void hil_model_at(const hil_model_t *k, const float s[NS], float sn, float cs, float *fx,
-                  float *bx, float *f, float *b)
+void hil_model_at(const hil_model_t *k, const float s[NS], float sn, float cs, float *fx, float *bx,
+                  float *f, float *b)
 {
 	float q1, q2, m12, inv_det;
 	forces(k, s, sn, cs, &q1, &q2, &m12, &inv_det);

@@ -57,8 +57,8 @@ void hil_model_init(hil_model_t *k, const hil_params_t *p);
 
 /* theta'' = f + b tau and x'' = fx + bx tau at s = (theta, x', theta'), sn and cs the
  * sine and cosine of theta. */
-void hil_model_at(const hil_model_t *k, const float s[NS], float sn, float cs, float *fx,
-                  float *bx, float *f, float *b);
+void hil_model_at(const hil_model_t *k, const float s[NS], float sn, float cs, float *fx, float *bx,
+                  float *f, float *b);
 
 /* sin and cos together, and e^-x for x >= -8, from basic float operations only: the same
  * bits on the host and the AVR. */

@@ -333,8 +333,8 @@ static void motor_coef(const hil_ref_t *c, float w, motor_coef_t *m)
  * (a < 0: an error in f grows by exp(|x|) a period); else f where the first branch's
  * solution, read linearly between its ends, meets zero and the rest as a share of the
  * period's coefficient, for the prediction over the committed voltages (the cycles). */
-static float motor_propagate(const hil_ref_t *c, const motor_coef_t *m, float i0,
-                                          float v, uint8_t exact)
+static float motor_propagate(const hil_ref_t *c, const motor_coef_t *m, float i0, float v,
+                             uint8_t exact)
 {
 	const float i_max = c->p->i_max;
 	const float u = v - m->u_pm;
@@ -551,7 +551,6 @@ void hil_ref_step(hil_ref_t *c, const hil_sensor_t *s, hil_diag_t *out)
 	out->duty[1] = out->duty[0];
 	HIL_MARK(HIL_STAGE_END);
 }
-
 
 uint16_t hil_ref_size(void)
 {

@@ -40,7 +40,6 @@ typedef struct {
 	int16_t plan[HIL_QP_MAX_BLOCKS]; /* the horizon MPC's last solution (Q12), warm start */
 } hil_ref_t;
 
-
 void hil_ref_init(hil_ref_t *c, const hil_params_t *p);
 void hil_ref_reset(hil_ref_t *c);
 void hil_ref_step(hil_ref_t *c, const hil_sensor_t *s, hil_diag_t *out);
