@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import ctypes as C
 import itertools
+import math
 from pathlib import Path
 
 from hil_bench.build import build_host_lib
@@ -28,6 +29,8 @@ STAGES = {"end": 0, "tdc": 1, "estimator": 2, "predictor": 3, "upper": 4, "motor
           "output": 6, "qp": 7, "fgm": 8}
 HMPC_STAGES = ("qp", "fgm")  # only the hmpc modes run these
 QP_ONE = 4096  # HIL_QP_ONE: the QP's iterates are Q12
+# HIL_QP_Q_*: the QP's fixed-point interface, value = int32 / 2^Q, and its gradient's Q
+QP_Q_PITCH, QP_Q_SPEED, QP_Q_TORQUE, QP_Q_GRAD = 28, 24, 16, 21
 
 
 class Qp(C.Structure):
@@ -36,14 +39,21 @@ class Qp(C.Structure):
 
     _fields_ = [
         ("m", (C.c_int16 * QP_MAX_BLOCKS) * QP_MAX_BLOCKS),
-        ("g", (C.c_float * 3) * QP_MAX_BLOCKS),
-        ("g1", C.c_float * QP_MAX_BLOCKS),
+        ("g", (C.c_int16 * 4) * QP_MAX_BLOCKS),
+        ("shift", C.c_int8 * 4),
         ("u_scale", C.c_float),
-        ("inv_u_scale", C.c_float),
         ("beta", C.c_int16),
         ("blocks", C.c_uint8),
         ("iterations", C.c_uint8),
         ("next", C.c_uint8 * QP_MAX_BLOCKS),
+        ("a", C.c_int32),
+        ("k_hi", C.c_int16),
+        ("k_lo", C.c_int16),
+        ("u_q", C.c_int16),
+        ("u_shift", C.c_uint8),
+        ("k_sh", C.c_uint8),
+        ("series", C.c_uint8),
+        ("pad", C.c_uint8 * 3),
     ]
 
 
@@ -142,6 +152,10 @@ CONSTANTS = {
     "HIL_MAX_DELAY": MAX_DELAY,
     "HIL_QP_MAX_BLOCKS": QP_MAX_BLOCKS,
     "HIL_QP_ONE": QP_ONE,
+    "HIL_QP_Q_PITCH": QP_Q_PITCH,
+    "HIL_QP_Q_SPEED": QP_Q_SPEED,
+    "HIL_QP_Q_TORQUE": QP_Q_TORQUE,
+    "HIL_QP_Q_GRAD": QP_Q_GRAD,
     **{f"HIL_MODE_{k.upper().replace('+', '_')}": v for k, v in MODES.items()},
     "HIL_MOTOR_SERIES": MOTOR_SERIES,
     "HIL_MOTOR_PM": MOTOR_PM,
@@ -203,12 +217,14 @@ def load_lib(path: Path | None = None) -> C.CDLL:
         lib.hil_core_abi.argtypes = [C.POINTER(Abi)]
         lib.hil_model_linear.argtypes = [C.POINTER(Params), C.POINTER(C.c_float * 3 * 3),
                                          C.POINTER(C.c_float * 3)]
-        lib.hil_qp_box.argtypes = [C.POINTER(Params), C.c_float, C.POINTER(C.c_int16),
+        plan = C.POINTER(C.c_int16 * QP_MAX_BLOCKS)
+        lib.hil_qp_box.argtypes = [C.POINTER(Qp), C.c_int32, C.POINTER(C.c_int16),
                                    C.POINTER(C.c_int16)]
-        lib.hil_qp_warm_start.argtypes = [C.POINTER(Qp), C.POINTER(C.c_int16 * QP_MAX_BLOCKS)]
-        lib.hil_qp_solve.argtypes = [C.POINTER(Qp), C.POINTER(C.c_float * 3), C.c_float,
-                                     C.c_int16, C.c_int16, C.c_uint8,
-                                     C.POINTER(C.c_int16 * QP_MAX_BLOCKS)]
+        lib.hil_qp_warm_start.argtypes = [C.POINTER(Qp), plan]
+        lib.hil_qp_solve.argtypes = [C.POINTER(Qp), C.POINTER(C.c_int32 * 3), C.c_int32,
+                                     C.c_int16, C.c_int16, C.c_uint8, plan]
+        lib.hil_qp_torque.argtypes = [C.POINTER(Qp), plan]
+        lib.hil_qp_torque.restype = C.c_int32
         lib.hil_params_hash.argtypes = [C.POINTER(Params)]
         lib.hil_params_hash.restype = C.c_uint32
         lib.hil_core_fields.argtypes = [C.c_uint8, C.POINTER(C.c_uint8)]
@@ -261,29 +277,45 @@ def model_linear(params: Params) -> tuple[list[list[float]], list[float]]:
     return [list(row) for row in a], list(b)
 
 
+def fixed(x: float, q: int) -> int:
+    """x in Q``q`` as the core converts a float (lroundf: halves away from zero), saturated
+    to int32."""
+    v = math.floor(abs(x) * 2**q + 0.5)
+    return int(math.copysign(min(v, 2**31 - 1), x))
+
+
 class QpSolver:
     """The core's horizon-MPC solver for one design (``params.qp``): the box at a motor
-    speed, the warm start and the fixed-point iterations, as a control step runs them."""
+    speed, the warm start and the fixed-point iterations, as a control step runs them,
+    with the float values converted to the QP's formats as the core's float step does."""
 
     def __init__(self, params: Params) -> None:
         self.params, self.lib = params, load_lib()
         self.plan = (C.c_int16 * QP_MAX_BLOCKS)()
 
     def box(self, motor_speed: float) -> tuple[int, int]:
-        """lo, hi in Q12 of qp.u_scale."""
+        """lo, hi in Q12 of qp.u_scale at ``motor_speed`` [rad/s]."""
         lo, hi = C.c_int16(), C.c_int16()
-        self.lib.hil_qp_box(C.byref(self.params), motor_speed, C.byref(lo), C.byref(hi))
+        self.lib.hil_qp_box(C.byref(self.params.qp), fixed(motor_speed, QP_Q_SPEED),
+                            C.byref(lo), C.byref(hi))
         return lo.value, hi.value
 
     def solve(self, s: tuple[float, float, float], c: float, box: tuple[int, int],
               iterations: int, warm: bool = True) -> list[int]:
-        """One step: the plan (Q12) after ``iterations`` from the last plan shifted by a
-        sample (``warm``) or from 0."""
+        """One step for the predicted state ``s`` (pitch, axle speed, pitch rate) and TDC's
+        share ``c`` [N m]: the plan (Q12) after ``iterations`` from the last plan shifted
+        by a sample (``warm``) or from 0."""
         qp = C.byref(self.params.qp)
         if warm:
             self.lib.hil_qp_warm_start(qp, C.byref(self.plan))
         else:
             self.plan = (C.c_int16 * QP_MAX_BLOCKS)()
-        self.lib.hil_qp_solve(qp, C.byref((C.c_float * 3)(*s)), c, box[0], box[1],
+        sq = (C.c_int32 * 3)(fixed(s[0], QP_Q_PITCH), fixed(s[1], QP_Q_SPEED),
+                             fixed(s[2], QP_Q_SPEED))
+        self.lib.hil_qp_solve(qp, C.byref(sq), fixed(c, QP_Q_TORQUE), box[0], box[1],
                               iterations, C.byref(self.plan))
         return list(self.plan[:self.params.qp.blocks])
+
+    def torque(self) -> float:
+        """The last plan's first block [N m] (the core's Q16)."""
+        return self.lib.hil_qp_torque(C.byref(self.params.qp), C.byref(self.plan)) / 2**QP_Q_TORQUE

@@ -21,9 +21,6 @@ from hil_bench.schema import ConfigError
 if TYPE_CHECKING:
     from hil_bench.hmpc import QpDesign
 
-Q27 = 2**27  # the QP's gradient offset: Q12 iterates times the Q15 matrix
-
-
 def params_for_run(run: RunConfig) -> Params:
     """The controller's parameters: the vehicle's nominal values (no scenario mismatch),
     the controller settings and the scenario's controller choices."""
@@ -75,18 +72,22 @@ def recover_samples(recover_s: float, rate_hz: float) -> int:
 
 
 def qp_struct(d: QpDesign) -> Qp:
-    """The design as the core's hil_qp_t (float32 and fixed point)."""
+    """The design as the core's hil_qp_t (fixed point)."""
     qp, n = Qp(), len(d.blocks)
-    m, nxt, g1 = d.m_q15, d.next_block, d.h.sum(axis=1) / d.lipschitz * Q27
+    (g, shifts), m, nxt = d.gradient_fixed, d.m_q15, d.next_block
     for i in range(n):
         for j in range(n):
             qp.m[i][j] = int(m[i, j])
-        for j in range(3):
-            qp.g[i][j] = d.f[i, j] / d.lipschitz * Q27
-        qp.g1[i] = g1[i]
+        for j in range(len(shifts)):
+            qp.g[i][j] = int(g[i, j])
         qp.next[i] = nxt[i]
-    qp.u_scale, qp.inv_u_scale = d.u_scale, 1.0 / d.u_scale
+    for j, sh in enumerate(shifts):
+        qp.shift[j] = sh
+    qp.u_scale = d.u_scale
     qp.beta, qp.blocks, qp.iterations = d.beta_q15, n, d.iterations
+    mf = d.motor
+    qp.a, qp.k_hi, qp.k_lo, qp.k_sh = mf.a, mf.k_hi, mf.k_lo, mf.k_sh
+    qp.u_q, qp.u_shift, qp.series = mf.u_q, mf.u_shift, int(mf.series)
     return qp
 
 

@@ -34,8 +34,8 @@ def main() -> int:
     best_ride, best_rand = hc.exact(design, ride), hc.exact(design, rand)
     share = hc.suboptimality(design, rand, best_rand, best_rand)["active"]
     print(f"ride: {len(ride)} QPs; random: {len(rand)} QPs, the box binds in {100 * share:.0f} "
-          f"%; L / mu = {design.lipschitz / design.mu:.0f}, config iterations "
-          f"{design.iterations}\n")
+          f"%; L / mu = {design.condition[0]:.0f}, preconditioned {design.condition[1]:.0f}, "
+          f"config iterations {design.iterations}\n")
     print("| iterations | ride, warm: \\|du\\| median / max [N m] | cost excess median "
           "| random, cold: \\|du\\| median / max [N m] | cost excess median / max |")
     print("|---|---|---|---|---|")

@@ -169,14 +169,14 @@ def test_the_plan_stays_in_the_box_and_the_motors_never_clip_it():
                                            (1e4, (1, 1, 1, 1, 2, 2, 4, 8)),
                                            (50.0, (3, 3, 3, 3, 2, 2, 2, 2)),
                                            (500.0, (1,) * 8)])
-def test_the_fixed_point_sums_stay_below_what_the_core_shifts(accel, blocks):
-    """The core's iterations shift their sums as (2 v) >> 16, which needs |v| < 2^30: the
-    design bounds them (a design past it is refused); from the shipped weights to far
-    heavier and lighter ones they stay below 0.7 of it."""
+def test_the_fixed_point_sums_stay_within_int32(accel, blocks):
+    """The core's iterations sum in int32: the design bounds the sums (a design past it is
+    refused); from the shipped weights to far heavier and lighter ones they stay below 0.7
+    of it, preconditioned or not (Jacobi's scaling makes the matrix's rows uneven)."""
     run = load_run("paper-delay2", controller="hmpc")
     w = dataclasses.replace(run.controller.hmpc, accel=accel, blocks=blocks,
                             horizon=sum(blocks))
-    assert hmpc.largest_sum(hmpc.design(params_for_run(run), w)) < 0.7 * 2**30
+    assert hmpc.largest_sum(hmpc.design(params_for_run(run), w)) < 0.7 * 2**31
 
 
 @pytest.mark.parametrize("text, key", [

@@ -351,45 +351,10 @@ static float torque_for_current(const hil_ctrl_t *c, float i)
 	return c->p->motor_type == HIL_MOTOR_SERIES ? c->k.K2 * i * fabsf(i) : c->k.K2 * i;
 }
 
-/* The summed torque the motors can give at motor speed w (relative to the body), both
- * signs: the current limit, and the duty limit |V| <= v_bat of the steady voltage equation
- * (series: V = i (R + K w) for i > 0 and i (R - K w) for i < 0; pm: V = R i + Ke w). The
- * inductance's L di/dt is left to the lower layer's clip: it is one period's transient. */
-static void torque_box(const hil_ctrl_t *c, float w, float *lo, float *hi)
+/* x 2^Q (scale) rounded: the float step's values in the QP's formats (HIL_QP_Q_*). */
+static int32_t qp_fixed(float x, float scale)
 {
-	const hil_params_t *p = c->p;
-	float i_lo = -p->i_max, i_hi = p->i_max;
-	if (p->motor_type == HIL_MOTOR_SERIES) {
-		const float up = fabsf(p->R + p->K * w), down = fabsf(p->R - p->K * w);
-		if (up * p->i_max > p->v_bat)
-			i_hi = p->v_bat / up;
-		if (down * p->i_max > p->v_bat)
-			i_lo = -p->v_bat / down;
-	} else {
-		i_hi = clampf((p->v_bat - p->Ke * w) / p->R, -p->i_max, p->i_max);
-		i_lo = clampf((-p->v_bat - p->Ke * w) / p->R, -p->i_max, i_hi);
-	}
-	*lo = torque_for_current(c, i_lo);
-	*hi = torque_for_current(c, i_hi);
-}
-
-/* torque_box in the QP's units (Q12 of qp.u_scale), rounded inwards: the plan never
- * leaves the box. */
-static void qp_box(const hil_ctrl_t *c, float w, int16_t *lo_q, int16_t *hi_q)
-{
-	const float scale = c->p->qp.inv_u_scale * (float)HIL_QP_ONE;
-	float lo, hi;
-	torque_box(c, w, &lo, &hi);
-	*lo_q = (int16_t)ceilf(lo * scale);
-	*hi_q = (int16_t)floorf(hi * scale);
-}
-
-void hil_qp_box(const hil_params_t *p, float w, int16_t *lo, int16_t *hi)
-{
-	hil_ctrl_t c;
-	c.p = p;
-	model_init(&c.k, p);
-	qp_box(&c, w, lo, hi);
+	return (int32_t)lroundf(x * scale);
 }
 
 /* The horizon MPC (upper layer of the hmpc modes): the plan of total summed torques (the
@@ -399,13 +364,18 @@ void hil_qp_box(const hil_params_t *p, float w, int16_t *lo, int16_t *hi)
 static float horizon_mpc(hil_ctrl_t *c, const float st[NS], float tdc)
 {
 	const hil_qp_t *qp = &c->p->qp;
+	int32_t s[NS], tdc_q;
 	int16_t lo_q, hi_q;
+	unsigned i;
 	if (qp->blocks == 0u)
 		return 0.0f;
-	qp_box(c, st[XD] * c->k.inv_r - st[THD], &lo_q, &hi_q);
+	for (i = 0; i < NS; i++)
+		s[i] = qp_fixed(st[i], i == TH ? 268435456.0f : 16777216.0f);
+	tdc_q = qp_fixed(tdc, 65536.0f);
+	hil_qp_box(qp, qp_fixed(st[XD] * c->k.inv_r - st[THD], 16777216.0f), &lo_q, &hi_q);
 	hil_qp_warm_start(qp, c->plan);
-	hil_qp_solve(qp, st, tdc * qp->inv_u_scale, lo_q, hi_q, qp->iterations, c->plan);
-	return (float)c->plan[0] * (1.0f / (float)HIL_QP_ONE) * qp->u_scale - tdc;
+	hil_qp_solve(qp, s, tdc_q, lo_q, hi_q, qp->iterations, c->plan);
+	return (float)(hil_qp_torque(qp, c->plan) - tdc_q) * (1.0f / 65536.0f);
 }
 
 /* Estimator. The accelerometer reads specific force in body axes,

@@ -77,23 +77,45 @@ extern "C" {
 #define HIL_MARK(stage) ((void)0)
 #endif
 
+/* The QP's fixed-point interface (value = int32 / 2^Q): the control step's formats. */
+#define HIL_QP_Q_PITCH  28 /* pitch [rad]: +-8 */
+#define HIL_QP_Q_SPEED  24 /* axle speed [m/s], pitch rate and motor speed [rad/s]: +-128 */
+#define HIL_QP_Q_TORQUE 16 /* torque [N m]: +-32768 */
+/* The gradient's products land in this Q (of u_scale): an input's Q plus its mantissa's
+ * exponent, minus its shift and the 15 of the split (hil_qp.c), is HIL_QP_Q_GRAD. */
+#define HIL_QP_Q_GRAD 21
+
 /* The horizon MPC's condensed QP over the blocks' summed torques w (in units of u_scale):
  *   minimise 1/2 w'Hw + (F s - c H 1)'w  subject to  lo <= w <= hi,
  * s the predicted state (theta, x', theta'), c TDC's share of the torque. Computed offline
  * from config/ (hil_bench/hmpc.py: H, F and the Riccati terminal cost; docs/controller.md)
- * and solved by projected fast-gradient iterations, w+ = clip(M y - g s + c g1), with
- * L = H's largest eigenvalue. */
+ * and solved by projected fast-gradient iterations with a step of its own for each block
+ * (Jacobi preconditioning: the decision scaled by D = diag(H)^-1/2, which keeps the box a
+ * box), w+ = clip(M y - q), M = I - D^2 H / L, L = D H D's largest eigenvalue, q = D^2 (F s
+ * - c H 1) / L. All of it in fixed point, designed offline, and so is the torque box. */
 typedef struct {
-	int16_t m[HIL_QP_MAX_BLOCKS][HIL_QP_MAX_BLOCKS]; /* I - H / L, Q15 */
-	float g[HIL_QP_MAX_BLOCKS][3];                   /* F / L */
-	float g1[HIL_QP_MAX_BLOCKS];                     /* H 1 / L */
-	float u_scale;                                   /* summed torque of w = 1 [N m] */
-	float inv_u_scale;                               /* 1 / u_scale */
-	int16_t beta;                                    /* momentum, Q15 */
-	uint8_t blocks;                                  /* decision blocks, <= HIL_QP_MAX_BLOCKS */
-	uint8_t iterations;                              /* fast-gradient iterations a step */
+	int16_t m[HIL_QP_MAX_BLOCKS][HIL_QP_MAX_BLOCKS]; /* I - D^2 H / L, Q15 */
+	/* q's coefficients of (pitch, axle speed, pitch rate, c [N m]): mantissas, each
+	 * column with an exponent of its own; input j enters shifted right by shift[j] (left
+	 * if < 0), so that every product lands in HIL_QP_Q_GRAD */
+	int16_t g[HIL_QP_MAX_BLOCKS][4];
+	int8_t shift[4];
+	float u_scale;                   /* summed torque of w = 1 [N m] (for the bindings) */
+	int16_t beta;                    /* momentum, Q15 */
+	uint8_t blocks;                  /* decision blocks, <= HIL_QP_MAX_BLOCKS */
+	uint8_t iterations;              /* fast-gradient iterations a step */
 	uint8_t next[HIL_QP_MAX_BLOCKS]; /* warm start: the block that holds the sample after
 	                                  * this block's first one in the last plan */
+	/* The box (hil_qp_box): a = v_bat / (R i_max) in Q12, rounded down, and the motor
+	 * speed's coefficient k (series K / R, pm Ke / (R i_max)) as k_hi 2^15 + k_lo =
+	 * k 2^(k_sh + 19), rounded down, k_hi in [2^14, 2^15): k w comes in Q(k_sh + 12). */
+	int32_t a;
+	int16_t k_hi, k_lo;
+	int16_t u_q; /* the torque: w (Q12) u_q >> u_shift is Q16 N m */
+	uint8_t u_shift;
+	uint8_t k_sh;
+	uint8_t series; /* the motor is series-wound (HIL_MOTOR_SERIES) */
+	uint8_t pad[3];
 } hil_qp_t;
 
 /* Parameters, all SI units. Filled from config/ (the one source of truth). */
@@ -266,18 +288,24 @@ void hil_model_affine(const hil_params_t *p, const float s[4], float *fx, float 
 /* The model linearised upright at rest in (theta, x', theta'): ds/dt = A s + B tau. */
 void hil_model_linear(const hil_params_t *p, float a[3][3], float b[3]);
 
-/* The horizon MPC's box at motor speed w [rad/s, relative to the body]: the summed torque
- * the motors can give under the current and the duty limit, in Q12 of qp.u_scale. */
-void hil_qp_box(const hil_params_t *p, float w, int16_t *lo, int16_t *hi);
+/* The horizon MPC's box at motor speed w (Q24 rad/s, relative to the body): the summed
+ * torque the motors can give under the current and the duty limit, in Q12 of qp.u_scale,
+ * rounded inwards (the plan never leaves the motors' limits). */
+void hil_qp_box(const hil_qp_t *qp, int32_t w, int16_t *lo, int16_t *hi);
 
 /* The last plan shifted by one sample in place: the horizon MPC's warm start. */
 void hil_qp_warm_start(const hil_qp_t *qp, int16_t w[HIL_QP_MAX_BLOCKS]);
 
 /* The horizon MPC's QP: `iterations` projected fast-gradient steps from the plan w (Q12,
- * in: the warm start, out: the solution) for the predicted state s and TDC's share c of
- * the torque (in units of u_scale), lo <= w <= hi (Q12). */
-void hil_qp_solve(const hil_qp_t *qp, const float s[3], float c, int16_t lo, int16_t hi,
+ * in: the warm start, out: the solution) for the predicted state s (pitch Q28, axle speed
+ * Q24, pitch rate Q24) and TDC's share c of the summed torque (Q16 N m), lo <= w <= hi
+ * (Q12). Integer arithmetic only. */
+void hil_qp_solve(const hil_qp_t *qp, const int32_t s[3], int32_t c, int16_t lo, int16_t hi,
                   uint8_t iterations, int16_t w[HIL_QP_MAX_BLOCKS]);
+
+/* The plan's first block as a summed torque, Q16 N m (the upper layer's torque plus TDC's
+ * share). */
+int32_t hil_qp_torque(const hil_qp_t *qp, const int16_t w[HIL_QP_MAX_BLOCKS]);
 
 /* FNV-1a (32 bit) over the bytes of *p. hil_params_t has no padding on the AVR or x86-64
  * and both are little-endian IEEE-754, so host, firmware and Python agree on it. */

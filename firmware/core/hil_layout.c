@@ -59,9 +59,12 @@ static const hil_field_t params_fields[] = {
 };
 
 static const hil_field_t qp_fields[] = {
-	FIELD(hil_qp_t, m),       FIELD(hil_qp_t, g),           FIELD(hil_qp_t, g1),
-	FIELD(hil_qp_t, u_scale), FIELD(hil_qp_t, inv_u_scale), FIELD(hil_qp_t, beta),
-	FIELD(hil_qp_t, blocks),  FIELD(hil_qp_t, iterations),  FIELD(hil_qp_t, next),
+	FIELD(hil_qp_t, m),          FIELD(hil_qp_t, g),    FIELD(hil_qp_t, shift),
+	FIELD(hil_qp_t, u_scale),    FIELD(hil_qp_t, beta), FIELD(hil_qp_t, blocks),
+	FIELD(hil_qp_t, iterations), FIELD(hil_qp_t, next), FIELD(hil_qp_t, a),
+	FIELD(hil_qp_t, k_hi),       FIELD(hil_qp_t, k_lo), FIELD(hil_qp_t, u_q),
+	FIELD(hil_qp_t, u_shift),    FIELD(hil_qp_t, k_sh), FIELD(hil_qp_t, series),
+	FIELD(hil_qp_t, pad),
 };
 
 static const hil_field_t sensor_fields[] = {
@@ -101,7 +104,8 @@ static const hil_const_t constants[] = {
 	CONST(HIL_STAGE_QP),          CONST(HIL_MODE_HMPC),       CONST(HIL_MODE_HMPC_TDC),
 	CONST(HIL_QP_MAX_BLOCKS),     CONST(HIL_QP_ONE),          CONST(HIL_STAGE_FGM),
 	CONST(HIL_EST_COMPLEMENTARY), CONST(HIL_EST_KINEMATIC),   CONST(HIL_CURRENT_COMMANDED),
-	CONST(HIL_CURRENT_OBSERVED),
+	CONST(HIL_CURRENT_OBSERVED),  CONST(HIL_QP_Q_PITCH),      CONST(HIL_QP_Q_SPEED),
+	CONST(HIL_QP_Q_TORQUE),       CONST(HIL_QP_Q_GRAD),
 };
 
 const hil_const_t *hil_core_constants(uint8_t *count)
