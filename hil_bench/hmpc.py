@@ -146,18 +146,18 @@ class QpDesign:
         """q's coefficients as the core takes them (hil_qp_t.g, .shift): column j of
         (g | -g1 / u_scale), the last per N m of TDC's share, as int16 mantissas of the
         largest exponent e_j that keeps them within +-32767; input j (in Q q_j) enters
-        shifted right by q_j + e_j - 15 - Q_GRAD, so that every product lands in Q_GRAD."""
+        shifted right by q_j + e_j - 17 - Q_GRAD, so that every product lands in Q_GRAD."""
         coef = np.column_stack([self.g, -self.g1 / self.u_scale])
         mant, shifts = np.zeros(coef.shape, dtype=np.int16), []
         for j, q in enumerate(GRADIENT_INPUT_Q):
             big = float(np.abs(coef[:, j]).max())
-            e = largest_exponent(big, 31 - q + 15 + QP_Q_GRAD)  # at most a shift of 31
-            if e < 9 - q:  # a left shift beyond 27 would saturate all
+            e = largest_exponent(big, 31 - q + 17 + QP_Q_GRAD)  # at most a shift of 31
+            if e < 11 - q:  # a left shift beyond 27 would saturate all
                 raise ConfigError(f"controller settings [hmpc]: the QP's gradient "
                                   f"coefficient {big:.4g} of input {j} is beyond its fixed "
                                   "point (other weights)")
             mant[:, j] = np.rint(coef[:, j] * 2.0**e)
-            shifts.append(q + e - 15 - QP_Q_GRAD)
+            shifts.append(q + e - 17 - QP_Q_GRAD)
         return mant, shifts
 
     def linear_term(self, s: np.ndarray, c: float = 0.0) -> np.ndarray:
@@ -262,16 +262,21 @@ def preconditioned(d: QpDesign, w: Hmpc) -> QpDesign:
 
 
 def check_fixed_point(d: QpDesign, w: Hmpc) -> None:
-    """The core's fixed point must hold the design: M within Q15 and every row's sum of
-    the iterations within int32."""
+    """The core's fixed point must hold the design: M within Q15, and every row's |M y|
+    within SUM_MAX, so that with the gradient's part (clamped to +-8 units, where
+    |M y| + 1 lets the clip decide alone) it fits int32."""
     where = f"controller settings [hmpc]: blocks = {list(w.blocks)}: the QP's"
     if np.abs(d.m).max() >= 1.0:
         raise ConfigError(f"{where} matrix has an entry of {np.abs(d.m).max():.3g}, beyond "
                           "the fixed point's +-1 (fewer blocks or other weights)")
     biggest = largest_sum(d)
-    if biggest >= 2**31:
-        raise ConfigError(f"{where} fixed-point sums could reach {biggest:.3g} >= 2^31 "
-                          "(fewer blocks or other weights)")
+    if biggest > SUM_MAX:
+        raise ConfigError(f"{where} fixed-point sums could reach {biggest:.3g} > "
+                          f"{SUM_MAX:.3g} (fewer blocks or other weights)")
+
+
+# The largest |M y| + rem of a row in Q27: 7 units of u_scale (the core clamps q to 8).
+SUM_MAX = 7 * 2**27 + Q15
 
 
 # The box's motor-speed coefficient (series K / R, pm Ke / (R i_max)) must be below 2^11
@@ -296,7 +301,7 @@ def check_motor(params: Any, u_scale: float) -> None:
 def largest_sum(d: QpDesign) -> int:
     """The largest |sum| a row of the core's iterations can reach: the matrix row's
     absolute sum times the largest extrapolated iterate (|w| <= 1, |y| <= 1 + 2 beta) plus
-    the carried remainder; the core's int32 needs it below 2^31."""
+    the carried remainder (Q27)."""
     y_max = QP_ONE + (d.beta_q15 * 2 * QP_ONE + Q15 - 1) // Q15 + 1
     return int(np.abs(d.m_q15.astype(np.int64)).sum(axis=1).max()) * y_max + Q15
 

@@ -170,13 +170,19 @@ def test_the_plan_stays_in_the_box_and_the_motors_never_clip_it():
                                            (50.0, (3, 3, 3, 3, 2, 2, 2, 2)),
                                            (500.0, (1,) * 8)])
 def test_the_fixed_point_sums_stay_within_int32(accel, blocks):
-    """The core's iterations sum in int32: the design bounds the sums (a design past it is
-    refused); from the shipped weights to far heavier and lighter ones they stay below 0.7
-    of it, preconditioned or not (Jacobi's scaling makes the matrix's rows uneven)."""
+    """The core's iterations sum M y, the gradient's part (clamped to 8 units) and the
+    carried remainder in int32: the design bounds |M y| by 7 units (a design past it is
+    refused); from the shipped weights to far heavier and lighter ones there is a design
+    within it, Jacobi-preconditioned where that fits and helps, plain otherwise."""
     run = load_run("paper-delay2", controller="hmpc")
     w = dataclasses.replace(run.controller.hmpc, accel=accel, blocks=blocks,
                             horizon=sum(blocks))
-    assert hmpc.largest_sum(hmpc.design(params_for_run(run), w)) < 0.7 * 2**31
+    d = hmpc.design(params_for_run(run), w)
+    assert hmpc.largest_sum(d) <= hmpc.SUM_MAX < 2**31 - 8 * 2**27 - 2**15
+    plain, preconditioned = d.condition
+    assert preconditioned <= plain
+    if accel == 5.0:  # the shipped design: preconditioned
+        assert preconditioned < 0.5 * plain
 
 
 @pytest.mark.parametrize("text, key", [

@@ -82,7 +82,7 @@ extern "C" {
 #define HIL_QP_Q_SPEED  24 /* axle speed [m/s], pitch rate and motor speed [rad/s]: +-128 */
 #define HIL_QP_Q_TORQUE 16 /* torque [N m]: +-32768 */
 /* The gradient's products land in this Q (of u_scale): an input's Q plus its mantissa's
- * exponent, minus its shift and the 15 of the split (hil_qp.c), is HIL_QP_Q_GRAD. */
+ * exponent, minus its shift and the 17 of the split (hil_qp.c), is HIL_QP_Q_GRAD. */
 #define HIL_QP_Q_GRAD 21
 
 /* The horizon MPC's condensed QP over the blocks' summed torques w (in units of u_scale):

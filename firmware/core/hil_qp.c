@@ -5,10 +5,10 @@
  * offline, so a step only forms the torque box at the motor speed and the gradient's
  * constant part from the predicted state, and then iterates on int16 values with int32
  * sums: w+ = clip(M y - q), y = w+ + beta (w+ - w). M = I - D^2 H / L is Q15 and the
- * iterates Q12, so a product is Q27; hil_bench.hmpc bounds every row's sum below 2^31 for
- * the design it makes (|w| <= 1, |y| <= 1 + 2 beta). There is no float: the QP and the
- * box's constants come in fixed point from hil_bench.hmpc, and a step is integer
- * arithmetic written out with explicit rounding, so the host and the AVR compute the same
+ * iterates Q12, so a product is Q27; hil_bench.hmpc bounds every row's sum |M y| by 7 units
+ * for the design it makes (|w| <= 1, |y| <= 1 + 2 beta), so that it fits int32 beside q. There is
+ * no float: the QP and the box's constants come in fixed point from hil_bench.hmpc, and a step is
+ * integer arithmetic written out with explicit rounding, so the host and the AVR compute the same
  * bits (gcc shifts a negative int32 arithmetically on both; no int64, whose multiply
  * avr-gcc makes slow).
  */
@@ -36,9 +36,11 @@ static int32_t dot_c(int32_t acc, const int16_t *a, const int16_t *b, uint8_t n)
 
 /* The gradient's inputs (pitch, axle speed, pitch rate, TDC's share). */
 #define INPUTS 4u
-/* An input's bound in its column's format (below 2^28): split into 14-bit halves, the
- * high one is within +-2^14, so a row's four products stay below 2^31. */
+/* An input's bound in its column's format (below 2^28): split at its 16th bit, the high
+ * word is within +-2^12, so a row's four products stay below 2^29. */
 #define IN_MAX ((int32_t)0x0fffffffl)
+/* -q is clamped to +-Q_CLAMP units of u_scale, so that it fits Q27 beside M y. */
+#define Q_CLAMP 8
 
 static int32_t clamp32(int32_t v, int32_t lo, int32_t hi)
 {
@@ -55,6 +57,12 @@ static uint32_t abs32(int32_t v)
 static int32_t shr15(int32_t v)
 {
 	return (int32_t)((uint32_t)(v >> 16) << 1) + (int32_t)((uint16_t)v >> 15);
+}
+
+/* v >> 15 where that fits an int16, in 16-bit operations only. */
+static int16_t shr15_16(int32_t v)
+{
+	return (int16_t)(((uint16_t)(v >> 16) << 1) | ((uint16_t)v >> 15));
 }
 
 /* floor(a b / 2^16) for b >= 0, exact: a's high word times b in the multiply-accumulate,
@@ -107,7 +115,7 @@ int32_t hil_qp_torque(const hil_qp_t *qp, const int16_t w[HIL_QP_MAX_BLOCKS])
 }
 
 /* Input v in its column's format: shifted, saturated to +-IN_MAX (only where that input's
- * largest term alone passes 64 units of u_scale, far beyond where the clip decides). */
+ * largest term alone passes 32 units of u_scale, beyond where the clip decides alone). */
 static int32_t scale_in(int32_t v, int8_t shift)
 {
 	if (shift < 0) { /* saturated first, so that the left shift stays within IN_MAX */
@@ -118,27 +126,26 @@ static int32_t scale_in(int32_t v, int8_t shift)
 	return clamp32(v >> shift, -IN_MAX, IN_MAX);
 }
 
-/* The gradient's constant part, q = D^2 (F s - c H 1) / L, in Q27 of u_scale split into
- * its Q12 part (hi) and the 15 bits below (lo): the iterations take both, so q is not
- * rounded to the iterates' precision. Each input is split into 14-bit halves, x = x_hi
- * 2^14 + x_lo, so that a row is two int16 dot products: sum x g / 2^15 = A / 2 + B / 2^15
- * in Q21 (|q| < 512 units: int32 holds it). */
-static void gradient_offset(const hil_qp_t *qp, const int32_t s[3], int32_t c, int32_t hi[],
-                            int16_t lo[])
+/* The gradient's constant part with its sign turned, -q = -D^2 (F s - c H 1) / L, in Q27
+ * of u_scale, clamped to +-Q_CLAMP units (hil_bench.hmpc checks |M y| + 1 <= Q_CLAMP:
+ * beyond it the clip decides alone). Each input is split at its 16th bit, x = x_hi 2^16 +
+ * 4 x_lo + (2 bits dropped), so that a row is two int16 dot products: sum x g / 2^17 =
+ * A / 2 + B / 2^15, in HIL_QP_Q_GRAD (|A| < 2^29, |B| < 2^31). */
+static void gradient_offset(const hil_qp_t *qp, const int32_t s[3], int32_t c, int32_t q[])
 {
+	const int32_t bound = (int32_t)Q_CLAMP << HIL_QP_Q_GRAD;
 	int16_t x_hi[INPUTS], x_lo[INPUTS];
 	uint8_t i;
 	for (i = 0; i < INPUTS; i++) {
 		const int32_t v = scale_in(i < 3u ? s[i] : c, qp->shift[i]);
-		x_hi[i] = (int16_t)(v >> 14);
-		x_lo[i] = (int16_t)(v & 0x3fff);
+		x_hi[i] = (int16_t)(v >> 16);
+		x_lo[i] = (int16_t)((uint16_t)v >> 2);
 	}
 	for (i = 0; i < qp->blocks; i++) {
 		const int32_t a = HIL_DOT16((int32_t)0, qp->g[i], x_hi, INPUTS);
 		const int32_t b = HIL_DOT16((int32_t)0, qp->g[i], x_lo, INPUTS);
-		const int32_t q = (a >> 1) + (b >> 15);
-		hi[i] = q >> (HIL_QP_Q_GRAD - 12);
-		lo[i] = (int16_t)((q & (((int32_t)1 << (HIL_QP_Q_GRAD - 12)) - 1)) << (27 - HIL_QP_Q_GRAD));
+		const int32_t v = clamp32((a >> 1) + shr15(b), -bound, bound);
+		q[i] = (int32_t)((uint32_t)-v << (27 - HIL_QP_Q_GRAD));
 	}
 }
 
@@ -149,47 +156,78 @@ void hil_qp_warm_start(const hil_qp_t *qp, int16_t w[HIL_QP_MAX_BLOCKS])
 		w[i] = w[qp->next[i]];
 }
 
+/* The solver's working arrays, apart from its frame: the iterations' own function keeps a
+ * frame small enough for the AVR's short displacements (each access beyond 63 bytes of
+ * it cost four extra instructions). */
+typedef struct {
+	int32_t q[HIL_QP_MAX_BLOCKS];    /* -q, Q27 */
+	int16_t rem[HIL_QP_MAX_BLOCKS];  /* each row's carried remainder */
+	int16_t y[2][HIL_QP_MAX_BLOCKS]; /* the extrapolated iterate, this and the next */
+} fgm_work_t;
+
+#if defined(__GNUC__)
+#define HIL_QP_NOINLINE __attribute__((noinline))
+#else
+#define HIL_QP_NOINLINE
+#endif
+
 /* Each row keeps what its last product had below the iterates' precision (rem, the low
  * 15 bits) and adds it to the next: without this error feedback the rounding would bias
  * the fixed point by up to L / mu half-LSBs along H's weakest direction (~6 N m here);
- * with it the bias averages out. A clipped row starts again from one half. The last
- * iteration needs no momentum. */
+ * with it the bias averages out. A clipped row starts again from one half. Each row's
+ * momentum is taken as soon as its w+ is known, into the other y (the rows after it
+ * still read this one); the last iteration needs none. |M y| + |q| + rem stays below
+ * 2^31 (|M y| <= 7 units, |q| <= 8, hil_bench.hmpc). */
+HIL_QP_NOINLINE static void fgm(const hil_qp_t *qp, fgm_work_t *k, int16_t lo, int16_t hi,
+                                uint8_t iterations, int16_t *w)
+{
+	/* the box on the sums: v = acc >> 15 < lo where acc < lo 2^15, > hi where acc >=
+	 * (hi + 1) 2^15; within it v fits an int16 */
+	const int32_t acc_lo = (int32_t)lo * 32768, acc_hi = ((int32_t)hi + 1) * 32768;
+	const uint8_t n = qp->blocks;
+	const int16_t beta = qp->beta;
+	uint8_t cur = 0;
+	for (; iterations; iterations--) {
+		const int16_t *m = qp->m[0], *y = k->y[cur];
+		int16_t *y_next = k->y[cur ^ 1u], *wi = w, *rem = k->rem;
+		const int32_t *q = k->q;
+		uint8_t i;
+		for (i = n; i; i--, m += HIL_QP_MAX_BLOCKS) {
+			const int32_t acc = HIL_DOT16(*q++ + *rem, m, y, n);
+			int16_t next;
+			if (acc < acc_lo) {
+				next = lo;
+				*rem = (int16_t)Q15_HALF;
+			} else if (acc >= acc_hi) {
+				next = hi;
+				*rem = (int16_t)Q15_HALF;
+			} else {
+				next = shr15_16(acc);
+				*rem = (int16_t)(acc & 0x7fff);
+			}
+			rem++;
+			if (iterations > 1u) {
+				int32_t step = Q15_HALF;
+				HIL_MAC16(step, beta, next - *wi);
+				*y_next = (int16_t)(next + shr15_16(step));
+			}
+			y_next++;
+			*wi++ = next;
+		}
+		cur ^= 1u;
+	}
+}
+
 void hil_qp_solve(const hil_qp_t *qp, const int32_t s[3], int32_t c, int16_t lo, int16_t hi,
                   uint8_t iterations, int16_t w[HIL_QP_MAX_BLOCKS])
 {
-	int32_t q_hi[HIL_QP_MAX_BLOCKS];
-	int16_t q_lo[HIL_QP_MAX_BLOCKS], rem[HIL_QP_MAX_BLOCKS];
-	int16_t y[HIL_QP_MAX_BLOCKS], next[HIL_QP_MAX_BLOCKS];
-	const uint8_t n = qp->blocks;
-	uint8_t it, i;
-	gradient_offset(qp, s, c, q_hi, q_lo);
-	for (i = 0; i < n; i++) {
-		y[i] = w[i] = (int16_t)clamp32(w[i], lo, hi);
-		rem[i] = (int16_t)Q15_HALF;
+	fgm_work_t k;
+	uint8_t i;
+	gradient_offset(qp, s, c, k.q);
+	for (i = 0; i < qp->blocks; i++) {
+		k.y[0][i] = w[i] = (int16_t)clamp32(w[i], lo, hi);
+		k.rem[i] = (int16_t)Q15_HALF;
 	}
 	HIL_MARK(HIL_STAGE_FGM);
-	for (it = 0; it < iterations; it++) {
-		for (i = 0; i < n; i++) {
-			const int32_t acc = HIL_DOT16((int32_t)rem[i] - q_lo[i], qp->m[i], y, n);
-			const int32_t v = shr15(acc) - q_hi[i];
-			if (v < lo || v > hi) {
-				next[i] = v < lo ? lo : hi;
-				rem[i] = (int16_t)Q15_HALF;
-			} else {
-				next[i] = (int16_t)v;
-				rem[i] = (int16_t)(acc & 0x7fff);
-			}
-		}
-		if (it + 1u == iterations) {
-			for (i = 0; i < n; i++)
-				w[i] = next[i];
-			break;
-		}
-		for (i = 0; i < n; i++) {
-			int32_t step = Q15_HALF;
-			HIL_MAC16(step, qp->beta, next[i] - w[i]);
-			y[i] = (int16_t)(next[i] + shr15(step));
-			w[i] = next[i];
-		}
-	}
+	fgm(qp, &k, lo, hi, iterations, w);
 }
