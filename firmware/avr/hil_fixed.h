@@ -83,4 +83,9 @@ static inline int32_t hil_dot16(int32_t acc, const int16_t *a, const int16_t *b,
 }
 #define HIL_DOT16(acc, a, b, n) hil_dot16((acc), (a), (b), (n))
 
+/* One fast-gradient iteration over the QP's rows (hil_qp.c's fgm_args_t), in assembly:
+ * avr/hil_fgm.c. */
+void hil_fgm_rows(const void *args);
+#define HIL_FGM_ROWS(args) hil_fgm_rows(args)
+
 #endif /* HIL_FIXED_H */

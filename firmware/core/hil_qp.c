@@ -14,6 +14,8 @@
  */
 #include "hil_core.h"
 
+#include <stddef.h>
+
 #define Q15_HALF ((int32_t)16384)
 
 /* acc += a b, int16 x int16 -> int32. The AVR build gives its own (avr/hil_fixed.h: the
@@ -57,12 +59,6 @@ static uint32_t abs32(int32_t v)
 static int32_t shr15(int32_t v)
 {
 	return (int32_t)((uint32_t)(v >> 16) << 1) + (int32_t)((uint16_t)v >> 15);
-}
-
-/* v >> 15 where that fits an int16, in 16-bit operations only. */
-static int16_t shr15_16(int32_t v)
-{
-	return (int16_t)(((uint16_t)(v >> 16) << 1) | ((uint16_t)v >> 15));
 }
 
 /* floor(a b / 2^16) for b >= 0, exact: a's high word times b in the multiply-accumulate,
@@ -126,12 +122,21 @@ static int32_t scale_in(int32_t v, int8_t shift)
 	return clamp32(v >> shift, -IN_MAX, IN_MAX);
 }
 
+/* One row's state in the iterations: -q (Q27), the carried remainder, the iterate w and
+ * the next extrapolated iterate. */
+typedef struct {
+	int32_t q;
+	int16_t rem;
+	int16_t w;
+	int16_t y_next;
+} fgm_row_t;
+
 /* The gradient's constant part with its sign turned, -q = -D^2 (F s - c H 1) / L, in Q27
  * of u_scale, clamped to +-Q_CLAMP units (hil_bench.hmpc checks |M y| + 1 <= Q_CLAMP:
  * beyond it the clip decides alone). Each input is split at its 16th bit, x = x_hi 2^16 +
  * 4 x_lo + (2 bits dropped), so that a row is two int16 dot products: sum x g / 2^17 =
  * A / 2 + B / 2^15, in HIL_QP_Q_GRAD (|A| < 2^29, |B| < 2^31). */
-static void gradient_offset(const hil_qp_t *qp, const int32_t s[3], int32_t c, int32_t q[])
+static void gradient_offset(const hil_qp_t *qp, const int32_t s[3], int32_t c, fgm_row_t row[])
 {
 	const int32_t bound = (int32_t)Q_CLAMP << HIL_QP_Q_GRAD;
 	int16_t x_hi[INPUTS], x_lo[INPUTS];
@@ -145,7 +150,7 @@ static void gradient_offset(const hil_qp_t *qp, const int32_t s[3], int32_t c, i
 		const int32_t a = HIL_DOT16((int32_t)0, qp->g[i], x_hi, INPUTS);
 		const int32_t b = HIL_DOT16((int32_t)0, qp->g[i], x_lo, INPUTS);
 		const int32_t v = clamp32((a >> 1) + shr15(b), -bound, bound);
-		q[i] = (int32_t)((uint32_t)-v << (27 - HIL_QP_Q_GRAD));
+		row[i].q = (int32_t)((uint32_t)-v << (27 - HIL_QP_Q_GRAD));
 	}
 }
 
@@ -156,78 +161,95 @@ void hil_qp_warm_start(const hil_qp_t *qp, int16_t w[HIL_QP_MAX_BLOCKS])
 		w[i] = w[qp->next[i]];
 }
 
-/* The solver's working arrays, apart from its frame: the iterations' own function keeps a
- * frame small enough for the AVR's short displacements (each access beyond 63 bytes of
- * it cost four extra instructions). */
+/* One iteration over the rows (FGM_ROWS: the AVR build's assembly, avr/hil_fgm.c, which
+ * reads this struct at fixed offsets: m 0, y 2, row 4, lo 6, hi 8, beta 10, n 12,
+ * momentum 13). */
 typedef struct {
-	int32_t q[HIL_QP_MAX_BLOCKS];    /* -q, Q27 */
-	int16_t rem[HIL_QP_MAX_BLOCKS];  /* each row's carried remainder */
-	int16_t y[2][HIL_QP_MAX_BLOCKS]; /* the extrapolated iterate, this and the next */
-} fgm_work_t;
+	const int16_t *m; /* M's first row (rows HIL_QP_MAX_BLOCKS apart) */
+	const int16_t *y; /* the extrapolated iterate the rows read */
+	fgm_row_t *row;
+	int16_t lo, hi;
+	int16_t beta;
+	uint8_t n;
+	uint8_t momentum; /* whether to extrapolate (not after the last iteration) */
+} fgm_args_t;
 
-#if defined(__GNUC__)
-#define HIL_QP_NOINLINE __attribute__((noinline))
+#ifdef HIL_FGM_ROWS
+/* the assembly's offsets (avr-gcc: 2-byte pointers, no padding) */
+typedef char fgm_layout_check[(offsetof(fgm_args_t, momentum) == 13 &&
+                               offsetof(fgm_row_t, y_next) == 8 && sizeof(fgm_row_t) == 10)
+                                  ? 1
+                                  : -1];
+#define fgm_rows(a) HIL_FGM_ROWS(a)
 #else
-#define HIL_QP_NOINLINE
-#endif
+/* v >> 15 where that fits an int16, in 16-bit operations only. */
+static int16_t shr15_16(int32_t v)
+{
+	return (int16_t)(((uint16_t)(v >> 16) << 1) | ((uint16_t)v >> 15));
+}
 
 /* Each row keeps what its last product had below the iterates' precision (rem, the low
  * 15 bits) and adds it to the next: without this error feedback the rounding would bias
  * the fixed point by up to L / mu half-LSBs along H's weakest direction (~6 N m here);
- * with it the bias averages out. A clipped row starts again from one half. Each row's
- * momentum is taken as soon as its w+ is known, into the other y (the rows after it
- * still read this one); the last iteration needs none. |M y| + |q| + rem stays below
- * 2^31 (|M y| <= 7 units, |q| <= 8, hil_bench.hmpc). */
-HIL_QP_NOINLINE static void fgm(const hil_qp_t *qp, fgm_work_t *k, int16_t lo, int16_t hi,
-                                uint8_t iterations, int16_t *w)
+ * with it the bias averages out. A clipped row starts again from one half. v = acc >> 15
+ * is below lo where acc < lo 2^15, above hi where acc >= (hi + 1) 2^15. |M y| + |q| + rem
+ * stays below 2^31 (|M y| <= 7 units, |q| <= 8, hil_bench.hmpc). */
+static void fgm_rows(const fgm_args_t *a)
 {
-	/* the box on the sums: v = acc >> 15 < lo where acc < lo 2^15, > hi where acc >=
-	 * (hi + 1) 2^15; within it v fits an int16 */
-	const int32_t acc_lo = (int32_t)lo * 32768, acc_hi = ((int32_t)hi + 1) * 32768;
-	const uint8_t n = qp->blocks;
-	const int16_t beta = qp->beta;
-	uint8_t cur = 0;
-	for (; iterations; iterations--) {
-		const int16_t *m = qp->m[0], *y = k->y[cur];
-		int16_t *y_next = k->y[cur ^ 1u], *wi = w, *rem = k->rem;
-		const int32_t *q = k->q;
-		uint8_t i;
-		for (i = n; i; i--, m += HIL_QP_MAX_BLOCKS) {
-			const int32_t acc = HIL_DOT16(*q++ + *rem, m, y, n);
-			int16_t next;
-			if (acc < acc_lo) {
-				next = lo;
-				*rem = (int16_t)Q15_HALF;
-			} else if (acc >= acc_hi) {
-				next = hi;
-				*rem = (int16_t)Q15_HALF;
-			} else {
-				next = shr15_16(acc);
-				*rem = (int16_t)(acc & 0x7fff);
-			}
-			rem++;
-			if (iterations > 1u) {
-				int32_t step = Q15_HALF;
-				HIL_MAC16(step, beta, next - *wi);
-				*y_next = (int16_t)(next + shr15_16(step));
-			}
-			y_next++;
-			*wi++ = next;
+	const int32_t acc_lo = (int32_t)a->lo * 32768, acc_hi = ((int32_t)a->hi + 1) * 32768;
+	const int16_t *m = a->m;
+	fgm_row_t *r = a->row;
+	uint8_t i;
+	for (i = a->n; i; i--, m += HIL_QP_MAX_BLOCKS, r++) {
+		const int32_t acc = HIL_DOT16(r->q + r->rem, m, a->y, a->n);
+		int16_t next;
+		if (acc < acc_lo || acc >= acc_hi) {
+			next = acc < acc_lo ? a->lo : a->hi;
+			r->rem = (int16_t)Q15_HALF;
+		} else {
+			next = shr15_16(acc);
+			r->rem = (int16_t)(acc & 0x7fff);
 		}
-		cur ^= 1u;
+		if (a->momentum) {
+			int32_t step = Q15_HALF;
+			HIL_MAC16(step, a->beta, next - r->w);
+			r->y_next = (int16_t)(next + shr15_16(step));
+		}
+		r->w = next;
 	}
 }
+#endif
 
+/* Each row's momentum is taken as soon as its w+ is known, into y_next (the rows after it
+ * still read y), copied to y after the iteration. */
 void hil_qp_solve(const hil_qp_t *qp, const int32_t s[3], int32_t c, int16_t lo, int16_t hi,
                   uint8_t iterations, int16_t w[HIL_QP_MAX_BLOCKS])
 {
-	fgm_work_t k;
+	fgm_row_t row[HIL_QP_MAX_BLOCKS];
+	int16_t y[HIL_QP_MAX_BLOCKS];
+	fgm_args_t a;
 	uint8_t i;
-	gradient_offset(qp, s, c, k.q);
-	for (i = 0; i < qp->blocks; i++) {
-		k.y[0][i] = w[i] = (int16_t)clamp32(w[i], lo, hi);
-		k.rem[i] = (int16_t)Q15_HALF;
+	a.m = qp->m[0];
+	a.y = y;
+	a.row = row;
+	a.lo = lo;
+	a.hi = hi;
+	a.beta = qp->beta;
+	a.n = qp->blocks;
+	if (a.n == 0u)
+		return;
+	gradient_offset(qp, s, c, row);
+	for (i = 0; i < a.n; i++) {
+		row[i].w = y[i] = (int16_t)clamp32(w[i], lo, hi);
+		row[i].rem = (int16_t)Q15_HALF;
 	}
 	HIL_MARK(HIL_STAGE_FGM);
-	fgm(qp, &k, lo, hi, iterations, w);
+	for (; iterations; iterations--) {
+		a.momentum = iterations > 1u;
+		fgm_rows(&a);
+		for (i = 0; i < a.n; i++)
+			y[i] = row[i].y_next;
+	}
+	for (i = 0; i < a.n; i++)
+		w[i] = row[i].w;
 }
