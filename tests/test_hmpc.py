@@ -4,7 +4,10 @@ solver against the exact QP, its constraints in closed loop, and SIL == HIL lock
 from __future__ import annotations
 
 import dataclasses
+import os
 import shutil
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -13,7 +16,7 @@ from hil_bench import hmpc
 from hil_bench import hmpc_check as hc
 from hil_bench.api import run_config
 from hil_bench.config import ConfigError, RunConfig, load_run
-from hil_bench.core import QP_ONE, Core, QpSolver, model_linear
+from hil_bench.core import MOTOR_SERIES, QP_ONE, QP_Q_SPEED, Core, QpSolver, fixed, model_linear
 from hil_bench.link.protocol import Flag
 from hil_bench.params import params_for_run
 from hil_bench.plant.plant import Plant
@@ -21,7 +24,8 @@ from hil_bench.plant.plant import Plant
 # What the docs state (docs/controller.md, "Horizon MPC"), with room for another machine's
 # float rounding in the ride (the QPs' solutions themselves are exact integer arithmetic).
 WARM_DU_P50_NM, WARM_DU_MAX_NM = 2.0, 40.0  # the config's iterations, warm-started
-FLOOR_DU_MAX_NM = 3.0  # 255 iterations, cold: what the Q12 fixed point leaves
+FLOOR_DU_MAX_NM = 1.0  # 255 iterations, cold: what the Q12 fixed point leaves
+BOX_INWARD_LSB = 3  # the fixed-point box within this many Q12 steps inside the exact one
 
 
 def test_a_virtual_mcu_run_designs_its_qp_once(monkeypatch):
@@ -163,6 +167,98 @@ def test_the_plan_stays_in_the_box_and_the_motors_never_clip_it():
     assert on_box >= 3
     clipped = sum(abs(o.tau_cmd - o.tau_mpc) > 1.0 for _, _, o in steps("mpc+tdc"))
     assert clipped >= 1
+
+
+def with_motor(run: RunConfig, kind: str) -> RunConfig:
+    v = run.vehicle
+    return dataclasses.replace(run, vehicle=dataclasses.replace(
+        v, motor=dataclasses.replace(v.motor, type=kind)))
+
+
+def exact_box(p, w: float) -> tuple[float, float]:
+    """The box at motor speed w in Q12 of the current limit's torque, in float64 from the
+    motor's parameters: the current limit and |V| <= v_bat (docs/controller.md)."""
+    if p.motor_type == MOTOR_SERIES:
+        def upper(x: float) -> float:
+            drop = abs(p.R + p.K * x)
+            i = p.i_max if drop * p.i_max <= p.v_bat else p.v_bat / drop
+            return QP_ONE * (i / p.i_max) ** 2
+        return -upper(-w), upper(w)
+    i_hi = min(max((p.v_bat - p.Ke * w) / p.R, -p.i_max), p.i_max)
+    i_lo = min(max((-p.v_bat - p.Ke * w) / p.R, -p.i_max), i_hi)
+    return QP_ONE * i_lo / p.i_max, QP_ONE * i_hi / p.i_max
+
+
+@pytest.mark.parametrize("motor", ["series", "pm"])
+def test_the_fixed_point_box_never_leaves_the_motors_limits(motor):
+    """The core's integer box (hil_qp_box: no sqrt, no float) against the exact one over
+    the motor speeds the Q24 input holds: never outside it, and within BOX_INWARD_LSB of
+    it; the current limit alone in the middle, the duty limit narrowing it at speed."""
+    params = params_for_run(with_motor(load_run("push", controller="hmpc"), motor))
+    solver = QpSolver(params)
+    speeds = np.concatenate([np.linspace(-127.9, 127.9, 4001), [-128.0, 0.0, 127.99999]])
+    for w in speeds:
+        lo, hi = solver.box(float(w))
+        e_lo, e_hi = exact_box(params, fixed(float(w), QP_Q_SPEED) / 2**QP_Q_SPEED)
+        assert e_lo - 1e-9 <= lo <= hi <= e_hi + 1e-9, w
+        assert hi - e_hi > -BOX_INWARD_LSB and e_lo - lo > -BOX_INWARD_LSB, w
+    assert solver.box(0.0) == (-QP_ONE, QP_ONE)
+    assert solver.box(100.0)[1] < QP_ONE // 2 and solver.box(-100.0)[0] > -QP_ONE // 2
+
+
+def test_the_qp_takes_its_inputs_range_limits_without_overflow(root):
+    """Every input of the QP at its format's limits (int32's, so +-8 rad, +-128 m/s, +-128
+    rad/s, +-32768 N m, and the motor speed): the sanitizer build (UBSan: signed overflow,
+    shifts) runs them clean, and the plan stays in the box."""
+    res = subprocess.run(["make", "-s", "-C", str(root / "firmware"), "sanitize"],
+                         capture_output=True, text=True)
+    assert res.returncode == 0, res.stderr
+    libs = [subprocess.run(["gcc", f"-print-file-name={n}"], capture_output=True,
+                           text=True).stdout.strip() for n in ("libasan.so", "libubsan.so")]
+    code = (
+        "import itertools\n"
+        "from hil_bench.config import load_run\n"
+        "from hil_bench.core import QpSolver\n"
+        "from hil_bench.params import params_for_run\n"
+        "import ctypes as C\n"
+        "edges = (-2**31, -2**31 + 1, -1, 0, 1, 2**31 - 1)\n"
+        "for motor in ('series', 'pm'):\n"
+        "    run = load_run('push', controller='hmpc+tdc')\n"
+        "    import dataclasses as d\n"
+        "    v = run.vehicle\n"
+        "    run = d.replace(run, vehicle=d.replace(v, motor=d.replace(v.motor, type=motor)))\n"
+        "    sol = QpSolver(params_for_run(run))\n"
+        "    lib, qp = sol.lib, C.byref(sol.params.qp)\n"
+        "    for w in edges:\n"
+        "        lo, hi = C.c_int16(), C.c_int16()\n"
+        "        lib.hil_qp_box(qp, w, C.byref(lo), C.byref(hi))\n"
+        "        assert -4096 <= lo.value <= hi.value <= 4096, (w, lo, hi)\n"
+        "    for s0, s1, s2, c in itertools.product(edges, repeat=4):\n"
+        "        plan = (C.c_int16 * 8)(*([4096, -4096] * 4))\n"
+        "        lib.hil_qp_solve(qp, C.byref((C.c_int32 * 3)(s0, s1, s2)), c, -3000, 2000, 3,\n"
+        "                         C.byref(plan))\n"
+        "        assert all(-3000 <= x <= 2000 for x in plan), plan[:]\n"
+        "        lib.hil_qp_torque(qp, C.byref(plan))\n"
+        "print('clean')\n"
+    )
+    env = {**os.environ, "LD_PRELOAD": ":".join(libs),
+           "ASAN_OPTIONS": "detect_leaks=0:abort_on_error=1",
+           "UBSAN_OPTIONS": "halt_on_error=1:print_stacktrace=1",
+           "HIL_BENCH_CORE_LIB": str(root / "firmware/build/sanitize/libhilcore.so")}
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         env=env, cwd=root, timeout=300)
+    assert res.returncode == 0 and "clean" in res.stdout, res.stderr[-2000:]
+    assert "runtime error" not in res.stderr
+
+
+def test_the_first_blocks_torque_is_the_plans_in_newton_metres():
+    """hil_qp_torque: the plan's first block (Q12 of u_scale) as Q16 N m, to the Q16 step."""
+    params = params_for_run(load_run("push", controller="hmpc"))
+    solver = QpSolver(params)
+    for s in ([0.02, 0.0, 0.0], [-0.1, 1.0, 0.5], [0.3, -2.0, -1.0]):
+        plan = solver.solve(tuple(s), 0.0, solver.box(0.0), 20, warm=False)
+        assert solver.torque() == pytest.approx(plan[0] / QP_ONE * params.qp.u_scale,
+                                                abs=2**-16)
 
 
 @pytest.mark.parametrize("accel, blocks", [(5.0, (1, 1, 1, 1, 2, 2, 4, 8)),
