@@ -192,7 +192,7 @@ STAGE_LABELS = {
     "upper": "upper layer (model carried to the prediction, desired acceleration, torque + TDC)",
     "motor": "motor inversion (current, limit, voltage, duty)",
     "output": "output (torque history, state for the next step, duty in Q15)",
-    "qp": "hmpc: the QP's torque box and gradient (float), warm start",
+    "qp": "hmpc: the QP's torque box and gradient (fixed point), warm start",
     "fgm": "hmpc: the QP's fast-gradient iterations (fixed point)",
 }
 
