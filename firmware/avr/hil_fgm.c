@@ -25,57 +25,57 @@ __asm__(".section .text.hil_fgm_rows,\"ax\",@progbits\n"
         "push r10\n push r11\n push r12\n push r13\n push r14\n push r15\n push r16\n"
         "push r17\n push r28\n push r29\n"
         "movw r30, r24\n"
-        "ld r26, Z\n ldd r27, Z+1\n"         /* X = m */
-        "ldd r2, Z+2\n ldd r3, Z+3\n"        /* y */
-        "ldd r28, Z+4\n ldd r29, Z+5\n"      /* Y = row */
-        "ldd r4, Z+6\n ldd r5, Z+7\n"        /* lo */
-        "ldd r6, Z+8\n ldd r7, Z+9\n"        /* hi */
-        "ldd r16, Z+10\n ldd r17, Z+11\n"    /* beta */
-        "ldd r10, Z+12\n ldd r11, Z+13\n"    /* n, momentum */
+        "ld r26, Z\n ldd r27, Z+1\n"      /* X = m */
+        "ldd r2, Z+2\n ldd r3, Z+3\n"     /* y */
+        "ldd r28, Z+4\n ldd r29, Z+5\n"   /* Y = row */
+        "ldd r4, Z+6\n ldd r5, Z+7\n"     /* lo */
+        "ldd r6, Z+8\n ldd r7, Z+9\n"     /* hi */
+        "ldd r16, Z+10\n ldd r17, Z+11\n" /* beta */
+        "ldd r10, Z+12\n ldd r11, Z+13\n" /* n, momentum */
         "clr r13\n"
-        "clr r8\n sbrc r5, 7\n com r8\n"     /* lo's sign byte */
-        "clr r9\n sbrc r7, 7\n com r9\n"     /* hi's */
+        "clr r8\n sbrc r5, 7\n com r8\n"                             /* lo's sign byte */
+        "clr r9\n sbrc r7, 7\n com r9\n"                             /* hi's */
         "ldi r18, 16\n sub r18, r10\n sub r18, r10\n mov r15, r18\n" /* 16 - 2 n */
         "mov r12, r10\n"
-        "1:\n"                               /* a row: acc = q + rem */
+        "1:\n" /* a row: acc = q + rem */
         "ld r22, Y\n ldd r23, Y+1\n ldd r24, Y+2\n ldd r25, Y+3\n"
         "ldd r18, Y+4\n ldd r19, Y+5\n"
         "add r22, r18\n adc r23, r19\n adc r24, r13\n adc r25, r13\n"
         "movw r30, r2\n"
         "mov r14, r10\n"
-        "2:\n"                               /* acc += m[j] y[j] */
+        "2:\n" /* acc += m[j] y[j] */
         "ld r18, X+\n ld r19, X+\n ld r20, Z+\n ld r21, Z+\n"
         "muls r19, r21\n add r24, r0\n adc r25, r1\n"
         "mul r18, r20\n add r22, r0\n adc r23, r1\n adc r24, r13\n adc r25, r13\n"
         "mulsu r19, r20\n sbc r25, r13\n add r23, r0\n adc r24, r1\n adc r25, r13\n"
         "mulsu r21, r18\n sbc r25, r13\n add r23, r0\n adc r24, r1\n adc r25, r13\n"
         "dec r14\n brne 2b\n"
-        "add r26, r15\n adc r27, r13\n"      /* X: the next row of M */
+        "add r26, r15\n adc r27, r13\n" /* X: the next row of M */
         /* v = acc >> 15 in r21:r20:r19 (24 bits) */
         "mov r18, r23\n mov r19, r24\n mov r20, r25\n"
         "clr r21\n sbrc r25, 7\n com r21\n"
         "lsl r18\n rol r19\n rol r20\n rol r21\n"
-        "cp r19, r4\n cpc r20, r5\n cpc r21, r8\n brlt 3f\n"  /* v < lo */
-        "cp r6, r19\n cpc r7, r20\n cpc r9, r21\n brlt 4f\n"  /* hi < v */
+        "cp r19, r4\n cpc r20, r5\n cpc r21, r8\n brlt 3f\n" /* v < lo */
+        "cp r6, r19\n cpc r7, r20\n cpc r9, r21\n brlt 4f\n" /* hi < v */
         "mov r18, r23\n andi r18, 0x7f\n"
-        "std Y+4, r22\n std Y+5, r18\n"      /* rem = acc & 0x7fff */
-        "mov r24, r19\n mov r25, r20\n"      /* w+ = v */
+        "std Y+4, r22\n std Y+5, r18\n" /* rem = acc & 0x7fff */
+        "mov r24, r19\n mov r25, r20\n" /* w+ = v */
         "rjmp 5f\n"
-        "3:\n movw r24, r4\n rjmp 6f\n"      /* w+ = lo */
-        "4:\n movw r24, r6\n"                /* w+ = hi */
+        "3:\n movw r24, r4\n rjmp 6f\n"                      /* w+ = lo */
+        "4:\n movw r24, r6\n"                                /* w+ = hi */
         "6:\n std Y+4, r13\n ldi r18, 0x40\n std Y+5, r18\n" /* rem = 2^14 */
         "5:\n tst r11\n breq 7f\n"
         "ldd r18, Y+6\n ldd r19, Y+7\n"
-        "movw r20, r24\n sub r20, r18\n sbc r21, r19\n"      /* d = w+ - w */
+        "movw r20, r24\n sub r20, r18\n sbc r21, r19\n"       /* d = w+ - w */
         "ldi r22, 0x00\n ldi r23, 0x40\n clr r18\n clr r19\n" /* step = 2^14 */
         "muls r17, r21\n add r18, r0\n adc r19, r1\n"
         "mul r16, r20\n add r22, r0\n adc r23, r1\n adc r18, r13\n adc r19, r13\n"
         "mulsu r17, r20\n sbc r19, r13\n add r23, r0\n adc r18, r1\n adc r19, r13\n"
         "mulsu r21, r16\n sbc r19, r13\n add r23, r0\n adc r18, r1\n adc r19, r13\n"
-        "lsl r23\n rol r18\n rol r19\n"      /* step >> 15 */
+        "lsl r23\n rol r18\n rol r19\n" /* step >> 15 */
         "add r18, r24\n adc r19, r25\n"
         "std Y+8, r18\n std Y+9, r19\n"      /* y_next */
-        "7:\n std Y+6, r24\n std Y+7, r25\n"  /* w = w+ */
+        "7:\n std Y+6, r24\n std Y+7, r25\n" /* w = w+ */
         "adiw r28, 10\n"
         "dec r12\n breq 8f\n rjmp 1b\n"
         "8:\n clr r1\n"
