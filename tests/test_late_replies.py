@@ -125,7 +125,7 @@ def test_delayed_frames_are_link_late(tmp_path: Path) -> None:
 
 
 def test_a_step_longer_than_the_period_is_mcu_late() -> None:
-    """fast-500 (2 ms) with the horizon MPC and TDC, whose step takes ~82,000 cycles (5 ms
+    """fast-500 (2 ms) with the horizon MPC and TDC, whose step takes ~64,000 cycles (4 ms
     at 16 MHz, docs/firmware.md): every sample misses, each the MCU's."""
     cfg = load_run("fast-500", duration_s=1.0, controller="hmpc+tdc")
     s = run_config(cfg, target="vmcu", rerun=False).summary
