@@ -84,3 +84,65 @@ __asm__(".section .text.hil_fgm_rows,\"ax\",@progbits\n"
         "pop r3\n pop r2\n"
         "ret\n"
         ".size hil_fgm_rows, .-hil_fgm_rows\n");
+
+/*
+ * hil_grad_rows: the gradient's rows (HIL_GRAD_ROWS in core/hil_qp.c), the same integer
+ * arithmetic as its C loop: A = g_i . x_hi and B = g_i . x_lo in one pass over the four
+ * inputs (each mantissa loaded once), v = (A >> 1) + (B >> 15) clamped to +-2^24, and row
+ * i's q = -v 2^6. The argument points at grad_args_t: g 0, x 2 (x_hi[4], then x_lo[4]),
+ * row 4, n 6.
+ *
+ * Registers: r2-r5 B, r6:r7 x, r12 rows left, r13 zero, r14 inputs left, r16:r17 x_lo[j],
+ * r18:r19 g[j], r20:r21 x_hi[j], r22-r25 A, then v, X g, Y the row, Z x.
+ */
+__asm__(".section .text.hil_grad_rows,\"ax\",@progbits\n"
+        ".global hil_grad_rows\n"
+        ".type hil_grad_rows, @function\n"
+        "hil_grad_rows:\n"
+        "push r2\n push r3\n push r4\n push r5\n push r6\n push r7\n push r12\n push r13\n"
+        "push r14\n push r16\n push r17\n push r28\n push r29\n"
+        "movw r30, r24\n"
+        "ld r26, Z\n ldd r27, Z+1\n"    /* X = g */
+        "ldd r6, Z+2\n ldd r7, Z+3\n"   /* x */
+        "ldd r28, Z+4\n ldd r29, Z+5\n" /* Y = row */
+        "ldd r12, Z+6\n"                /* n */
+        "clr r13\n"
+        "1:\n"
+        "clr r22\n clr r23\n movw r24, r22\n movw r2, r22\n movw r4, r22\n"
+        "movw r30, r6\n"
+        "ldi r18, 4\n mov r14, r18\n"
+        "2:\n"
+        "ld r18, X+\n ld r19, X+\n ld r20, Z+\n ld r21, Z+\n ldd r16, Z+6\n ldd r17, Z+7\n"
+        "muls r19, r21\n add r24, r0\n adc r25, r1\n" /* A += g x_hi */
+        "mul r18, r20\n add r22, r0\n adc r23, r1\n adc r24, r13\n adc r25, r13\n"
+        "mulsu r19, r20\n sbc r25, r13\n add r23, r0\n adc r24, r1\n adc r25, r13\n"
+        "mulsu r21, r18\n sbc r25, r13\n add r23, r0\n adc r24, r1\n adc r25, r13\n"
+        "muls r19, r17\n add r4, r0\n adc r5, r1\n" /* B += g x_lo */
+        "mul r18, r16\n add r2, r0\n adc r3, r1\n adc r4, r13\n adc r5, r13\n"
+        "mulsu r19, r16\n sbc r5, r13\n add r3, r0\n adc r4, r1\n adc r5, r13\n"
+        "mulsu r17, r18\n sbc r5, r13\n add r3, r0\n adc r4, r1\n adc r5, r13\n"
+        "dec r14\n brne 2b\n"
+        "asr r25\n ror r24\n ror r23\n ror r22\n"   /* A >> 1 */
+        "mov r18, r3\n mov r19, r4\n mov r20, r5\n" /* B >> 15 in r21:r20:r19, r18 its sign */
+        "clr r21\n sbrc r5, 7\n com r21\n"
+        "lsl r18\n rol r19\n rol r20\n rol r21\n"
+        "mov r18, r21\n lsl r18\n sbc r18, r18\n"
+        "add r22, r19\n adc r23, r20\n adc r24, r21\n adc r25, r18\n" /* v */
+        "cpi r25, 0x01\n brge 3f\n"                                   /* v >= 2^24 */
+        "cpi r25, 0xff\n brlt 4f\n"                                   /* v < -2^24 */
+        "rjmp 5f\n"
+        "3:\n ldi r25, 0x01\n rjmp 6f\n"
+        "4:\n ldi r25, 0xff\n"
+        "6:\n clr r22\n clr r23\n clr r24\n"
+        "5:\n com r25\n com r24\n com r23\n neg r22\n" /* -v */
+        "sbci r23, 0xff\n sbci r24, 0xff\n sbci r25, 0xff\n"
+        "ldi r18, 6\n"
+        "7:\n lsl r22\n rol r23\n rol r24\n rol r25\n dec r18\n brne 7b\n" /* << 6 */
+        "st Y, r22\n std Y+1, r23\n std Y+2, r24\n std Y+3, r25\n"
+        "adiw r28, 10\n"
+        "dec r12\n breq 8f\n rjmp 1b\n"
+        "8:\n clr r1\n"
+        "pop r29\n pop r28\n pop r17\n pop r16\n pop r14\n pop r13\n pop r12\n pop r7\n"
+        "pop r6\n pop r5\n pop r4\n pop r3\n pop r2\n"
+        "ret\n"
+        ".size hil_grad_rows, .-hil_grad_rows\n");

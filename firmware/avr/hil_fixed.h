@@ -87,5 +87,8 @@ static inline int32_t hil_dot16(int32_t acc, const int16_t *a, const int16_t *b,
  * avr/hil_fgm.c. */
 void hil_fgm_rows(const void *args);
 #define HIL_FGM_ROWS(args) hil_fgm_rows(args)
+/* The gradient's rows (hil_qp.c's grad_args_t), likewise. */
+void hil_grad_rows(const void *args);
+#define HIL_GRAD_ROWS(args) hil_grad_rows(args)
 
 #endif /* HIL_FIXED_H */

@@ -54,13 +54,6 @@ static uint32_t abs32(int32_t v)
 	return v < 0 ? (uint32_t)-v : (uint32_t)v;
 }
 
-/* v >> 15 (floor), as 2 (v >> 16) plus v's bit 15: avr-gcc shifts by 15 in a loop of 15
- * steps, by 16 by moving bytes. */
-static int32_t shr15(int32_t v)
-{
-	return (int32_t)((uint32_t)(v >> 16) << 1) + (int32_t)((uint16_t)v >> 15);
-}
-
 /* floor(a b / 2^16) for b >= 0, exact: a's high word times b in the multiply-accumulate,
  * its low word (unsigned) times b in 32 bits. */
 static int32_t mul_hi16(int32_t a, int16_t b)
@@ -131,27 +124,63 @@ typedef struct {
 	int16_t y_next;
 } fgm_row_t;
 
+/* The gradient's rows (GRAD_ROWS: the AVR build's assembly, avr/hil_fgm.c, which reads
+ * this struct at fixed offsets: g 0, x 2, row 4, n 6). */
+typedef struct {
+	const int16_t *g; /* hil_qp_t.g: rows of INPUTS mantissas, contiguous */
+	const int16_t *x; /* the inputs' high words, then their low 14 bits */
+	fgm_row_t *row;
+	uint8_t n;
+} grad_args_t;
+
+#ifdef HIL_GRAD_ROWS
+typedef char grad_layout_check[offsetof(grad_args_t, n) == 6 ? 1 : -1];
+#define grad_rows(a) HIL_GRAD_ROWS(a)
+#else
+/* v >> 15 (floor), as 2 (v >> 16) plus v's bit 15: avr-gcc shifts by 15 in a loop of 15
+ * steps, by 16 by moving bytes. */
+static int32_t shr15(int32_t v)
+{
+	return (int32_t)((uint32_t)(v >> 16) << 1) + (int32_t)((uint16_t)v >> 15);
+}
+
+/* Row i: A = g_i . x_hi, B = g_i . x_lo (|A| < 2^29, |B| < 2^31), q = A / 2 + B / 2^15 in
+ * HIL_QP_Q_GRAD, clamped to +-Q_CLAMP units, stored as -q in Q27. */
+static void grad_rows(const grad_args_t *a)
+{
+	const int32_t bound = (int32_t)Q_CLAMP << HIL_QP_Q_GRAD;
+	const int16_t *g = a->g;
+	fgm_row_t *r = a->row;
+	uint8_t i;
+	for (i = a->n; i; i--, g += INPUTS, r++) {
+		const int32_t hi = HIL_DOT16((int32_t)0, g, a->x, INPUTS);
+		const int32_t lo = HIL_DOT16((int32_t)0, g, a->x + INPUTS, INPUTS);
+		const int32_t v = clamp32((hi >> 1) + shr15(lo), -bound, bound);
+		r->q = (int32_t)((uint32_t)-v << (27 - HIL_QP_Q_GRAD));
+	}
+}
+#endif
+
 /* The gradient's constant part with its sign turned, -q = -D^2 (F s - c H 1) / L, in Q27
  * of u_scale, clamped to +-Q_CLAMP units (hil_bench.hmpc checks |M y| + 1 <= Q_CLAMP:
  * beyond it the clip decides alone). Each input is split at its 16th bit, x = x_hi 2^16 +
  * 4 x_lo + (2 bits dropped), so that a row is two int16 dot products: sum x g / 2^17 =
- * A / 2 + B / 2^15, in HIL_QP_Q_GRAD (|A| < 2^29, |B| < 2^31). */
+ * A / 2 + B / 2^15, in HIL_QP_Q_GRAD. */
 static void gradient_offset(const hil_qp_t *qp, const int32_t s[3], int32_t c, fgm_row_t row[])
 {
-	const int32_t bound = (int32_t)Q_CLAMP << HIL_QP_Q_GRAD;
-	int16_t x_hi[INPUTS], x_lo[INPUTS];
+	int16_t x[2 * INPUTS];
+	grad_args_t a;
 	uint8_t i;
 	for (i = 0; i < INPUTS; i++) {
 		const int32_t v = scale_in(i < 3u ? s[i] : c, qp->shift[i]);
-		x_hi[i] = (int16_t)(v >> 16);
-		x_lo[i] = (int16_t)((uint16_t)v >> 2);
+		x[i] = (int16_t)(v >> 16);
+		x[INPUTS + i] = (int16_t)((uint16_t)v >> 2);
 	}
-	for (i = 0; i < qp->blocks; i++) {
-		const int32_t a = HIL_DOT16((int32_t)0, qp->g[i], x_hi, INPUTS);
-		const int32_t b = HIL_DOT16((int32_t)0, qp->g[i], x_lo, INPUTS);
-		const int32_t v = clamp32((a >> 1) + shr15(b), -bound, bound);
-		row[i].q = (int32_t)((uint32_t)-v << (27 - HIL_QP_Q_GRAD));
-	}
+	a.g = qp->g[0];
+	a.x = x;
+	a.row = row;
+	a.n = qp->blocks;
+	grad_rows(&a);
 }
 
 void hil_qp_warm_start(const hil_qp_t *qp, int16_t w[HIL_QP_MAX_BLOCKS])
