@@ -1,41 +1,48 @@
 /*
- * hil_fgm.c - one fast-gradient iteration of the horizon MPC's QP in AVR assembly
- * (HIL_FGM_ROWS in core/hil_qp.c, declared in hil_fixed.h).
+ * hil_fgm.c - the horizon MPC's QP in AVR assembly: its fast-gradient iterations (HIL_FGM)
+ * and its gradient's rows (HIL_GRAD_ROWS) for core/hil_qp.c, declared in hil_fixed.h.
  *
- * The same integer arithmetic as the portable C loop in hil_qp.c, row by row: acc = -q +
- * rem + sum M y (the multiply-accumulate of hil_dot16), v = acc >> 15, w+ = v clipped to
- * [lo, hi] (rem = acc's low 15 bits, or one half where clipped), y_next = w+ + (2^14 +
- * beta (w+ - w)) >> 15 if momentum, w = w+. avr-gcc's code for that loop spent 170 cycles a
- * row beyond the products (its 32-bit values spilled to the frame); this spends about 60.
+ * The same integer arithmetic as the portable C of hil_qp.c, so the host and the AVR
+ * compute the same bits. hil_fgm, row by row: acc = -q + rem + sum M y (hil_dot16's
+ * multiply-accumulate), v = acc >> 15, w+ = v clipped to [lo, hi] (rem = acc's low 15 bits,
+ * or one half where clipped), y_next = w+ + (2^14 + beta (w+ - w)) >> 15 but after the last
+ * iteration, w = w+; then y and y_next swap. avr-gcc's code for that loop spent 170 cycles
+ * a row beyond the products (its 32-bit values spilled to the frame); this about 60.
  * The argument (r25:r24) points at fgm_args_t: m 0, y 2, row 4, lo 6, hi 8, beta 10, n 12,
- * momentum 13; a row (fgm_row_t) is q 0 (int32), rem 4, w 6, y_next 8, 10 bytes; M's rows
- * are 16 bytes apart. rem is in [0, 2^15), so it adds to q zero-extended.
+ * iterations 13, y_next 14 (iterations, y and y_next are left as scratch); a row
+ * (fgm_row_t) is q 0 (int32), rem 4, w 6, 8 bytes; M's rows are 16 bytes apart. rem is in
+ * [0, 2^15), so it adds to q zero-extended.
  *
- * Registers: r2:r3 y, r4:r5 lo, r6:r7 hi, r8 lo's sign byte, r9 hi's, r10 n, r11
- * momentum, r12 rows left, r13 zero, r14 products left, r15 the bytes from a row's end to
- * the next row, r16:r17 beta, r18-r21 scratch, r22-r25 acc, X M, Y the row, Z y.
+ * Registers: r2:r3 y, r4:r5 lo, r6:r7 hi, r8:r9 y_next (walking), r10 n, r11 momentum,
+ * r12 rows left, r13 zero, r14 products left, r15 the bytes from a row's end to the next
+ * row, r16:r17 beta, r18-r21 scratch, r22-r25 acc, X M, Y the row (the stack between
+ * iterations), Z y.
  */
 #include <stdint.h>
 
-__asm__(".section .text.hil_fgm_rows,\"ax\",@progbits\n"
-        ".global hil_fgm_rows\n"
-        ".type hil_fgm_rows, @function\n"
-        "hil_fgm_rows:\n"
+__asm__(".section .text.hil_fgm,\"ax\",@progbits\n"
+        ".global hil_fgm\n"
+        ".type hil_fgm, @function\n"
+        "hil_fgm:\n"
         "push r2\n push r3\n push r4\n push r5\n push r6\n push r7\n push r8\n push r9\n"
         "push r10\n push r11\n push r12\n push r13\n push r14\n push r15\n push r16\n"
-        "push r17\n push r28\n push r29\n"
+        "push r17\n push r28\n push r29\n push r24\n push r25\n"
         "movw r30, r24\n"
-        "ld r26, Z\n ldd r27, Z+1\n"      /* X = m */
-        "ldd r2, Z+2\n ldd r3, Z+3\n"     /* y */
-        "ldd r28, Z+4\n ldd r29, Z+5\n"   /* Y = row */
         "ldd r4, Z+6\n ldd r5, Z+7\n"     /* lo */
         "ldd r6, Z+8\n ldd r7, Z+9\n"     /* hi */
         "ldd r16, Z+10\n ldd r17, Z+11\n" /* beta */
-        "ldd r10, Z+12\n ldd r11, Z+13\n" /* n, momentum */
+        "ldd r10, Z+12\n"                 /* n */
         "clr r13\n"
-        "clr r8\n sbrc r5, 7\n com r8\n"                             /* lo's sign byte */
-        "clr r9\n sbrc r7, 7\n com r9\n"                             /* hi's */
-        "ldi r18, 16\n sub r18, r10\n sub r18, r10\n mov r15, r18\n" /* 16 - 2 n */
+        "ldi r18, 16\n sub r18, r10\n sub r18, r10\n mov r15, r18\n"  /* 16 - 2 n */
+        "0:\n"                                                        /* an iteration */
+        "in r28, 0x3d\n in r29, 0x3e\n ldd r30, Y+2\n ldd r31, Y+1\n" /* Z = the argument */
+        "ldd r18, Z+13\n tst r18\n brne 9f\n rjmp 8f\n"
+        "9:\n dec r18\n std Z+13, r18\n mov r11, r18\n"             /* momentum but in the last */
+        "ld r26, Z\n ldd r27, Z+1\n"                                /* X = m */
+        "ldd r2, Z+2\n ldd r3, Z+3\n"                               /* y */
+        "ldd r8, Z+14\n ldd r9, Z+15\n"                             /* y_next */
+        "std Z+2, r8\n std Z+3, r9\n std Z+14, r2\n std Z+15, r3\n" /* swapped for the next */
+        "ldd r18, Z+4\n ldd r29, Z+5\n mov r28, r18\n"              /* Y = row */
         "mov r12, r10\n"
         "1:\n" /* a row: acc = q + rem */
         "ld r22, Y\n ldd r23, Y+1\n ldd r24, Y+2\n ldd r25, Y+3\n"
@@ -55,8 +62,10 @@ __asm__(".section .text.hil_fgm_rows,\"ax\",@progbits\n"
         "mov r18, r23\n mov r19, r24\n mov r20, r25\n"
         "clr r21\n sbrc r25, 7\n com r21\n"
         "lsl r18\n rol r19\n rol r20\n rol r21\n"
-        "cp r19, r4\n cpc r20, r5\n cpc r21, r8\n brlt 3f\n" /* v < lo */
-        "cp r6, r19\n cpc r7, r20\n cpc r9, r21\n brlt 4f\n" /* hi < v */
+        "mov r18, r5\n lsl r18\n sbc r18, r18\n"              /* lo's sign byte */
+        "cp r19, r4\n cpc r20, r5\n cpc r21, r18\n brlt 3f\n" /* v < lo */
+        "mov r18, r7\n lsl r18\n sbc r18, r18\n"              /* hi's sign byte */
+        "cp r6, r19\n cpc r7, r20\n cpc r18, r21\n brlt 4f\n" /* hi < v */
         "mov r18, r23\n andi r18, 0x7f\n"
         "std Y+4, r22\n std Y+5, r18\n" /* rem = acc & 0x7fff */
         "mov r24, r19\n mov r25, r20\n" /* w+ = v */
@@ -74,16 +83,18 @@ __asm__(".section .text.hil_fgm_rows,\"ax\",@progbits\n"
         "mulsu r21, r16\n sbc r19, r13\n add r23, r0\n adc r18, r1\n adc r19, r13\n"
         "lsl r23\n rol r18\n rol r19\n" /* step >> 15 */
         "add r18, r24\n adc r19, r25\n"
-        "std Y+8, r18\n std Y+9, r19\n"      /* y_next */
-        "7:\n std Y+6, r24\n std Y+7, r25\n" /* w = w+ */
-        "adiw r28, 10\n"
-        "dec r12\n breq 8f\n rjmp 1b\n"
+        "movw r30, r8\n st Z+, r18\n st Z+, r19\n movw r8, r30\n" /* y_next */
+        "7:\n std Y+6, r24\n std Y+7, r25\n"                      /* w = w+ */
+        "adiw r28, 8\n"
+        "dec r12\n breq 10f\n rjmp 1b\n"
+        "10:\n rjmp 0b\n"
         "8:\n clr r1\n"
+        "pop r25\n pop r24\n"
         "pop r29\n pop r28\n pop r17\n pop r16\n pop r15\n pop r14\n pop r13\n pop r12\n"
         "pop r11\n pop r10\n pop r9\n pop r8\n pop r7\n pop r6\n pop r5\n pop r4\n"
         "pop r3\n pop r2\n"
         "ret\n"
-        ".size hil_fgm_rows, .-hil_fgm_rows\n");
+        ".size hil_fgm, .-hil_fgm\n");
 
 /*
  * hil_grad_rows: the gradient's rows (HIL_GRAD_ROWS in core/hil_qp.c), the same integer
@@ -139,7 +150,7 @@ __asm__(".section .text.hil_grad_rows,\"ax\",@progbits\n"
         "ldi r18, 6\n"
         "7:\n lsl r22\n rol r23\n rol r24\n rol r25\n dec r18\n brne 7b\n" /* << 6 */
         "st Y, r22\n std Y+1, r23\n std Y+2, r24\n std Y+3, r25\n"
-        "adiw r28, 10\n"
+        "adiw r28, 8\n"
         "dec r12\n breq 8f\n rjmp 1b\n"
         "8:\n clr r1\n"
         "pop r29\n pop r28\n pop r17\n pop r16\n pop r14\n pop r13\n pop r12\n pop r7\n"

@@ -83,10 +83,9 @@ static inline int32_t hil_dot16(int32_t acc, const int16_t *a, const int16_t *b,
 }
 #define HIL_DOT16(acc, a, b, n) hil_dot16((acc), (a), (b), (n))
 
-/* One fast-gradient iteration over the QP's rows (hil_qp.c's fgm_args_t), in assembly:
- * avr/hil_fgm.c. */
-void hil_fgm_rows(const void *args);
-#define HIL_FGM_ROWS(args) hil_fgm_rows(args)
+/* The QP's fast-gradient iterations (hil_qp.c's fgm_args_t), in assembly: avr/hil_fgm.c. */
+void hil_fgm(void *args);
+#define HIL_FGM(args) hil_fgm(args)
 /* The gradient's rows (hil_qp.c's grad_args_t), likewise. */
 void hil_grad_rows(const void *args);
 #define HIL_GRAD_ROWS(args) hil_grad_rows(args)

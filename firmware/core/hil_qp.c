@@ -115,13 +115,12 @@ static int32_t scale_in(int32_t v, int8_t shift)
 	return clamp32(v >> shift, -IN_MAX, IN_MAX);
 }
 
-/* One row's state in the iterations: -q (Q27), the carried remainder, the iterate w and
- * the next extrapolated iterate. */
+/* One row's state in the iterations: -q (Q27), the carried remainder and the iterate w
+ * (8 bytes: the assembly's rows, avr/hil_fgm.c). */
 typedef struct {
 	int32_t q;
 	int16_t rem;
 	int16_t w;
-	int16_t y_next;
 } fgm_row_t;
 
 /* The gradient's rows (GRAD_ROWS: the AVR build's assembly, avr/hil_fgm.c, which reads
@@ -190,26 +189,27 @@ void hil_qp_warm_start(const hil_qp_t *qp, int16_t w[HIL_QP_MAX_BLOCKS])
 		w[i] = w[qp->next[i]];
 }
 
-/* One iteration over the rows (FGM_ROWS: the AVR build's assembly, avr/hil_fgm.c, which
- * reads this struct at fixed offsets: m 0, y 2, row 4, lo 6, hi 8, beta 10, n 12,
- * momentum 13). */
+/* The iterations (FGM: the AVR build's assembly, avr/hil_fgm.c, which reads this struct
+ * at fixed offsets: m 0, y 2, row 4, lo 6, hi 8, beta 10, n 12, iterations 13, y_next 14,
+ * and takes iterations, y and y_next as its scratch). */
 typedef struct {
 	const int16_t *m; /* M's first row (rows HIL_QP_MAX_BLOCKS apart) */
-	const int16_t *y; /* the extrapolated iterate the rows read */
+	int16_t *y;       /* the extrapolated iterate the rows read */
 	fgm_row_t *row;
 	int16_t lo, hi;
 	int16_t beta;
 	uint8_t n;
-	uint8_t momentum; /* whether to extrapolate (not after the last iteration) */
+	uint8_t iterations;
+	int16_t *y_next; /* the next extrapolated iterate (the other buffer) */
 } fgm_args_t;
 
-#ifdef HIL_FGM_ROWS
+#ifdef HIL_FGM
 /* the assembly's offsets (avr-gcc: 2-byte pointers, no padding) */
-typedef char fgm_layout_check[(offsetof(fgm_args_t, momentum) == 13 &&
-                               offsetof(fgm_row_t, y_next) == 8 && sizeof(fgm_row_t) == 10)
+typedef char fgm_layout_check[(offsetof(fgm_args_t, y_next) == 14 && offsetof(fgm_row_t, w) == 6 &&
+                               sizeof(fgm_row_t) == 8)
                                   ? 1
                                   : -1];
-#define fgm_rows(a) HIL_FGM_ROWS(a)
+#define fgm(a) HIL_FGM(a)
 #else
 /* v >> 15 where that fits an int16, in 16-bit operations only. */
 static int16_t shr15_16(int32_t v)
@@ -221,30 +221,39 @@ static int16_t shr15_16(int32_t v)
  * 15 bits) and adds it to the next: without this error feedback the rounding would bias
  * the fixed point by up to L / mu half-LSBs along H's weakest direction (~6 N m here);
  * with it the bias averages out. A clipped row starts again from one half. v = acc >> 15
- * is below lo where acc < lo 2^15, above hi where acc >= (hi + 1) 2^15. |M y| + |q| + rem
- * stays below 2^31 (|M y| <= 7 units, |q| <= 8, hil_bench.hmpc). */
-static void fgm_rows(const fgm_args_t *a)
+ * is below lo where acc < lo 2^15, above hi where acc >= (hi + 1) 2^15. Each row's
+ * momentum is taken as soon as its w+ is known, into y_next (the rows after it still read
+ * y); the last iteration needs none. |M y| + |q| + rem stays below 2^31 (|M y| <= 7
+ * units, |q| <= 8, hil_bench.hmpc). */
+static void fgm(fgm_args_t *a)
 {
 	const int32_t acc_lo = (int32_t)a->lo * 32768, acc_hi = ((int32_t)a->hi + 1) * 32768;
-	const int16_t *m = a->m;
-	fgm_row_t *r = a->row;
-	uint8_t i;
-	for (i = a->n; i; i--, m += HIL_QP_MAX_BLOCKS, r++) {
-		const int32_t acc = HIL_DOT16(r->q + r->rem, m, a->y, a->n);
-		int16_t next;
-		if (acc < acc_lo || acc >= acc_hi) {
-			next = acc < acc_lo ? a->lo : a->hi;
-			r->rem = (int16_t)Q15_HALF;
-		} else {
-			next = shr15_16(acc);
-			r->rem = (int16_t)(acc & 0x7fff);
+	while (a->iterations) {
+		const int16_t *m = a->m;
+		fgm_row_t *r = a->row;
+		int16_t *swap;
+		uint8_t i;
+		a->iterations--;
+		for (i = 0; i < a->n; i++, m += HIL_QP_MAX_BLOCKS, r++) {
+			const int32_t acc = HIL_DOT16(r->q + r->rem, m, a->y, a->n);
+			int16_t next;
+			if (acc < acc_lo || acc >= acc_hi) {
+				next = acc < acc_lo ? a->lo : a->hi;
+				r->rem = (int16_t)Q15_HALF;
+			} else {
+				next = shr15_16(acc);
+				r->rem = (int16_t)(acc & 0x7fff);
+			}
+			if (a->iterations) {
+				int32_t step = Q15_HALF;
+				HIL_MAC16(step, a->beta, next - r->w);
+				a->y_next[i] = (int16_t)(next + shr15_16(step));
+			}
+			r->w = next;
 		}
-		if (a->momentum) {
-			int32_t step = Q15_HALF;
-			HIL_MAC16(step, a->beta, next - r->w);
-			r->y_next = (int16_t)(next + shr15_16(step));
-		}
-		r->w = next;
+		swap = a->y;
+		a->y = a->y_next;
+		a->y_next = swap;
 	}
 }
 #endif
@@ -255,30 +264,27 @@ void hil_qp_solve(const hil_qp_t *qp, const int32_t s[3], int32_t c, int16_t lo,
                   uint8_t iterations, int16_t w[HIL_QP_MAX_BLOCKS])
 {
 	fgm_row_t row[HIL_QP_MAX_BLOCKS];
-	int16_t y[HIL_QP_MAX_BLOCKS];
+	int16_t y[2][HIL_QP_MAX_BLOCKS];
 	fgm_args_t a;
 	uint8_t i;
 	a.m = qp->m[0];
-	a.y = y;
+	a.y = y[0];
+	a.y_next = y[1];
 	a.row = row;
 	a.lo = lo;
 	a.hi = hi;
 	a.beta = qp->beta;
 	a.n = qp->blocks;
+	a.iterations = iterations;
 	if (a.n == 0u)
 		return;
 	gradient_offset(qp, s, c, row);
 	for (i = 0; i < a.n; i++) {
-		row[i].w = y[i] = (int16_t)clamp32(w[i], lo, hi);
+		row[i].w = y[0][i] = (int16_t)clamp32(w[i], lo, hi);
 		row[i].rem = (int16_t)Q15_HALF;
 	}
 	HIL_MARK(HIL_STAGE_FGM);
-	for (; iterations; iterations--) {
-		a.momentum = iterations > 1u;
-		fgm_rows(&a);
-		for (i = 0; i < a.n; i++)
-			y[i] = row[i].y_next;
-	}
+	fgm(&a);
 	for (i = 0; i < a.n; i++)
 		w[i] = row[i].w;
 }
