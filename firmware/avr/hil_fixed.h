@@ -97,5 +97,12 @@ uint16_t hil_udiv31_16_avr(uint32_t n, uint16_t d);
 uint16_t hil_isqrt32_avr(uint32_t x);
 #define HIL_ISQRT32 hil_isqrt32_avr
 
+/* The QP's fast-gradient iterations (hil_qp.c's fgm_args_t), in assembly: avr/hil_fgm.c. */
+void hil_fgm(void *args);
+#define HIL_FGM(args) hil_fgm(args)
+/* The gradient's rows (hil_qp.c's grad_args_t), likewise. */
+void hil_grad_rows(const void *args);
+#define HIL_GRAD_ROWS(args) hil_grad_rows(args)
+
 #endif /* __ASSEMBLER__ */
 #endif /* HIL_FIXED_H */

@@ -860,14 +860,10 @@ static int32_t horizon_mpc(hil_ctrl_t *c, const int32_t st[NS], int32_t tdc)
 	int16_t lo_q, hi_q;
 	if (qp->blocks == 0u)
 		return 0;
-	const float sf[NS] = {hil_q_float(st[TH], QA), hil_q_float(st[XD], QW),
-	                      hil_q_float(st[THD], QW)};
-	const float w = hil_q_float(FMUL(st[XD], QW, c->k.inv_r, QN, QW) - st[THD], QW);
-	hil_qp_box(c->p, w, &lo_q, &hi_q);
+	hil_qp_box(qp, FMUL(st[XD], QW, c->k.inv_r, QN, QW) - st[THD], &lo_q, &hi_q);
 	hil_qp_warm_start(qp, c->plan);
-	hil_qp_solve(qp, sf, hil_q_float(tdc, QTQ) * qp->inv_u_scale, lo_q, hi_q, qp->iterations,
-	             c->plan);
-	return q_of((float)c->plan[0] * (1.0f / (float)HIL_QP_ONE) * qp->u_scale, QTQ) - tdc;
+	hil_qp_solve(qp, st, tdc, lo_q, hi_q, qp->iterations, c->plan);
+	return hil_qp_torque(qp, c->plan) - tdc;
 }
 
 uint32_t hil_params_hash(const hil_params_t *p)

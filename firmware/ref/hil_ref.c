@@ -144,20 +144,31 @@ static float torque_for_current(const hil_ref_t *c, float i)
 	return c->p->motor_type == HIL_MOTOR_SERIES ? c->k.K2 * i * fabsf(i) : c->k.K2 * i;
 }
 
+/* x 2^Q (scale) rounded: the float step's values in the QP's formats (HIL_QP_Q_*). */
+static int32_t qp_fixed(float x, float scale)
+{
+	return (int32_t)lroundf(x * scale);
+}
+
 /* The horizon MPC (upper layer of the hmpc modes): the plan of total summed torques (the
  * upper layer's plus TDC's share tdc [N m]) over the horizon from the predicted state st,
  * within the motors' limits at the predicted motor speed; the upper layer's torque is the
- * first block's minus TDC's share. Warm-started from the last plan, shifted by a sample. */
+ * first block's minus TDC's share. The QP is the core's (integer) one. */
 static float horizon_mpc(hil_ref_t *c, const float st[NS], float tdc)
 {
 	const hil_qp_t *qp = &c->p->qp;
+	int32_t s[NS], tdc_q;
 	int16_t lo_q, hi_q;
+	unsigned i;
 	if (qp->blocks == 0u)
 		return 0.0f;
-	hil_qp_box(c->p, st[XD] * c->k.inv_r - st[THD], &lo_q, &hi_q);
+	for (i = 0; i < NS; i++)
+		s[i] = qp_fixed(st[i], i == TH ? 268435456.0f : 16777216.0f);
+	tdc_q = qp_fixed(tdc, 65536.0f);
+	hil_qp_box(qp, qp_fixed(st[XD] * c->k.inv_r - st[THD], 16777216.0f), &lo_q, &hi_q);
 	hil_qp_warm_start(qp, c->plan);
-	hil_qp_solve(qp, st, tdc * qp->inv_u_scale, lo_q, hi_q, qp->iterations, c->plan);
-	return (float)c->plan[0] * (1.0f / (float)HIL_QP_ONE) * qp->u_scale - tdc;
+	hil_qp_solve(qp, s, tdc_q, lo_q, hi_q, qp->iterations, c->plan);
+	return (float)(hil_qp_torque(qp, c->plan) - tdc_q) * (1.0f / 65536.0f);
 }
 
 /* Estimator. The accelerometer reads specific force in body axes,
