@@ -156,13 +156,13 @@ def test_fast_in_lockstep_on_the_virtual_mcu_equals_sil(fast):
 
 
 def test_a_step_too_long_for_the_period_in_real_time_says_so(tmp_path, run_cli):
-    """fast-500 in real time at the default 500,000 baud: the paper's step (1.2 ms in fixed
-    point) and the frames (1.1 ms) do not fit 2 ms, so every answer comes late; after 2 s the
-    run ends (exit 1) saying that, not that the link is dead."""
+    """fast-1000 in real time at 2,000,000 baud: the paper's step (0.9 ms in fixed point) and
+    the frames (0.28 ms) do not fit 1 ms, so every answer comes late; after 2 s the run ends
+    (exit 1) saying that, not that the link is dead."""
     if shutil.which("avr-gcc") is None:
         pytest.skip("avr-gcc not installed")
-    r = run_cli("run", "--scenario", "fast-500", "--duration", "3", "--quiet",
-                "--out", str(tmp_path / "run"))
+    r = run_cli("run", "--scenario", "fast-1000", "--baud", "2000000", "--duration", "3",
+                "--quiet", "--out", str(tmp_path / "run"))
     summary = tmp_path / "run" / "summary.json"
     assert summary.exists()  # what it recorded is kept
     if r.returncode == 0:
@@ -175,4 +175,4 @@ def test_a_step_too_long_for_the_period_in_real_time_says_so(tmp_path, run_cli):
         return
     assert r.returncode == 1, r.stdout + r.stderr
     assert "every ACTUATE for 2 s came after its deadline" in r.stderr, r.stderr
-    assert "the period is 2 ms" in r.stderr
+    assert "the period is 1 ms" in r.stderr

@@ -19,6 +19,7 @@ import hil_bench
 from hil_bench.api import describe
 from hil_bench.config import load_run
 from hil_bench.errors import UserError
+from hil_bench.params import params_for_run, params_hash
 from hil_bench.runner.targets import firmware_for
 from hil_bench.vmcu import VirtualMCU
 
@@ -101,7 +102,8 @@ def test_our_firmware_on_a_port_is_checked_and_the_errors_say_what_to_do(tmp_pat
             "firmware controller mode 2 (mpc+tdc), the run's is 1 (mpc): give --controller "
             "mpc+tdc to run this firmware, or flash firmware built for mpc (or --foreign to "
             "run it with its own parameters)")
-        with pytest.raises(UserError, match=r"parameter hash 0xcefcdcde differs from the "
+        ours = f"0x{params_hash(params_for_run(load_run('paper-delay2'))):08x}"  # the ELF's
+        with pytest.raises(UserError, match=rf"parameter hash {ours} differs from the "
                            r"run's 0x[0-9a-f]{8}: .*make -C firmware avr SCENARIO=.* --foreign"):
             hil_bench.run("paper-delay2", delay=3, out=tmp_path / "b", **kw)
         assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()

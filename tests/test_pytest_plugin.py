@@ -3,6 +3,7 @@ example test file of docs/testing.md in a temporary project, run by pytest in a 
 
 from __future__ import annotations
 
+import re
 import shutil
 import subprocess
 import sys
@@ -79,9 +80,12 @@ def test_a_failing_expectation_shows_plain_numbers_and_no_bench_frames(tmp_path,
     out = res.stdout
     assert res.returncode == 1 and "2 failed" in out, out
     assert "np.float64" not in out, out
-    # the run's recovery time (1.26 s since the step went to fixed point), plainly printed
-    assert "'measured': 1.26" in out and "assert 1.26 < 0.01" in out, out
-    assert "FAIL recovered_within_s = 1.26 (want <= 0.01)" in out, out
+    # the run's recovery time, the same plain number in each of the three places
+    got = re.search(r"'measured': (\d+\.\d+)", out)
+    assert got, out
+    x = got.group(1)
+    assert f"assert {x} < 0.01" in out, out
+    assert f"FAIL recovered_within_s = {x} (want <= 0.01)" in out, out
     # assert_ok's frame is hidden: the traceback ends at the test's own line
     assert "hil_bench/api.py" not in out and "def assert_ok" not in out, out
 
