@@ -280,10 +280,13 @@ class Core:
     def reset(self) -> None:
         self.lib.hil_ctrl_reset(self._state)
 
-    def step(self, s: SensorFrame) -> Output:
+    def _load(self, s: SensorFrame) -> None:
         sensor = self._sensor
         sensor.gyro, sensor.acc_x, sensor.acc_z = s.gyro, s.acc_x, s.acc_z
         sensor.enc_l, sensor.enc_r = s.enc_l, s.enc_r
+
+    def step(self, s: SensorFrame) -> Output:
+        self._load(s)
         self._step(self._state, self._sp, self._oq)
         self._diag(self._oq, self._op)
         return self.out
@@ -314,9 +317,7 @@ class RefCore(Core):
         self.lib.hil_ref_reset(self._state)
 
     def step(self, s: SensorFrame) -> Output:
-        sensor = self._sensor
-        sensor.gyro, sensor.acc_x, sensor.acc_z = s.gyro, s.acc_x, s.acc_z
-        sensor.enc_l, sensor.enc_r = s.enc_l, s.enc_r
+        self._load(s)
         self.lib.hil_ref_step(self._state, self._sp, self._op)
         return self.out
 

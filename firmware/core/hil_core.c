@@ -336,24 +336,9 @@ void hil_ctrl_start(hil_ctrl_t *c, const hil_params_t *p)
 
 void hil_ctrl_reset(hil_ctrl_t *c)
 {
-	unsigned i;
-	c->started = 0;
-	c->hist_head = 0;
-	c->prev_rate = 0;
-	c->prev_enc_sum = 0;
-	c->prev_fx = c->prev_bx = c->prev_f = c->prev_b = 0;
-	c->h_hat = 0;
-	c->i_prev = 0;
-	c->prev_ax = c->prev_az = c->axle = c->axle_prev = 0;
-	c->innov = 0;
-	c->rejected = 0;
-	c->acc_sat = 0;
-	c->i_obs = 0; /* a gap in the frames stops the motors (failsafe) */
-	c->w_meas = 0;
-	for (i = 0; i < HIL_HIST_LEN; i++)
-		c->tau_hist[i] = c->v_hist[i] = 0;
-	for (i = 0; i < HIL_QP_MAX_BLOCKS; i++)
-		c->plan[i] = 0;
+	/* the history, all of it zero: no torque, no TDC estimate, no last sample; a gap in the
+	 * frames stops the motors (failsafe), so the observed current is zero too */
+	memset(&c->started, 0, sizeof(*c) - offsetof(hil_ctrl_t, started));
 }
 
 /* The model at the estimate (theta'' = f + b tau, x'' = fx + bx tau; docs/model.md), from

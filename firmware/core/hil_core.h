@@ -261,14 +261,16 @@ typedef struct {
 typedef struct {
 	const hil_params_t *p;
 	hil_fxk_t k;
-	uint8_t started;    /* samples seen since init or reset, saturating at 2 */
-	uint8_t have_pitch; /* the pitch estimate is initialised (kept by reset) */
+	/* The vehicle's estimates, kept by hil_ctrl_reset. */
+	uint8_t have_pitch; /* the pitch estimate is initialised */
+	int32_t pitch;      /* pitch estimate, HIL_Q_ANGLE */
+	int32_t speed;      /* filtered axle speed, HIL_Q_RATE */
+	int32_t sn, cs;     /* sine and cosine of the last pitch estimate, Q24 */
+	/* The controller's history, from here to the end: zero after hil_ctrl_reset. */
+	uint8_t started; /* samples seen since init or reset, saturating at 2 */
 	uint8_t hist_head;
 	uint8_t acc_sat;       /* the last sample's accelerometer was at full scale */
-	int32_t pitch;         /* pitch estimate, HIL_Q_ANGLE */
-	int32_t speed;         /* filtered axle speed, HIL_Q_RATE */
 	int32_t prev_rate;     /* last gyro rate, HIL_Q_RATE */
-	int32_t sn, cs;        /* sine and cosine of the last pitch estimate, Q30 */
 	uint32_t prev_enc_sum; /* last sum of both encoder counts (wrapping) */
 	int32_t prev_fx;       /* model at the previous sample (TDC, estimator): HIL_Q_ACCEL */
 	int32_t prev_bx;       /* x'' per N m, Q20 */

@@ -101,27 +101,8 @@ void hil_ref_init(hil_ref_t *c, const hil_params_t *p)
 
 void hil_ref_reset(hil_ref_t *c)
 {
-	unsigned i;
-	c->started = 0;
-	c->hist_head = 0;
-	c->prev_rate = 0.0f;
-	c->prev_enc_sum = 0;
-	c->prev_fx = 0.0f;
-	c->prev_bx = 0.0f;
-	c->prev_f = 0.0f;
-	c->prev_b = 0.0f;
-	c->h_hat = 0.0f;
-	c->i_prev = 0.0f;
-	c->prev_ax = c->prev_az = c->axle = c->axle_prev = 0.0f;
-	c->innov = 0.0f;
-	c->rejected = 0;
-	c->acc_sat = 0;
-	c->i_obs = 0.0f; /* a gap in the frames stops the motors (failsafe) */
-	c->w_meas = 0.0f;
-	for (i = 0; i < HIL_HIST_LEN; i++)
-		c->tau_hist[i] = c->v_hist[i] = 0.0f;
-	for (i = 0; i < HIL_QP_MAX_BLOCKS; i++)
-		c->plan[i] = 0;
+	/* the history, all of it zero (0.0f is all zero bits) */
+	memset(&c->started, 0, sizeof(*c) - offsetof(hil_ref_t, started));
 }
 
 /* Summed torque of both wheels -> current demand per wheel (the caller clips it). */

@@ -11,13 +11,15 @@
 typedef struct {
 	const hil_params_t *p;
 	hil_model_t k;
-	uint8_t started;    /* samples seen since init or reset, saturating at 2 */
-	uint8_t have_pitch; /* the pitch estimate is initialised (kept by reset) */
+	/* The vehicle's estimates, kept by hil_ref_reset. */
+	uint8_t have_pitch; /* the pitch estimate is initialised */
+	float pitch;        /* complementary-filter pitch [rad] */
+	float speed;        /* filtered axle speed [m/s] */
+	float sn, cs;       /* sine and cosine of the last pitch estimate */
+	/* The controller's history, from here to the end: zero after hil_ref_reset. */
+	uint8_t started; /* samples seen since init or reset, saturating at 2 */
 	uint8_t hist_head;
-	float pitch;           /* complementary-filter pitch [rad] */
-	float speed;           /* filtered axle speed [m/s] */
 	float prev_rate;       /* last gyro rate [rad/s] */
-	float sn, cs;          /* sine and cosine of the last pitch estimate */
 	uint32_t prev_enc_sum; /* last sum of both encoder counts (wrapping) */
 	float prev_fx;         /* model coefficients at the previous sample (TDC, estimator) */
 	float prev_bx;
