@@ -81,6 +81,16 @@ for scenario, controller, delay, values in {variants!r}:
     for f in frames:
         o = core.step(SensorFrame(*f))
         assert abs(o.duty[0]) <= 32767 and abs(o.i_cmd) <= p.i_max + 1e-3, (scenario, o.i_cmd)
+# closed loop through the plant's own faults: the battery sags, the current limit drops, a
+# push throws the vehicle over (the controller at its limits for seconds)
+from hil_bench.api import run_config
+events = [{{"t": 0.5, "fault": {{"kind": "battery_sag", "v_bat": 20.0}}}},
+          {{"t": 1.0, "fault": {{"kind": "current_limit", "i_max": 20.0}}}},
+          {{"t": 1.5, "push": {{"force_n": 4000.0, "duration_s": 0.1}}}}]
+for controller in ("mpc+tdc", "hmpc+tdc"):
+    for values in ({{}}, {{"estimator.kind": "kinematic", "lower.current": "observed"}}):
+        run = load_run("paper-delay2", controller=controller, duration_s=3.0, events=events)
+        run_config(apply_values(run, values, "range test") if values else run, rerun=False)
 print("clean")
 """
 
@@ -99,7 +109,9 @@ VARIANTS = [  # scenario, controller, predict_delay, config values
 def test_every_input_at_its_range_limits_stays_in_range(root):
     """The sanitizer build checks every product's int32 range (HIL_FX_CHECK) and UBSan every
     sum: full-scale gyro and accelerometer, wrapping encoders, the current limit (the
-    vehicle tilted and spinning asks for far more) and a low battery, in every mode."""
+    vehicle tilted and spinning asks for far more) and a low battery, in every mode; then
+    closed loop through a sagging battery, a dropped current limit and a push that throws
+    the vehicle over."""
     res = subprocess.run(["make", "-s", "-C", str(root / "firmware"), "sanitize"],
                          capture_output=True, text=True)
     assert res.returncode == 0, res.stderr
