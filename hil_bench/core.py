@@ -230,6 +230,7 @@ def load_lib(path: Path | None = None) -> C.CDLL:
         lib.hil_ctrl_reset.argtypes = [C.c_void_p]
         lib.hil_ctrl_step.argtypes = [C.c_void_p, C.POINTER(Sensor), C.POINTER(OutputQ)]
         lib.hil_output_diag.argtypes = [C.POINTER(OutputQ), C.POINTER(Output)]
+        lib.hil_ctrl_step_diag.argtypes = [C.c_void_p, C.POINTER(Sensor), C.POINTER(Output)]
         lib.hil_ref_init.argtypes = [C.c_void_p, C.POINTER(Params)]
         lib.hil_ref_reset.argtypes = [C.c_void_p]
         lib.hil_ref_step.argtypes = [C.c_void_p, C.POINTER(Sensor), C.POINTER(Output)]
@@ -271,11 +272,10 @@ class Core:
         self.params = params  # kept alive: the C state points at it
         self._state = C.create_string_buffer(abi.ctrl)
         self._sensor = Sensor()
-        self.out_q, self.out = OutputQ(), Output()
+        self.out = Output()
         self.lib.hil_ctrl_init(self._state, C.byref(self.params))
-        self._step, self._diag = self.lib.hil_ctrl_step, self.lib.hil_output_diag
-        self._sp, self._oq, self._op = (C.byref(self._sensor), C.byref(self.out_q),
-                                        C.byref(self.out))
+        self._step = self.lib.hil_ctrl_step_diag  # the step and its SI units in one call
+        self._sp, self._op = C.byref(self._sensor), C.byref(self.out)
 
     def reset(self) -> None:
         self.lib.hil_ctrl_reset(self._state)
@@ -287,8 +287,7 @@ class Core:
 
     def step(self, s: SensorFrame) -> Output:
         self._load(s)
-        self._step(self._state, self._sp, self._oq)
-        self._diag(self._oq, self._op)
+        self._step(self._state, self._sp, self._op)
         return self.out
 
     def model_affine(self, state: tuple[float, float, float, float]) -> tuple[float, ...]:

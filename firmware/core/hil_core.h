@@ -303,6 +303,8 @@ void hil_ctrl_start(hil_ctrl_t *c, const hil_params_t *p);
  * last samples), keep the pitch and speed estimates, which describe the vehicle. */
 void hil_ctrl_reset(hil_ctrl_t *c);
 void hil_ctrl_step(hil_ctrl_t *c, const hil_sensor_t *s, hil_output_t *out);
+/* hil_ctrl_step, its result in SI units: one call a step for a host binding. */
+void hil_ctrl_step_diag(hil_ctrl_t *c, const hil_sensor_t *s, hil_diag_t *d);
 
 /* The controller's model: theta'' = f + b tau and x'' = fx + bx tau at state
  * s = {x, theta, x', theta'} (x does not enter). */

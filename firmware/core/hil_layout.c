@@ -146,3 +146,10 @@ uint16_t hil_fxk_size(void)
 {
 	return (uint16_t)sizeof(hil_fxk_t);
 }
+
+void hil_ctrl_step_diag(hil_ctrl_t *c, const hil_sensor_t *s, hil_diag_t *d)
+{
+	hil_output_t o;
+	hil_ctrl_step(c, s, &o);
+	hil_output_diag(&o, d);
+}
