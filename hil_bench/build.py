@@ -86,10 +86,40 @@ def build_host_lib() -> Path:
     return HOST_LIB
 
 
+# What goes into a firmware image besides its parameters and baud (its build directory's
+# name holds those): the firmware's sources and Makefiles, and the Python that writes its
+# generated headers (the parameters, the fixed-point constants, the board's clock).
+_FIRMWARE_INPUTS = ("firmware/core", "firmware/avr", "firmware/mk", "firmware/Makefile",
+                    "firmware/board.mk", "hil_bench/codegen.py", "hil_bench/boards.py",
+                    "hil_bench/core.py", "hil_bench/params.py")
+
+
+def _newest_mtime(paths: list[Path]) -> float:
+    newest = 0.0
+    for p in paths:
+        files = [f for f in p.iterdir() if f.is_file()] if p.is_dir() else [p]
+        newest = max([newest, *(f.stat().st_mtime for f in files)])
+    return newest
+
+
+def firmware_is_current(build_dir: Path) -> bool:
+    """The image in ``build_dir`` is newer than everything it is made of: no make needed
+    (make would run the code generator, half a second). The HEX counts, not the ELF: it
+    exists only for an image within the budgets."""
+    hex_file, elf = build_dir / "hil_fw.hex", build_dir / "hil_fw.elf"
+    try:
+        built = min(hex_file.stat().st_mtime, elf.stat().st_mtime)
+        return built >= _newest_mtime([FIRMWARE_DIR.parent / p for p in _FIRMWARE_INPUTS])
+    except FileNotFoundError:
+        return False
+
+
 def build_firmware(param_hash: int, scenario_file: Path, baud: int) -> Path:
     """The firmware for the resolved scenario in ``scenario_file`` (whose parameters hash to
     ``param_hash``), its USART at ``baud``; returns the ELF's path."""
     build = f"build/avr-{param_hash:08x}-{baud}"
+    if firmware_is_current(FIRMWARE_DIR / build):
+        return FIRMWARE_DIR / build / "hil_fw.elf"
     make(FIRMWARE_DIR, "avr", f"SCENARIO={scenario_file.resolve()}", f"AVR_BUILD={build}",
          f"BAUD={baud}", f"PY={sys.executable}", *board_args(), what="the firmware",
          lock=build.removeprefix("build/"))

@@ -344,3 +344,23 @@ def test_a_duplicated_sensor_frame_is_answered_again_without_a_second_step(firmw
             assert a.echo_seq == seq and a.duty_l == int(r["duty_l"]), i
         stats = link.stats()
     assert stats.duplicates >= 8  # the repeated answers, recognised by their seq
+
+
+def test_a_firmware_image_older_than_its_sources_is_not_current(tmp_path):
+    """build_firmware skips make (and its code generator) only for an image newer than every
+    source and generator file, and only with its HEX (which a too-big image loses)."""
+    import os
+    import time
+
+    from hil_bench.build import firmware_is_current
+
+    elf, hexf = tmp_path / "hil_fw.elf", tmp_path / "hil_fw.hex"
+    elf.write_bytes(b"x")
+    assert not firmware_is_current(tmp_path)  # no HEX
+    hexf.write_bytes(b"x")
+    future, past = time.time() + 3600, 1.0
+    for f in (elf, hexf):
+        os.utime(f, (future, future))
+    assert firmware_is_current(tmp_path)
+    os.utime(elf, (past, past))  # older than firmware/core/hil_core.c
+    assert not firmware_is_current(tmp_path)
