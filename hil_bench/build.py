@@ -20,6 +20,7 @@ import os
 import subprocess
 import sys
 import threading
+import time
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -103,13 +104,15 @@ def _newest_mtime(paths: list[Path]) -> float:
 
 
 def firmware_is_current(build_dir: Path) -> bool:
-    """The image in ``build_dir`` is newer than everything it is made of: no make needed
-    (make would run the code generator, half a second). The HEX counts, not the ELF: it
-    exists only for an image within the budgets."""
-    hex_file, elf = build_dir / "hil_fw.hex", build_dir / "hil_fw.elf"
+    """make last found the image in ``build_dir`` up to date (its stamp, ``made``) after
+    everything it is made of last changed: no make needed (make would run the code
+    generator, half a second, to find nothing to do). The HEX must exist: it does only for
+    an image within the budgets."""
     try:
-        built = min(hex_file.stat().st_mtime, elf.stat().st_mtime)
-        return built >= _newest_mtime([FIRMWARE_DIR.parent / p for p in _FIRMWARE_INPUTS])
+        if not (build_dir / "hil_fw.hex").is_file():
+            return False
+        made = (build_dir / "made").stat().st_mtime
+        return made >= _newest_mtime([FIRMWARE_DIR.parent / p for p in _FIRMWARE_INPUTS])
     except FileNotFoundError:
         return False
 
@@ -120,9 +123,13 @@ def build_firmware(param_hash: int, scenario_file: Path, baud: int) -> Path:
     build = f"build/avr-{param_hash:08x}-{baud}"
     if firmware_is_current(FIRMWARE_DIR / build):
         return FIRMWARE_DIR / build / "hil_fw.elf"
+    started = time.time()  # inputs changed after this are not covered by this make
     make(FIRMWARE_DIR, "avr", f"SCENARIO={scenario_file.resolve()}", f"AVR_BUILD={build}",
          f"BAUD={baud}", f"PY={sys.executable}", *board_args(), what="the firmware",
          lock=build.removeprefix("build/"))
+    stamp = FIRMWARE_DIR / build / "made"
+    stamp.touch()
+    os.utime(stamp, (started, started))
     return FIRMWARE_DIR / build / "hil_fw.elf"
 
 

@@ -347,20 +347,33 @@ def test_a_duplicated_sensor_frame_is_answered_again_without_a_second_step(firmw
 
 
 def test_a_firmware_image_older_than_its_sources_is_not_current(tmp_path):
-    """build_firmware skips make (and its code generator) only for an image newer than every
-    source and generator file, and only with its HEX (which a too-big image loses)."""
+    """build_firmware skips make (and its code generator) only where make last found the
+    image up to date (the stamp) after every source and generator file last changed, and
+    only with its HEX (which a too-big image loses)."""
     import os
     import time
 
     from hil_bench.build import firmware_is_current
 
-    elf, hexf = tmp_path / "hil_fw.elf", tmp_path / "hil_fw.hex"
-    elf.write_bytes(b"x")
+    stamp, hexf = tmp_path / "made", tmp_path / "hil_fw.hex"
+    stamp.write_bytes(b"")
+    future, past = time.time() + 3600, 1.0
+    os.utime(stamp, (future, future))
     assert not firmware_is_current(tmp_path)  # no HEX
     hexf.write_bytes(b"x")
-    future, past = time.time() + 3600, 1.0
-    for f in (elf, hexf):
-        os.utime(f, (future, future))
     assert firmware_is_current(tmp_path)
-    os.utime(elf, (past, past))  # older than firmware/core/hil_core.c
+    os.utime(stamp, (past, past))  # before firmware/core/hil_core.c last changed
     assert not firmware_is_current(tmp_path)
+
+
+def test_the_second_build_of_a_firmware_runs_no_make(monkeypatch):
+    """After one build the same parameters and baud need no make at all."""
+    import hil_bench.build as build
+    from hil_bench.config import load_run
+    from hil_bench.runner.targets import firmware_for
+
+    run = load_run("paper-delay2")
+    firmware_for(run, 500000)
+    calls = []
+    monkeypatch.setattr(build, "make", lambda *a, **k: calls.append(a))
+    assert firmware_for(run, 500000).is_file() and not calls
