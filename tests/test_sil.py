@@ -7,6 +7,7 @@ import pytest
 
 from hil_bench.api import run_config
 from hil_bench.config import list_scenarios, load_run
+from hil_bench.params import params_for_run
 from hil_bench.records import load_arrays
 
 SUMMARY_KEYS = {
@@ -115,3 +116,20 @@ def test_bench_command_writes_json_and_table(tmp_path, run_cli):
     assert data["machine"]["date"] in table
     bad = run_cli("bench", "--only", "nope")
     assert bad.returncode == 2 and "unknown part 'nope'" in bad.stderr
+
+
+def test_a_stalled_sil_period_holds_the_last_command():
+    """A SIL run paced to the clock whose bench stalls for a whole period (the loop skips
+    the sample): the core is not stepped, the last duty stays, no diagnostics."""
+    import math
+
+    from hil_bench.plant import Plant
+    from hil_bench.runner.endpoints import CoreEndpoint
+
+    run = load_run("paper-delay2")
+    ep, plant = CoreEndpoint(params_for_run(run)), Plant(run)
+    ep.submit(0, plant.sense())
+    answered = ep.collect(0, None)
+    held = ep.skip(1, 0.0)
+    assert (held["duty_l"], held["duty_r"]) == (answered["duty_l"], answered["duty_r"])
+    assert answered["duty_l"] != 0 and math.isnan(held["est_pitch"]) and held["flags"] == 0

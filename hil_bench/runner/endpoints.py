@@ -108,7 +108,11 @@ class CoreEndpoint:
         raise AssertionError("the core always answers")
 
     def skip(self, k: int, due: float) -> dict[str, Any]:
-        raise AssertionError("a SIL run is never paced to the clock")
+        """A SIL run paced to the clock whose bench stalled for a whole period: no step,
+        the last command stays (the core is not stepped, so its history is the answered
+        samples')."""
+        o = self.core.out
+        return {**_MISSED, "duty_l": o.duty[0], "duty_r": o.duty[1]}
 
     def io_times(self) -> None:
         return None  # in-process: no frames
