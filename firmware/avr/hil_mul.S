@@ -59,6 +59,13 @@
 	MACC A3, B0, P3, P4, P5
 .endm
 
+/* Column 4 (P4, P5) with its carry into P6: the 24- and 32-bit routines. */
+.macro COLUMN4
+	MACC A1, B3, P4, P5, P6
+	MACC A2, B2, P4, P5, P6
+	MACC A3, B1, P4, P5, P6
+.endm
+
 /* a product's low byte at k and high byte at k + 1, no carry beyond (a routine's top) */
 .macro MADD ra, rb, lo, hi
 	mul \ra, \rb
@@ -128,9 +135,7 @@ hil_mul24_avr:
 	push ZERO
 	clr P6
 	LOW_COLUMNS
-	MACC A1, B3, P4, P5, P6
-	MACC A2, B2, P4, P5, P6
-	MACC A3, B1, P4, P5, P6
+	COLUMN4
 	MADD A2, B3, P5, P6
 	MADD A3, B2, P5, P6
 	mul A3, B3
@@ -157,9 +162,7 @@ hil_mul32_avr:
 	clr P6
 	clr P7
 	LOW_COLUMNS
-	MACC A1, B3, P4, P5, P6
-	MACC A2, B2, P4, P5, P6
-	MACC A3, B1, P4, P5, P6
+	COLUMN4
 	MACC A2, B3, P5, P6, P7
 	MACC A3, B2, P5, P6, P7
 	MADD A3, B3, P6, P7

@@ -47,6 +47,14 @@ typedef char hil_params_has_no_padding
 #define QE     20            /* the observer's decay e and gain g [A/V] */
 #define ONE(q) ((int32_t)1 << (q))
 
+/* A small helper that serves two stages, compiled into each: a call and its register
+ * shuffle would cost the step ~300 cycles. */
+#if defined(__GNUC__)
+#define INLINE static inline __attribute__((always_inline))
+#else
+#define INLINE static inline
+#endif
+
 /* v in format q, rounded, within int32 (init only). */
 static int32_t q_of(float v, int q)
 {
@@ -250,9 +258,9 @@ void hil_fxk_init(hil_fxk_t *q, const hil_params_t *p)
 	q->r = q_of(p->r, QN);
 	q->inv_r = q_of(k.inv_r, QN);
 	q->h = q_of(p->acc_height, QN);
-	q->h_sq = q_of(p->acc_height, 20); /* with a Q16 rate^2 */
-	q->comp_b = q_of(k.comp_b, 32);    /* Q20 innovation -> QA */
-	q->comp_aT = q_of(k.comp_aT, 36);  /* QW -> QA */
+	q->h_q20 = q_of(p->acc_height, 20); /* the same in Q20, with a Q16 rate^2 */
+	q->comp_b = q_of(k.comp_b, 32);     /* Q20 innovation -> QA */
+	q->comp_aT = q_of(k.comp_aT, 36);   /* QW -> QA */
 	q->T = q_of(p->T, 36);
 	q->half_T = q_of(0.5f * p->T, 28); /* QW -> QACC-format tangent */
 	q->speed_alpha = q_of(p->speed_alpha, QN);
@@ -348,6 +356,15 @@ typedef struct {
 	int32_t bx, b; /* per N m, Q20 */
 } model_t;
 
+/* The generalised force on the axle without the motor torque, divided by S (QF): the
+ * body's centripetal M l sin(th) th'^2 (rate2, Q16) less the friction of the wheel turning
+ * at w relative to the body and of the axle rolling at speed. */
+INLINE int32_t axle_force(const hil_fxk_t *k, int32_t sn, int32_t rate2, int32_t w, int32_t speed)
+{
+	return FMUL(FMUL(k->ml, QN, sn, QTR, QN), QN, rate2, 16, QF) - FMUL(k->b_m_r, QN, w, QW, QF) -
+	       FMUL(k->b_w_r2, QN, speed, QW, QF);
+}
+
 static void model_at(const hil_fxk_t *k, int32_t speed, int32_t rate, int32_t rate2, int32_t sn,
                      int32_t cs, model_t *m)
 {
@@ -355,8 +372,7 @@ static void model_at(const hil_fxk_t *k, int32_t speed, int32_t rate, int32_t ra
 	const int32_t m12 = FMUL(k->ml, QN, cs, QTR, QN);
 	const int32_t det = k->m11m22 - FMUL(m12, QN, m12, QN, QN);
 	const int32_t inv_det = div_q(ONE(QN), det > 0 ? det : 1, QN);
-	const int32_t q1 = FMUL(FMUL(k->ml, QN, sn, QTR, QN), QN, rate2, 16, QF) -
-	                   FMUL(k->b_m_r, QN, w_rel, QW, QF) - FMUL(k->b_w_r2, QN, speed, QW, QF);
+	const int32_t q1 = axle_force(k, sn, rate2, w_rel, speed);
 	const int32_t q2 = FMUL(k->mgl, QN, sn, QTR, QF) + FMUL(k->b_m, QN, w_rel, QW, QF);
 	/* the forces over det first; m22 / S = 1 */
 	const int32_t p1 = FMUL(q1, QF, inv_det, QN, QACC), p2 = FMUL(q2, QF, inv_det, QN, QACC);
@@ -388,8 +404,21 @@ static int32_t torque_for_current(const hil_ctrl_t *c, int32_t i)
 	return FMUL(c->k.K2, QN, x, QI, QTQ);
 }
 
-/* The horizon MPC (hmpc modes): see hil_qp.c. */
-static int32_t horizon_mpc(hil_ctrl_t *c, const int32_t st[NS], int32_t tdc);
+/* The horizon MPC (upper layer of the hmpc modes): the plan of total summed torques (the
+ * upper layer's plus TDC's share tdc) over the horizon from the predicted state st, within
+ * the motors' limits at the predicted motor speed; the upper layer's torque is the first
+ * block's minus TDC's share. Warm-started from the last plan, shifted by a sample. */
+static int32_t horizon_mpc(hil_ctrl_t *c, const int32_t st[NS], int32_t tdc)
+{
+	const hil_qp_t *qp = &c->p->qp;
+	int16_t lo_q, hi_q;
+	if (qp->blocks == 0u)
+		return 0;
+	hil_qp_box(qp, FMUL(st[XD], QW, c->k.inv_r, QN, QW) - st[THD], &lo_q, &hi_q);
+	hil_qp_warm_start(qp, c->plan);
+	hil_qp_solve(qp, st, tdc, lo_q, hi_q, qp->iterations, c->plan);
+	return hil_qp_torque(qp, c->plan) - tdc;
+}
 
 /* Estimator. The accelerometer reads specific force in body axes,
  *   f_x = x'' cos th + h th'' - g sin th,   f_z = x'' sin th - h th'^2 + g cos th,
@@ -400,10 +429,35 @@ static int32_t horizon_mpc(hil_ctrl_t *c, const int32_t st[NS], int32_t tdc);
 /* How far the angle of (x, y) is from th (sine sn, cosine cs), QACC-format radians: the
  * tangent of the difference while |t| < 0.125 (error t^3 / 3, of which the filter keeps
  * T / comp_tau); the arctangent beyond, which only a start-up transient needs. */
+/* The specific force (fx, fz) less the vehicle's own accelerations, the axle's x'' and the
+ * body's th'' and th'^2 (r2, Q16) at the sensor's height: g sin and g cos (y, x) of the
+ * pitch whose sine and cosine are sn and cs. */
+INLINE void gravity(const hil_fxk_t *k, int32_t fx, int32_t fz, int32_t xdd, int32_t thdd,
+                    int32_t r2, int32_t sn, int32_t cs, int32_t *y, int32_t *x)
+{
+	*y = FMUL(xdd, QACC, cs, QTR, QACC) + FMUL(k->h, QN, thdd, QACC, QACC) - fx;
+	*x = fz - FMUL(xdd, QACC, sn, QTR, QACC) + FMUL(k->h_q20, 20, r2, 16, QACC);
+}
+
+/* (y, x) turned by -th (sine sn, cosine cs): its angle less th has the tangent num / den. */
+INLINE void turned(int32_t y, int32_t x, int32_t sn, int32_t cs, int32_t *num, int32_t *den)
+{
+	*num = FMUL(y, QACC, cs, QTR, QACC) - FMUL(x, QACC, sn, QTR, QACC);
+	*den = FMUL(x, QACC, cs, QTR, QACC) + FMUL(y, QACC, sn, QTR, QACC);
+}
+
+/* The axle's acceleration over [k-1, k] from the measured axle speeds (within +-2^30 of
+ * QACC), for the kinematic estimator and the current observer. */
+INLINE int32_t axle_accel(const hil_ctrl_t *c)
+{
+	const int32_t d = hil_clamp32(c->axle - c->axle_prev, -c->k.dr_max, c->k.dr_max);
+	return FMUL(d, QW, c->k.inv_T, 12, QACC);
+}
+
 static int32_t angle_from(int32_t y, int32_t x, int32_t th, int32_t sn, int32_t cs)
 {
-	const int32_t num = FMUL(y, QACC, cs, QTR, QACC) - FMUL(x, QACC, sn, QTR, QACC);
-	const int32_t den = FMUL(x, QACC, cs, QTR, QACC) + FMUL(y, QACC, sn, QTR, QACC);
+	int32_t num, den;
+	turned(y, x, sn, cs, &num, &den);
 	if (den > 0 && hil_abs32(num) < den >> 3)
 		return div_q(num, den, 20);
 	return (atan2_q(y, x) - th) >> (QA - 20);
@@ -440,17 +494,12 @@ static int32_t kinematic_correction(hil_ctrl_t *c, const hil_sensor_t *s, int32_
 	const uint8_t usable = c->started >= 2u && !sat && !c->acc_sat;
 	int32_t correction = 0;
 	if (usable) {
-		const int32_t sn = c->sn, cs = c->cs;
-		const int32_t d_axle = hil_clamp32(c->axle - c->axle_prev, -k->dr_max, k->dr_max);
-		const int32_t xdd = FMUL(d_axle, QW, k->inv_T, 12, QACC);
-		const int32_t ax = (fx + c->prev_ax) >> 1, az = (fz + c->prev_az) >> 1;
-		const int32_t mr2 = FMUL(mean_rate, QW, mean_rate, QW, 16);
-		/* g sin and g cos of the period's pitch */
-		const int32_t y = FMUL(xdd, QACC, cs, QTR, QACC) + FMUL(k->h, QN, thdd, QACC, QACC) - ax;
-		const int32_t x = az - FMUL(xdd, QACC, sn, QTR, QACC) + FMUL(k->h_sq, 20, mr2, 16, QACC);
-		const int32_t den = FMUL(x, QACC, cs, QTR, QACC) + FMUL(y, QACC, sn, QTR, QACC);
+		int32_t y, x, num, den;
+		/* g sin and g cos of the period's pitch, from the mean of its two samples */
+		gravity(k, (fx + c->prev_ax) >> 1, (fz + c->prev_az) >> 1, axle_accel(c), thdd,
+		        FMUL(mean_rate, QW, mean_rate, QW, 16), c->sn, c->cs, &y, &x);
+		turned(y, x, c->sn, c->cs, &num, &den);
 		if (den > 0) {
-			const int32_t num = FMUL(y, QACC, cs, QTR, QACC) - FMUL(x, QACC, sn, QTR, QACC);
 			const int32_t nu = div_q(num, den, 20) - FMUL(k->half_T, 28, mean_rate, QW, 20);
 			c->innov += FMUL(k->innov_alpha, QN, nu - c->innov, 20, 20);
 			if (hil_abs32(c->innov) <= k->gate) {
@@ -499,14 +548,11 @@ static void estimate(hil_ctrl_t *c, const hil_sensor_t *s, int32_t rate, int32_t
 			c->pitch += FMUL(mean_rate, QW, k->T, 36, QA) +
 			            kinematic_correction(c, s, fx, fz, mean_rate, thdd);
 		} else {
-			const int32_t sn = c->sn, cs = c->cs;
-			const int32_t y =
-				FMUL(xdd, QACC, cs, QTR, QACC) + FMUL(k->h, QN, thdd, QACC, QACC) - fx;
-			const int32_t x =
-				fz - FMUL(xdd, QACC, sn, QTR, QACC) + FMUL(k->h_sq, 20, rate2, 16, QACC);
+			int32_t y, x;
+			gravity(k, fx, fz, xdd, thdd, rate2, c->sn, c->cs, &y, &x);
 			/* a (pitch + T rate) + (1 - a) (pitch + innovation) */
 			c->pitch += FMUL(mean_rate, QW, k->comp_aT, 36, QA) +
-			            FMUL(angle_from(y, x, c->pitch, sn, cs), 20, k->comp_b, 32, QA);
+			            FMUL(angle_from(y, x, c->pitch, c->sn, c->cs), 20, k->comp_b, 32, QA);
 		}
 		c->speed += FMUL(k->speed_alpha, QN, c->axle - c->speed, QW, QW);
 	}
@@ -612,17 +658,13 @@ static int32_t motor_propagate(const hil_ctrl_t *c, const motor_coef_t *m, int32
  * Its difference from the observer's (the mean of both ends) corrects the torque at the
  * end by obs_gain of it. The encoders' quantisation makes that 32 N m a count. In units
  * divided by S, as the model. */
-static int32_t observer_correct(const hil_ctrl_t *c, int32_t i_last, int32_t rate, int32_t rate2)
+static int32_t observer_correct(const hil_ctrl_t *c, int32_t i_last, int32_t thdd, int32_t rate2)
 {
 	const hil_fxk_t *k = &c->k;
 	const int32_t i1 = c->i_obs;
-	const int32_t q1 = FMUL(FMUL(k->ml, QN, c->sn, QTR, QN), QN, rate2, 16, QF) -
-	                   FMUL(k->b_m_r, QN, c->w_meas, QW, QF) - FMUL(k->b_w_r2, QN, c->axle, QW, QF);
-	const int32_t d_axle = hil_clamp32(c->axle - c->axle_prev, -k->dr_max, k->dr_max);
-	const int32_t d_rate = hil_clamp32(rate - c->prev_rate, -k->dr_max, k->dr_max);
-	const int32_t dp_T =
-		FMUL(k->m11, QN, FMUL(d_axle, QW, k->inv_T, 12, QACC), QACC, QACC) +
-		FMUL(FMUL(k->ml, QN, c->cs, QTR, QN), QN, FMUL(d_rate, QW, k->inv_T, 12, QACC), QACC, QACC);
+	const int32_t q1 = axle_force(k, c->sn, rate2, c->w_meas, c->axle);
+	const int32_t dp_T = FMUL(k->m11, QN, axle_accel(c), QACC, QACC) +
+	                     FMUL(FMUL(k->ml, QN, c->cs, QTR, QN), QN, thdd, QACC, QACC);
 	const int32_t tau_last = torque_for_current(c, i_last), tau1 = torque_for_current(c, i1);
 	const int32_t tau_obs = (tau_last >> 1) + (tau1 >> 1);
 	/* r (dp/T - q1) in N m: S r times the normalised force (in QACC) */
@@ -781,7 +823,7 @@ void hil_ctrl_step(hil_ctrl_t *c, const hil_sensor_t *s, hil_output_t *out)
 			 * the current's branch): elsewhere it converges by itself and the correction's
 			 * quantisation (32 N m a count) would only add noise to small torques. */
 			if (c->started >= 2u && c->i_obs != 0 && mc.a[c->i_obs > 0 ? 0 : 1] < 0)
-				c->i_obs = observer_correct(c, i_last, rate, rate2);
+				c->i_obs = observer_correct(c, i_last, thdd_meas, rate2);
 		}
 	}
 	out->i_obs = observe ? c->i_obs : HIL_I_OBS_OFF;
@@ -833,22 +875,6 @@ void hil_ctrl_step(hil_ctrl_t *c, const hil_sensor_t *s, hil_output_t *out)
 	out->duty[0] = duty_q;
 	out->duty[1] = duty_q;
 	HIL_MARK(HIL_STAGE_END);
-}
-
-/* The horizon MPC (upper layer of the hmpc modes): the plan of total summed torques (the
- * upper layer's plus TDC's share tdc) over the horizon from the predicted state st, within
- * the motors' limits at the predicted motor speed; the upper layer's torque is the first
- * block's minus TDC's share. Warm-started from the last plan, shifted by a sample. */
-static int32_t horizon_mpc(hil_ctrl_t *c, const int32_t st[NS], int32_t tdc)
-{
-	const hil_qp_t *qp = &c->p->qp;
-	int16_t lo_q, hi_q;
-	if (qp->blocks == 0u)
-		return 0;
-	hil_qp_box(qp, FMUL(st[XD], QW, c->k.inv_r, QN, QW) - st[THD], &lo_q, &hi_q);
-	hil_qp_warm_start(qp, c->plan);
-	hil_qp_solve(qp, st, tdc, lo_q, hi_q, qp->iterations, c->plan);
-	return hil_qp_torque(qp, c->plan) - tdc;
 }
 
 uint32_t hil_params_hash(const hil_params_t *p)

@@ -246,7 +246,7 @@ uint16_t hil_fxk_size(void);
  * (kg m^2) so that they are of order one for any vehicle's size. int32 only, no padding:
  * the firmware's build gets them from the host library as a flat list (hil_bench.codegen). */
 typedef struct {
-	int32_t gyro, acc, enc, d_max, inv_T, dr_max, r, inv_r, h, h_sq;
+	int32_t gyro, acc, enc, d_max, inv_T, dr_max, r, inv_r, h, h_q20;
 	int32_t comp_b, comp_aT, T, half_T, speed_alpha, tdc_alpha, tdc_gain, innov_alpha;
 	int32_t obs_gain, h_max, tilt, gate, tilt_gain;
 	int32_t m11, m22_r, ml, ml_r, mgl, b_m, b_m_r, b_w_r2, m11m22, ml_m11, inv_S, S;

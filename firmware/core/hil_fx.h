@@ -54,14 +54,6 @@ static inline int32_t hil_fx_fit(int64_t v, int line)
 /* a (format qa) times b (qb) in format qo. */
 #define FMUL(a, qa, b, qb, qo) ((int32_t)FMUL_S((a), (b), (qa) + (qb) - (qo)))
 
-/* The same from the routine with the smallest shift >= s, times 2^(that shift - s): for a
- * result near its format's limit (the low bits are lost, not the high ones). */
-#define FMULH_S(a, b, s)                                                            \
-	((s) <= 16   ? HIL_MUL16((a), (b)) * ((int32_t)1 << ((s) <= 16 ? 16 - (s) : 0)) \
-	 : (s) <= 24 ? HIL_MUL24((a), (b)) * ((int32_t)1 << ((s) <= 24 ? 24 - (s) : 0)) \
-	             : HIL_MUL32((a), (b)) * ((int32_t)1 << ((s) <= 32 ? 32 - (s) : 0)))
-#define FMULH(a, qa, b, qb, qo) ((int32_t)FMULH_S((a), (b), (qa) + (qb) - (qo)))
-
 /* v clamped to [lo, hi]. */
 static inline int32_t hil_clamp32(int32_t v, int32_t lo, int32_t hi)
 {
