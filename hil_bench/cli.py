@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import signal
 import sys
 
 from hil_bench.errors import UserError
@@ -51,5 +52,19 @@ def main(argv: list[str] | None = None) -> int:
         print(f"hil-bench: error: {where}{e.strerror or e}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
+        _ignore_further_interrupts()
         print("hil-bench: interrupted", file=sys.stderr)
         return 130
+
+
+def _ignore_further_interrupts() -> None:
+    """The command is already stopping: a second SIGINT must not turn exit 130 into a
+    traceback or a death by signal. pyarrow re-sends a SIGINT it caught during a call once
+    the call returns, so one Ctrl-C can arrive twice; a KeyboardInterrupt raised before the
+    handler is swapped is retried."""
+    while True:
+        try:
+            signal.signal(signal.SIGINT, signal.SIG_IGN)
+            return
+        except KeyboardInterrupt:
+            continue

@@ -27,7 +27,7 @@ B  := build
 OPTIBOOT_SRC ?= /usr/share/arduino/hardware/arduino/avr/bootloaders/optiboot
 TB := build/testfw
 TESTFW := $(TB)/echo.elf $(TB)/echo.hex $(TB)/echo115k.elf $(TB)/ticks.elf \
-          $(TB)/crash.elf $(TB)/halt.elf $(TB)/nommcu.elf $(TB)/tiny85.elf $(TB)/m2560.elf
+          $(TB)/crash.elf $(TB)/halt.elf $(TB)/stream.elf $(TB)/nommcu.elf $(TB)/tiny85.elf $(TB)/m2560.elf
 
 .PHONY: all testfw boot clean
 all: $(B)/hil-vmcu $(if $(wildcard $(OPTIBOOT_SRC)/optiboot.c),boot)
@@ -84,6 +84,9 @@ $(TB)/crash.elf: testfw/testfw.c Makefile
 $(TB)/halt.elf: testfw/testfw.c Makefile
 	@mkdir -p $(@D)
 	$(AVR_CC) $(AVR_CFLAGS) $(MMCU) -DHALT -o $@ $<
+$(TB)/stream.elf: testfw/testfw.c Makefile
+	@mkdir -p $(@D)
+	$(AVR_CC) $(AVR_CFLAGS) $(MMCU) -DSTREAM -o $@ $<
 # the echo without a .mmcu section: MCU and clock come from --mcu/--freq
 $(TB)/nommcu.elf: testfw/testfw.c Makefile
 	@mkdir -p $(@D)

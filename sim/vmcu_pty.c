@@ -210,6 +210,7 @@ static void write_out(struct vmcu_pty *p)
 	while (p->tx_release != p->txq.tail) {
 		if (!p->client) { /* nobody listening: the bytes go nowhere, as on a board */
 			p->tx_dropped += q_count(&p->txq);
+			p->tx_torn = p->txq.buf[(p->txq.head - 1) % PTY_QSIZE] != 0x00;
 			p->txq.tail = p->tx_release = p->txq.head;
 			break;
 		}
@@ -296,12 +297,18 @@ static void uart_out_hook(struct avr_irq_t *irq, uint32_t value, void *param)
 	(void)irq;
 	check_uart_rate(p);
 	p->tx_bytes++;
-	if (!p->client) {
+	/* A client that opens the port while a frame goes out would see only its tail: one bad
+	 * frame that no fault caused. Its rest is dropped too, up to its delimiter or a pause
+	 * (other output), so that the host sees whole frames from its first byte on. */
+	if (p->tx_torn && p->avr->cycle > p->last_tx_cycle + quiet_cycles(p))
+		p->tx_torn = 0;
+	p->last_tx_cycle = p->avr->cycle;
+	if (!p->client || p->tx_torn) {
 		p->tx_dropped++;
+		p->tx_torn = value != 0x00;
 		return;
 	}
 	q_put(&p->txq, (uint8_t)value);
-	p->last_tx_cycle = p->avr->cycle;
 	/* the host sees a frame when its 0x00 delimiter is written (firmware/core/hil_proto.h):
 	 * one write() a frame; other output (a bootloader's, a test's echo) once the UART has
 	 * been quiet for two bytes' time (a byte written on time follows its predecessor one
@@ -318,6 +325,7 @@ void pty_reset(struct vmcu_pty *p)
 	 * in front of the firmware's first frame after the reset */
 	p->tx_dropped += q_count(&p->txq);
 	p->txq.tail = p->tx_release = p->txq.head;
+	p->tx_torn = 0;
 	pty_uart_flags(p);
 }
 

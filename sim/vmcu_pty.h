@@ -31,6 +31,7 @@ struct vmcu_pty {
 	int client;       /* a client has the slave end open */
 	struct vmcu_pty_queue rxq, txq;
 	uint32_t tx_release; /* txq's bytes before this one may be written (a frame, or a pause) */
+	int tx_torn;         /* the start of the frame in progress went nowhere: drop its rest */
 	unsigned seen_ubrr, seen_u2x; /* the UART rate check_uart_rate() saw last */
 
 	/* the one callback to the pacer: bytes just came from the host, or output is about to

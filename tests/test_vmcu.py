@@ -526,3 +526,19 @@ def test_profile_to_an_unwritable_path_is_a_user_error(fw: Path, tmp_path: Path)
     with pytest.raises(UserError, match="cannot write the profile") as e:
         VirtualMCU(fw / "echo.elf", profile=tmp_path / "no-such-dir" / "p.txt").start()
     assert e.value.code == 2
+
+
+STREAM_FRAME = b"\x05abcd\x00"  # sim/testfw/testfw.c, -DSTREAM
+
+
+@pytest.mark.parametrize("mode", ["lockstep", "realtime"])
+def test_a_client_that_opens_mid_frame_sees_whole_frames(fw: Path, mode: str) -> None:
+    """The firmware sends frames back to back from reset on, so the port opens in the
+    middle of one; the rest of that frame is dropped, not handed over as a bad frame."""
+    with VirtualMCU(fw / "stream.elf", pacing=mode) as mcu:
+        for _ in range(6):
+            with open_port(mcu.port) as ser:
+                got = ser.read(4 * len(STREAM_FRAME))
+            assert got.startswith(STREAM_FRAME), got
+            whole = len(got) - len(got) % len(STREAM_FRAME)
+            assert got[:whole] == STREAM_FRAME * (whole // len(STREAM_FRAME)), got

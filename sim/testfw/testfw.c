@@ -15,6 +15,8 @@
  *   -DCRASH    sends "X" and then jumps into erased flash (what a smashed stack or a bad
  *              function pointer does on a real board).
  *   -DHALT     sends "H" and then sleeps with interrupts disabled (a dead MCU).
+ *   -DSTREAM   sends the frame STREAM_FRAME back to back, for ever, from reset on (a host
+ *              that opens the port meets it mid-frame).
  *   -DNOTHING  an empty loop, for building ELFs for the wrong MCU.
  *
  * BAUD defaults to 250000 (16 MHz / 16 / 250k is exact).
@@ -153,6 +155,14 @@ int main(void)
 	while (tx_head != tx_tail || !(UCSR0A & _BV(TXC0))) {
 	}
 	((void (*)(void))0x3000)(); /* word address 0x3000 = byte 0x6000: erased flash */
+#elif defined(STREAM)
+	sei();
+	for (;;) { /* STREAM_FRAME */
+		put(0x05);
+		for (uint8_t c = 'a'; c <= 'd'; c++)
+			put(c);
+		put(0x00);
+	}
 #elif defined(HALT)
 	sei();
 	put('H');
