@@ -305,6 +305,10 @@ void hil_ctrl_reset(hil_ctrl_t *c);
 void hil_ctrl_step(hil_ctrl_t *c, const hil_sensor_t *s, hil_output_t *out);
 /* hil_ctrl_step, its result in SI units: one call a step for a host binding. */
 void hil_ctrl_step_diag(hil_ctrl_t *c, const hil_sensor_t *s, hil_diag_t *d);
+/* hil_ctrl_step_diag for n controllers at once (arrays of n each, every controller
+ * initialised with its own parameters): one call a step for a batch of SIL runs (host
+ * only: the firmware has one controller). */
+void hil_ctrl_step_batch(hil_ctrl_t *c, const hil_sensor_t *s, hil_diag_t *d, uint16_t n);
 
 /* The controller's model: theta'' = f + b tau and x'' = fx + bx tau at state
  * s = {x, theta, x', theta'} (x does not enter). */

@@ -153,3 +153,9 @@ void hil_ctrl_step_diag(hil_ctrl_t *c, const hil_sensor_t *s, hil_diag_t *d)
 	hil_ctrl_step(c, s, &o);
 	hil_output_diag(&o, d);
 }
+
+void hil_ctrl_step_batch(hil_ctrl_t *c, const hil_sensor_t *s, hil_diag_t *d, uint16_t n)
+{
+	for (uint16_t i = 0; i < n; i++)
+		hil_ctrl_step_diag(&c[i], &s[i], &d[i]);
+}

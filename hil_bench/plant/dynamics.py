@@ -163,6 +163,16 @@ def rk4_step(t: float, y: State, h: float, vl: float, vr: float, c: Constants,
 
 
 @jit
+def motor_torque(y: State, c: Constants) -> float:
+    """Summed torque of both motors at state y [N m]."""
+    series, K, kl, kr = c[8], c[9], c[15], c[16]
+    il, ir = y[4], y[5]
+    if series != 0.0:
+        return K * (kl * (il * abs(il)) + kr * (ir * abs(ir)))
+    return K * (kl * il + kr * ir)
+
+
+@jit
 def integrate_substeps(y: State, t0: float, h: float, n: int, vl: float, vr: float,
                        c: Constants, d: Disturbance, fall_pitch: float
                        ) -> tuple[State, bool, float]:

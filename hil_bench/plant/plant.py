@@ -21,6 +21,7 @@ from hil_bench.plant.dynamics import (
     constants,
     deriv_at,
     integrate_substeps,
+    motor_torque,
 )
 from hil_bench.plant.faults import ActiveFaults, FaultSpec
 from hil_bench.plant.sensors import SensorFrame, Sensors
@@ -189,11 +190,7 @@ class Plant:
 
     def motor_torque(self) -> float:
         """Summed torque of both motors at the current state [N m]."""
-        _, _, _, _, il, ir = self.y
-        m, kl, kr = self.params.motor, self._c[15], self._c[16]
-        if m.series:
-            return m.K * (kl * (il * abs(il)) + kr * (ir * abs(ir)))
-        return m.K * (kl * il + kr * ir)
+        return motor_torque(self.y, self._c)
 
     def lean_torque(self) -> float:
         return lean_torque_at(self.t, self._dist)

@@ -22,6 +22,7 @@ import numpy as np
 
 from hil_bench.plant.dynamics import MechParams, State
 from hil_bench.plant.faults import SensorEffects
+from hil_bench.plant.jit import jit
 
 if TYPE_CHECKING:  # config imports the plant's fault kinds
     from hil_bench.config import RunConfig
@@ -72,6 +73,7 @@ class Sensors:
         self._true_enc = 0  # the encoders' count without lost edges
         self._lost = [0, 0]  # edges lost so far, per encoder
         self._last: SensorFrame | None = None
+        self._k = self.constants()
 
     def _normals(self) -> tuple[float, float, float]:
         if self._i + 3 > len(self._noise):
@@ -82,22 +84,14 @@ class Sensors:
         n = self._noise
         return float(n[i]), float(n[i + 1]), float(n[i + 2])
 
+    def constants(self) -> SensorConstants:
+        """What raw_values takes of this sensor set."""
+        return (self.gyro_bias, self.gyro_noise, self.acc_noise, self.acc_lsb, self.height,
+                self.counts_per_rad, self.r, self.g)
+
     def sample(self, y: State, xdd: float, thdd: float) -> SensorFrame:
-        x, th, _, thd, _, _ = y
         n_g, n_ax, n_az = self._normals()
-        rate_dps = math.degrees(thd) + self.gyro_bias + self.gyro_noise * n_g
-        # Acceleration of the sensor point p = (x + h sin th, h cos th) in the world (z up).
-        sn, cs = math.sin(th), math.cos(th)
-        h = self.height
-        ax = xdd + h * (thdd * cs - thd * thd * sn)
-        az = -h * (thdd * sn + thd * thd * cs)
-        fx, fz = ax, az + self.g  # specific force: what the accelerometer measures
-        # Body axes: forward x_b = (cos th, -sin th), up z_b = (sin th, cos th).
-        f_xb = fx * cs - fz * sn
-        f_zb = fx * sn + fz * cs
-        acc_x = (f_xb / STANDARD_G + self.acc_noise * n_ax) * self.acc_lsb
-        acc_z = (f_zb / STANDARD_G + self.acc_noise * n_az) * self.acc_lsb
-        enc = math.floor((x / self.r - th) * self.counts_per_rad)
+        rate_dps, acc_x, acc_z, enc = raw_values(y, xdd, thdd, n_g, n_ax, n_az, self._k)
         if self.effects is not None:
             frame = self._faulty(rate_dps, acc_x, acc_z, enc, self.effects)
         else:
@@ -130,6 +124,30 @@ class Sensors:
                 self._lost[i] += lost if step > 0 else -lost
         return SensorFrame(gyro=gyro, acc_x=ax, acc_z=az, enc_l=to_int32(enc - self._lost[0]),
                            enc_r=to_int32(enc - self._lost[1]))
+
+
+SensorConstants = tuple[float, float, float, float, float, float, float, float]
+
+
+@jit
+def raw_values(y: State, xdd: float, thdd: float, n_g: float, n_ax: float, n_az: float,
+               k: SensorConstants) -> tuple[float, float, float, int]:
+    """The gyro [deg/s], the accelerometer axes [LSB] before rounding and the encoder count
+    at state y with accelerations xdd, thdd and the sample's three standard normals."""
+    gyro_bias, gyro_noise, acc_noise, acc_lsb, h, counts_per_rad, r, g = k
+    x, th, thd = y[0], y[1], y[3]
+    rate_dps = math.degrees(thd) + gyro_bias + gyro_noise * n_g
+    # Acceleration of the sensor point p = (x + h sin th, h cos th) in the world (z up).
+    sn, cs = math.sin(th), math.cos(th)
+    ax = xdd + h * (thdd * cs - thd * thd * sn)
+    az = -h * (thdd * sn + thd * thd * cs)
+    fx, fz = ax, az + g  # specific force: what the accelerometer measures
+    # Body axes: forward x_b = (cos th, -sin th), up z_b = (sin th, cos th).
+    f_xb = fx * cs - fz * sn
+    f_zb = fx * sn + fz * cs
+    acc_x = (f_xb / STANDARD_G + acc_noise * n_ax) * acc_lsb
+    acc_z = (f_zb / STANDARD_G + acc_noise * n_az) * acc_lsb
+    return rate_dps, acc_x, acc_z, math.floor((x / r - th) * counts_per_rad)
 
 
 def _clip(v: float, full_scale: float) -> int:

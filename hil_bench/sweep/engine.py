@@ -21,23 +21,49 @@ from hil_bench.sweep.results import ResultStore, row
 from hil_bench.sweep.spec import Point
 
 BATCH_S = 0.5  # seconds of work per task
-SIL_STEPS_PER_S = 40_000  # one worker (measured 41,000-48,000), for sizing batches
+# one worker, for sizing batches: SIL points in lanes (measured 520,000-560,000 with the
+# machine busy), points in the virtual MCU
+LANES_STEPS_PER_S = 400_000
 VMCU_STEPS_PER_S = 800
 
 
 def run_batch(points: list[Point], target: str, record: str | None) -> list[dict[str, Any]]:
-    """On a worker: each point as a single run; a point that fails is a row with its error."""
+    """On a worker: the points a batch of SIL lanes takes (hil_bench.lanes) all at once,
+    the others each as a single run; a point that fails is a row with its error."""
     from hil_bench.api import run_config
 
-    rows = []
+    rows: dict[str, dict[str, Any]] = {}
+    if target == "sil" and record is None:
+        rows.update(_run_lanes(points))
     for p in points:
+        if p.point_id in rows:
+            continue
         out = None if record is None else Path(record) / p.point_id
         try:
             res = run_config(p.cfg, target=target, pacing="lockstep" if target != "sil" else None,
                              out=out, force=True, rerun=out is not None, elf=p.elf)
-            rows.append(row(p, res.summary))
+            rows[p.point_id] = row(p, res.summary)
         except Exception as e:  # noqa: BLE001 - any failure of a point is its row's error
-            rows.append(row(p, None, f"{type(e).__name__}: {e}"))
+            rows[p.point_id] = row(p, None, f"{type(e).__name__}: {e}")
+    return [rows[p.point_id] for p in points]
+
+
+def _run_lanes(points: list[Point]) -> dict[str, dict[str, Any]]:
+    """The rows of the points lanes take, in groups of one rate and length; a group that
+    fails is left to the single runs (which then give each point its own error)."""
+    from hil_bench import lanes
+
+    groups: dict[tuple[float, int], list[Point]] = {}
+    for p in points:
+        if p.elf is None and lanes.supported(p.cfg):
+            groups.setdefault((p.cfg.vehicle.sampling.rate_hz, p.cfg.steps), []).append(p)
+    rows = {}
+    for group in groups.values():
+        try:
+            results = lanes.run_lanes([p.cfg for p in group])
+        except Exception:  # noqa: BLE001 - the single runs say what is wrong, point by point
+            continue
+        rows.update({p.point_id: row(p, r.summary) for p, r in zip(group, results, strict=True)})
     return rows
 
 
@@ -53,7 +79,7 @@ def batches(points: list[Point], target: str, workers: int) -> list[list[Point]]
     """Tasks of about BATCH_S each, but at least four per worker while points last."""
     if not points:
         return []
-    rate = SIL_STEPS_PER_S if target == "sil" else VMCU_STEPS_PER_S
+    rate = LANES_STEPS_PER_S if target == "sil" else VMCU_STEPS_PER_S
     per = max(1, int(BATCH_S * rate / max(1, points[0].cfg.steps)))
     per = min(per, max(1, math.ceil(len(points) / (4 * workers))))
     return [points[i : i + per] for i in range(0, len(points), per)]

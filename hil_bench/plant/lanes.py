@@ -1,0 +1,104 @@
+"""The plant of many SIL runs at once ("lanes"): compiled kernels over arrays of B states.
+
+Each kernel steps every lane by the functions one run uses (hil_bench.plant.dynamics,
+.disturbance, .sensors), so a lane takes the same operations in the same order as
+Plant.sense / columns / integrate and gives the same bits. A lane's state is a row of each
+array; its record is the row ``rec[b]`` of records.DTYPE. Lanes do not touch each other:
+their noise comes from their own generator (drawn before the run, hil_bench.lanes).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from hil_bench.plant.disturbance import lean_torque_at, push_at
+from hil_bench.plant.dynamics import deriv_at, integrate_substeps, motor_torque
+from hil_bench.plant.jit import ENABLED
+from hil_bench.plant.sensors import INT16_MAX, INT16_MIN, raw_values
+
+if ENABLED:
+    import numba
+    from numba.np.unsafe.ndarray import to_fixed_tuple
+
+    kernel = numba.njit(cache=True)
+else:  # without numba the kernels run as Python (slow, the same results)
+
+    def to_fixed_tuple(a: np.ndarray, n: int) -> tuple[float, ...]:
+        return tuple(float(v) for v in a[:n])
+
+    def kernel(fn):  # type: ignore[no-untyped-def]
+        return fn
+
+N_CONSTANTS, N_DISTURBANCE, N_SENSOR = 17, 7, 8  # dynamics.Constants, Disturbance, sensors
+
+
+@kernel
+def _int16(v: float) -> int:
+    n = int(np.rint(v))  # half to even, as Python's round()
+    return INT16_MIN if n < INT16_MIN else (INT16_MAX if n > INT16_MAX else n)
+
+
+@kernel
+def _int32(n: int) -> int:
+    return ((n + 2**31) % 2**32) - 2**31
+
+
+@kernel
+def sense_and_integrate(k: int, period: float, rec: np.ndarray, y: np.ndarray,
+                        fell: np.ndarray, fall_t: np.ndarray, c: np.ndarray, d: np.ndarray,
+                        sk: np.ndarray, gyro_lsb: np.ndarray, noise: np.ndarray,
+                        sub_h: np.ndarray, substeps: np.ndarray, fall_pitch: np.ndarray,
+                        delay: np.ndarray, v_scale: np.ndarray, sens16: np.ndarray,
+                        sens32: np.ndarray) -> None:
+    """Sample k of every lane: the raw sensors into ``sens16``/``sens32`` (hil_sensor_t
+    rows) and the plant's columns into ``rec[:, k]``, then the plant over [t_k, t_(k+1))
+    with the duty commanded at sample k - 1 - delay (0 before the first)."""
+    t = k * period
+    for b in range(y.shape[0]):
+        yb = (y[b, 0], y[b, 1], y[b, 2], y[b, 3], y[b, 4], y[b, 5])
+        cb = to_fixed_tuple(c[b], N_CONSTANTS)
+        db = to_fixed_tuple(d[b], N_DISTURBANCE)
+        xdd, thdd = 0.0, 0.0
+        if not fell[b]:
+            a = deriv_at(t, yb, 0.0, 0.0, cb, db)
+            xdd, thdd = a[2], a[3]
+        i = 3 * k
+        rate, acc_x, acc_z, enc = raw_values(yb, xdd, thdd, noise[b, i], noise[b, i + 1],
+                                             noise[b, i + 2], to_fixed_tuple(sk[b], N_SENSOR))
+        r = rec[b, k]
+        r["k"], r["t"] = k, t
+        r["x"], r["pitch"], r["speed"], r["pitch_rate"] = yb[0], yb[1], yb[2], yb[3]
+        r["i_l"], r["i_r"] = yb[4], yb[5]
+        r["motor_torque"] = motor_torque(yb, cb)
+        r["lean_torque"], r["push_force"] = lean_torque_at(t, db), push_at(t, db)
+        r["gyro"] = sens16[b, 0] = _int16(rate * gyro_lsb[b])
+        r["acc_x"] = sens16[b, 1] = _int16(acc_x)
+        r["acc_z"] = sens16[b, 2] = _int16(acc_z)
+        r["enc_l"] = r["enc_r"] = sens32[b, 2] = sens32[b, 3] = _int32(enc)
+        j = k - 1 - delay[b]
+        dl, dr = (rec[b, j]["duty_l"], rec[b, j]["duty_r"]) if j >= 0 else (0, 0)
+        r["duty_act_l"], r["duty_act_r"] = dl, dr
+        if not fell[b]:
+            yb, f, ft = integrate_substeps(yb, t, sub_h[b], substeps[b], dl * v_scale[b],
+                                           dr * v_scale[b], cb, db, fall_pitch[b])
+            if f:
+                fell[b], fall_t[b] = True, ft
+            for m in range(6):
+                y[b, m] = yb[m]
+
+
+@kernel
+def record_control(k: int, rec: np.ndarray, duty: np.ndarray, flags: np.ndarray,
+                   out: np.ndarray) -> None:
+    """Sample k's controller outputs (hil_diag_t rows: ``duty``, ``flags`` and the floats
+    ``out`` in core.OUTPUT_FLOATS order) into ``rec[:, k]``, as CoreEndpoint.collect
+    names them."""
+    for b in range(rec.shape[0]):
+        r = rec[b, k]
+        r["duty_l"], r["duty_r"], r["flags"] = duty[b, 0], duty[b, 1], flags[b]
+        r["est_pitch"], r["est_rate"], r["est_speed"] = out[b, 0], out[b, 1], out[b, 2]
+        r["accel_des"], r["tau_mpc"], r["h_hat"] = out[b, 6], out[b, 7], out[b, 8]
+        r["tau_cmd"], r["i_cmd"], r["v_cmd"], r["i_obs"] = out[b, 9], out[b, 10], out[b, 11], \
+            out[b, 12]
+        r["fw_cycles"], r["rtt_ms"], r["lateness_us"] = 0, np.nan, np.nan
+        r["missed"], r["valid"] = 0, 1
