@@ -420,6 +420,39 @@ def bench_sweep(duration: float = 10.0, seeds: int = 16, repeats: int = 2) -> di
             "scaling": med[2]["points_per_s"] / med[1]["points_per_s"]}
 
 
+def bench_lanes(duration: float = 10.0, points: int = 128, single: int = 16,
+                repeats: int = 3) -> dict[str, Any]:
+    """One core: paper-delay2 points (mpc and mpc+tdc, delays 0-3, a seed each) as lanes
+    (hil_bench.lanes, all ``points`` at once) beside the per-point engine (``single`` of
+    them, one run_config each, as sweeps ran them before lanes), alternately ``repeats``
+    times: plant steps/s of each, their ratio, and the lanes' seconds per stage and step."""
+    from hil_bench.api import run_config
+    from hil_bench.lanes import run_lanes
+
+    cfgs = [load_run("paper-delay2", duration_s=duration, controller=("mpc", "mpc+tdc")[i % 2],
+                     delay=i // 2 % 4, seed=i) for i in range(points)]
+    steps = cfgs[0].steps
+    run_lanes(cfgs[:2]), run_config(cfgs[0])  # compiled, loaded, warm
+    lanes, per_point, times = [], [], []
+    for _ in range(repeats):
+        t: dict[str, float] = {}
+        t0 = time.perf_counter()
+        run_lanes(cfgs, t)
+        lanes.append(points * steps / (time.perf_counter() - t0))
+        times.append(t)
+        t0 = time.perf_counter()
+        for c in cfgs[:single]:
+            run_config(c)
+        per_point.append(single * steps / (time.perf_counter() - t0))
+    lane_steps = points * steps
+    stages = {k: statistics.median(t[k] for t in times) / lane_steps * 1e6 for k in times[0]}
+    return {"points": points, "steps_per_point": steps,
+            "lanes_steps_per_s": statistics.median(lanes),
+            "per_point_steps_per_s": statistics.median(per_point),
+            "ratio": statistics.median(a / b for a, b in zip(lanes, per_point, strict=True)),
+            "stage_us_per_step": stages}
+
+
 # --- soak -----------------------------------------------------------------------------
 
 

@@ -15,6 +15,7 @@ callers run the others one by one.
 from __future__ import annotations
 
 import ctypes as C
+import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -26,7 +27,6 @@ from hil_bench.link.protocol import DUTY_FULL_SCALE
 from hil_bench.params import params_for_run
 from hil_bench.plant import lanes as kernels
 from hil_bench.plant.plant import Plant
-from hil_bench.plant.sensors import _NOISE_BLOCK
 from hil_bench.records import DTYPE
 from hil_bench.runner.summary import summarize
 
@@ -73,9 +73,11 @@ class _Controllers:
         self.lib.hil_ctrl_step_batch(*self._args)
 
 
-def run_lanes(cfgs: Sequence[RunConfig]) -> list[LaneResult]:
+def run_lanes(cfgs: Sequence[RunConfig], times: dict[str, float] | None = None
+              ) -> list[LaneResult]:
     """Every configuration of ``cfgs`` (the same rate and number of steps; ``supported``)
-    as a SIL run, all at once."""
+    as a SIL run, all at once. ``times`` gets the seconds of each stage (set-up, plant,
+    controllers, record, summaries), for the benchmark."""
     if not cfgs:
         return []
     steps, period = cfgs[0].steps, 1.0 / cfgs[0].vehicle.sampling.rate_hz
@@ -84,23 +86,38 @@ def run_lanes(cfgs: Sequence[RunConfig]) -> list[LaneResult]:
             raise ValueError("lanes of one batch share their rate and their number of steps")
         if not supported(c):
             raise ValueError(f"{c.name}: scenario events do not run in lanes")
+    clock = time.perf_counter
+    t0 = clock()
     plants = [Plant(c) for c in cfgs]
     st = _State(plants, steps)
     ctrl = _Controllers(cfgs)
     rec = np.zeros((len(cfgs), steps), DTYPE)
+    spent = [clock() - t0, 0.0, 0.0, 0.0]
     for k in range(steps):
+        t1 = clock()
         kernels.sense_and_integrate(k, period, rec, st.y, st.fell, st.fall_t, st.c, st.d,
                                     st.sk, st.gyro_lsb, st.noise, st.sub_h, st.substeps,
                                     st.fall_pitch, st.delay, st.v_scale, ctrl.sens16,
                                     ctrl.sens32)
+        t2 = clock()
         ctrl.step()
+        t3 = clock()
         kernels.record_control(k, rec, ctrl.duty, ctrl.flags, ctrl.out)
+        t4 = clock()
+        spent[1] += t2 - t1
+        spent[2] += t3 - t2
+        spent[3] += t4 - t3
+    t5 = clock()
     results = []
     for b, cfg in enumerate(cfgs):
         fall = float(st.fall_t[b]) if st.fell[b] else None
         summary = summarize(rec[b], cfg, target="sil", fall_time=fall)
         summary.update(completed=True, stopped_by=None, error=None)
         results.append(LaneResult(rec[b], summary))
+    if times is not None:
+        for name, v in zip(("setup", "plant", "controllers", "record"), spent, strict=True):
+            times[name] = times.get(name, 0.0) + v
+        times["summaries"] = times.get("summaries", 0.0) + clock() - t5
     return results
 
 
@@ -126,8 +143,7 @@ class _State:
 
 
 def _noise(p: Plant, steps: int) -> np.ndarray:
-    """The 3 normals per sample the lane's Sensors would draw, in its blocks (the same
-    generator after the same draws: the same numbers)."""
-    rng = p.sensors.rng
-    blocks = -(-3 * steps // (3 * _NOISE_BLOCK))
-    return np.concatenate([rng.standard_normal(3 * _NOISE_BLOCK) for _ in range(blocks)])
+    """The 3 normals per sample the lane's Sensors would draw: the same generator after the
+    same draws gives the same numbers, and numpy's normals do not depend on how many are
+    drawn at once (Sensors draws blocks of 3 x 4096)."""
+    return p.sensors.rng.standard_normal(3 * steps)

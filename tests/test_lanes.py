@@ -71,3 +71,11 @@ def test_lanes_refuse_what_they_do_not_run() -> None:
         run_lanes([scripted])
     with pytest.raises(ValueError, match="rate and their number of steps"):
         run_lanes([load_run("paper-delay2", duration_s=1.0), load_run("paper-delay2")])
+
+
+def test_a_lane_longer_than_one_block_of_sensor_noise_is_its_single_run(tmp_path: Path) -> None:
+    """Sensors draws its normals 3 x 4096 at a time; a lane draws all of its own at once."""
+    cfg = load_run("paper-delay2", duration_s=45.0)  # 4,500 samples
+    lane = run_lanes([cfg])[0]
+    arrays, summary = _single(cfg, tmp_path / "run")
+    assert not _same_bits(arrays, lane.arrays) and lane.summary == summary

@@ -166,8 +166,30 @@ def test_a_sweep_on_two_workers_equals_the_single_runs_and_resumes(tmp_path):
     assert pq.read_table(tmp_path / "out" / "results.parquet").num_rows == 16
 
 
+def test_a_small_sweep_without_workers_runs_in_its_own_process(tmp_path):
+    """No --workers, no --scheduler, under 2 s of lanes: no cluster; the rows are the single
+    runs' all the same. With --workers, the same sweep starts its cluster."""
+    spec = write_spec(tmp_path)
+    res = sweep(str(spec), "--out", str(tmp_path / "out"), "--json", str(tmp_path / "s.json"),
+                cwd=tmp_path)
+    assert res.returncode == 0, res.stderr
+    assert "in this process (too small for a cluster)" in res.stdout
+    s = json.loads((tmp_path / "s.json").read_text())
+    assert (s["engine"], s["scheduler"], s["computed"], s["failed"]) == ("local", None, 16, 0)
+    by_id = {r["point_id"]: r for r in pq.read_table(tmp_path / "out" / "results.parquet")
+             .to_pylist()}
+    for p in points(load_spec(spec)):
+        single = run_config(p.cfg).summary
+        assert all(by_id[p.point_id][k] == single[k] for k in ("max_abs_pitch_deg", "fell",
+                                                                 "rms_pitch_deg", "steps"))
+    res = sweep(str(spec), "--workers", "1", "--out", str(tmp_path / "dask"), "--json",
+                str(tmp_path / "d.json"), cwd=tmp_path)
+    assert res.returncode == 0, res.stderr
+    assert json.loads((tmp_path / "d.json").read_text())["engine"] == "dask"
+
+
 def test_a_killed_sweep_resumes_and_completes_every_point_once(tmp_path):
-    spec = write_spec(tmp_path, duration=200.0, name="long")  # ~0.5 s a point
+    spec = write_spec(tmp_path, duration=2000.0, name="long")  # ~0.3 s a point in lanes
     out = tmp_path / "out"
     proc = subprocess.Popen([sys.executable, "-m", "hil_bench", "sweep", str(spec),
                              "--workers", "2", "--out", str(out)], cwd=tmp_path,
@@ -403,7 +425,7 @@ def test_a_sweep_whose_workers_died_says_so_and_stops_on_a_signal(tmp_path, sche
     says that no worker is left, and a signal stops it within seconds with its results
     compacted and its summary written."""
     spec = tmp_path / "long.toml"
-    spec.write_text(SPEC.format(duration=200.0).replace("seeds = 2", "seeds = 4"))
+    spec.write_text(SPEC.format(duration=2000.0).replace("seeds = 2", "seeds = 4"))
     out = tmp_path / "out"
     worker = start_worker(scheduler, tmp_path)
     run = Running(str(spec), "--scheduler", scheduler, "--out", str(out), cwd=tmp_path)
@@ -577,9 +599,10 @@ def test_a_temporary_file_a_killed_sweep_left_does_not_block_its_resume(tmp_path
 def test_a_second_sweep_into_the_same_directory_is_refused_at_once(tmp_path):
     """Defect 9: one owner per sweep directory; the second is one line (exit 2), and no
     raw Dask warning reaches either's terminal."""
-    # points of 2000 s (about 4 s each here, 16 of them): the first sweep is still at work
-    # when the second starts, however loaded the machine (200 s points could all be done)
-    spec = write_spec(tmp_path, duration=2000.0, name="long")
+    # 32 points of 2000 s (about 0.3 s each in lanes, 5 s in all on 2 workers): the first
+    # sweep is still at work when the second starts, however loaded the machine
+    spec = tmp_path / "long.toml"
+    spec.write_text(SPEC.format(duration=2000.0).replace("seeds = 2", "seeds = 4"))
     out = tmp_path / "out"
     first = Running(str(spec), "--workers", "2", "--out", str(out), cwd=tmp_path)
     try:

@@ -17,8 +17,8 @@ from hil_bench.boards import FLASH_MAX, RAM_MAX
 from hil_bench.records import DTYPE, write_json
 from hil_bench.runner.stages import STAGES
 
-PARTS = ("sil", "link", "firmware", "realtime", "rates", "sweep", "soak")
-DEFAULT_PARTS = ("sil", "link", "firmware", "realtime", "rates", "sweep")  # soak: half an hour
+PARTS = ("sil", "link", "firmware", "realtime", "rates", "lanes", "sweep", "soak")
+DEFAULT_PARTS = ("sil", "link", "firmware", "realtime", "rates", "lanes", "sweep")  # soak: half an hour
 
 
 def register(sub: Any) -> None:
@@ -89,6 +89,16 @@ def table(r: dict[str, Any]) -> str:
                   _f(100 * a["logging_share"], ".2f") + " %", "")]
     if "rates" in r:
         rows += rate_rows(r["rates"])
+    if "lanes" in r:
+        n = r["lanes"]
+        st = ", ".join(f"{k} {v:.3f}" for k, v in n["stage_us_per_step"].items())
+        rows += [(f"one core: SIL steps/s in lanes ({n['points']} points of "
+                  f"{n['steps_per_point']} steps at once)", _f(n["lanes_steps_per_s"]),
+                  ">= 500,000"),
+                 ("one core: SIL steps/s point by point (the engine before lanes)",
+                  _f(n["per_point_steps_per_s"]), ""),
+                 ("lanes / point by point, side by side", f"{n['ratio']:.1f}x", ">= 14x"),
+                 ("lanes: us per lane step by stage", st, "")]
     if "sweep" in r:
         w = r["sweep"]
         rows += [(f"sweep, 1 worker: points/s / plant steps/s ({w['points']} points of "
@@ -97,7 +107,7 @@ def table(r: dict[str, Any]) -> str:
                   f"{_f(w['one_worker']['steps_per_s'])}", ""),
                  ("sweep, 2 workers: points/s / plant steps/s",
                   f"{w['two_workers']['points_per_s']:.1f} / "
-                  f"{_f(w['two_workers']['steps_per_s'])}", ">= 200,000 steps/s"),
+                  f"{_f(w['two_workers']['steps_per_s'])}", ">= 1,000,000 steps/s"),
                  ("sweep scaling, 2 workers / 1 worker", f"{w['scaling']:.2f}x", ">= 1.8x")]
     if "soak" in r:
         k = r["soak"]
@@ -270,6 +280,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
         "link": lambda: b.bench_link(frames=5000 if q else 50_000, repeats=3 if q else 5),
         "firmware": lambda: b.bench_firmware(duration=2.0 if q else 10.0),
         "soak": lambda: b.bench_soak(args.soak_minutes),
+        "lanes": lambda: b.bench_lanes(duration=2.0 if q else 10.0, points=16 if q else 128,
+                                       single=4 if q else 16),
         "sweep": lambda: b.bench_sweep(duration=2.0 if q else 10.0, seeds=2 if q else 16),
         "realtime": lambda: b.bench_realtime(duration=2.0 if q else 60.0),
         "rates": lambda: b.bench_rates(duration=rate_s, rates=(100.0, 200.0) if q else b.RATES,

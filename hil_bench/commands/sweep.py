@@ -36,9 +36,10 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     s = run_sweep(args.spec, workers=args.workers, scheduler=args.scheduler, out=args.out,
                   resume=not args.no_resume, record=args.record)
     rate = f"{s['steps_per_s']:,.0f}" if s["steps_per_s"] else "-"
+    where = ("in this process (too small for a cluster)" if s["engine"] == "local" else
+             f"on {s['workers']} workers ({s['scheduler'] or 'none started'})")
     print(f"sweep: {s['points']} points: {s['computed']} computed ({s['failed']} failed), "
-          f"{s['skipped']} already done; {s['wall_s']:.1f} s on {s['workers']} workers "
-          f"({s['scheduler'] or 'none started'}), {rate} plant steps/s")
+          f"{s['skipped']} already done; {s['wall_s']:.1f} s {where}, {rate} plant steps/s")
     print(f"results: {s['results']}")
     if s["stopped_by"]:
         print(f"stopped by {s['stopped_by']}: the same command computes the rest")

@@ -137,15 +137,16 @@ def rk4_step(t: float, y: State, h: float, vl: float, vr: float, c: Constants,
     y0, y1, y2, y3, y4, y5 = y
     a0, a1, a2, a3, a4, a5 = deriv_at(t, y, vl, vr, c, d)
     hh = 0.5 * h
-    b0, b1, b2, b3, b4, b5 = deriv_at(
-        t + hh,
+    # the two midpoint stages share their time, so their disturbances are computed once
+    t_mid = t + hh
+    tau_mid, f_mid = lean_torque_at(t_mid, d), push_at(t_mid, d)
+    b0, b1, b2, b3, b4, b5 = accel(
         (y0 + hh * a0, y1 + hh * a1, y2 + hh * a2, y3 + hh * a3, y4 + hh * a4, y5 + hh * a5),
-        vl, vr, c, d,
+        vl, vr, tau_mid, f_mid, c,
     )  # fmt: skip
-    c0, c1, c2, c3, c4, c5 = deriv_at(
-        t + hh,
+    c0, c1, c2, c3, c4, c5 = accel(
         (y0 + hh * b0, y1 + hh * b1, y2 + hh * b2, y3 + hh * b3, y4 + hh * b4, y5 + hh * b5),
-        vl, vr, c, d,
+        vl, vr, tau_mid, f_mid, c,
     )  # fmt: skip
     d0, d1, d2, d3, d4, d5 = deriv_at(
         t + h, (y0 + h * c0, y1 + h * c1, y2 + h * c2, y3 + h * c3, y4 + h * c4, y5 + h * c5),

@@ -24,7 +24,7 @@ from hil_bench.rundir import RUNS_DIR, write_text
 from hil_bench.runner import stop
 from hil_bench.runner.stop import StopSignals
 from hil_bench.sweep.cluster import Stopped, check_address, check_workers, dask_client
-from hil_bench.sweep.engine import Computed, Progress, compute_on
+from hil_bench.sweep.engine import Computed, Progress, compute_here, compute_on, fits_here
 from hil_bench.sweep.results import JOURNAL_DIR, RESULTS_FILE, ResultStore
 from hil_bench.sweep.resume import pending
 from hil_bench.sweep.spec import Point, Spec, load_spec, points
@@ -149,6 +149,7 @@ def run_sweep(spec_path: Path, *, workers: int | None = None, scheduler: str | N
     """The sweep of the spec at ``spec_path``; returns its summary (also DIR/summary.json)."""
     spec = load_spec(spec_path)
     todo_all = points(spec)  # every point's configuration checked before any work
+    default_cluster = scheduler is None and workers is None and not record
     if scheduler is None:
         workers = check_workers(workers)
     else:
@@ -162,7 +163,10 @@ def run_sweep(spec_path: Path, *, workers: int | None = None, scheduler: str | N
         progress = Progress(len(todo), (*spec.grid, "seed"))
         c = Computed(0, scheduler, workers or 0, 0.0)
         try:
-            if todo:
+            if todo and default_cluster and fits_here(todo, spec.target):
+                store = _start(claim, spec, store)  # too small for a cluster's start
+                c = compute_here(todo, store, progress)
+            elif todo:
                 with dask_client(workers, scheduler) as client:
                     store = _start(claim, spec, store)
                     c = compute_on(client, todo, spec.target, store, progress,
@@ -191,7 +195,7 @@ def _summary(todo_all: list[Point], todo: list[Point], progress: Progress, c: Co
     return {"points": len(todo_all), "computed": progress.done,
             "skipped": len(todo_all) - len(todo), "failed": progress.failed,
             "wall_s": wall, "total_s": time.monotonic() - t_start, "workers": c.workers,
-            "engine": "dask", "scheduler": c.scheduler,
+            "engine": c.engine, "scheduler": c.scheduler,
             "points_per_s": progress.done / wall if wall > 0 else None,
             "steps_per_s": c.steps / wall if wall > 0 else None, "target": spec.target,
             "elf": None if spec.elf is None else str(spec.elf),

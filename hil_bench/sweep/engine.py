@@ -75,13 +75,15 @@ def warm_up() -> None:
     load_lib()
 
 
-def batches(points: list[Point], target: str, workers: int) -> list[list[Point]]:
-    """Tasks of about BATCH_S each, but at least four per worker while points last."""
+def batches(points: list[Point], target: str, workers: int, per_worker: int = 4
+            ) -> list[list[Point]]:
+    """Tasks of about BATCH_S each, but at least ``per_worker`` per worker while points
+    last (so that no worker waits for another's last task)."""
     if not points:
         return []
     rate = LANES_STEPS_PER_S if target == "sil" else VMCU_STEPS_PER_S
     per = max(1, int(BATCH_S * rate / max(1, points[0].cfg.steps)))
-    per = min(per, max(1, math.ceil(len(points) / (4 * workers))))
+    per = min(per, max(1, math.ceil(len(points) / (per_worker * workers))))
     return [points[i : i + per] for i in range(0, len(points), per)]
 
 
@@ -201,6 +203,40 @@ class Computed:
     scheduler: str | None  # the scheduler's address
     workers: int
     wall_s: float  # the points' time, the cluster's start-up left out
+    engine: str = "dask"  # or "local": in the sweep's own process (compute_here)
+
+
+# A sweep whose points all run in lanes and would take less than this on one core runs in
+# the sweep's own process: a local cluster takes longer than that to start (1.5-3 s here).
+HERE_MAX_S = 2.0
+
+
+def fits_here(todo: list[Point], target: str) -> bool:
+    """``todo`` is SIL points that all run in lanes, less than HERE_MAX_S of work."""
+    from hil_bench import lanes
+
+    if target != "sil" or any(p.elf is not None or not lanes.supported(p.cfg) for p in todo):
+        return False
+    return sum(p.cfg.steps for p in todo) / LANES_STEPS_PER_S < HERE_MAX_S
+
+
+def compute_here(todo: list[Point], store: ResultStore, progress: Progress) -> Computed:
+    """``todo`` (``fits_here``) in this process, a batch at a time: every finished batch
+    appended to ``store`` (compacted at the end), a stop signal seen between batches."""
+    t0 = progress.t0 = time.monotonic()
+    steps = 0
+    try:
+        for batch in batches(todo, "sil", 1, per_worker=1):
+            if stop.requested():
+                break
+            rows = run_batch(batch, "sil", None)
+            store.append(rows)
+            progress.add(rows)
+            steps += sum(int(r.get("steps") or 0) for r in rows)
+    finally:
+        store.compact()
+    print(file=sys.stderr)
+    return Computed(steps, None, 1, time.monotonic() - t0, engine="local")
 
 
 def compute(todo: list[Point], target: str, store: ResultStore, progress: Progress, *,
