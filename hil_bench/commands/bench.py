@@ -18,7 +18,8 @@ from hil_bench.records import DTYPE, write_json
 from hil_bench.runner.stages import STAGES
 
 PARTS = ("sil", "link", "firmware", "realtime", "rates", "lanes", "sweep", "soak")
-DEFAULT_PARTS = ("sil", "link", "firmware", "realtime", "rates", "lanes", "sweep")  # soak: half an hour
+# soak takes half an hour: only when asked for
+DEFAULT_PARTS = ("sil", "link", "firmware", "realtime", "rates", "lanes", "sweep")
 
 
 def register(sub: Any) -> None:
