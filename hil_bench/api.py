@@ -18,7 +18,7 @@ import numpy as np
 
 from hil_bench.config import RunConfig, load_run
 from hil_bench.errors import RunError, UserError
-from hil_bench.expect import evaluate, failed, line
+from hil_bench.expect import failed, line
 from hil_bench.firmware import CONTROLLER_KEYS
 from hil_bench.firmware import label as firmware_label
 from hil_bench.link import FaultConfig
@@ -43,7 +43,7 @@ from hil_bench.runner import schedule
 from hil_bench.runner.loop import LoopResult, run_loop
 from hil_bench.runner.pacing import make_pacer
 from hil_bench.runner.stop import StopSignals
-from hil_bench.runner.summary import event_figures, summarize, timing
+from hil_bench.runner.summary import outcome, run_figures, timing
 from hil_bench.runner.targets import Opened, Target, Wrap, check_target, open_endpoint
 from hil_bench.scenario_io import write_resolved
 
@@ -260,15 +260,11 @@ def _recording(cfg: RunConfig, out: Path | None, rerun: bool, live_url: str | No
 def _summary(cfg: RunConfig, t: Target, opened: Opened | None, arr: np.ndarray, plant: Plant,
              loop: LoopResult, extra: dict[str, Any], firmware: dict[str, Any],
              out: Path | None, log: list[dict[str, Any]]) -> dict[str, Any]:
-    s = summarize(arr, cfg, target=t.kind, fall_time=plant.fall_time)
+    s = run_figures(arr, cfg, target=t.kind, fall_time=plant.fall_time, log=log,
+                    link_events=extra.pop("link_events", None))
     if t.firmware.foreign:
         s.update(dict.fromkeys(CONTROLLER_KEYS))  # its controller is its own: firmware says
-    link_events = extra.pop("link_events", None)
     late = extra.pop("late_replies", None)
-    if cfg.scenario.events:
-        s.update(event_figures(arr, cfg.vehicle.sampling.rate_hz, log,
-                               link_events if cfg.scenario.link_events else None,
-                               plant.fall_time))
     if t.kind != "sil":
         port = opened.endpoint.port if opened is not None else t.port
         s.update({"pacing": t.pacing, "baud": t.baud, "port": port,
@@ -280,11 +276,8 @@ def _summary(cfg: RunConfig, t: Target, opened: Opened | None, arr: np.ndarray, 
                   **timing(arr, baud=t.baud, f_cpu=firmware.get("f_cpu"),
                            period_s=plant.params.period, late=late),
                   "firmware": firmware or None})
-    s.update({"completed": loop.completed and loop.error is None, "stopped_by": loop.stopped_by,
-              "error": None if loop.error is None else str(loop.error)})
     if out is not None:
         s["recording"] = str(out)
-    if cfg.scenario.expect.items():
-        s["expectations"] = evaluate(cfg.scenario.expect, s)
-        s["expectations_failed"] = len(failed(s["expectations"]))
-    return s
+    return outcome(s, cfg, completed=loop.completed and loop.error is None,
+                   stopped_by=loop.stopped_by,
+                   error=None if loop.error is None else str(loop.error))

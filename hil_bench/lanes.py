@@ -4,20 +4,23 @@ A lane is one run's configuration. Per sample, one compiled kernel takes every l
 sensors and plant step (hil_bench.plant.lanes), one call of the core's
 ``hil_ctrl_step_batch`` steps every lane's controller, and a second kernel records the
 controllers' outputs into the lanes' preallocated rows. Each lane is set up by the same
-code as a single run (Plant, Sensors, params_for_run) and keeps its own generator, so its
-record and summary equal the single run's to the bit (tests/test_lanes.py).
+code as a single run (Plant, Sensors, params_for_run, runner.schedule) and keeps its own
+generators, so its record and summary equal the single run's to the bit
+(tests/test_lanes.py).
 
-Lanes run what a scenario's settings say; scenario events (faults, pushes, link events)
-are not yet lanes' business: ``supported`` says which configurations lanes take, and
-callers run the others one by one.
+A scenario's events act on the lane's own Plant, as in a single run, at the start of
+their sample; the lane's rows of the kernels' arrays are then refreshed from it. While a
+sensor fault is active, the lane's raw values go through the single run's fault code
+(Sensors._faulty) after the kernel. Link events are skipped, as in any SIL run.
 """
 
 from __future__ import annotations
 
 import ctypes as C
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -27,19 +30,140 @@ from hil_bench.link.protocol import DUTY_FULL_SCALE
 from hil_bench.params import params_for_run
 from hil_bench.plant import lanes as kernels
 from hil_bench.plant.plant import Plant
+from hil_bench.plant.sensors import SensorFrame
 from hil_bench.records import DTYPE
-from hil_bench.runner.summary import summarize
+from hil_bench.runner import schedule
+from hil_bench.runner.summary import outcome, run_figures
 
-
-def supported(cfg: RunConfig) -> bool:
-    """Lanes take a configuration without scenario events."""
-    return not cfg.scenario.events
+STAGES = ("setup", "events", "plant", "faults", "controllers", "record", "summaries")
 
 
 @dataclass
 class LaneResult:
     arrays: np.ndarray  # records.DTYPE, one row per sample
-    summary: dict
+    summary: dict[str, Any]
+
+
+def run_lanes(cfgs: Sequence[RunConfig], times: dict[str, float] | None = None
+              ) -> list[LaneResult]:
+    """Every configuration of ``cfgs`` (the same rate and number of steps) as a SIL run, all
+    at once. ``times`` gets the seconds of each of STAGES, for the benchmark."""
+    if not cfgs:
+        return []
+    steps, rate = cfgs[0].steps, cfgs[0].vehicle.sampling.rate_hz
+    if any(c.steps != steps or c.vehicle.sampling.rate_hz != rate for c in cfgs):
+        raise ValueError("lanes of one batch share their rate and their number of steps")
+    spent = dict.fromkeys(STAGES, 0.0)
+    clock = time.perf_counter
+    t = clock()
+    lanes = _Lanes(cfgs, steps)
+    ctrl = _Controllers(cfgs)
+    t = _lap(spent, "setup", t)
+    for k in range(steps):
+        lanes.events(k)
+        t = _lap(spent, "events", t)
+        lanes.sense_and_integrate(k, 1.0 / rate, ctrl)
+        t = _lap(spent, "plant", t)
+        lanes.sensor_faults(k, ctrl)
+        t = _lap(spent, "faults", t)
+        ctrl.step()
+        t = _lap(spent, "controllers", t)
+        kernels.record_control(k, lanes.rec, ctrl.duty, ctrl.flags, ctrl.out)
+        t = _lap(spent, "record", t)
+    results = [LaneResult(lanes.rec[b], lanes.summary(b)) for b in range(len(cfgs))]
+    _lap(spent, "summaries", t)
+    if times is not None:
+        for name, v in spent.items():
+            times[name] = times.get(name, 0.0) + v
+    return results
+
+
+def _lap(spent: dict[str, float], stage: str, since: float) -> float:
+    now = time.perf_counter()
+    spent[stage] += now - since
+    return now
+
+
+class _Lanes:
+    """The lanes' plants: each lane's Plant (its events act on it) and, for the kernels, its
+    state and constants as rows of arrays."""
+
+    def __init__(self, cfgs: Sequence[RunConfig], steps: int) -> None:
+        self.cfgs = cfgs
+        self.plants = plants = [Plant(c) for c in cfgs]
+        n = len(plants)
+        self.rec = np.zeros((n, steps), DTYPE)
+        self.y = np.array([p.y for p in plants], dtype=np.float64)
+        self.fell = np.zeros(n, np.bool_)
+        self.fall_t = np.zeros(n)
+        self.c = np.array([p._c for p in plants])
+        self.d = np.array([p._dist for p in plants])
+        self.sk = np.array([p.sensors.constants() for p in plants])
+        self.gyro_lsb = np.array([p.sensors.gyro_lsb for p in plants])
+        self.noise = np.stack([p.sensors.rng.standard_normal(3 * steps) for p in plants])
+        pp = [p.params for p in plants]
+        self.sub_h = np.array([q.period / q.substeps for q in pp])
+        self.substeps = np.array([q.substeps for q in pp], dtype=np.int64)
+        self.fall_pitch = np.array([q.fall_pitch for q in pp])
+        self.delay = np.array([q.delay for q in pp], dtype=np.int64)
+        self.v_scale = np.array([p._v_bat / DUTY_FULL_SCALE for p in plants])
+        self.mask = np.zeros(n, np.uint16)
+        self.lost = np.zeros((n, 2), np.int64)
+        self.raw = np.zeros((n, 4))
+        self.true_enc = np.zeros(n, np.int64)
+        self.faulted: set[int] = set()  # lanes with a sensor fault active
+        self.logs: list[list[dict[str, Any]]] = []
+        self.actions: dict[int, list[tuple[int, list[Callable[[], None]]]]] = {}
+        for b, (cfg, plant) in enumerate(zip(cfgs, plants, strict=True)):
+            acts, log = schedule.build(cfg, plant, None, "sil")  # type: ignore[arg-type]
+            self.logs.append(log)
+            for k, calls in acts.items():
+                self.actions.setdefault(k, []).append((b, calls))
+
+    def events(self, k: int) -> None:
+        """Sample k's events on their lanes' plants, then those lanes' rows refreshed."""
+        for b, calls in self.actions.get(k, ()):
+            for call in calls:
+                call()
+            p = self.plants[b]
+            self.c[b], self.d[b] = p._c, p._dist
+            self.v_scale[b] = p._v_bat / DUTY_FULL_SCALE
+            self.mask[b] = p.faults.mask
+            if p.sensors.effects is None:
+                self.faulted.discard(b)
+            else:
+                self.faulted.add(b)
+
+    def sense_and_integrate(self, k: int, period: float, ctrl: _Controllers) -> None:
+        kernels.sense_and_integrate(k, period, self.rec, self.y, self.fell, self.fall_t,
+                                    self.c, self.d, self.sk, self.gyro_lsb, self.noise,
+                                    self.sub_h, self.substeps, self.fall_pitch, self.delay,
+                                    self.v_scale, self.mask, self.lost, self.raw,
+                                    self.true_enc, ctrl.sens16, ctrl.sens32)
+
+    def sensor_faults(self, k: int, ctrl: _Controllers) -> None:
+        """The raw values of the lanes with a sensor fault, through Sensors' fault code with
+        the state a single run's Sensors would have (the last frame, the last count)."""
+        for b in sorted(self.faulted):
+            s, r = self.plants[b].sensors, self.rec[b]
+            s._last = None if k == 0 else SensorFrame(
+                int(r[k - 1]["gyro"]), int(r[k - 1]["acc_x"]), int(r[k - 1]["acc_z"]),
+                int(r[k - 1]["enc_l"]), int(r[k - 1]["enc_r"]))
+            s._true_enc = int(self.raw[b, 3])
+            rate, acc_x, acc_z = (float(v) for v in self.raw[b, :3])
+            f = s._faulty(rate, acc_x, acc_z, int(self.true_enc[b]), s.effects)
+            row = r[k]
+            row["gyro"], row["acc_x"], row["acc_z"] = f.gyro, f.acc_x, f.acc_z
+            row["enc_l"], row["enc_r"] = f.enc_l, f.enc_r
+            ctrl.sens16[b, :3] = f.gyro, f.acc_x, f.acc_z
+            ctrl.sens32[b, 2:4] = f.enc_l, f.enc_r
+            self.lost[b] = s._lost
+
+    def summary(self, b: int) -> dict[str, Any]:
+        fall = float(self.fall_t[b]) if self.fell[b] else None
+        s = run_figures(self.rec[b], self.cfgs[b], target="sil", fall_time=fall,
+                        log=self.logs[b])
+        return outcome(s, self.cfgs[b], completed=True, stopped_by=None, error=None)
 
 
 class _Controllers:
@@ -50,18 +174,17 @@ class _Controllers:
         abi = Abi()
         lib.hil_core_abi(C.byref(abi))
         n = len(cfgs)
-        self.params = [params_for_run(c) for c in cfgs]  # kept alive: each state points at its own
+        self.params = [params_for_run(c) for c in cfgs]  # kept alive: the states point at them
         self.state = C.create_string_buffer(abi.ctrl * n)
         base = C.addressof(self.state)
         for i, p in enumerate(self.params):
             lib.hil_ctrl_init(C.c_void_p(base + i * abi.ctrl), C.byref(p))
         self.sensors = (Sensor * n)()
         self.outputs = (Output * n)()
-        self.n = n
         lib.hil_ctrl_step_batch.argtypes = [C.c_void_p, C.c_void_p, C.c_void_p, C.c_uint16]
         self._args = (self.state, self.sensors, self.outputs, n)
-        # numpy views of the I/O rows for the kernels (hil_sensor_t: 16 bytes,
-        # hil_diag_t: 2 duties, flags and pad, then float32s)
+        # numpy views of the I/O rows for the kernels (hil_sensor_t: 3 int16, a pad, 2
+        # int32; hil_diag_t: 2 int16 duties, flags and a pad, then float32s)
         raw_s = np.frombuffer(self.sensors, dtype=np.uint8).reshape(n, C.sizeof(Sensor))
         self.sens16, self.sens32 = raw_s.view(np.int16), raw_s.view(np.int32)
         raw_o = np.frombuffer(self.outputs, dtype=np.uint8).reshape(n, C.sizeof(Output))
@@ -71,79 +194,3 @@ class _Controllers:
 
     def step(self) -> None:
         self.lib.hil_ctrl_step_batch(*self._args)
-
-
-def run_lanes(cfgs: Sequence[RunConfig], times: dict[str, float] | None = None
-              ) -> list[LaneResult]:
-    """Every configuration of ``cfgs`` (the same rate and number of steps; ``supported``)
-    as a SIL run, all at once. ``times`` gets the seconds of each stage (set-up, plant,
-    controllers, record, summaries), for the benchmark."""
-    if not cfgs:
-        return []
-    steps, period = cfgs[0].steps, 1.0 / cfgs[0].vehicle.sampling.rate_hz
-    for c in cfgs:
-        if c.steps != steps or 1.0 / c.vehicle.sampling.rate_hz != period:
-            raise ValueError("lanes of one batch share their rate and their number of steps")
-        if not supported(c):
-            raise ValueError(f"{c.name}: scenario events do not run in lanes")
-    clock = time.perf_counter
-    t0 = clock()
-    plants = [Plant(c) for c in cfgs]
-    st = _State(plants, steps)
-    ctrl = _Controllers(cfgs)
-    rec = np.zeros((len(cfgs), steps), DTYPE)
-    spent = [clock() - t0, 0.0, 0.0, 0.0]
-    for k in range(steps):
-        t1 = clock()
-        kernels.sense_and_integrate(k, period, rec, st.y, st.fell, st.fall_t, st.c, st.d,
-                                    st.sk, st.gyro_lsb, st.noise, st.sub_h, st.substeps,
-                                    st.fall_pitch, st.delay, st.v_scale, ctrl.sens16,
-                                    ctrl.sens32)
-        t2 = clock()
-        ctrl.step()
-        t3 = clock()
-        kernels.record_control(k, rec, ctrl.duty, ctrl.flags, ctrl.out)
-        t4 = clock()
-        spent[1] += t2 - t1
-        spent[2] += t3 - t2
-        spent[3] += t4 - t3
-    t5 = clock()
-    results = []
-    for b, cfg in enumerate(cfgs):
-        fall = float(st.fall_t[b]) if st.fell[b] else None
-        summary = summarize(rec[b], cfg, target="sil", fall_time=fall)
-        summary.update(completed=True, stopped_by=None, error=None)
-        results.append(LaneResult(rec[b], summary))
-    if times is not None:
-        for name, v in zip(("setup", "plant", "controllers", "record"), spent, strict=True):
-            times[name] = times.get(name, 0.0) + v
-        times["summaries"] = times.get("summaries", 0.0) + clock() - t5
-    return results
-
-
-class _State:
-    """The lanes' plant state and constants as arrays, from each lane's Plant."""
-
-    def __init__(self, plants: list[Plant], steps: int) -> None:
-        n = len(plants)
-        self.y = np.array([p.y for p in plants], dtype=np.float64)
-        self.fell = np.zeros(n, np.bool_)
-        self.fall_t = np.zeros(n)
-        self.c = np.array([p._c for p in plants])
-        self.d = np.array([p._dist for p in plants])
-        self.sk = np.array([p.sensors.constants() for p in plants])
-        self.gyro_lsb = np.array([p.sensors.gyro_lsb for p in plants])
-        self.noise = np.stack([_noise(p, steps) for p in plants])
-        pp = [p.params for p in plants]
-        self.sub_h = np.array([q.period / q.substeps for q in pp])
-        self.substeps = np.array([q.substeps for q in pp], dtype=np.int64)
-        self.fall_pitch = np.array([q.fall_pitch for q in pp])
-        self.delay = np.array([q.delay for q in pp], dtype=np.int64)
-        self.v_scale = np.array([q.motor.v_bat / DUTY_FULL_SCALE for q in pp])
-
-
-def _noise(p: Plant, steps: int) -> np.ndarray:
-    """The 3 normals per sample the lane's Sensors would draw: the same generator after the
-    same draws gives the same numbers, and numpy's normals do not depend on how many are
-    drawn at once (Sensors draws blocks of 3 x 4096)."""
-    return p.sensors.rng.standard_normal(3 * steps)

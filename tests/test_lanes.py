@@ -10,7 +10,7 @@ import pytest
 
 from hil_bench.api import run_config
 from hil_bench.config import RunConfig, apply_values, load_run
-from hil_bench.lanes import run_lanes, supported
+from hil_bench.lanes import run_lanes
 from hil_bench.records import load_arrays
 
 # A grid that mixes what changes a run's path through the code: controllers, delays,
@@ -28,6 +28,25 @@ GRID: list[tuple[str, dict[str, Any]]] = [
     ("hard-push", {"vehicle.motor.type": "pm"}),
     ("hard-push", {"controller.mode": "mpc+tdc", "seed": 5}),
 ]
+# Scenario events of every fault kind, pushes, a link event (skipped in SIL) and
+# expectations, a few to a lane
+FAULTS = {"gyro_bias": {"value_dps": 2.0}, "gyro_noise": {"std_dps": 5.0},
+          "gyro_saturation": {"full_scale_dps": 20.0}, "gyro_stuck": {},
+          "accel_saturation": {"full_scale_g": 0.5}, "accel_stuck": {},
+          "encoder_dropout": {"side": "right"}, "encoder_miscount": {"loss": 0.3},
+          "motor_weak": {"factor": 0.6, "side": "left"}, "motor_dead": {"side": "left"},
+          "battery_sag": {"v_bat": 30.0}, "current_limit": {"i_max": 20.0}}
+EVENT_LANES = [list(FAULTS)[i::4] for i in range(4)]
+
+
+def _events(kinds: list[str]) -> list[dict[str, Any]]:
+    """A push at 0.5 s, then each fault for 0.4 s, overlapping the next, the last to the end."""
+    out: list[dict[str, Any]] = [{"t": 0.5, "push": {"force_n": 200.0, "duration_s": 0.1}}]
+    for i, kind in enumerate(kinds):
+        last = i == len(kinds) - 1
+        out.append({"t": 0.8 + 0.3 * i, "fault": {"kind": kind, **FAULTS[kind],
+                                                   **({} if last else {"duration_s": 0.4})}})
+    return out
 
 
 def _cfg(name: str, values: dict[str, Any]) -> RunConfig:
@@ -64,11 +83,20 @@ def test_a_lane_does_not_depend_on_its_neighbours() -> None:
     assert not _same_bits(alone.arrays, together.arrays)
 
 
-def test_lanes_refuse_what_they_do_not_run() -> None:
-    scripted = load_run("scripted")
-    assert not supported(scripted)
-    with pytest.raises(ValueError, match="scenario events"):
-        run_lanes([scripted])
+def test_lanes_with_scenario_events_are_their_single_runs_to_the_bit(tmp_path: Path) -> None:
+    cfgs = [load_run("scripted", duration_s=3.0)] + [
+        load_run("paper-delay2", duration_s=3.0, seed=i, events=_events(kinds))
+        for i, kinds in enumerate(EVENT_LANES)]
+    lanes = run_lanes(cfgs)
+    for i, (cfg, lane) in enumerate(zip(cfgs, lanes, strict=True)):
+        arrays, summary = _single(cfg, tmp_path / f"run{i}")
+        assert not _same_bits(arrays, lane.arrays), (i, _same_bits(arrays, lane.arrays))
+        assert lane.summary == summary, i
+        assert np.count_nonzero(arrays["active_faults"]) > 0
+    assert "expectations" in lanes[0].summary  # scripted's [expect], evaluated
+
+
+def test_lanes_of_one_batch_share_their_length_and_rate() -> None:
     with pytest.raises(ValueError, match="rate and their number of steps"):
         run_lanes([load_run("paper-delay2", duration_s=1.0), load_run("paper-delay2")])
 

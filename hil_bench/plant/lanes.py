@@ -48,11 +48,17 @@ def sense_and_integrate(k: int, period: float, rec: np.ndarray, y: np.ndarray,
                         fell: np.ndarray, fall_t: np.ndarray, c: np.ndarray, d: np.ndarray,
                         sk: np.ndarray, gyro_lsb: np.ndarray, noise: np.ndarray,
                         sub_h: np.ndarray, substeps: np.ndarray, fall_pitch: np.ndarray,
-                        delay: np.ndarray, v_scale: np.ndarray, sens16: np.ndarray,
-                        sens32: np.ndarray) -> None:
+                        delay: np.ndarray, v_scale: np.ndarray, mask: np.ndarray,
+                        lost: np.ndarray, raw: np.ndarray, true_enc: np.ndarray,
+                        sens16: np.ndarray, sens32: np.ndarray) -> None:
     """Sample k of every lane: the raw sensors into ``sens16``/``sens32`` (hil_sensor_t
     rows) and the plant's columns into ``rec[:, k]``, then the plant over [t_k, t_(k+1))
-    with the duty commanded at sample k - 1 - delay (0 before the first)."""
+    with the duty commanded at sample k - 1 - delay (0 before the first).
+
+    For a lane's sensor faults (applied after this, hil_bench.lanes) ``raw`` gets the values
+    before rounding and the encoder count of the last sample (rate, accel x, accel z, last
+    count); ``true_enc`` holds each lane's encoder count without lost edges, ``lost`` the
+    edges lost so far per encoder, ``mask`` the active faults' bits."""
     t = k * period
     for b in range(y.shape[0]):
         yb = (y[b, 0], y[b, 1], y[b, 2], y[b, 3], y[b, 4], y[b, 5])
@@ -71,10 +77,14 @@ def sense_and_integrate(k: int, period: float, rec: np.ndarray, y: np.ndarray,
         r["i_l"], r["i_r"] = yb[4], yb[5]
         r["motor_torque"] = motor_torque(yb, cb)
         r["lean_torque"], r["push_force"] = lean_torque_at(t, db), push_at(t, db)
+        r["active_faults"] = mask[b]
         r["gyro"] = sens16[b, 0] = _int16(rate * gyro_lsb[b])
         r["acc_x"] = sens16[b, 1] = _int16(acc_x)
         r["acc_z"] = sens16[b, 2] = _int16(acc_z)
-        r["enc_l"] = r["enc_r"] = sens32[b, 2] = sens32[b, 3] = _int32(enc)
+        r["enc_l"] = sens32[b, 2] = _int32(enc - lost[b, 0])
+        r["enc_r"] = sens32[b, 3] = _int32(enc - lost[b, 1])
+        raw[b, 0], raw[b, 1], raw[b, 2], raw[b, 3] = rate, acc_x, acc_z, true_enc[b]
+        true_enc[b] = enc
         j = k - 1 - delay[b]
         dl, dr = (rec[b, j]["duty_l"], rec[b, j]["duty_r"]) if j >= 0 else (0, 0)
         r["duty_act_l"], r["duty_act_r"] = dl, dr

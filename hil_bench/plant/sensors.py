@@ -73,7 +73,6 @@ class Sensors:
         self._true_enc = 0  # the encoders' count without lost edges
         self._lost = [0, 0]  # edges lost so far, per encoder
         self._last: SensorFrame | None = None
-        self._k = self.constants()
 
     def _normals(self) -> tuple[float, float, float]:
         if self._i + 3 > len(self._noise):
@@ -91,7 +90,7 @@ class Sensors:
 
     def sample(self, y: State, xdd: float, thdd: float) -> SensorFrame:
         n_g, n_ax, n_az = self._normals()
-        rate_dps, acc_x, acc_z, enc = raw_values(y, xdd, thdd, n_g, n_ax, n_az, self._k)
+        rate_dps, acc_x, acc_z, enc = raw_values(y, xdd, thdd, n_g, n_ax, n_az, self.constants())
         if self.effects is not None:
             frame = self._faulty(rate_dps, acc_x, acc_z, enc, self.effects)
         else:

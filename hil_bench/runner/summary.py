@@ -9,9 +9,31 @@ from typing import Any
 import numpy as np
 
 from hil_bench.config import RunConfig
+from hil_bench.expect import evaluate, failed
 from hil_bench.link.protocol import DUTY_FULL_SCALE, Flag, MsgType, wire_len, wire_time_s
 from hil_bench.link.stats import LateReply
 from hil_bench.runner.pacing import SPIN_S
+
+
+def run_figures(arr: np.ndarray, cfg: RunConfig, *, target: str, fall_time: float | None,
+                log: list[dict[str, Any]], link_events: list[dict[str, Any]] | None = None
+                ) -> dict[str, Any]:
+    """``summarize``, and for a scenario with events their log and figures."""
+    s = summarize(arr, cfg, target=target, fall_time=fall_time)
+    if cfg.scenario.events:
+        s.update(event_figures(arr, cfg.vehicle.sampling.rate_hz, log,
+                               link_events if cfg.scenario.link_events else None, fall_time))
+    return s
+
+
+def outcome(s: dict[str, Any], cfg: RunConfig, *, completed: bool, stopped_by: str | None,
+            error: str | None) -> dict[str, Any]:
+    """``s`` with how the run ended and, if the scenario has any, its expectations."""
+    s.update({"completed": completed, "stopped_by": stopped_by, "error": error})
+    if cfg.scenario.expect.items():
+        s["expectations"] = evaluate(cfg.scenario.expect, s)
+        s["expectations_failed"] = len(failed(s["expectations"]))
+    return s
 
 
 def summarize(arr: np.ndarray, run: RunConfig, *, target: str,

@@ -55,7 +55,7 @@ def _run_lanes(points: list[Point]) -> dict[str, dict[str, Any]]:
 
     groups: dict[tuple[float, int], list[Point]] = {}
     for p in points:
-        if p.elf is None and lanes.supported(p.cfg):
+        if p.elf is None:
             groups.setdefault((p.cfg.vehicle.sampling.rate_hz, p.cfg.steps), []).append(p)
     rows = {}
     for group in groups.values():
@@ -212,10 +212,9 @@ HERE_MAX_S = 2.0
 
 
 def fits_here(todo: list[Point], target: str) -> bool:
-    """``todo`` is SIL points that all run in lanes, less than HERE_MAX_S of work."""
-    from hil_bench import lanes
-
-    if target != "sil" or any(p.elf is not None or not lanes.supported(p.cfg) for p in todo):
+    """``todo`` is SIL points of our controller (they run in lanes), less than HERE_MAX_S
+    of work."""
+    if target != "sil" or any(p.elf is not None for p in todo):
         return False
     return sum(p.cfg.steps for p in todo) / LANES_STEPS_PER_S < HERE_MAX_S
 
@@ -229,8 +228,11 @@ def compute_here(todo: list[Point], store: ResultStore, progress: Progress) -> C
         for batch in batches(todo, "sil", 1, per_worker=1):
             if stop.requested():
                 break
-            rows = run_batch(batch, "sil", None)
-            store.append(rows)
+            # a point left to a single run (its lanes failed) that a signal cut short is
+            # not a result: it is computed again next time
+            rows = [r for r in run_batch(batch, "sil", None) if not r.get("stopped_by")]
+            if rows:
+                store.append(rows)
             progress.add(rows)
             steps += sum(int(r.get("steps") or 0) for r in rows)
     finally:
