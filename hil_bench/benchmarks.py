@@ -397,7 +397,7 @@ delay = [0, 1, 2, 3]
 """
 
 
-def bench_sweep(duration: float = 10.0, seeds: int = 16, repeats: int = 2) -> dict[str, Any]:
+def bench_sweep(duration: float = 10.0, seeds: int = 256, repeats: int = 2) -> dict[str, Any]:
     """A SIL sweep (2 controllers x 4 delays x ``seeds`` seeds) on 1 and on 2 local
     workers, alternately ``repeats`` times: points/s and plant steps/s of each (the
     cluster's start-up left out), and the ratio of their medians."""

@@ -194,3 +194,12 @@ class _Controllers:
 
     def step(self) -> None:
         self.lib.hil_ctrl_step_batch(*self._args)
+
+
+def warm_up() -> None:
+    """Compile the plant's and the lanes' kernels into numba's cache (and build the core's
+    host library) now: scripts/bootstrap.sh calls this, so that a fresh clone's first run
+    does not pay the 1-2 s of the first compile."""
+    from hil_bench.config import load_run
+
+    run_lanes([load_run("paper-delay2", duration_s=0.05)])

@@ -283,7 +283,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
         "soak": lambda: b.bench_soak(args.soak_minutes),
         "lanes": lambda: b.bench_lanes(duration=2.0 if q else 10.0, points=16 if q else 128,
                                        single=4 if q else 16),
-        "sweep": lambda: b.bench_sweep(duration=2.0 if q else 10.0, seeds=2 if q else 16),
+        "sweep": lambda: b.bench_sweep(duration=2.0 if q else 10.0, seeds=2 if q else 256),
         "realtime": lambda: b.bench_realtime(duration=2.0 if q else 60.0),
         "rates": lambda: b.bench_rates(duration=rate_s, rates=(100.0, 200.0) if q else b.RATES,
                                        more=() if q else b.CEILING_RATES),

@@ -5,7 +5,6 @@ controller survives with every seed, by bisection over SIL runs on the sweep eng
 from __future__ import annotations
 
 import argparse
-import os
 from pathlib import Path
 from typing import Any
 
@@ -27,7 +26,9 @@ def register(sub: Any) -> None:
     p.add_argument("--duration", type=float, help="run length [s] (default: the scenario's)")
     p.add_argument("--seeds", type=int, default=4, help="seeds 1..N, every one must stay up")
     p.add_argument("--tol", type=float, default=1.0, help="bisection tolerance [N s]")
-    p.add_argument("--workers", type=int, help="worker processes (default: the CPU count)")
+    p.add_argument("--workers", type=int,
+                   help="worker processes of a local cluster (default for SIL: none, the "
+                        "seeds run as lanes in this process; for --elf: the CPU count)")
     p.add_argument("--scheduler", help="an existing Dask scheduler, e.g. tcp://host:8786")
     p.add_argument("--elf", type=Path,
                    help="a foreign firmware ELF: its limit, in the virtual MCU (lockstep)")
@@ -48,7 +49,7 @@ def cmd_push_limit(args: argparse.Namespace) -> int:
     cfg = load_run(args.scenario, controller=args.controller, delay=args.delay,
                    predict_delay=args.predict_delay, duration_s=args.duration)
     r = push_limit(cfg, seeds=list(range(1, args.seeds + 1)), tol_ns=args.tol,
-                   workers=args.workers or os.cpu_count() or 1, scheduler=args.scheduler,
+                   workers=args.workers, scheduler=args.scheduler,
                    elf=elf)
     what = (firmware_label(r) or
             f"{r['controller']}, d = {r['delay']}, predict_delay {r['predict_delay']}")

@@ -6,7 +6,9 @@ workers (docs/sweeps.md). An impulse is survived when no seed falls.
 
 from __future__ import annotations
 
+import contextlib
 import math
+import os
 import sys
 import tempfile
 from pathlib import Path
@@ -18,7 +20,7 @@ from hil_bench.config import RunConfig, apply_values
 from hil_bench.errors import UserError
 from hil_bench.plant.dynamics import linearise, push_input
 from hil_bench.plant.plant import PlantParams
-from hil_bench.sweep.engine import dask_client, run_points, warm_up
+from hil_bench.sweep.engine import dask_client, run_batch, run_points, warm_up
 from hil_bench.sweep.results import ResultStore
 from hil_bench.sweep.spec import Point, seeded
 
@@ -45,7 +47,8 @@ def _target(elf: Path | None) -> str:
 
 
 class _Trials:
-    """Runs an impulse's seeds on the client and remembers how many runs it took."""
+    """Runs an impulse's seeds on the client (None: in this process, as lanes) and
+    remembers how many runs it took."""
 
     def __init__(self, client: Any, cfg: RunConfig, seeds: list[int], store: ResultStore,
                  elf: Path | None = None):
@@ -58,7 +61,10 @@ class _Trials:
     def survives(self, impulse_ns: float) -> bool:
         todo = points(self.cfg, impulse_ns, self.seeds, self.elf)
         before = self.store.rows
-        run_points(self.client, todo, _target(self.elf), self.store, None, _Quiet())
+        if self.client is None:
+            self.store.append(run_batch(todo, "sil", None))
+        else:
+            run_points(self.client, todo, _target(self.elf), self.store, None, _Quiet())
         rows = self.store.table.slice(before).to_pylist()  # type: ignore[union-attr]
         failed = [r["error"] for r in rows if r["error"]]
         if failed:
@@ -92,17 +98,22 @@ def check(cfg: RunConfig, tol_ns: float) -> None:
                         f"{PULSE_S:g} s long): give at least {end:g} s")
 
 
-def push_limit(cfg: RunConfig, *, seeds: list[int], tol_ns: float, workers: int,
+def push_limit(cfg: RunConfig, *, seeds: list[int], tol_ns: float, workers: int | None,
                scheduler: str | None = None, elf: Path | None = None) -> dict[str, Any]:
     """Bracket the limit by doubling from START_NS, then bisect to ``tol_ns``. Returns the
     largest impulse survived by every seed and the smallest one found to fell a seed, and
     what the runs at the limit reached (AT_LIMIT, the worst seed's). ``elf``: of that
     foreign firmware in the virtual MCU (``firmware`` then says what ran, ``controller``
-    is None)."""
+    is None). SIL without ``workers`` or ``scheduler``: no cluster, each impulse's seeds
+    as lanes in this process (a round is a fraction of a second; a cluster takes longer to
+    start)."""
     check(cfg, tol_ns)
+    here = elf is None and workers is None and scheduler is None
     with tempfile.TemporaryDirectory(prefix="hil-bench-push-limit-") as tmp, \
-            dask_client(workers, scheduler) as client:
-        client.run(warm_up)
+            (contextlib.nullcontext() if here else
+             dask_client(workers or os.cpu_count() or 1, scheduler)) as client:
+        if client is not None:
+            client.run(warm_up)
         trials = _Trials(client, cfg, seeds, ResultStore(Path(tmp) / "results.parquet"), elf)
         if not trials.survives(0.0):
             who = cfg.scenario.controller.mode if elf is None else f"the firmware {elf}"
