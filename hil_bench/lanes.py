@@ -70,7 +70,11 @@ def run_lanes(cfgs: Sequence[RunConfig], times: dict[str, float] | None = None
         t = _lap(spent, "controllers", t)
         kernels.record_control(k, lanes.rec, ctrl.duty, ctrl.flags, ctrl.out)
         t = _lap(spent, "record", t)
-    results = [LaneResult(lanes.rec[b], lanes.summary(b)) for b in range(len(cfgs))]
+    # lane-major again, each lane's rows contiguous as a single run's (copied as opaque
+    # records: a structured copy of the strided rows took 3x longer here)
+    opaque = np.dtype((np.void, DTYPE.itemsize))
+    by_lane = lanes.rec.view(opaque).T.copy().view(DTYPE)
+    results = [LaneResult(by_lane[b], lanes.summary(b, by_lane[b])) for b in range(len(cfgs))]
     _lap(spent, "summaries", t)
     if times is not None:
         for name, v in spent.items():
@@ -92,7 +96,7 @@ class _Lanes:
         self.cfgs = cfgs
         self.plants = plants = [Plant(c) for c in cfgs]
         n = len(plants)
-        self.rec = np.zeros((n, steps), DTYPE)
+        self.rec = np.zeros((steps, n), DTYPE)  # sample-major: a sample's rows side by side
         self.y = np.array([p.y for p in plants], dtype=np.float64)
         self.fell = np.zeros(n, np.bool_)
         self.fall_t = np.zeros(n)
@@ -100,7 +104,7 @@ class _Lanes:
         self.d = np.array([p._dist for p in plants])
         self.sk = np.array([p.sensors.constants() for p in plants])
         self.gyro_lsb = np.array([p.sensors.gyro_lsb for p in plants])
-        self.noise = np.stack([p.sensors.rng.standard_normal(3 * steps) for p in plants])
+        self.noise = np.stack([p.sensors.rng.standard_normal(3 * steps) for p in plants], axis=1)
         pp = [p.params for p in plants]
         self.sub_h = np.array([q.period / q.substeps for q in pp])
         self.substeps = np.array([q.substeps for q in pp], dtype=np.int64)
@@ -145,7 +149,7 @@ class _Lanes:
         """The raw values of the lanes with a sensor fault, through Sensors' fault code with
         the state a single run's Sensors would have (the last frame, the last count)."""
         for b in sorted(self.faulted):
-            s, r = self.plants[b].sensors, self.rec[b]
+            s, r = self.plants[b].sensors, self.rec[:, b]
             s._last = None if k == 0 else SensorFrame(
                 int(r[k - 1]["gyro"]), int(r[k - 1]["acc_x"]), int(r[k - 1]["acc_z"]),
                 int(r[k - 1]["enc_l"]), int(r[k - 1]["enc_r"]))
@@ -159,9 +163,9 @@ class _Lanes:
             ctrl.sens32[b, 2:4] = f.enc_l, f.enc_r
             self.lost[b] = s._lost
 
-    def summary(self, b: int) -> dict[str, Any]:
+    def summary(self, b: int, arrays: np.ndarray) -> dict[str, Any]:
         fall = float(self.fall_t[b]) if self.fell[b] else None
-        s = run_figures(self.rec[b], self.cfgs[b], target="sil", fall_time=fall,
+        s = run_figures(arrays, self.cfgs[b], target="sil", fall_time=fall,
                         log=self.logs[b])
         return outcome(s, self.cfgs[b], completed=True, stopped_by=None, error=None)
 

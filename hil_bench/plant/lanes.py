@@ -3,7 +3,8 @@
 Each kernel steps every lane by the functions one run uses (hil_bench.plant.dynamics,
 .disturbance, .sensors), so a lane takes the same operations in the same order as
 Plant.sense / columns / integrate and gives the same bits. A lane's state is a row of each
-array; its record is the row ``rec[b]`` of records.DTYPE. Lanes do not touch each other:
+array; its record is the column ``rec[:, b]`` of records.DTYPE (sample-major, so that a
+sample's writes of all lanes are adjacent in memory). Lanes do not touch each other:
 their noise comes from their own generator (drawn before the run, hil_bench.lanes).
 """
 
@@ -52,7 +53,7 @@ def sense_and_integrate(k: int, period: float, rec: np.ndarray, y: np.ndarray,
                         lost: np.ndarray, raw: np.ndarray, true_enc: np.ndarray,
                         sens16: np.ndarray, sens32: np.ndarray) -> None:
     """Sample k of every lane: the raw sensors into ``sens16``/``sens32`` (hil_sensor_t
-    rows) and the plant's columns into ``rec[:, k]``, then the plant over [t_k, t_(k+1))
+    rows) and the plant's columns into ``rec[k]``, then the plant over [t_k, t_(k+1))
     with the duty commanded at sample k - 1 - delay (0 before the first).
 
     For a lane's sensor faults (applied after this, hil_bench.lanes) ``raw`` gets the values
@@ -69,9 +70,9 @@ def sense_and_integrate(k: int, period: float, rec: np.ndarray, y: np.ndarray,
             a = deriv_at(t, yb, 0.0, 0.0, cb, db)
             xdd, thdd = a[2], a[3]
         i = 3 * k
-        rate, acc_x, acc_z, enc = raw_values(yb, xdd, thdd, noise[b, i], noise[b, i + 1],
-                                             noise[b, i + 2], to_fixed_tuple(sk[b], N_SENSOR))
-        r = rec[b, k]
+        rate, acc_x, acc_z, enc = raw_values(yb, xdd, thdd, noise[i, b], noise[i + 1, b],
+                                             noise[i + 2, b], to_fixed_tuple(sk[b], N_SENSOR))
+        r = rec[k, b]
         r["k"], r["t"] = k, t
         r["x"], r["pitch"], r["speed"], r["pitch_rate"] = yb[0], yb[1], yb[2], yb[3]
         r["i_l"], r["i_r"] = yb[4], yb[5]
@@ -86,7 +87,7 @@ def sense_and_integrate(k: int, period: float, rec: np.ndarray, y: np.ndarray,
         raw[b, 0], raw[b, 1], raw[b, 2], raw[b, 3] = rate, acc_x, acc_z, true_enc[b]
         true_enc[b] = enc
         j = k - 1 - delay[b]
-        dl, dr = (rec[b, j]["duty_l"], rec[b, j]["duty_r"]) if j >= 0 else (0, 0)
+        dl, dr = (rec[j, b]["duty_l"], rec[j, b]["duty_r"]) if j >= 0 else (0, 0)
         r["duty_act_l"], r["duty_act_r"] = dl, dr
         if not fell[b]:
             yb, f, ft = integrate_substeps(yb, t, sub_h[b], substeps[b], dl * v_scale[b],
@@ -101,10 +102,10 @@ def sense_and_integrate(k: int, period: float, rec: np.ndarray, y: np.ndarray,
 def record_control(k: int, rec: np.ndarray, duty: np.ndarray, flags: np.ndarray,
                    out: np.ndarray) -> None:
     """Sample k's controller outputs (hil_diag_t rows: ``duty``, ``flags`` and the floats
-    ``out`` in core.OUTPUT_FLOATS order) into ``rec[:, k]``, as CoreEndpoint.collect
+    ``out`` in core.OUTPUT_FLOATS order) into ``rec[k]``, as CoreEndpoint.collect
     names them."""
-    for b in range(rec.shape[0]):
-        r = rec[b, k]
+    for b in range(rec.shape[1]):
+        r = rec[k, b]
         r["duty_l"], r["duty_r"], r["flags"] = duty[b, 0], duty[b, 1], flags[b]
         r["est_pitch"], r["est_rate"], r["est_speed"] = out[b, 0], out[b, 1], out[b, 2]
         r["accel_des"], r["tau_mpc"], r["h_hat"] = out[b, 6], out[b, 7], out[b, 8]

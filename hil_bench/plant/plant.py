@@ -24,7 +24,7 @@ from hil_bench.plant.dynamics import (
     motor_torque,
 )
 from hil_bench.plant.faults import ActiveFaults, FaultSpec
-from hil_bench.plant.sensors import SensorFrame, Sensors
+from hil_bench.plant.sensors import SensorFrame, Sensors, raw_values
 
 if TYPE_CHECKING:  # config imports the plant's fault kinds
     from hil_bench.config import RunConfig
@@ -109,13 +109,21 @@ class Plant:
         self.duty_acting: tuple[int, int] = (0, 0)
         self._warm_up()
 
+    _warm = False  # the numba functions are compiled (or loaded) in this process
+
     def _warm_up(self) -> None:
         """Compile (or load) the numba functions now, not in the first step of a real-time
-        run, where it would take hundreds of milliseconds (no state changes here)."""
+        run, where it would take hundreds of milliseconds (no state changes here); once a
+        process."""
+        if Plant._warm:
+            return
+        Plant._warm = True
         integrate_substeps(self.y, 0.0, 1.0, 0, 0.0, 0.0, self._c, self._dist,
                            self.params.fall_pitch)
         deriv_at(0.0, self.y, 0.0, 0.0, self._c, self._dist)
         lean_torque_at(0.0, self._dist), push_at(0.0, self._dist)
+        motor_torque(self.y, self._c)
+        raw_values(self.y, 0.0, 0.0, 0.0, 0.0, 0.0, self.sensors.constants())
 
     # --- what a scenario's events change (hil_bench.runner.schedule) --------------------
 
