@@ -15,7 +15,7 @@ import numpy as np
 from hil_bench.plant.disturbance import lean_torque_at, push_at
 from hil_bench.plant.dynamics import deriv_at, integrate_substeps, motor_torque
 from hil_bench.plant.jit import ENABLED
-from hil_bench.plant.sensors import INT16_MAX, INT16_MIN, raw_values
+from hil_bench.plant.sensors import frame_values, raw_values
 
 if ENABLED:
     import numba
@@ -31,17 +31,6 @@ else:  # without numba the kernels run as Python (slow, the same results)
         return fn
 
 N_CONSTANTS, N_DISTURBANCE, N_SENSOR = 17, 7, 8  # dynamics.Constants, Disturbance, sensors
-
-
-@kernel
-def _int16(v: float) -> int:
-    n = int(np.rint(v))  # half to even, as Python's round()
-    return INT16_MIN if n < INT16_MIN else (INT16_MAX if n > INT16_MAX else n)
-
-
-@kernel
-def _int32(n: int) -> int:
-    return ((n + 2**31) % 2**32) - 2**31
 
 
 @kernel
@@ -79,11 +68,13 @@ def sense_and_integrate(k: int, period: float, rec: np.ndarray, y: np.ndarray,
         r["motor_torque"] = motor_torque(yb, cb)
         r["lean_torque"], r["push_force"] = lean_torque_at(t, db), push_at(t, db)
         r["active_faults"] = mask[b]
-        r["gyro"] = sens16[b, 0] = _int16(rate * gyro_lsb[b])
-        r["acc_x"] = sens16[b, 1] = _int16(acc_x)
-        r["acc_z"] = sens16[b, 2] = _int16(acc_z)
-        r["enc_l"] = sens32[b, 2] = _int32(enc - lost[b, 0])
-        r["enc_r"] = sens32[b, 3] = _int32(enc - lost[b, 1])
+        gyro, ax, az, enc_l, enc_r = frame_values(rate, acc_x, acc_z, enc, gyro_lsb[b],
+                                                  lost[b, 0], lost[b, 1])
+        r["gyro"] = sens16[b, 0] = gyro
+        r["acc_x"] = sens16[b, 1] = ax
+        r["acc_z"] = sens16[b, 2] = az
+        r["enc_l"] = sens32[b, 2] = enc_l
+        r["enc_r"] = sens32[b, 3] = enc_r
         raw[b, 0], raw[b, 1], raw[b, 2], raw[b, 3] = rate, acc_x, acc_z, true_enc[b]
         true_enc[b] = enc
         j = k - 1 - delay[b]

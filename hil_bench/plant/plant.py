@@ -24,7 +24,7 @@ from hil_bench.plant.dynamics import (
     motor_torque,
 )
 from hil_bench.plant.faults import ActiveFaults, FaultSpec
-from hil_bench.plant.sensors import SensorFrame, Sensors, raw_values
+from hil_bench.plant.sensors import SensorFrame, Sensors, frame_values, raw_values
 
 if TYPE_CHECKING:  # config imports the plant's fault kinds
     from hil_bench.config import RunConfig
@@ -124,6 +124,7 @@ class Plant:
         lean_torque_at(0.0, self._dist), push_at(0.0, self._dist)
         motor_torque(self.y, self._c)
         raw_values(self.y, 0.0, 0.0, 0.0, 0.0, 0.0, self.sensors.constants())
+        frame_values(0.0, 0.0, 0.0, 0, 1.0, 0, 0)
 
     # --- what a scenario's events change (hil_bench.runner.schedule) --------------------
 

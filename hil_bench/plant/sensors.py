@@ -41,14 +41,26 @@ class SensorFrame:
     enc_r: int
 
 
+@jit
 def to_int16(v: float) -> int:
-    n = round(v)
-    return INT16_MIN if n < INT16_MIN else (INT16_MAX if n > INT16_MAX else n)
+    """Rounded half to even (as Python's round()) and clipped to int16."""
+    n = np.rint(v)
+    return INT16_MIN if n < INT16_MIN else (INT16_MAX if n > INT16_MAX else int(n))
 
 
+@jit
 def to_int32(n: int) -> int:
     """Wrap like a 32-bit hardware counter."""
     return ((n + 2**31) % 2**32) - 2**31
+
+
+@jit
+def frame_values(rate_dps: float, acc_x: float, acc_z: float, enc: int, gyro_lsb: float,
+                 lost_l: int, lost_r: int) -> tuple[int, int, int, int, int]:
+    """A fault-free sample's raw integers (SensorFrame's fields) from raw_values' values and
+    the edges each encoder lost so far."""
+    return (to_int16(rate_dps * gyro_lsb), to_int16(acc_x), to_int16(acc_z),
+            to_int32(enc - lost_l), to_int32(enc - lost_r))
 
 
 class Sensors:
@@ -94,9 +106,8 @@ class Sensors:
         if self.effects is not None:
             frame = self._faulty(rate_dps, acc_x, acc_z, enc, self.effects)
         else:
-            frame = SensorFrame(gyro=to_int16(rate_dps * self.gyro_lsb), acc_x=to_int16(acc_x),
-                                acc_z=to_int16(acc_z), enc_l=to_int32(enc - self._lost[0]),
-                                enc_r=to_int32(enc - self._lost[1]))
+            frame = SensorFrame(*frame_values(rate_dps, acc_x, acc_z, enc, self.gyro_lsb,
+                                              self._lost[0], self._lost[1]))
         self._true_enc = enc
         self._last = frame
         return frame
