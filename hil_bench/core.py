@@ -230,6 +230,8 @@ def load_lib(path: Path | None = None) -> C.CDLL:
         lib.hil_ctrl_reset.argtypes = [C.c_void_p]
         lib.hil_ctrl_step.argtypes = [C.c_void_p, C.POINTER(Sensor), C.POINTER(OutputQ)]
         lib.hil_ctrl_step_diag.argtypes = [C.c_void_p, C.POINTER(Sensor), C.POINTER(Output)]
+        lib.hil_ctrl_step_batch.argtypes = [C.c_void_p, C.POINTER(Sensor), C.POINTER(Output),
+                                            C.c_uint16]
         lib.hil_ref_init.argtypes = [C.c_void_p, C.POINTER(Params)]
         lib.hil_ref_reset.argtypes = [C.c_void_p]
         lib.hil_ref_step.argtypes = [C.c_void_p, C.POINTER(Sensor), C.POINTER(Output)]

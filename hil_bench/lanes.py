@@ -185,7 +185,6 @@ class _Controllers:
             lib.hil_ctrl_init(C.c_void_p(base + i * abi.ctrl), C.byref(p))
         self.sensors = (Sensor * n)()
         self.outputs = (Output * n)()
-        lib.hil_ctrl_step_batch.argtypes = [C.c_void_p, C.c_void_p, C.c_void_p, C.c_uint16]
         self._args = (self.state, self.sensors, self.outputs, n)
         # numpy views of the I/O rows for the kernels (hil_sensor_t: 3 int16, a pad, 2
         # int32; hil_diag_t: 2 int16 duties, flags and a pad, then float32s)
