@@ -209,6 +209,17 @@ hil_udiv31_16_avr:
 	ret
 	.size hil_udiv31_16_avr, . - hil_udiv31_16_avr
 
+/* The top bit of x (r25:r22) into the bottom of the square root's remainder (r20:r18). */
+.macro TOP_BIT_IN
+	lsl r22
+	rol r23
+	rol r24
+	rol r25
+	rol r18
+	rol r19
+	rol r20
+.endm
+
 /*
  * uint16_t hil_isqrt32_avr(uint32_t x) = floor(sqrt(x)): the digit-by-digit square root,
  * two bits of x a step into the remainder (24 bits: < 2^19), ~470 cycles against ~900 for
@@ -224,20 +235,8 @@ hil_isqrt32_avr:
 	clr r26 /* root r27:r26 */
 	clr r27
 	ldi r21, 16
-1:	lsl r22
-	rol r23
-	rol r24
-	rol r25
-	rol r18
-	rol r19
-	rol r20
-	lsl r22
-	rol r23
-	rol r24
-	rol r25
-	rol r18
-	rol r19
-	rol r20
+1:	TOP_BIT_IN
+	TOP_BIT_IN
 	movw r30, r26 /* trial = 4 root + 1 in r0:r31:r30 */
 	clr r0
 	lsl r30
