@@ -10,7 +10,7 @@ docs/api.md describes every keyword.
 from __future__ import annotations
 
 import contextlib
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -23,6 +23,7 @@ from hil_bench.firmware import CONTROLLER_KEYS
 from hil_bench.firmware import label as firmware_label
 from hil_bench.link import FaultConfig
 from hil_bench.link.protocol import DEFAULT_BAUD
+from hil_bench.params import params_for_run
 from hil_bench.plant import Plant
 from hil_bench.plant.faults import LINK_BIT
 from hil_bench.records import (
@@ -40,6 +41,7 @@ from hil_bench.rundir import (
     reserve_space,
 )
 from hil_bench.runner import schedule
+from hil_bench.runner.endpoints import host_firmware
 from hil_bench.runner.loop import LoopResult, run_loop
 from hil_bench.runner.pacing import make_pacer
 from hil_bench.runner.stop import StopSignals
@@ -171,8 +173,18 @@ def run_config(
             raise
 
 
+def run_sample_by_sample(cfg: RunConfig) -> Result:
+    """A SIL run in memory through the sample-by-sample loop of HIL runs (runner/loop.py,
+    the core in-process) instead of lanes: the reference that tests/test_lanes.py holds
+    lanes to, and the per-point engine `hil-bench bench --only lanes` sets beside them."""
+    check_steps(cfg)
+    t = check_target("sil", "lockstep", DEFAULT_BAUD, None)
+    with StopSignals():
+        return _execute(cfg, t, None, False, None, False, None, lanes=False)
+
+
 def _execute(cfg: RunConfig, t: Target, out: Path | None, rerun: bool, live_url: str | None,
-             status_line: bool, wrap: Wrap | None) -> Result:
+             status_line: bool, wrap: Wrap | None, lanes: bool = True) -> Result:
     try:
         reserve = reserve_space(out) if out is not None else None
         recording = _recording(cfg, out, rerun, live_url, stream=t.kind != "sil")
@@ -180,31 +192,19 @@ def _execute(cfg: RunConfig, t: Target, out: Path | None, rerun: bool, live_url:
         if out is not None:
             discard_run_files(out)
         raise
-    plant, loop, opened, extra, firmware = Plant(cfg), LoopResult(), None, {}, {}
-    log: list[dict[str, Any]] = []
+    ran = _Ran()
     try:
         with contextlib.ExitStack() as stack:
-            try:
-                opened = open_endpoint(cfg, t, stack, wrap)
-            except RunError as e:  # the MCU did not answer, or said something impossible
-                loop.error = e
-            if opened is not None:
-                firmware = {**opened.endpoint.firmware_info(), **opened.firmware_extra}
-                if out is not None:
-                    write_json(out / "firmware.json", firmware)
-                actions, log = schedule.build(cfg, plant, opened.endpoint, t.kind)
-                pacer = make_pacer(t.pacing, plant.params.period)
-                try:
-                    loop = run_loop(plant, opened.endpoint, pacer, recording, cfg.steps,
-                                    status_line=status_line, actions=actions)
-                finally:
-                    extra, late = opened.endpoint.finish(loop.error is None)
-                    loop.error = loop.error or late
+            if lanes and t.kind == "sil" and t.pacing == "lockstep":
+                _run_lanes_of_one(cfg, out, recording, status_line, ran)
+            else:
+                _run_loop(cfg, t, out, recording, status_line, wrap, stack, ran)
+            loop, opened = ran.loop, ran.opened
             arr = recording.close()
             loop.error = loop.error or recording.error
             if reserve is not None:
                 reserve.unlink()  # room for the summary, should the disk be full
-            summary = _summary(cfg, t, opened, arr, plant, loop, extra, firmware, out, log)
+            summary = _summary(cfg, t, arr, ran, out)
             _write_summary(out, summary)  # before a dead virtual MCU's error leaves the block
     finally:
         arr = recording.close()
@@ -214,6 +214,54 @@ def _execute(cfg: RunConfig, t: Target, out: Path | None, rerun: bool, live_url:
     if loop.error is not None:
         raise loop.error
     return Result(summary, arr, out)
+
+
+@dataclass
+class _Ran:
+    """What a run's loop left for its summary."""
+
+    loop: LoopResult = field(default_factory=LoopResult)
+    opened: Opened | None = None  # the target's endpoint, if it could be opened
+    fall_time: float | None = None
+    log: list[dict[str, Any]] = field(default_factory=list)  # the events' log
+    extra: dict[str, Any] = field(default_factory=dict)  # the endpoint's figures
+    firmware: dict[str, Any] = field(default_factory=dict)  # firmware.json
+
+
+def _run_lanes_of_one(cfg: RunConfig, out: Path | None, recording: Recording,
+                      status_line: bool, ran: _Ran) -> None:
+    """A SIL run in lockstep: hil_bench.lanes, a batch of one lane."""
+    from hil_bench import lanes
+
+    ran.firmware = host_firmware(params_for_run(cfg))
+    if out is not None:
+        write_json(out / "firmware.json", ran.firmware)
+    one = lanes.run_one(cfg, recording, status_line=status_line)
+    ran.loop, ran.fall_time, ran.log = one.loop, one.fall_time, one.log
+
+
+def _run_loop(cfg: RunConfig, t: Target, out: Path | None, recording: Recording,
+              status_line: bool, wrap: Wrap | None, stack: contextlib.ExitStack,
+              ran: _Ran) -> None:
+    """A run sample by sample (runner/loop.py): against an MCU, or SIL paced to the clock."""
+    plant = Plant(cfg)
+    try:
+        ran.opened = opened = open_endpoint(cfg, t, stack, wrap)
+    except RunError as e:  # the MCU did not answer, or said something impossible
+        ran.loop.error = e
+        return
+    ran.firmware = {**opened.endpoint.firmware_info(), **opened.firmware_extra}
+    if out is not None:
+        write_json(out / "firmware.json", ran.firmware)
+    actions, ran.log = schedule.build(cfg, plant, opened.endpoint, t.kind)
+    pacer = make_pacer(t.pacing, plant.params.period)
+    try:
+        ran.loop = run_loop(plant, opened.endpoint, pacer, recording, cfg.steps,
+                            status_line=status_line, actions=actions)
+    finally:
+        ran.extra, late = opened.endpoint.finish(ran.loop.error is None)
+        ran.loop.error = ran.loop.error or late
+        ran.fall_time = plant.fall_time
 
 
 def _claim(out: str | Path | Claimed | None, force: bool) -> Path | None:
@@ -257,10 +305,10 @@ def _recording(cfg: RunConfig, out: Path | None, rerun: bool, live_url: str | No
     return Recording(arrays, rr, stream=stream)
 
 
-def _summary(cfg: RunConfig, t: Target, opened: Opened | None, arr: np.ndarray, plant: Plant,
-             loop: LoopResult, extra: dict[str, Any], firmware: dict[str, Any],
-             out: Path | None, log: list[dict[str, Any]]) -> dict[str, Any]:
-    s = run_figures(arr, cfg, target=t.kind, fall_time=plant.fall_time, log=log,
+def _summary(cfg: RunConfig, t: Target, arr: np.ndarray, ran: _Ran,
+             out: Path | None) -> dict[str, Any]:
+    loop, opened, extra, firmware = ran.loop, ran.opened, ran.extra, ran.firmware
+    s = run_figures(arr, cfg, target=t.kind, fall_time=ran.fall_time, log=ran.log,
                     link_events=extra.pop("link_events", None))
     if t.firmware.foreign:
         s.update(dict.fromkeys(CONTROLLER_KEYS))  # its controller is its own: firmware says
@@ -274,7 +322,7 @@ def _summary(cfg: RunConfig, t: Target, opened: Opened | None, arr: np.ndarray, 
                   "host_stages_us": loop.stages.summary() if loop.stages else None,
                   **_misses(arr, loop.misses), **extra,
                   **timing(arr, baud=t.baud, f_cpu=firmware.get("f_cpu"),
-                           period_s=plant.params.period, late=late),
+                           period_s=1.0 / cfg.vehicle.sampling.rate_hz, late=late),
                   "firmware": firmware or None})
     if out is not None:
         s["recording"] = str(out)

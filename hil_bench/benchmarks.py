@@ -55,8 +55,9 @@ def _median_rate(fn: Callable[[], int], repeats: int) -> float:
 
 
 def bench_sil(steps: int = 5000, repeats: int = 5) -> dict[str, Any]:
-    """SIL steps/s (plant + C core + recording), the plant alone, the core alone."""
-    from hil_bench.api import run_config
+    """SIL steps/s (plant + C core + recording) of a single run as sim runs it and through
+    the sample-by-sample loop, the plant alone, the core alone."""
+    from hil_bench.api import run_config, run_sample_by_sample
     from hil_bench.core import Core
     from hil_bench.params import params_for_run
     from hil_bench.plant import Plant
@@ -66,8 +67,12 @@ def bench_sil(steps: int = 5000, repeats: int = 5) -> dict[str, Any]:
     duties = run_config(run).arrays[["duty_l", "duty_r"]].tolist()
     frame = Plant(run).sense()
 
-    def sil() -> int:
+    def sil() -> int:  # a batch of one lane (hil_bench.lanes), as hil-bench sim runs it
         run_config(run)
+        return steps
+
+    def sample_by_sample() -> int:  # the loop of HIL runs with the core in-process
+        run_sample_by_sample(run)
         return steps
 
     def plant() -> int:  # replaying a closed-loop run's duties, so it stays up
@@ -83,7 +88,8 @@ def bench_sil(steps: int = 5000, repeats: int = 5) -> dict[str, Any]:
             c.step(frame)
         return steps
 
-    fns = {"sil_steps_per_s": sil, "plant_steps_per_s": plant, "core_steps_per_s": core}
+    fns = {"sil_steps_per_s": sil, "sample_by_sample_steps_per_s": sample_by_sample,
+           "plant_steps_per_s": plant, "core_steps_per_s": core}
     rates: dict[str, list[float]] = {k: [] for k in fns}
     for _ in range(repeats):  # interleaved, so machine noise hits all alike
         for k, fn in fns.items():
@@ -424,15 +430,16 @@ def bench_lanes(duration: float = 10.0, points: int = 128, single: int = 16,
                 repeats: int = 3) -> dict[str, Any]:
     """One core: paper-delay2 points (mpc and mpc+tdc, delays 0-3, a seed each) as lanes
     (hil_bench.lanes, all ``points`` at once) beside the per-point engine (``single`` of
-    them, one run_config each, as sweeps ran them before lanes), alternately ``repeats``
-    times: plant steps/s of each, their ratio, and the lanes' seconds per stage and step."""
-    from hil_bench.api import run_config
+    them, each through the sample-by-sample loop, as sweeps ran them before lanes),
+    alternately ``repeats`` times: plant steps/s of each, their ratio, and the lanes'
+    seconds per stage and step."""
+    from hil_bench.api import run_sample_by_sample
     from hil_bench.lanes import run_lanes
 
     cfgs = [load_run("paper-delay2", duration_s=duration, controller=("mpc", "mpc+tdc")[i % 2],
                      delay=i // 2 % 4, seed=i) for i in range(points)]
     steps = cfgs[0].steps
-    run_lanes(cfgs[:2]), run_config(cfgs[0])  # compiled, loaded, warm
+    run_lanes(cfgs[:2]), run_sample_by_sample(cfgs[0])  # compiled, loaded, warm
     lanes, per_point, times = [], [], []
     for _ in range(repeats):
         t: dict[str, float] = {}
@@ -442,7 +449,7 @@ def bench_lanes(duration: float = 10.0, points: int = 128, single: int = 16,
         times.append(t)
         t0 = time.perf_counter()
         for c in cfgs[:single]:
-            run_config(c)
+            run_sample_by_sample(c)
         per_point.append(single * steps / (time.perf_counter() - t0))
     lane_steps = points * steps
     stages = {k: statistics.median(t[k] for t in times) / lane_steps * 1e6 for k in times[0]}

@@ -3,9 +3,14 @@
 A lane is one run's configuration. Per sample, one compiled kernel takes every lane's
 sensors and plant step (hil_bench.plant.lanes), one call of the core's
 ``hil_ctrl_step_batch`` steps every lane's controller, and a second kernel records the
-controllers' outputs into the lanes' preallocated rows. Each lane is set up by the same
-code as a single run (Plant, Sensors, params_for_run, runner.schedule) and keeps its own
-generators, so its record and summary equal the single run's to the bit
+controllers' outputs into the lanes' rows. Each lane is set up by the same code as a
+single run's plant (Plant, Sensors, params_for_run, runner.schedule) and keeps its own
+generators, so a lane's record and summary do not depend on its neighbours.
+
+``run_lanes`` runs a batch in memory (sweeps, push-limit, the robustness map);
+``run_one`` is a single SIL run (``hil-bench sim``, the API's SIL target) as a batch of
+one, its rows written in place into the run's recording as they are made. Both equal the
+sample-by-sample loop of runner/loop.py with the core in-process to the bit
 (tests/test_lanes.py).
 
 A scenario's events act on the lane's own Plant, as in a single run, at the start of
@@ -26,13 +31,16 @@ import numpy as np
 
 from hil_bench.config import RunConfig
 from hil_bench.core import Abi, Output, Sensor, load_lib
+from hil_bench.errors import RunError
 from hil_bench.link.protocol import DUTY_FULL_SCALE
 from hil_bench.params import params_for_run
 from hil_bench.plant import lanes as kernels
 from hil_bench.plant.plant import Plant
-from hil_bench.plant.sensors import SensorFrame
-from hil_bench.records import DTYPE
-from hil_bench.runner import schedule
+from hil_bench.plant.sensors import NOISE_BLOCK, SensorFrame
+from hil_bench.records import DTYPE, Recording
+from hil_bench.runner import schedule, stop
+from hil_bench.runner.loop import STATUS_EVERY_S, LoopResult, print_status
+from hil_bench.runner.stop import StopSignals
 from hil_bench.runner.summary import outcome, run_figures
 
 STAGES = ("setup", "events", "plant", "faults", "controllers", "record", "summaries")
@@ -54,15 +62,14 @@ def run_lanes(cfgs: Sequence[RunConfig], times: dict[str, float] | None = None
     if any(c.steps != steps or c.vehicle.sampling.rate_hz != rate for c in cfgs):
         raise ValueError("lanes of one batch share their rate and their number of steps")
     spent = dict.fromkeys(STAGES, 0.0)
-    clock = time.perf_counter
-    t = clock()
-    lanes = _Lanes(cfgs, steps)
+    t = time.perf_counter()
+    lanes = _Lanes(cfgs, np.zeros((steps, len(cfgs)), DTYPE))  # sample-major rows
     ctrl = _Controllers(cfgs)
     t = _lap(spent, "setup", t)
     for k in range(steps):
         lanes.events(k)
         t = _lap(spent, "events", t)
-        lanes.sense_and_integrate(k, 1.0 / rate, ctrl)
+        lanes.sense_and_integrate(k, ctrl)
         t = _lap(spent, "plant", t)
         lanes.sensor_faults(k, ctrl)
         t = _lap(spent, "faults", t)
@@ -88,15 +95,67 @@ def _lap(spent: dict[str, float], stage: str, since: float) -> float:
     return now
 
 
+@dataclass
+class OneRun:
+    """How a single SIL run ended: the loop's figures, when it fell, its events' log."""
+
+    loop: LoopResult
+    fall_time: float | None
+    log: list[dict[str, Any]]
+
+
+def run_one(cfg: RunConfig, recording: Recording, *, status_line: bool = False) -> OneRun:
+    """``cfg`` as a SIL run of one lane, each sample's row written whole into
+    ``recording``'s arrays (the run directory's memory-mapped file) as soon as it is made,
+    so a run cut short by a signal, a full disk or a crash keeps every row before it. A
+    stop signal ends it at the next sample."""
+    res = LoopResult()
+    arrays = recording.arrays
+    lanes = _Lanes([cfg], arrays.room(1)[:, None])
+    ctrl = _Controllers([cfg])
+    clock, next_status = time.perf_counter, 0.0
+    t0, cpu0 = clock(), time.process_time()
+    try:
+        with StopSignals():
+            for k in range(cfg.steps):
+                if stop.requested():
+                    res.stopped_by = stop.requested()
+                    break
+                if k == len(lanes.rec):  # the file's next chunk (StorageError: disk full)
+                    lanes.rec = arrays.room(k + 1)[:, None]
+                lanes.events(k)
+                lanes.sense_and_integrate(k, ctrl)
+                lanes.sensor_faults(k, ctrl)
+                ctrl.step()
+                kernels.record_control(k, lanes.rec, ctrl.duty, ctrl.flags, ctrl.out)
+                arrays.rows = k + 1
+                if status_line and clock() >= next_status:
+                    next_status = clock() + STATUS_EVERY_S
+                    print_status(lanes.rec[k, 0], 0)
+            else:
+                res.completed = True
+    except RunError as e:
+        res.error = e
+    except OSError as e:  # the disk failed under it
+        res.error = RunError(f"the run failed: {e}")
+    finally:
+        res.steps = arrays.rows
+        res.wall_s, res.cpu_s = clock() - t0, time.process_time() - cpu0
+        if status_line:
+            print_status(None, 0)
+    fall = float(lanes.fall_t[0]) if lanes.fell[0] else None
+    return OneRun(res, fall, lanes.logs[0])
+
+
 class _Lanes:
     """The lanes' plants: each lane's Plant (its events act on it) and, for the kernels, its
     state and constants as rows of arrays."""
 
-    def __init__(self, cfgs: Sequence[RunConfig], steps: int) -> None:
+    def __init__(self, cfgs: Sequence[RunConfig], rec: np.ndarray) -> None:
         self.cfgs = cfgs
         self.plants = plants = [Plant(c) for c in cfgs]
         n = len(plants)
-        self.rec = np.zeros((steps, n), DTYPE)  # sample-major: a sample's rows side by side
+        self.rec = rec  # sample-major (k, lane): a sample's rows side by side
         self.y = np.array([p.y for p in plants], dtype=np.float64)
         self.fell = np.zeros(n, np.bool_)
         self.fall_t = np.zeros(n)
@@ -104,8 +163,10 @@ class _Lanes:
         self.d = np.array([p._dist for p in plants])
         self.sk = np.array([p.sensors.constants() for p in plants])
         self.gyro_lsb = np.array([p.sensors.gyro_lsb for p in plants])
-        self.noise = np.stack([p.sensors.rng.standard_normal(3 * steps) for p in plants], axis=1)
+        self.steps = cfgs[0].steps
+        self.noise_k0, self.noise = 0, self._noise(0)
         pp = [p.params for p in plants]
+        self.period = pp[0].period
         self.sub_h = np.array([q.period / q.substeps for q in pp])
         self.substeps = np.array([q.substeps for q in pp], dtype=np.int64)
         self.fall_pitch = np.array([q.fall_pitch for q in pp])
@@ -138,12 +199,21 @@ class _Lanes:
             else:
                 self.faulted.add(b)
 
-    def sense_and_integrate(self, k: int, period: float, ctrl: _Controllers) -> None:
-        kernels.sense_and_integrate(k, period, self.rec, self.y, self.fell, self.fall_t,
-                                    self.c, self.d, self.sk, self.gyro_lsb, self.noise,
-                                    self.sub_h, self.substeps, self.fall_pitch, self.delay,
-                                    self.v_scale, self.mask, self.lost, self.raw,
-                                    self.true_enc, ctrl.sens16, ctrl.sens32)
+    def _noise(self, k0: int) -> np.ndarray:
+        """Each lane's sensor noise for the samples from k0 on, a block of them: (3 samples,
+        lane), drawn from the lane's own generator as a single run's Sensors draws it."""
+        n = 3 * min(NOISE_BLOCK, self.steps - k0)
+        return np.stack([p.sensors.rng.standard_normal(n) for p in self.plants], axis=1)
+
+    def sense_and_integrate(self, k: int, ctrl: _Controllers) -> None:
+        if 3 * (k - self.noise_k0) == len(self.noise):
+            self.noise_k0, self.noise = k, self._noise(k)
+        kernels.sense_and_integrate(k, self.noise_k0, self.period, self.rec, self.y,
+                                    self.fell, self.fall_t, self.c, self.d, self.sk,
+                                    self.gyro_lsb, self.noise, self.sub_h, self.substeps,
+                                    self.fall_pitch, self.delay, self.v_scale, self.mask,
+                                    self.lost, self.raw, self.true_enc, ctrl.sens16,
+                                    ctrl.sens32)
 
     def sensor_faults(self, k: int, ctrl: _Controllers) -> None:
         """The raw values of the lanes with a sensor fault, through Sensors' fault code with

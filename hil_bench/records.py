@@ -129,6 +129,13 @@ class ArrayRecorder:
                              shape=(new,))
         self.capacity = new
 
+    def room(self, n: int) -> np.ndarray:
+        """The rows, grown to hold at least ``n``, for a writer that fills them in place
+        (hil_bench.lanes.run_one: ``valid`` last, then ``rows`` counts the row)."""
+        while self.capacity < n:
+            self._grow()
+        return self.arr.view(np.ndarray)
+
     def write(self, row: dict[str, Any]) -> None:
         """One row by column name: every name of COLUMNS but ``valid`` (a KeyError names
         a column nobody filled)."""
@@ -155,6 +162,10 @@ class MemoryRecorder:
     def __init__(self, rows: int) -> None:
         self.arr = np.zeros(rows, dtype=DTYPE)
         self.rows = 0
+
+    def room(self, n: int) -> np.ndarray:
+        """All the rows (as many as the run has samples), as ArrayRecorder.room."""
+        return self.arr
 
     def write(self, row: dict[str, Any]) -> None:
         row["valid"] = 1

@@ -1,14 +1,24 @@
-"""Batched SIL lanes (hil_bench.lanes) against single runs: the same bits, row by row."""
+"""Batched SIL lanes (hil_bench.lanes) against single runs: the same bits, row by row.
+
+Three ways to run a configuration must agree: a lane among others (run_lanes), the single
+run `hil-bench sim` makes (run_config: a batch of one, its rows written into the run
+directory's file as they come), and the sample-by-sample loop of HIL runs with the core
+in-process (run_sample_by_sample), which shares no loop code with lanes."""
 
 from __future__ import annotations
 
+import os
+import signal
+import subprocess
+import sys
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pytest
+from waits import wait_for_rows
 
-from hil_bench.api import run_config
+from hil_bench.api import run_config, run_sample_by_sample
 from hil_bench.config import RunConfig, apply_values, load_run
 from hil_bench.lanes import run_lanes
 from hil_bench.records import load_arrays
@@ -54,9 +64,15 @@ def _cfg(name: str, values: dict[str, Any]) -> RunConfig:
 
 
 def _single(cfg: RunConfig, out: Path) -> tuple[np.ndarray, dict[str, Any]]:
+    """The run `hil-bench sim` makes, read back from its directory; and it is the
+    sample-by-sample loop's run to the bit."""
     summary = run_config(cfg, out=out, rerun=False).summary
     summary.pop("recording")
-    return load_arrays(out), summary
+    arrays = load_arrays(out)
+    ref = run_sample_by_sample(cfg)
+    assert not _same_bits(arrays, ref.arrays), _same_bits(arrays, ref.arrays)
+    assert summary == ref.summary
+    return arrays, summary
 
 
 def _same_bits(a: np.ndarray, b: np.ndarray) -> list[str]:
@@ -102,8 +118,30 @@ def test_lanes_of_one_batch_share_their_length_and_rate() -> None:
 
 
 def test_a_lane_longer_than_one_block_of_sensor_noise_is_its_single_run(tmp_path: Path) -> None:
-    """Sensors draws its normals 3 x 4096 at a time; a lane draws all of its own at once."""
+    """Sensors draws its normals 3 x 4096 at a time; lanes draw theirs a block of samples
+    at a time too, all lanes' blocks at once."""
     cfg = load_run("paper-delay2", duration_s=45.0)  # 4,500 samples
     lane = run_lanes([cfg])[0]
     arrays, summary = _single(cfg, tmp_path / "run")
     assert not _same_bits(arrays, lane.arrays) and lane.summary == summary
+
+
+def test_a_killed_sim_keeps_every_row_it_made(tmp_path: Path, root: Path) -> None:
+    """A batch of one writes its rows in place into the run's memory-mapped file: SIGKILL,
+    no clean-up at all, still leaves every finished row, and they are the run's bits."""
+    out = tmp_path / "r"
+    proc = subprocess.Popen([sys.executable, "-m", "hil_bench", "sim", "--duration", "1000",
+                             "--out", str(out)], cwd=root, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE)
+    try:
+        wait_for_rows(out, 2000, proc)  # past the file's first chunk
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    kept = load_arrays(out)
+    assert len(kept) >= 2000 and list(kept["k"]) == list(range(len(kept)))
+    ref = run_sample_by_sample(load_run("paper-delay2", duration_s=len(kept) / 100.0))
+    assert not _same_bits(kept, ref.arrays)

@@ -52,6 +52,8 @@ def table(r: dict[str, Any]) -> str:
         s = r["sil"]
         rows += [("SIL steps/s (plant + C core + recording)", _f(s["sil_steps_per_s"]),
                   ">= 10,000"),
+                 ("the same through the sample-by-sample loop (sim before lanes)",
+                  _f(s["sample_by_sample_steps_per_s"]), ""),
                  ("plant steps/s alone", _f(s["plant_steps_per_s"]), ""),
                  ("C core steps/s alone (ctypes)", _f(s["core_steps_per_s"]), "")]
     if "link" in r:

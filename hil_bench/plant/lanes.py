@@ -5,7 +5,7 @@ Each kernel steps every lane by the functions one run uses (hil_bench.plant.dyna
 Plant.sense / columns / integrate and gives the same bits. A lane's state is a row of each
 array; its record is the column ``rec[:, b]`` of records.DTYPE (sample-major, so that a
 sample's writes of all lanes are adjacent in memory). Lanes do not touch each other:
-their noise comes from their own generator (drawn before the run, hil_bench.lanes).
+their noise comes from their own generator (drawn a block at a time, hil_bench.lanes).
 """
 
 from __future__ import annotations
@@ -34,7 +34,7 @@ N_CONSTANTS, N_DISTURBANCE, N_SENSOR = 17, 7, 8  # dynamics.Constants, Disturban
 
 
 @kernel
-def sense_and_integrate(k: int, period: float, rec: np.ndarray, y: np.ndarray,
+def sense_and_integrate(k: int, k0: int, period: float, rec: np.ndarray, y: np.ndarray,
                         fell: np.ndarray, fall_t: np.ndarray, c: np.ndarray, d: np.ndarray,
                         sk: np.ndarray, gyro_lsb: np.ndarray, noise: np.ndarray,
                         sub_h: np.ndarray, substeps: np.ndarray, fall_pitch: np.ndarray,
@@ -43,7 +43,8 @@ def sense_and_integrate(k: int, period: float, rec: np.ndarray, y: np.ndarray,
                         sens16: np.ndarray, sens32: np.ndarray) -> None:
     """Sample k of every lane: the raw sensors into ``sens16``/``sens32`` (hil_sensor_t
     rows) and the plant's columns into ``rec[k]``, then the plant over [t_k, t_(k+1))
-    with the duty commanded at sample k - 1 - delay (0 before the first).
+    with the duty commanded at sample k - 1 - delay (0 before the first). ``noise`` is a
+    block of each lane's sensor noise that starts at sample ``k0``.
 
     For a lane's sensor faults (applied after this, hil_bench.lanes) ``raw`` gets the values
     before rounding and the encoder count of the last sample (rate, accel x, accel z, last
@@ -58,7 +59,7 @@ def sense_and_integrate(k: int, period: float, rec: np.ndarray, y: np.ndarray,
         if not fell[b]:
             a = deriv_at(t, yb, 0.0, 0.0, cb, db)
             xdd, thdd = a[2], a[3]
-        i = 3 * k
+        i = 3 * (k - k0)
         rate, acc_x, acc_z, enc = raw_values(yb, xdd, thdd, noise[i, b], noise[i + 1, b],
                                              noise[i + 2, b], to_fixed_tuple(sk[b], N_SENSOR))
         r = rec[k, b]

@@ -29,7 +29,7 @@ if TYPE_CHECKING:  # config imports the plant's fault kinds
 
 STANDARD_G = 9.80665  # what an accelerometer calls 1 g
 INT16_MIN, INT16_MAX = -32768, 32767
-_NOISE_BLOCK = 4096
+NOISE_BLOCK = 4096
 
 
 @dataclass(frozen=True)
@@ -88,7 +88,7 @@ class Sensors:
 
     def _normals(self) -> tuple[float, float, float]:
         if self._i + 3 > len(self._noise):
-            self._noise = self.rng.standard_normal(3 * _NOISE_BLOCK)
+            self._noise = self.rng.standard_normal(3 * NOISE_BLOCK)
             self._i = 0
         i = self._i
         self._i = i + 3

@@ -20,7 +20,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any, Protocol, runtime_checkable
 
-from hil_bench.core import Core, Params
+from hil_bench.core import Core, Params, load_lib
 from hil_bench.errors import RunError, UserError
 from hil_bench.firmware import OURS, FirmwareUnderTest
 from hil_bench.link import (
@@ -128,14 +128,19 @@ class CoreEndpoint:
         raise AssertionError("a SIL run has no link")
 
     def firmware_info(self) -> dict[str, Any]:
-        """What ran as the "firmware" of a SIL run: the host build of the controller core."""
-        lib = Path(self.core.lib._name)
-        return {"target": "host", "library": str(lib),
-                "build_id": f"0x{zlib.crc32(lib.read_bytes()):08x}",  # of the library's bytes
-                "param_hash": f"0x{params_hash(self.params):08x}"}
+        return host_firmware(self.params)
 
     def finish(self, ok: bool) -> tuple[dict[str, Any], RunError | None]:
         return {}, None
+
+
+def host_firmware(params: Params) -> dict[str, Any]:
+    """What runs as the "firmware" of a SIL run (firmware.json): the host build of the
+    controller core."""
+    lib = Path(load_lib()._name)
+    return {"target": "host", "library": str(lib),
+            "build_id": f"0x{zlib.crc32(lib.read_bytes()):08x}",  # of the library's bytes
+            "param_hash": f"0x{params_hash(params):08x}"}
 
 
 @dataclasses.dataclass

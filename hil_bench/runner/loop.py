@@ -123,7 +123,7 @@ def run_loop(plant: Plant, endpoint: Endpoint, pacer: Pacer, recording: Recordin
                 stamp(stages, k, (t0, t1, t2, t3, t4, t5), io_times(), skipped)
                 if status_line and t5 >= next_status:
                     next_status = t5 + STATUS_EVERY_S
-                    _status(row, res.misses)
+                    print_status(row, res.misses)
             else:
                 res.completed = True
     except RunError as e:
@@ -136,7 +136,7 @@ def run_loop(plant: Plant, endpoint: Endpoint, pacer: Pacer, recording: Recordin
         res.steps = recording.rows
         gc.enable()
         if status_line:
-            print(file=sys.stderr)
+            print_status(None, res.misses)
     return res
 
 
@@ -151,7 +151,12 @@ def failure(endpoint: Endpoint, e: Exception) -> RunError:
     return error
 
 
-def _status(row: dict[str, Any], misses: int) -> None:
+def print_status(row: Any, misses: int) -> None:
+    """The status line of a run at ``row`` (a row dict or record), overwritten in place;
+    None ends it."""
+    if row is None:
+        print(file=sys.stderr)
+        return
     rtt = row["rtt_ms"]
     rtt_s = f"{rtt:5.2f} ms" if math.isfinite(rtt) else "   -  "
     print(f"\rt {row['t']:6.2f} s  pitch {math.degrees(row['pitch']):+6.2f} deg  duty "
