@@ -3,7 +3,9 @@
 A lane is one run's configuration. Per sample, one compiled kernel takes every lane's
 sensors and plant step (hil_bench.plant.lanes), one call of the core's
 ``hil_ctrl_step_batch`` steps every lane's controller, and a second kernel records the
-controllers' outputs into the lanes' rows. Each lane is set up by the same code as a
+controllers' outputs into the lanes' rows. Between two samples with events, and while no
+lane has a sensor fault, a third kernel runs that sequence for a whole span of samples in
+one call, calling the core's step through its address. Each lane is set up by the same code as a
 single run's plant (Plant, Sensors, params_for_run, runner.schedule) and keeps its own
 generators, so a lane's record and summary do not depend on its neighbours.
 
@@ -21,6 +23,7 @@ sensor fault is active, the lane's raw values go through the single run's fault 
 
 from __future__ import annotations
 
+import bisect
 import ctypes as C
 import time
 from collections.abc import Callable, Sequence
@@ -43,19 +46,23 @@ from hil_bench.runner.loop import STATUS_EVERY_S, LoopResult, print_status
 from hil_bench.runner.stop import StopSignals
 from hil_bench.runner.summary import outcome, run_figures
 
+# hil_ctrl_step_batch(ctrl, sensors, outputs, n), as the span kernel calls it
+STEP_BATCH = C.CFUNCTYPE(None, C.c_void_p, C.c_void_p, C.c_void_p, C.c_uint16)
+ONE_RUN_SPAN = 256  # samples a single run steps between looks at the stop flag (~1 ms)
 STAGES = ("setup", "events", "plant", "faults", "controllers", "record", "summaries")
 
 
 @dataclass
 class LaneResult:
-    arrays: np.ndarray  # records.DTYPE, one row per sample
+    arrays: np.ndarray  # records.DTYPE, one row per sample (a view: strided across lanes)
     summary: dict[str, Any]
 
 
 def run_lanes(cfgs: Sequence[RunConfig], times: dict[str, float] | None = None
               ) -> list[LaneResult]:
     """Every configuration of ``cfgs`` (the same rate and number of steps) as a SIL run, all
-    at once. ``times`` gets the seconds of each of STAGES, for the benchmark."""
+    at once. ``times`` gets the seconds of each of STAGES, for the benchmark: the samples
+    are then stepped one by one, each stage on its own (the same bits, slower)."""
     if not cfgs:
         return []
     steps, rate = cfgs[0].steps, cfgs[0].vehicle.sampling.rate_hz
@@ -66,7 +73,12 @@ def run_lanes(cfgs: Sequence[RunConfig], times: dict[str, float] | None = None
     lanes = _Lanes(cfgs, np.zeros((steps, len(cfgs)), DTYPE))  # sample-major rows
     ctrl = _Controllers(cfgs)
     t = _lap(spent, "setup", t)
-    for k in range(steps):
+    k = 0
+    while k < steps:
+        if times is None:
+            k = lanes.advance(k, steps, ctrl)
+            continue
+        # timed stage by stage: a sample at a time, each stage on its own
         lanes.events(k)
         t = _lap(spent, "events", t)
         lanes.sense_and_integrate(k, ctrl)
@@ -77,11 +89,11 @@ def run_lanes(cfgs: Sequence[RunConfig], times: dict[str, float] | None = None
         t = _lap(spent, "controllers", t)
         kernels.record_control(k, lanes.rec, ctrl.duty, ctrl.flags, ctrl.out)
         t = _lap(spent, "record", t)
-    # lane-major again, each lane's rows contiguous as a single run's (copied as opaque
-    # records: a structured copy of the strided rows took 3x longer here)
-    opaque = np.dtype((np.void, DTYPE.itemsize))
-    by_lane = lanes.rec.view(opaque).T.copy().view(DTYPE)
-    results = [LaneResult(by_lane[b], lanes.summary(b, by_lane[b])) for b in range(len(cfgs))]
+        k += 1
+    # each lane's rows are a strided view of the sample-major array (a copy to lane-major
+    # took a sixth of a batch, and sweeps keep only the summaries)
+    results = [LaneResult(lanes.rec[:, b], lanes.summary(b, lanes.rec[:, b]))
+               for b in range(len(cfgs))]
     _lap(spent, "summaries", t)
     if times is not None:
         for name, v in spent.items():
@@ -117,21 +129,18 @@ def run_one(cfg: RunConfig, recording: Recording, *, status_line: bool = False) 
     t0, cpu0 = clock(), time.process_time()
     try:
         with StopSignals():
-            for k in range(cfg.steps):
+            k = 0
+            while k < cfg.steps:
                 if stop.requested():
                     res.stopped_by = stop.requested()
                     break
                 if k == len(lanes.rec):  # the file's next chunk (StorageError: disk full)
                     lanes.rec = arrays.room(k + 1)[:, None]
-                lanes.events(k)
-                lanes.sense_and_integrate(k, ctrl)
-                lanes.sensor_faults(k, ctrl)
-                ctrl.step()
-                kernels.record_control(k, lanes.rec, ctrl.duty, ctrl.flags, ctrl.out)
-                arrays.rows = k + 1
+                k = arrays.rows = lanes.advance(k, min(cfg.steps, len(lanes.rec),
+                                                       k + ONE_RUN_SPAN), ctrl)
                 if status_line and clock() >= next_status:
                     next_status = clock() + STATUS_EVERY_S
-                    print_status(lanes.rec[k, 0], 0)
+                    print_status(lanes.rec[k - 1, 0], 0)
             else:
                 res.completed = True
     except RunError as e:
@@ -184,6 +193,31 @@ class _Lanes:
             self.logs.append(log)
             for k, calls in acts.items():
                 self.actions.setdefault(k, []).append((b, calls))
+        self.event_ks = sorted(self.actions)
+
+    def advance(self, k: int, limit: int, ctrl: _Controllers) -> int:
+        """Sample k's events, then samples from k on up to ``limit`` (exclusive) in one
+        kernel call: to the next event's sample or the end of the noise block, or only
+        sample k while a lane has a sensor fault (its fault code is Python). Returns the
+        next sample to run."""
+        self.events(k)
+        self._refresh_noise(k)
+        if self.faulted:
+            self.sense_and_integrate(k, ctrl)
+            self.sensor_faults(k, ctrl)
+            ctrl.step()
+            kernels.record_control(k, self.rec, ctrl.duty, ctrl.flags, ctrl.out)
+            return k + 1
+        i = bisect.bisect_right(self.event_ks, k)
+        end = min(limit, self.noise_k0 + len(self.noise) // 3,
+                  self.event_ks[i] if i < len(self.event_ks) else limit)
+        kernels.run_samples(k, end, self.noise_k0, self.period, self.rec, self.y, self.fell,
+                            self.fall_t, self.c, self.d, self.sk, self.gyro_lsb, self.noise,
+                            self.sub_h, self.substeps, self.fall_pitch, self.delay,
+                            self.v_scale, self.mask, self.lost, self.raw, self.true_enc,
+                            ctrl.sens16, ctrl.sens32, ctrl.step_fn, *ctrl.bytes, ctrl.duty,
+                            ctrl.flags, ctrl.out)
+        return end
 
     def events(self, k: int) -> None:
         """Sample k's events on their lanes' plants, then those lanes' rows refreshed."""
@@ -205,9 +239,13 @@ class _Lanes:
         n = 3 * min(NOISE_BLOCK, self.steps - k0)
         return np.stack([p.sensors.rng.standard_normal(n) for p in self.plants], axis=1)
 
-    def sense_and_integrate(self, k: int, ctrl: _Controllers) -> None:
+    def _refresh_noise(self, k: int) -> None:
+        """The next block of noise once sample k is past the current one."""
         if 3 * (k - self.noise_k0) == len(self.noise):
             self.noise_k0, self.noise = k, self._noise(k)
+
+    def sense_and_integrate(self, k: int, ctrl: _Controllers) -> None:
+        self._refresh_noise(k)
         kernels.sense_and_integrate(k, self.noise_k0, self.period, self.rec, self.y,
                                     self.fell, self.fall_t, self.c, self.d, self.sk,
                                     self.gyro_lsb, self.noise, self.sub_h, self.substeps,
@@ -256,6 +294,10 @@ class _Controllers:
         self.sensors = (Sensor * n)()
         self.outputs = (Output * n)()
         self._args = (self.state, self.sensors, self.outputs, n)
+        # the same step for the span kernel: its address, and the buffers as byte arrays
+        self.step_fn = STEP_BATCH(C.cast(lib.hil_ctrl_step_batch, C.c_void_p).value)
+        self.bytes = tuple(np.frombuffer(b, dtype=np.uint8)
+                           for b in (self.state, self.sensors, self.outputs))
         # numpy views of the I/O rows for the kernels (hil_sensor_t: 3 int16, a pad, 2
         # int32; hil_diag_t: 2 int16 duties, flags and a pad, then float32s)
         raw_s = np.frombuffer(self.sensors, dtype=np.uint8).reshape(n, C.sizeof(Sensor))
@@ -275,4 +317,6 @@ def warm_up() -> None:
     does not pay the 1-2 s of the first compile."""
     from hil_bench.config import load_run
 
-    run_lanes([load_run("paper-delay2", duration_s=0.05)])
+    cfgs = [load_run("paper-delay2", duration_s=0.05)]
+    run_lanes(cfgs)  # spans: run_samples
+    run_lanes(cfgs, {})  # sample by sample (a sensor fault's samples): its three kernels

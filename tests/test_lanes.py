@@ -99,6 +99,16 @@ def test_a_lane_does_not_depend_on_its_neighbours() -> None:
     assert not _same_bits(alone.arrays, together.arrays)
 
 
+def test_lanes_timed_stage_by_stage_are_the_same_bits() -> None:
+    """The benchmark's timed path steps a sample at a time, each stage on its own; the
+    other runs spans of samples in one kernel call."""
+    cfgs = [_cfg(name, values) for name, values in GRID[:3]]
+    times: dict[str, float] = {}
+    for timed, spans in zip(run_lanes(cfgs, times), run_lanes(cfgs), strict=True):
+        assert not _same_bits(timed.arrays, spans.arrays)
+    assert times["plant"] > 0 and times["controllers"] > 0
+
+
 def test_lanes_with_scenario_events_are_their_single_runs_to_the_bit(tmp_path: Path) -> None:
     cfgs = [load_run("scripted", duration_s=3.0)] + [
         load_run("paper-delay2", duration_s=3.0, seed=i, events=_events(kinds))

@@ -105,3 +105,26 @@ def record_control(k: int, rec: np.ndarray, duty: np.ndarray, flags: np.ndarray,
             out[b, 12]
         r["fw_cycles"], r["rtt_ms"], r["lateness_us"] = 0, np.nan, np.nan
         r["missed"], r["valid"] = 0, 1
+
+
+@kernel
+def run_samples(k_from: int, k_to: int, k0: int, period: float, rec: np.ndarray, y: np.ndarray,
+                fell: np.ndarray, fall_t: np.ndarray, c: np.ndarray, d: np.ndarray,
+                sk: np.ndarray, gyro_lsb: np.ndarray, noise: np.ndarray, sub_h: np.ndarray,
+                substeps: np.ndarray, fall_pitch: np.ndarray, delay: np.ndarray,
+                v_scale: np.ndarray, mask: np.ndarray, lost: np.ndarray, raw: np.ndarray,
+                true_enc: np.ndarray, sens16: np.ndarray, sens32: np.ndarray, step: object,
+                state: np.ndarray, sensors: np.ndarray, outputs: np.ndarray, duty: np.ndarray,
+                flags: np.ndarray, out: np.ndarray) -> None:
+    """Samples k_from..k_to - 1 of every lane, each as hil_bench.lanes steps one: the
+    plant (sense_and_integrate), the controllers (``step``: the core's
+    hil_ctrl_step_batch, called through its address on the byte arrays ``state``,
+    ``sensors`` and ``outputs`` that ``sens16``... view), their outputs recorded. For spans
+    with no event and no sensor fault: one call instead of three dispatches a sample."""
+    n = y.shape[0]
+    for k in range(k_from, k_to):
+        sense_and_integrate(k, k0, period, rec, y, fell, fall_t, c, d, sk, gyro_lsb, noise,
+                            sub_h, substeps, fall_pitch, delay, v_scale, mask, lost, raw,
+                            true_enc, sens16, sens32)
+        step(state.ctypes, sensors.ctypes, outputs.ctypes, n)
+        record_control(k, rec, duty, flags, out)
