@@ -432,20 +432,21 @@ def bench_lanes(duration: float = 10.0, points: int = 128, single: int = 16,
     (hil_bench.lanes, all ``points`` at once) beside the per-point engine (``single`` of
     them, each through the sample-by-sample loop, as sweeps ran them before lanes),
     alternately ``repeats`` times: plant steps/s of each, their ratio, and the lanes'
-    seconds per stage and step."""
+    seconds per stage and step (from a timed pass that steps a sample at a time)."""
     from hil_bench.api import run_sample_by_sample
     from hil_bench.lanes import run_lanes
 
     cfgs = [load_run("paper-delay2", duration_s=duration, controller=("mpc", "mpc+tdc")[i % 2],
                      delay=i // 2 % 4, seed=i) for i in range(points)]
     steps = cfgs[0].steps
-    run_lanes(cfgs[:2]), run_sample_by_sample(cfgs[0])  # compiled, loaded, warm
+    run_lanes(cfgs[:2]), run_lanes(cfgs[:2], {}), run_sample_by_sample(cfgs[0])  # warm
     lanes, per_point, times = [], [], []
     for _ in range(repeats):
-        t: dict[str, float] = {}
         t0 = time.perf_counter()
-        run_lanes(cfgs, t)
+        run_lanes(cfgs)
         lanes.append(points * steps / (time.perf_counter() - t0))
+        t: dict[str, float] = {}
+        run_lanes(cfgs, t)  # stage by stage, a sample at a time: where the time goes
         times.append(t)
         t0 = time.perf_counter()
         for c in cfgs[:single]:

@@ -132,14 +132,23 @@ def make_deriv(
 def rk4_step(t: float, y: State, h: float, vl: float, vr: float, c: Constants,
              d: Disturbance) -> State:
     """One classic fourth-order Runge-Kutta step of length h (voltages held) of the plant
-    (deriv_at). Written out per component: the same operations as loops over zip, twice as
-    fast in CPython."""
+    (deriv_at), from t."""
+    t_mid, t1 = t + 0.5 * h, t + h
+    return rk4_stages(y, h, vl, vr, c, lean_torque_at(t, d), push_at(t, d),
+                      lean_torque_at(t_mid, d), push_at(t_mid, d), lean_torque_at(t1, d),
+                      push_at(t1, d))
+
+
+@jit
+def rk4_stages(y: State, h: float, vl: float, vr: float, c: Constants, tau0: float,
+               f0: float, tau_mid: float, f_mid: float, tau1: float, f1: float) -> State:
+    """rk4_step given the disturbances at its start, midpoint and end (the two midpoint
+    stages share theirs, and a substep's end is the next one's start: integrate_substeps
+    computes each once). Written out per component: the same operations as loops over zip,
+    twice as fast in CPython."""
     y0, y1, y2, y3, y4, y5 = y
-    a0, a1, a2, a3, a4, a5 = deriv_at(t, y, vl, vr, c, d)
+    a0, a1, a2, a3, a4, a5 = accel(y, vl, vr, tau0, f0, c)
     hh = 0.5 * h
-    # the two midpoint stages share their time, so their disturbances are computed once
-    t_mid = t + hh
-    tau_mid, f_mid = lean_torque_at(t_mid, d), push_at(t_mid, d)
     b0, b1, b2, b3, b4, b5 = accel(
         (y0 + hh * a0, y1 + hh * a1, y2 + hh * a2, y3 + hh * a3, y4 + hh * a4, y5 + hh * a5),
         vl, vr, tau_mid, f_mid, c,
@@ -148,9 +157,9 @@ def rk4_step(t: float, y: State, h: float, vl: float, vr: float, c: Constants,
         (y0 + hh * b0, y1 + hh * b1, y2 + hh * b2, y3 + hh * b3, y4 + hh * b4, y5 + hh * b5),
         vl, vr, tau_mid, f_mid, c,
     )  # fmt: skip
-    d0, d1, d2, d3, d4, d5 = deriv_at(
-        t + h, (y0 + h * c0, y1 + h * c1, y2 + h * c2, y3 + h * c3, y4 + h * c4, y5 + h * c5),
-        vl, vr, c, d,
+    d0, d1, d2, d3, d4, d5 = accel(
+        (y0 + h * c0, y1 + h * c1, y2 + h * c2, y3 + h * c3, y4 + h * c4, y5 + h * c5),
+        vl, vr, tau1, f1, c,
     )  # fmt: skip
     h6 = h / 6.0
     return (
@@ -175,13 +184,19 @@ def motor_torque(y: State, c: Constants) -> float:
 
 @jit
 def integrate_substeps(y: State, t0: float, h: float, n: int, vl: float, vr: float,
-                       c: Constants, d: Disturbance, fall_pitch: float
-                       ) -> tuple[State, bool, float]:
-    """``n`` RK4 substeps of length h from t0: the driver's current limit applied exactly
-    after each, ground contact at ``fall_pitch`` ends them. Returns (y, fell, fall time)."""
+                       c: Constants, d: Disturbance, fall_pitch: float, tau0: float,
+                       f0: float) -> tuple[State, bool, float]:
+    """``n`` RK4 substeps of length h from t0 (``tau0``, ``f0``: the disturbances at t0,
+    which the caller has): the driver's current limit applied exactly after each, ground
+    contact at ``fall_pitch`` ends them. Substep j spans t0 + j h to t0 + (j + 1) h.
+    Returns (y, fell, fall time)."""
     lim_l, lim_r = c[13], c[14]
     for j in range(n):
-        y = rk4_step(t0 + j * h, y, h, vl, vr, c, d)
+        t_mid, t1 = t0 + j * h + 0.5 * h, t0 + (j + 1) * h
+        tau1, f1 = lean_torque_at(t1, d), push_at(t1, d)
+        y = rk4_stages(y, h, vl, vr, c, tau0, f0, lean_torque_at(t_mid, d),
+                       push_at(t_mid, d), tau1, f1)
+        tau0, f0 = tau1, f1
         il, ir = y[4], y[5]
         if abs(il) > lim_l or abs(ir) > lim_r:  # the driver's limit, exactly
             il, ir = max(-lim_l, min(lim_l, il)), max(-lim_r, min(lim_r, ir))

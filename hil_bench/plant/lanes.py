@@ -13,7 +13,7 @@ from __future__ import annotations
 import numpy as np
 
 from hil_bench.plant.disturbance import lean_torque_at, push_at
-from hil_bench.plant.dynamics import deriv_at, integrate_substeps, motor_torque
+from hil_bench.plant.dynamics import accel, integrate_substeps, motor_torque
 from hil_bench.plant.jit import ENABLED
 from hil_bench.plant.sensors import frame_values, raw_values
 
@@ -56,8 +56,9 @@ def sense_and_integrate(k: int, k0: int, period: float, rec: np.ndarray, y: np.n
         cb = to_fixed_tuple(c[b], N_CONSTANTS)
         db = to_fixed_tuple(d[b], N_DISTURBANCE)
         xdd, thdd = 0.0, 0.0
+        tau, f = lean_torque_at(t, db), push_at(t, db)  # once: sensors, record, integration
         if not fell[b]:
-            a = deriv_at(t, yb, 0.0, 0.0, cb, db)
+            a = accel(yb, 0.0, 0.0, tau, f, cb)  # = deriv_at(t, ...), as Plant.sense
             xdd, thdd = a[2], a[3]
         i = 3 * (k - k0)
         rate, acc_x, acc_z, enc = raw_values(yb, xdd, thdd, noise[i, b], noise[i + 1, b],
@@ -67,7 +68,7 @@ def sense_and_integrate(k: int, k0: int, period: float, rec: np.ndarray, y: np.n
         r["x"], r["pitch"], r["speed"], r["pitch_rate"] = yb[0], yb[1], yb[2], yb[3]
         r["i_l"], r["i_r"] = yb[4], yb[5]
         r["motor_torque"] = motor_torque(yb, cb)
-        r["lean_torque"], r["push_force"] = lean_torque_at(t, db), push_at(t, db)
+        r["lean_torque"], r["push_force"] = tau, f
         r["active_faults"] = mask[b]
         gyro, ax, az, enc_l, enc_r = frame_values(rate, acc_x, acc_z, enc, gyro_lsb[b],
                                                   lost[b, 0], lost[b, 1])
@@ -82,9 +83,9 @@ def sense_and_integrate(k: int, k0: int, period: float, rec: np.ndarray, y: np.n
         dl, dr = (rec[j, b]["duty_l"], rec[j, b]["duty_r"]) if j >= 0 else (0, 0)
         r["duty_act_l"], r["duty_act_r"] = dl, dr
         if not fell[b]:
-            yb, f, ft = integrate_substeps(yb, t, sub_h[b], substeps[b], dl * v_scale[b],
-                                           dr * v_scale[b], cb, db, fall_pitch[b])
-            if f:
+            yb, down, ft = integrate_substeps(yb, t, sub_h[b], substeps[b], dl * v_scale[b],
+                                              dr * v_scale[b], cb, db, fall_pitch[b], tau, f)
+            if down:
                 fell[b], fall_t[b] = True, ft
             for m in range(6):
                 y[b, m] = yb[m]

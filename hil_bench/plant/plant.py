@@ -119,7 +119,7 @@ class Plant:
             return
         Plant._warm = True
         integrate_substeps(self.y, 0.0, 1.0, 0, 0.0, 0.0, self._c, self._dist,
-                           self.params.fall_pitch)
+                           self.params.fall_pitch, 0.0, 0.0)
         deriv_at(0.0, self.y, 0.0, 0.0, self._c, self._dist)
         lean_torque_at(0.0, self._dist), push_at(0.0, self._dist)
         motor_torque(self.y, self._c)
@@ -181,7 +181,9 @@ class Plant:
         y = self.y
         if not self.fell:
             y, fell, fall_time = integrate_substeps(y, t0, h, pp.substeps, vl, vr, self._c,
-                                                    self._dist, pp.fall_pitch)
+                                                    self._dist, pp.fall_pitch,
+                                                    lean_torque_at(t0, self._dist),
+                                                    push_at(t0, self._dist))
             if fell:
                 self.fell, self.fall_time = True, fall_time
         self.y = y
