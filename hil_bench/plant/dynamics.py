@@ -143,9 +143,9 @@ def rk4_step(t: float, y: State, h: float, vl: float, vr: float, c: Constants,
 def rk4_stages(y: State, h: float, vl: float, vr: float, c: Constants, tau0: float,
                f0: float, tau_mid: float, f_mid: float, tau1: float, f1: float) -> State:
     """rk4_step given the disturbances at its start, midpoint and end (the two midpoint
-    stages share theirs, and a substep's end is the next one's start: integrate_substeps
-    computes each once). Written out per component: the same operations as loops over zip,
-    twice as fast in CPython."""
+    stages share theirs; a sample's first substep starts with the disturbances its sensors
+    and record already have). Written out per component: the same operations as loops over
+    zip, twice as fast in CPython."""
     y0, y1, y2, y3, y4, y5 = y
     a0, a1, a2, a3, a4, a5 = accel(y, vl, vr, tau0, f0, c)
     hh = 0.5 * h
@@ -188,15 +188,19 @@ def integrate_substeps(y: State, t0: float, h: float, n: int, vl: float, vr: flo
                        f0: float) -> tuple[State, bool, float]:
     """``n`` RK4 substeps of length h from t0 (``tau0``, ``f0``: the disturbances at t0,
     which the caller has): the driver's current limit applied exactly after each, ground
-    contact at ``fall_pitch`` ends them. Substep j spans t0 + j h to t0 + (j + 1) h.
-    Returns (y, fell, fall time)."""
+    contact at ``fall_pitch`` ends them. Returns (y, fell, fall time).
+
+    Substep j runs from t = t0 + j h to t + h. That end is not taken as the next substep's
+    start: the two differ in the last bit, and a push starting exactly at the next sample
+    must not act in this one's last stage, as it does not when an event starts it then."""
     lim_l, lim_r = c[13], c[14]
     for j in range(n):
-        t_mid, t1 = t0 + j * h + 0.5 * h, t0 + (j + 1) * h
-        tau1, f1 = lean_torque_at(t1, d), push_at(t1, d)
+        t = t0 + j * h
+        if j > 0:
+            tau0, f0 = lean_torque_at(t, d), push_at(t, d)
+        t_mid, t1 = t + 0.5 * h, t + h
         y = rk4_stages(y, h, vl, vr, c, tau0, f0, lean_torque_at(t_mid, d),
-                       push_at(t_mid, d), tau1, f1)
-        tau0, f0 = tau1, f1
+                       push_at(t_mid, d), lean_torque_at(t1, d), push_at(t1, d))
         il, ir = y[4], y[5]
         if abs(il) > lim_l or abs(ir) > lim_r:  # the driver's limit, exactly
             il, ir = max(-lim_l, min(lim_l, il)), max(-lim_r, min(lim_r, ir))
