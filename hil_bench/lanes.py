@@ -209,7 +209,7 @@ class _Lanes:
             kernels.record_control(k, self.rec, ctrl.duty, ctrl.flags, ctrl.out)
             return k + 1
         i = bisect.bisect_right(self.event_ks, k)
-        end = min(limit, self.noise_k0 + len(self.noise) // 3,
+        end = min(limit, self.noise_k0 + self.noise.shape[1] // 3,
                   self.event_ks[i] if i < len(self.event_ks) else limit)
         kernels.run_samples(k, end, self.noise_k0, self.period, self.rec, self.y, self.fell,
                             self.fall_t, self.c, self.d, self.sk, self.gyro_lsb, self.noise,
@@ -234,14 +234,18 @@ class _Lanes:
                 self.faulted.add(b)
 
     def _noise(self, k0: int) -> np.ndarray:
-        """Each lane's sensor noise for the samples from k0 on, a block of them: (3 samples,
-        lane), drawn from the lane's own generator as a single run's Sensors draws it."""
-        n = 3 * min(NOISE_BLOCK, self.steps - k0)
-        return np.stack([p.sensors.rng.standard_normal(n) for p in self.plants], axis=1)
+        """Each lane's sensor noise for the samples from k0 on, a block of them: (lane,
+        3 samples), drawn from the lane's own generator as a single run's Sensors draws it
+        (lane-major: filled in place, where stacking into sample-major rows took 2/3 of a
+        batch's set-up)."""
+        noise = np.empty((len(self.plants), 3 * min(NOISE_BLOCK, self.steps - k0)))
+        for p, row in zip(self.plants, noise, strict=True):
+            p.sensors.rng.standard_normal(out=row)
+        return noise
 
     def _refresh_noise(self, k: int) -> None:
         """The next block of noise once sample k is past the current one."""
-        if 3 * (k - self.noise_k0) == len(self.noise):
+        if 3 * (k - self.noise_k0) == self.noise.shape[1]:
             self.noise_k0, self.noise = k, self._noise(k)
 
     def sense_and_integrate(self, k: int, ctrl: _Controllers) -> None:

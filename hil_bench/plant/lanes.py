@@ -44,7 +44,7 @@ def sense_and_integrate(k: int, k0: int, period: float, rec: np.ndarray, y: np.n
     """Sample k of every lane: the raw sensors into ``sens16``/``sens32`` (hil_sensor_t
     rows) and the plant's columns into ``rec[k]``, then the plant over [t_k, t_(k+1))
     with the duty commanded at sample k - 1 - delay (0 before the first). ``noise`` is a
-    block of each lane's sensor noise that starts at sample ``k0``.
+    block of each lane's sensor noise (lane, 3 per sample) that starts at sample ``k0``.
 
     For a lane's sensor faults (applied after this, hil_bench.lanes) ``raw`` gets the values
     before rounding and the encoder count of the last sample (rate, accel x, accel z, last
@@ -61,8 +61,8 @@ def sense_and_integrate(k: int, k0: int, period: float, rec: np.ndarray, y: np.n
             a = accel(yb, 0.0, 0.0, tau, f, cb)  # = deriv_at(t, ...), as Plant.sense
             xdd, thdd = a[2], a[3]
         i = 3 * (k - k0)
-        rate, acc_x, acc_z, enc = raw_values(yb, xdd, thdd, noise[i, b], noise[i + 1, b],
-                                             noise[i + 2, b], to_fixed_tuple(sk[b], N_SENSOR))
+        rate, acc_x, acc_z, enc = raw_values(yb, xdd, thdd, noise[b, i], noise[b, i + 1],
+                                             noise[b, i + 2], to_fixed_tuple(sk[b], N_SENSOR))
         r = rec[k, b]
         r["k"], r["t"] = k, t
         r["x"], r["pitch"], r["speed"], r["pitch_rate"] = yb[0], yb[1], yb[2], yb[3]
