@@ -187,9 +187,10 @@ def seeded(cfg: RunConfig, values: dict[str, Any], seeds: Iterable[int], target:
     """``cfg`` once per seed, each a point with its id: every sweep's points are built here
     (a spec's grid, push-limit's impulses, the scripts' cases); ``elf``: foreign firmware."""
     out = []
+    shared = _id_data(cfg, target, elf)  # the seeds differ in the scenario only
     for seed in seeds:
         c = dataclasses.replace(cfg, scenario=dataclasses.replace(cfg.scenario, seed=seed))
-        out.append(Point(point_id(c, target, elf), values, seed, c, elf))
+        out.append(Point(_hash_id(c, shared), values, seed, c, elf))
     return out
 
 
@@ -206,10 +207,23 @@ def _check_runnable(cfg: RunConfig, spec: Spec, values: dict[str, Any]) -> None:
 def point_id(cfg: RunConfig, target: str, elf: Path | None = None) -> str:
     """A stable hash of the resolved configuration (seed included), the target and, for
     foreign firmware, its ELF's bytes (a rebuilt ELF is another point)."""
-    data: dict[str, Any] = {"target": target, "scenario": dataclasses.asdict(cfg.scenario),
-            "vehicle": dataclasses.asdict(cfg.vehicle),
-            "controller": dataclasses.asdict(cfg.controller)}
+    return _hash_id(cfg, _id_data(cfg, target, elf))
+
+
+def _id_data(cfg: RunConfig, target: str, elf: Path | None) -> dict[str, str]:
+    """What a point's id hashes besides its scenario, each as its JSON text (the same for
+    all seeds of a configuration: converted once, it was 80 % of a point's build time)."""
+    data: dict[str, Any] = {"target": target, "vehicle": dataclasses.asdict(cfg.vehicle),
+                            "controller": dataclasses.asdict(cfg.controller)}
     if elf is not None:
         data["elf"] = hashlib.sha256(elf.read_bytes()).hexdigest()
-    text = json.dumps(data, sort_keys=True, default=str)
+    return {k: json.dumps(v, sort_keys=True, default=str) for k, v in data.items()}
+
+
+def _hash_id(cfg: RunConfig, shared: dict[str, str]) -> str:
+    """The hash of json.dumps(all of it, sort_keys=True), its text put together from the
+    pieces (the same text, so the same ids as every earlier sweep's)."""
+    pieces = {**shared, "scenario": json.dumps(dataclasses.asdict(cfg.scenario),
+                                               sort_keys=True, default=str)}
+    text = "{" + ", ".join(f"{json.dumps(k)}: {pieces[k]}" for k in sorted(pieces)) + "}"
     return hashlib.sha256(text.encode()).hexdigest()[:16]
