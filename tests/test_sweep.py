@@ -646,3 +646,22 @@ def test_the_local_cluster_listens_on_its_dask_ports_only(tmp_path):
         expected = {("127.0.0.1", int(a.rsplit(":", 1)[1])) for a in dask_ports}
         now = listening() - before
     assert len(expected) == 5 and now == expected, now - expected
+
+
+def test_a_point_s_id_is_the_hash_of_its_whole_configuration_as_before(tmp_path):
+    """Point ids are built from pieces converted once per configuration; they must stay the
+    hash of the whole configuration's sorted JSON, or an older sweep would not resume."""
+    import dataclasses
+    import hashlib
+
+    from hil_bench.config import load_run
+    from hil_bench.sweep.spec import seeded
+
+    for name in ("scripted", "push"):
+        for p in seeded(load_run(name), {}, [1, 2, 3], "sil"):
+            c = p.cfg
+            whole = {"target": "sil", "scenario": dataclasses.asdict(c.scenario),
+                     "vehicle": dataclasses.asdict(c.vehicle),
+                     "controller": dataclasses.asdict(c.controller)}
+            text = json.dumps(whole, sort_keys=True, default=str)
+            assert p.point_id == hashlib.sha256(text.encode()).hexdigest()[:16]
