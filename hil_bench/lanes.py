@@ -120,7 +120,7 @@ def run_one(cfg: RunConfig, recording: Recording, *, status_line: bool = False) 
     """``cfg`` as a SIL run of one lane, each sample's row written whole into
     ``recording``'s arrays (the run directory's memory-mapped file) as soon as it is made,
     so a run cut short by a signal, a full disk or a crash keeps every row before it. A
-    stop signal ends it at the next sample."""
+    stop signal ends it within ONE_RUN_SPAN samples (about a millisecond)."""
     res = LoopResult()
     arrays = recording.arrays
     lanes = _Lanes([cfg], arrays.room(1)[:, None])
