@@ -1,7 +1,7 @@
 """The horizon MPC's fixed-point solver against the exact QP, on the QPs of a real ride.
 
-A ride is a closed-loop SIL run (the one loop, hil_bench.runner.loop, in lockstep with
-the host core, recorded in memory): every balancing step gives one QP instance, the
+A ride is a closed-loop SIL run (the sample-by-sample loop, hil_bench.runner.loop, in
+lockstep with the host core, recorded in memory): every balancing step gives one QP instance, the
 predicted state where the new command acts and the torque box at its motor speed. Random
 instances spread the states wider, so that the box binds.
 ``replay`` solves the instances again with the core's own solver (hil_bench.core.QpSolver:

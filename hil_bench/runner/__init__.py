@@ -1,1 +1,2 @@
-"""Runs: the one step loop, its controller endpoints and pacers, and the run summary."""
+"""Runs: the step loop (of runs with an MCU; SIL in lockstep runs as lanes), its
+controller endpoints and pacers, and the run summary."""

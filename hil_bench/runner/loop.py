@@ -1,11 +1,13 @@
-"""The one step loop of every run: the plant, a controller endpoint, a pacer, a recording.
+"""The step loop of runs with an MCU: the plant, a controller endpoint, a pacer, a recording.
 
 Per sample k: the pacer starts the step (real time: at t_k), the plant gives its raw
 sensors, the endpoint gets them (``submit``); the plant integrates over [t_k, t_(k+1))
 while the controller computes; the endpoint's answer is collected by the pacer's deadline
 (``collect``), or the held command acts (a deadline miss); the command joins the plant's
-delay line, so it acts from t_(k+1+d); the row is recorded by column name. SIL and HIL
-runs differ only in the endpoint and the pacer, so they step the same plant the same way.
+delay line, so it acts from t_(k+1+d); the row is recorded by column name. Runs here
+differ only in the endpoint and the pacer, so they step the same plant the same way; a SIL
+run in lockstep takes the same steps as a batch of one lane (hil_bench.lanes), and
+api.run_sample_by_sample runs one here with the core in-process, as the lanes' reference.
 """
 
 from __future__ import annotations
