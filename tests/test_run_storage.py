@@ -44,7 +44,10 @@ def complete(run_dir: Path) -> dict:
     arr = load_arrays(run_dir)
     assert len(arr) == s["steps"]
     if (run_dir / "recording.rrd").exists():
-        rows = count_rows(run_dir / "recording.rrd")["/pitch/plant"]
+        # an entity with no row is not in the counts: a disk that filled before rerun's
+        # writer had written even the static row (a SIL run fills 1 MB in a tenth of a
+        # second) leaves a recording of the header alone
+        rows = count_rows(run_dir / "recording.rrd").get("/pitch/plant", 0)
         full = any(m in (s["error"] or "") for m in ("left on", "too large"))
         assert rows <= len(arr) + 1 if full else rows == len(arr) + 1  # a full disk: what fit
     assert not list(run_dir.glob("*.tmp")) and not list(run_dir.glob(".*.tmp"))
