@@ -29,7 +29,7 @@ reproduce: setup
 	QT_QPA_PLATFORM=offscreen $(PY) -m hil_bench reproduce --out docs/figures
 
 # The robustness map: Dask sweeps of 2 x 28,800 SIL runs in lanes (today's estimator and issue
-# 22's, 80 seeds a cell; about 90 s on 2 cores), then docs/robustness.md and its figures.
+# 22's, 80 seeds a cell; about 60 s on 2 cores), then docs/robustness.md and its figures.
 # Results are kept in runs/robustness (resumed).
 robustness: setup
 	rm -rf runs/robustness

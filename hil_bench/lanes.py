@@ -302,11 +302,11 @@ class _Controllers:
         self.step_fn = STEP_BATCH(C.cast(lib.hil_ctrl_step_batch, C.c_void_p).value)
         self.bytes = tuple(np.frombuffer(b, dtype=np.uint8)
                            for b in (self.state, self.sensors, self.outputs))
-        # numpy views of the I/O rows for the kernels (hil_sensor_t: 3 int16, a pad, 2
-        # int32; hil_diag_t: 2 int16 duties, flags and a pad, then float32s)
-        raw_s = np.frombuffer(self.sensors, dtype=np.uint8).reshape(n, C.sizeof(Sensor))
+        # numpy views of those bytes as the I/O rows, for the kernels (hil_sensor_t: 3
+        # int16, a pad, 2 int32; hil_diag_t: 2 int16 duties, flags and a pad, then float32s)
+        raw_s = self.bytes[1].reshape(n, C.sizeof(Sensor))
         self.sens16, self.sens32 = raw_s.view(np.int16), raw_s.view(np.int32)
-        raw_o = np.frombuffer(self.outputs, dtype=np.uint8).reshape(n, C.sizeof(Output))
+        raw_o = self.bytes[2].reshape(n, C.sizeof(Output))
         self.duty = raw_o[:, :4].view(np.int16)
         self.flags = raw_o[:, 4]
         self.out = raw_o[:, 8:].view(np.float32)
@@ -318,7 +318,7 @@ class _Controllers:
 def warm_up() -> None:
     """Compile the plant's and the lanes' kernels into numba's cache (and build the core's
     host library) now: scripts/bootstrap.sh calls this, so that a fresh clone's first run
-    does not pay the 1-2 s of the first compile."""
+    does not pay the first compile (about 2.8 s here)."""
     from hil_bench.config import load_run
 
     cfgs = [load_run("paper-delay2", duration_s=0.05)]

@@ -31,5 +31,5 @@ if [ ! -f "$stamp" ] || [ pyproject.toml -nt "$stamp" ]; then
     touch "$stamp"
 fi
 # numba's cache of the plant's compiled functions, filled now rather than in the first run
-# (the first compile takes 1-2 s): a no-op when it is current
+# (the first compile takes about 3 s): a no-op when it is current
 .venv/bin/python -c "import hil_bench.lanes as lanes; lanes.warm_up()"
