@@ -140,7 +140,8 @@ def test_a_killed_sim_keeps_every_row_it_made(tmp_path: Path, root: Path) -> Non
     """A batch of one writes its rows in place into the run's memory-mapped file: SIGKILL,
     no clean-up at all, still leaves every finished row, and they are the run's bits."""
     out = tmp_path / "r"
-    proc = subprocess.Popen([sys.executable, "-m", "hil_bench", "sim", "--duration", "1000",
+    # 2,000,000 samples: seconds at lanes' speed, so that the kill comes while it runs
+    proc = subprocess.Popen([sys.executable, "-m", "hil_bench", "sim", "--duration", "20000",
                              "--out", str(out)], cwd=root, stdout=subprocess.DEVNULL,
                             stderr=subprocess.PIPE)
     try:
@@ -151,6 +152,7 @@ def test_a_killed_sim_keeps_every_row_it_made(tmp_path: Path, root: Path) -> Non
         if proc.poll() is None:
             proc.kill()
             proc.communicate()
+    assert proc.returncode == -signal.SIGKILL  # killed mid-run, not finished before it
     kept = load_arrays(out)
     assert len(kept) >= 2000 and list(kept["k"]) == list(range(len(kept)))
     ref = run_sample_by_sample(load_run("paper-delay2", duration_s=len(kept) / 100.0))
