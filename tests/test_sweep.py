@@ -482,6 +482,41 @@ def test_no_worker_for_a_bounded_time_is_one_line(tmp_path, scheduler, monkeypat
     assert 2.0 <= took < 30, took
 
 
+def test_a_result_lost_with_its_worker_is_waited_for_as_a_worker_is(tmp_path, scheduler,
+                                                                   monkeypatch, capsys):
+    """A batch that finished on a worker killed before its rows were fetched: Dask computes
+    it again when a worker joins, and a plain result() waited for that for ever (the sweep
+    hung, deaf to signals). The wait says no worker is left, gives up after NO_WORKER_S,
+    and has the result once a worker joins."""
+    from distributed import Client, wait
+
+    from hil_bench.errors import RunError
+    from hil_bench.runner.stop import StopSignals
+    from hil_bench.sweep import engine
+
+    monkeypatch.setattr(engine, "NO_WORKER_S", 2.0)
+    workers = [start_worker(scheduler, tmp_path)]
+    try:
+        with StopSignals(), Client(scheduler, timeout=30) as client:
+            fut = client.submit(sum, [1, 2], pure=False)
+            wait(fut, timeout=60)
+            tree = psutil.Process(workers[0].pid)
+            for p in [tree, *tree.children(recursive=True)]:
+                p.kill()
+            workers[0].wait(30)
+            wait_for(lambda: fut.status == "lost", "the result lost", 30)
+            finished = engine._Finished(client, [fut])
+            assert finished.next() is fut
+            with pytest.raises(RunError, match="no worker for 2 s"):
+                finished.result(fut)
+            assert "no worker is left" in capsys.readouterr().err
+            workers.append(start_worker(scheduler, tmp_path))
+            client.wait_for_workers(1, timeout=60)
+            assert finished.result(fut) == (True, 3)
+    finally:
+        stop_all(workers)
+
+
 def test_workers_beyond_a_multiple_of_the_cpus_are_refused_before_any_work(tmp_path):
     """Defect 5: --workers 1000 on this machine is one line with the bound, exit 2."""
     spec = tmp_path / "quick.toml"

@@ -139,6 +139,25 @@ class _Finished:
                 self._check_workers()
         return None
 
+    def result(self, fut: Any) -> tuple[bool, Any]:
+        """(True, ``fut``'s result) once it is here; (False, None) when a stop signal came.
+        Waited for as next() waits: a worker that dies after its task finished but before
+        the result is fetched loses the result, and Dask computes it again when a worker
+        joins, so a plain ``fut.result()`` would wait for that for ever. The result is
+        fetched once the task is done (again), so that a timed-out fetch leaves nothing
+        behind (its inner waits would log "Task exception was never retrieved")."""
+        from distributed import wait
+
+        while not stop.requested():
+            try:
+                wait(fut, timeout=POLL_S)
+                return True, fut.result(timeout=POLL_S)
+            except TimeoutError:
+                if fut.status == "error":  # the task's own TimeoutError
+                    raise
+                self._check_workers()
+        return False, None
+
     def _check_workers(self) -> None:
         try:
             n = self.client.scheduler_info(n_workers=0)["n_workers"]
@@ -164,10 +183,10 @@ def warm_up_workers(client: Any) -> None:
     finished = _Finished(client, futures)
     for _ in futures:
         fut = finished.next()
-        if fut is None:
+        # a worker that cannot load the core: its error, one line
+        if fut is None or not finished.result(fut)[0]:
             client.cancel(futures)
             raise Stopped(stop.requested())
-        fut.result()  # a worker that cannot load the core: its error, one line
 
 
 def run_points(client: Any, todo: list[Point], target: str, store: ResultStore,
@@ -185,10 +204,14 @@ def run_points(client: Any, todo: list[Point], target: str, store: ResultStore,
             if fut is None:
                 break
             try:
-                rows = fut.result()
+                here, rows = finished.result(fut)
+            except RunError:
+                raise
             except Exception as e:  # noqa: BLE001 - the worker died under the batch
-                rows = [row(p, None, f"worker failed: {type(e).__name__}: {e}")
-                        for p in futures[fut]]
+                here, rows = True, [row(p, None, f"worker failed: {type(e).__name__}: {e}")
+                                    for p in futures[fut]]
+            if not here:
+                break
             store.append(rows)
             progress.add(rows)
             steps += sum(int(r.get("steps") or 0) for r in rows)

@@ -17,6 +17,7 @@ from distributed import Client, Nanny, Scheduler, SpecCluster, Worker
 from distributed.core import rpc
 from distributed.http.routing import RoutingApplication
 from distributed.security import Security
+from distributed.utils import silence_logging_cmgr
 from tornado.httpserver import HTTPServer
 
 from hil_bench.errors import RunError, UserError
@@ -38,7 +39,9 @@ def scheduler_client(address: str) -> Iterator[Any]:
         client = Client(address, timeout=CONNECT_S)
     except (OSError, TimeoutError, ValueError) as e:
         raise UserError(f"--scheduler {address}: cannot connect: {e}") from None
-    with client:
+    # Dask's warnings (a lost result "rescheduled", ...) would come between the sweep's own
+    # lines, which say what matters; a local cluster silences them the same way
+    with client, silence_logging_cmgr(logging.ERROR):
         if not wait_for_workers(client, 1, POLL_S):
             print(f"sweep: no worker under {address} yet; waiting up to {NO_WORKER_S:g} s "
                   "for one to join", file=sys.stderr, flush=True)
