@@ -133,19 +133,19 @@ def rk4_step(t: float, y: State, h: float, vl: float, vr: float, c: Constants,
              d: Disturbance) -> State:
     """One classic fourth-order Runge-Kutta step of length h (voltages held) of the plant
     (deriv_at), from t."""
-    t_mid, t1 = t + 0.5 * h, t + h
-    return rk4_stages(y, h, vl, vr, c, lean_torque_at(t, d), push_at(t, d),
-                      lean_torque_at(t_mid, d), push_at(t_mid, d), lean_torque_at(t1, d),
-                      push_at(t1, d))
+    return rk4_from(t, y, h, vl, vr, c, d, lean_torque_at(t, d), push_at(t, d))
 
 
 @jit
-def rk4_stages(y: State, h: float, vl: float, vr: float, c: Constants, tau0: float,
-               f0: float, tau_mid: float, f_mid: float, tau1: float, f1: float) -> State:
-    """rk4_step given the disturbances at its start, midpoint and end (the two midpoint
-    stages share theirs; a sample's first substep starts with the disturbances its sensors
-    and record already have). Written out per component: the same operations as loops over
-    zip, twice as fast in CPython."""
+def rk4_from(t: float, y: State, h: float, vl: float, vr: float, c: Constants,
+             d: Disturbance, tau0: float, f0: float) -> State:
+    """rk4_step given the disturbances at its start t (a sample's first substep starts with
+    those its sensors and record already have); the two midpoint stages share theirs.
+    Written out per component: the same operations as loops over zip, twice as fast in
+    CPython."""
+    t_mid, t1 = t + 0.5 * h, t + h
+    tau_mid, f_mid = lean_torque_at(t_mid, d), push_at(t_mid, d)
+    tau1, f1 = lean_torque_at(t1, d), push_at(t1, d)
     y0, y1, y2, y3, y4, y5 = y
     a0, a1, a2, a3, a4, a5 = accel(y, vl, vr, tau0, f0, c)
     hh = 0.5 * h
@@ -191,16 +191,13 @@ def integrate_substeps(y: State, t0: float, h: float, n: int, vl: float, vr: flo
     contact at ``fall_pitch`` ends them. Returns (y, fell, fall time).
 
     Substep j runs from t = t0 + j h to t + h. That end is not taken as the next substep's
-    start: the two differ in the last bit, and a push starting exactly at the next sample
-    must not act in this one's last stage, as it does not when an event starts it then."""
+    start: the two differ in the last bit, and every run's bits would move."""
     lim_l, lim_r = c[13], c[14]
     for j in range(n):
         t = t0 + j * h
         if j > 0:
             tau0, f0 = lean_torque_at(t, d), push_at(t, d)
-        t_mid, t1 = t + 0.5 * h, t + h
-        y = rk4_stages(y, h, vl, vr, c, tau0, f0, lean_torque_at(t_mid, d),
-                       push_at(t_mid, d), lean_torque_at(t1, d), push_at(t1, d))
+        y = rk4_from(t, y, h, vl, vr, c, d, tau0, f0)
         il, ir = y[4], y[5]
         if abs(il) > lim_l or abs(ir) > lim_r:  # the driver's limit, exactly
             il, ir = max(-lim_l, min(lim_l, il)), max(-lim_r, min(lim_r, ir))
