@@ -68,11 +68,10 @@ def run_lanes(cfgs: Sequence[RunConfig], times: dict[str, float] | None = None
     steps, rate = cfgs[0].steps, cfgs[0].vehicle.sampling.rate_hz
     if any(c.steps != steps or c.vehicle.sampling.rate_hz != rate for c in cfgs):
         raise ValueError("lanes of one batch share their rate and their number of steps")
-    spent = dict.fromkeys(STAGES, 0.0)
-    t = time.perf_counter()
+    lap = _Laps()
     lanes = _Lanes(cfgs, np.zeros((steps, len(cfgs)), DTYPE))  # sample-major rows
     ctrl = _Controllers(cfgs)
-    t = _lap(spent, "setup", t)
+    lap("setup")
     k = 0
     while k < steps:
         if times is None:
@@ -80,31 +79,35 @@ def run_lanes(cfgs: Sequence[RunConfig], times: dict[str, float] | None = None
             continue
         # timed stage by stage: a sample at a time, each stage on its own
         lanes.events(k)
-        t = _lap(spent, "events", t)
-        lanes.sense_and_integrate(k, ctrl)
-        t = _lap(spent, "plant", t)
-        lanes.sensor_faults(k, ctrl)
-        t = _lap(spent, "faults", t)
-        ctrl.step()
-        t = _lap(spent, "controllers", t)
-        kernels.record_control(k, lanes.rec, ctrl.duty, ctrl.flags, ctrl.out)
-        t = _lap(spent, "record", t)
+        lap("events")
+        lanes.one_sample(k, ctrl, lap)
         k += 1
     # each lane's rows are a strided view of the sample-major array (a copy to lane-major
     # took a sixth of a batch, and sweeps keep only the summaries)
     results = [LaneResult(lanes.rec[:, b], lanes.summary(b, lanes.rec[:, b]))
                for b in range(len(cfgs))]
-    _lap(spent, "summaries", t)
+    lap("summaries")
     if times is not None:
-        for name, v in spent.items():
+        for name, v in lap.spent.items():
             times[name] = times.get(name, 0.0) + v
     return results
 
 
-def _lap(spent: dict[str, float], stage: str, since: float) -> float:
-    now = time.perf_counter()
-    spent[stage] += now - since
-    return now
+class _Laps:
+    """Seconds per stage, each call adding the time since the last to its stage."""
+
+    def __init__(self) -> None:
+        self.spent = dict.fromkeys(STAGES, 0.0)
+        self.t = time.perf_counter()
+
+    def __call__(self, stage: str) -> None:
+        now = time.perf_counter()
+        self.spent[stage] += now - self.t
+        self.t = now
+
+
+def _no_lap(stage: str) -> None:
+    pass
 
 
 @dataclass
@@ -201,13 +204,10 @@ class _Lanes:
         sample k while a lane has a sensor fault (its fault code is Python). Returns the
         next sample to run."""
         self.events(k)
-        self._refresh_noise(k)
         if self.faulted:
-            self.sense_and_integrate(k, ctrl)
-            self.sensor_faults(k, ctrl)
-            ctrl.step()
-            kernels.record_control(k, self.rec, ctrl.duty, ctrl.flags, ctrl.out)
+            self.one_sample(k, ctrl)
             return k + 1
+        self._refresh_noise(k)
         i = bisect.bisect_right(self.event_ks, k)
         end = min(limit, self.noise_k0 + self.noise.shape[1] // 3,
                   self.event_ks[i] if i < len(self.event_ks) else limit)
@@ -218,6 +218,19 @@ class _Lanes:
                             ctrl.sens16, ctrl.sens32, ctrl.step_fn, *ctrl.bytes, ctrl.duty,
                             ctrl.flags, ctrl.out)
         return end
+
+    def one_sample(self, k: int, ctrl: _Controllers, lap: Callable[[str], None] = _no_lap
+                   ) -> None:
+        """Sample k after its events, a stage at a time: the plant, the sensor faults, the
+        controllers, their outputs recorded (``lap`` after each: the benchmark's timing)."""
+        self.sense_and_integrate(k, ctrl)
+        lap("plant")
+        self.sensor_faults(k, ctrl)
+        lap("faults")
+        ctrl.step()
+        lap("controllers")
+        kernels.record_control(k, self.rec, ctrl.duty, ctrl.flags, ctrl.out)
+        lap("record")
 
     def events(self, k: int) -> None:
         """Sample k's events on their lanes' plants, then those lanes' rows refreshed."""
