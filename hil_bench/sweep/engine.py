@@ -183,8 +183,8 @@ def warm_up_workers(client: Any) -> None:
     finished = _Finished(client, futures)
     for _ in futures:
         fut = finished.next()
-        # a worker that cannot load the core: its error, one line
-        if fut is None or not finished.result(fut)[0]:
+        # result() raises the error of a worker that cannot load the core (one line)
+        if fut is None or not finished.result(fut)[0]:  # a stop signal
             client.cancel(futures)
             raise Stopped(stop.requested())
 
@@ -205,7 +205,7 @@ def run_points(client: Any, todo: list[Point], target: str, store: ResultStore,
                 break
             try:
                 here, rows = finished.result(fut)
-            except RunError:
+            except RunError:  # no worker for NO_WORKER_S: the sweep's end, not the batch's
                 raise
             except Exception as e:  # noqa: BLE001 - the worker died under the batch
                 here, rows = True, [row(p, None, f"worker failed: {type(e).__name__}: {e}")
